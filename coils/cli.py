@@ -9,6 +9,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from coils.checkpoint import save_checkpoint
+from coils.closed_loop import closed_loop_summary
 from coils.config import ModelConfig, TrainConfig
 from coils.data import Dataset, load_dataset, sample_dataset, save_dataset
 from coils.errors import InputError, OneLineArgumentParser
@@ -77,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
           f"{metrics['train_seconds']:.1f} s)")
     print(f"validation residual ||xdot - f*(x,u)||: mean {v['residual_mean']:.4g}, "
           f"p99 {v['residual_p99']:.4g}, max {v['residual_max']:.4g} (n = {v['n']})")
+    print(closed_loop_summary(metrics["closed_loop"]))
     if "true_convergence_fraction" in metrics:
         print(f"true closed loop reaches ||x|| <= 0.1 half-width(X) within 10 s from "
               f"{100 * metrics['true_convergence_fraction']:.1f}% of 1000 random initial states")

@@ -87,8 +87,11 @@ class TrainConfig:
     v_warm_start_scale : height of that bowl
     v_warmup_steps : g_V's learning rate rises linearly from 0 over these first steps of eq. (11)
     v_live_weight, v_live_margin : weight and bowl height of the training-only liveness term
-        ``mean relu(margin * sum_i (x_i / h_i)^2 - (g_V(x) - g_V(0)))^2`` added to eq. (11)
-        (0 disables it)
+        ``mean relu(margin * q(x) - (g_V(x) - g_V(0)))^2``, ``q(x) = sum_i (x_i / h_i)^2``, added
+        to eq. (11) (0 disables it)
+    v_live_core : if positive, each shortfall is divided by ``margin * (q(x) + v_live_core)``, so
+        that a state near the origin whose V has gone dead counts as much as one far away (the
+        absolute shortfall there is of order q, negligible); 0 keeps the absolute form
     """
 
     epochs: int = 15
@@ -104,6 +107,7 @@ class TrainConfig:
     v_warmup_steps: int = 1000
     v_live_weight: float = 1.0
     v_live_margin: float = 0.5
+    v_live_core: float = 0.0
 
     def __post_init__(self) -> None:
         if self.epochs < 0 or self.batch_size < 1 or self.n_samples < 2:

@@ -54,6 +54,7 @@ from typing import Callable, Iterator
 import numpy as np
 import torch
 
+from coils.closed_loop import closed_loop_metrics
 from coils.config import ModelConfig, TrainConfig
 from coils.data import Dataset
 from coils.loss import coils_loss
@@ -147,8 +148,11 @@ def _lyapunov_excess(model: CoILSModel, x: torch.Tensor) -> torch.Tensor:
 def _liveness(model: CoILSModel, x: torch.Tensor, half: torch.Tensor,
               config: TrainConfig) -> torch.Tensor:
     """``mean relu(m sum_i (x_i / h_i)^2 - s(x))^2``, m = config.v_live_margin."""
-    floor = config.v_live_margin * ((x / half) ** 2).sum(-1)
-    return (torch.relu(floor - _lyapunov_excess(model, x)) ** 2).mean()
+    bowl = ((x / half) ** 2).sum(-1)
+    shortfall = torch.relu(config.v_live_margin * bowl - _lyapunov_excess(model, x))
+    if config.v_live_core:
+        shortfall = shortfall / (config.v_live_margin * (bowl + config.v_live_core))
+    return (shortfall ** 2).mean()
 
 
 def warm_start(model: CoILSModel, train: Dataset, config: TrainConfig,
@@ -238,7 +242,9 @@ def train(system: System, dataset: Dataset, model_config: ModelConfig = ModelCon
           train_config: TrainConfig = TrainConfig(), progress: Progress | None = None) -> TrainResult:
     """Build a model with seeded initialisation, fit it, and measure it on a held-out split.
 
-    ``train_config.epochs = 0`` returns the randomly initialised model (with its metrics).
+    The metrics are the residual on the held-out split and the closed-loop metrics of
+    :func:`coils.closed_loop.closed_loop_metrics`. ``train_config.epochs = 0`` returns the
+    randomly initialised model (with its metrics).
     """
     torch.manual_seed(train_config.seed)
     model = CoILSModel(system, model_config)
@@ -246,7 +252,7 @@ def train(system: System, dataset: Dataset, model_config: ModelConfig = ModelCon
     history = fit(model, train_part, train_config, progress)
     model.eval()
     with _threads(TRAIN_THREADS):
-        validation_metrics = residual_metrics(model, validation)
-    metrics = {"validation": validation_metrics,
-               "final_train_loss": history[-1] if history else None}
+        metrics = {"validation": residual_metrics(model, validation),
+                   "closed_loop": closed_loop_metrics(model),
+                   "final_train_loss": history[-1] if history else None}
     return TrainResult(model=model, metrics=metrics, loss_history=history)

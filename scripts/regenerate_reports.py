@@ -1,24 +1,32 @@
-"""Regenerate reports/: a trained model, its certificate and its HTML report per bundled system,
-and reports/index.html linking them (DESIGN section 2, "report browsing").
+"""Regenerate reports/: per bundled system the trained model, its certificate and report, the
+model after certificate-guided refinement with its certificate and report, and reports/index.html
+with the before/after comparison (DESIGN section 2, "report browsing").
 
-    python scripts/regenerate_reports.py            # default training settings, seed 0 (slow)
-    python scripts/regenerate_reports.py --quick    # 2 epochs on 20000 samples, for development
+    python scripts/regenerate_reports.py            # default settings, seed 0 (about 10 min a system)
+    python scripts/regenerate_reports.py --quick    # 2 epochs on 20000 samples, 1 round, for development
     python scripts/regenerate_reports.py --index-only
 
 For each system NAME this runs, from the repository root,
 
-    coils-train --system NAME -o reports/NAME/model.pt --seed 0
-    coils-verify reports/NAME/model.pt --system NAME --json reports/NAME/certificate.json \
-        --report reports/NAME/report.html
+    coils-train --system NAME -o reports/NAME/trained/model.pt --seed 0
+    coils-verify reports/NAME/trained/model.pt --json reports/NAME/trained/certificate.json \
+        --report reports/NAME/trained/report.html
+    coils-refine reports/NAME/trained/model.pt --certificate reports/NAME/trained/certificate.json \
+        -o build/refine/NAME
+    coils-verify reports/NAME/model.pt --json reports/NAME/certificate.json --report reports/NAME/report.html
 
-(as ``python -m coils.cli`` and ``python -m verify.cli``, so an uninstalled checkout works too),
-then renders reports/index.html from the certificates. A verdict of fail or inconclusive is a
-result, not an error; a usage or input error (exit code 2) stops the script.
+(as ``python -m coils.cli``, ``python -m verify.cli`` and ``python -m verify.refine_cli``, so an
+uninstalled checkout works too), where reports/NAME/model.pt and added.npz are copied from the
+best refinement round (every round stays in build/refine/NAME, which is not committed), then
+renders reports/index.html from the certificates. A verdict of fail or inconclusive is a result,
+not an error; a usage or input error (exit code 2) stops the script.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -33,6 +41,7 @@ from verify.report import INDEX_MARK, check_output_path, render_index, write_tex
 
 SYSTEMS = ("vanderpol", "pendulum", "bicycle")
 QUICK = ["--epochs", "2", "--n-samples", "20000"]
+QUICK_REFINE = ["--rounds", "1", "--samples", "2000", "--epochs", "1"]
 VERDICTS = {0: "pass", 1: "fail", 3: "inconclusive"}
 
 
@@ -42,35 +51,77 @@ def _run(command: list[str]) -> int:
     return subprocess.run(command, cwd=ROOT, env=env).returncode
 
 
-def regenerate_system(name: str, out: Path, quick: bool, checks: list[str] | None, quiet: bool) -> None:
-    folder = out / name
-    folder.mkdir(parents=True, exist_ok=True)
-    model, certificate, report = folder / "model.pt", folder / "certificate.json", folder / "report.html"
+def _verify(model: Path, folder: Path, name: str, checks: list[str] | None, quiet: bool) -> None:
+    command = [sys.executable, "-m", "verify.cli", str(model), "--system", name, "--json",
+               str(folder / "certificate.json"), "--report", str(folder / "report.html")]
+    code = _run(command + (["--checks", *checks] if checks else []) + (["--quiet"] if quiet else []))
+    if code not in VERDICTS:
+        raise SystemExit(f"regenerate_reports: coils-verify failed for {model} (exit code {code})")
+
+
+def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: list[str] | None,
+                      quiet: bool) -> None:
+    folder, trained = out / name, out / name / "trained"
+    trained.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    train = [sys.executable, "-m", "coils.cli", "--system", name, "-o", str(model), "--seed", "0"]
+    train = [sys.executable, "-m", "coils.cli", "--system", name, "-o", str(trained / "model.pt"), "--seed", "0"]
     code = _run(train + (QUICK if quick else []) + (["--quiet"] if quiet else []))
     if code != 0:
         raise SystemExit(f"regenerate_reports: coils-train failed for {name} (exit code {code})")
-    trained = time.perf_counter()
-    verify = [sys.executable, "-m", "verify.cli", str(model), "--system", name, "--json", str(certificate),
-              "--report", str(report)] + (["--checks", *checks] if checks else []) + (["--quiet"] if quiet else [])
-    code = _run(verify)
+    _verify(trained / "model.pt", trained, name, checks, quiet)
+    refined = time.perf_counter()
+    rounds = scratch / name
+    if rounds.exists():
+        shutil.rmtree(rounds)
+    refine = [sys.executable, "-m", "verify.refine_cli", str(trained / "model.pt"), "--certificate",
+              str(trained / "certificate.json"), "-o", str(rounds)] + (QUICK_REFINE if quick else [])
+    code = _run(refine)
     if code not in VERDICTS:
-        raise SystemExit(f"regenerate_reports: coils-verify failed for {name} (exit code {code})")
-    print(f"{name}: verdict {VERDICTS[code]}; training {trained - start:.0f} s, verification and report "
-          f"{time.perf_counter() - trained:.0f} s", flush=True)
+        raise SystemExit(f"regenerate_reports: coils-refine failed for {name} (exit code {code})")
+    summary = json.loads((rounds / "refine.json").read_text()) if (rounds / "refine.json").is_file() else None
+    best = summary["rounds"][summary["best_round"]] if summary else {"round": 0}
+    for stale in ("model.pt", "added.npz", "refine.json"):
+        (folder / stale).unlink(missing_ok=True)
+    source = Path(best["model"]).parent if best["round"] else trained
+    shutil.copy2(source / "model.pt", folder / "model.pt")
+    if best["round"]:
+        shutil.copy2(source / "added.npz", folder / "added.npz")
+    if summary:
+        (folder / "refine.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _verify(folder / "model.pt", folder, name, checks, quiet)
+    print(f"{name}: trained and verified in {refined - start:.0f} s, refined (best round {best['round']}) and "
+          f"verified in {time.perf_counter() - refined:.0f} s", flush=True)
 
 
 def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
-    """reports/index.html from every NAME/certificate.json found under ``out``."""
+    """reports/index.html from every NAME/certificate.json found under ``out`` (with the trained
+    model's NAME/trained/certificate.json and the before/after figure where it exists)."""
+    from coils.checkpoint import load_checkpoint
+    from verify.figures_svg import refinement_figure, svg_text
+
     entries = []
     for name in systems:
         path = out / name / "certificate.json"
         if not path.is_file():
             print(f"regenerate_reports: {path} missing; {name} left out of the index", file=sys.stderr)
             continue
-        entries.append({"name": name, "certificate": read_certificate(path), "report": f"{name}/report.html",
-                        "certificate_file": f"{name}/certificate.json"})
+        entry = {"name": name, "certificate": read_certificate(path), "report": f"{name}/report.html",
+                 "certificate_file": f"{name}/certificate.json"}
+        before = out / name / "trained" / "certificate.json"
+        if before.is_file():
+            entry["before"] = {"certificate": read_certificate(before), "report": f"{name}/trained/report.html",
+                               "certificate_file": f"{name}/trained/certificate.json"}
+            models = [load_checkpoint(out / name / where / "model.pt").model for where in ("trained", ".")]
+            figure = refinement_figure((entry["before"]["certificate"], models[0]), (entry["certificate"], models[1]))
+            entry["figure"] = svg_text(figure, f"refinement_{name}")
+            summary = out / name / "refine.json"
+            if summary.is_file():
+                refine = json.loads(summary.read_text())
+                best = refine["rounds"][refine["best_round"]]
+                entry["refinement"] = {"rounds": len(refine["rounds"]) - 1, "best round": refine["best_round"],
+                                       "samples added": best["samples_total"] - refine["rounds"][0]["samples_total"],
+                                       "wall time (s)": round(refine.get("seconds", 0.0))}
+        entries.append(entry)
     index = check_output_path(out / "index.html", force, mark=INDEX_MARK)
     write_text_atomic(index, render_index(entries))
     print(f"index: {index} ({len(entries)} system{'' if len(entries) == 1 else 's'})")
@@ -83,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "reports", help="output folder (default reports/)")
     parser.add_argument("--quick", action="store_true", help=f"train with {' '.join(QUICK)} (development only)")
     parser.add_argument("--checks", nargs="+", help="checks coils-verify runs (default: all that apply)")
+    parser.add_argument("--scratch", type=Path, default=ROOT / "build" / "refine",
+                        help="where coils-refine keeps every round (default build/refine/, not committed)")
     parser.add_argument("--index-only", action="store_true", help="only re-render index.html from the certificates")
     parser.add_argument("--force", action="store_true", help="overwrite an index.html that is not a CoILS index")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -91,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     if not args.index_only:
         for name in args.systems:
-            regenerate_system(name, args.out, args.quick, args.checks, args.quiet)
+            regenerate_system(name, args.out, args.scratch, args.quick, args.checks, args.quiet)
     try:
         write_index(args.out, list(SYSTEMS), args.force)
     except (InputError, ValueError, OSError) as exc:

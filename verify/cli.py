@@ -40,6 +40,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="dataset .npz/.csv (default: the one recorded in the model file, "
                                   "regenerated from its seed for a bundled system)")
     p.add_argument("--r", type=float, help="radius of the excluded ball N_r (default 0.1 x half-width of X)")
+    p.add_argument("--excluded-fraction", type=float, default=defaults.excluded_fraction,
+                   help="radius of the ball around the origin excluded by the grid and local_data checks, in "
+                        f"half-widths of X (default {defaults.excluded_fraction:g})")
     p.add_argument("--json", help="certificate path (default: MODEL with suffix .certificate.json)")
     p.add_argument("--report", metavar="PATH", help="also write the HTML report of the certificate to PATH")
     p.add_argument("--require", nargs="+", metavar="CHECK", choices=CHECKS,
@@ -94,11 +97,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not args.time_budget > 0:
             raise InputError(f"--time-budget must be positive, got {args.time_budget:g}")
+        if not 0 < args.excluded_fraction < 1:
+            raise InputError(f"--excluded-fraction must lie in (0, 1), got {args.excluded_fraction:g}")
         path = _output_path(args)
         if args.report:
             check_output_path(args.report, args.force, reserved=[path])
         settings = VerifySettings(r=args.r, lipsdp_solver=args.lipsdp_solver, time_budget=args.time_budget,
-                                  seed=args.seed)
+                                  seed=args.seed, excluded_fraction=args.excluded_fraction)
         certificate = run_verification(args.model, system=args.system, data=args.data, settings=settings,
                                        checks=args.checks, required=args.require, show_progress=not args.quiet)
     except InputError as exc:

@@ -30,6 +30,7 @@ from matplotlib.patches import Circle, Patch, Rectangle
 from matplotlib.ticker import NullFormatter
 from scipy import ndimage
 
+from coils.closed_loop import EXCLUDED_FRACTION
 from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
@@ -343,7 +344,7 @@ def build_figures(certificate: Mapping, model: CoILSModel, system: System | None
             if _simulates(system):
                 radius = _term(certificate, "grid", "excluded_radius") or _term(certificate, "local_data",
                                                                                  "excluded_radius")
-                radius = radius or 0.02 * system.half_width
+                radius = radius or EXCLUDED_FRACTION * system.half_width
                 points, converged = simulated_basin(model64, system, radius, k=basin_grid, t_final=basin_t_final)
                 xs = np.linspace(system.x_lb[0], system.x_ub[0], basin_grid)
                 ys = np.linspace(system.x_lb[1], system.x_ub[1], basin_grid)
@@ -357,3 +358,40 @@ def build_figures(certificate: Mapping, model: CoILSModel, system: System | None
     finally:
         torch.set_num_threads(previous)
     return figures
+
+
+def _area_words(certificate: Mapping) -> str:
+    parts = []
+    for check, term, label in (("grid", "certified_area_fraction", "grid"),
+                               ("local_data", "decrease_area_fraction", "local_data")):
+        value = _term(certificate, check, term)
+        if value is not None:
+            parts.append(f"{label} {100 * value:.1f}%")
+    return ", ".join(parts) + " of X" if parts else "no region checks"
+
+
+def refinement_figure(before: tuple[Mapping, CoILSModel], after: tuple[Mapping, CoILSModel],
+                      grid: int = 161) -> Figure:
+    """Before and after coils-refine, side by side: the grid check's certified sublevel set
+    (green), its refuted (red) and inconclusive (orange) cells and the excluded ball, over V's
+    level lines; the titles give the certified shares of X (grid and local-data checks)."""
+    figure = _figure(7.4, 3.9)
+    axes = figure.subplots(1, 2)
+    for ax, (certificate, model), word in zip(axes, (before, after), ("trained", "refined")):
+        system = model.system
+        with torch.no_grad():
+            plane = _Plane(copy.deepcopy(model).double().eval(), system, grid)
+        _v_lines(ax, plane)
+        _region(ax, plane, _term(certificate, "grid", "level"))
+        _rectangles(ax, _cells(certificate, "grid", "failing_cells"), FAIL, 0.75)
+        _rectangles(ax, _cells(certificate, "grid", "unknown_cells"), AMBER, 0.6)
+        radius = _term(certificate, "grid", "excluded_radius")
+        if radius:
+            ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6,
+                                zorder=5))
+        _frame(ax, system, f"{word}: {_area_words(certificate)}")
+    handles = [Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL, label="certified {V <= c} (grid)"),
+               Patch(color=FAIL, alpha=0.75, label="decrease refuted"), Patch(color=AMBER, alpha=0.6, label="inconclusive"),
+               Patch(facecolor=EXCLUDED, alpha=0.6, label="excluded ball")]
+    figure.legend(handles=handles, loc="outside lower center", ncols=4, fontsize=7.5, frameon=False)
+    return figure

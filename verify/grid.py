@@ -38,6 +38,11 @@ from verify.result import Check, Term
 DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
 
 
+#: At most this many cells of each kind are listed in a certificate (the count of each kind is
+#: always given in full). coils-refine samples new data in the listed cells.
+LISTED_CELLS = 2000
+
+
 @dataclass(frozen=True)
 class GridCells:
     """Final partition: boxes, V bounds, Vdot upper bounds and cell states."""
@@ -88,7 +93,7 @@ def _split4(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, target_level: float,
                 initial: int = 32, rel_tol: float = 0.01, min_size: float = 1e-4, max_cells: int = 200_000,
                 batch: int = 2048, deadline: float | None = None, progress=None,
-                enclosure=None) -> GridCells:
+                enclosure=None, largest_first: bool = False) -> GridCells:
     """Adaptive partition of X with every cell outside the excluded ball classified.
 
     ``enclosure(lo, hi) -> (V, Vdot, Vdot at centres or None)`` encloses V and an upper bound
@@ -100,6 +105,10 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     ``target_level`` (the sampled level, an estimate), the sampled level shows that no region
     can be certified, no limiting cell is larger than ``min_size`` times the width of X, or a
     budget is spent. The estimate only steers the effort; the level is always the bound's.
+
+    With ``largest_first`` the unproven cells are split largest first instead, whatever their V,
+    until none is left or a budget is spent: this maximises the area where decrease is proven
+    (the local-data check's goal) rather than the certified level.
     """
     x_lb, x_ub = np.asarray(system.x_lb, float), np.asarray(system.x_ub, float)
     lo, hi = grid_boxes(x_lb, x_ub, initial)
@@ -128,14 +137,19 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         inner = float(v_hi[state == EXCLUDED].max()) if (state == EXCLUDED).any() else 0.0
         if level >= (1 - rel_tol) * target_level or target_level <= inner:
             break  # close enough to the sampled level, or sampling shows nothing can be certified
-        refinable = limiting & (state != FAIL) & np.any(hi - lo > smallest, axis=1)
-        candidates = np.flatnonzero(refinable & (v_lo < target_level))
+        large = np.any(hi - lo > smallest, axis=1)
+        if largest_first:
+            candidates = np.flatnonzero((state == UNKNOWN) & large)
+            priority = -np.prod(hi - lo, axis=1)[candidates]
+        else:
+            candidates = np.flatnonzero(limiting & (state != FAIL) & large & (v_lo < target_level))
+            priority = v_lo[candidates]
         if not candidates.size or evaluated >= max_cells:
             break
         if deadline is not None and time.monotonic() > deadline:
             out_of_time = True
             break
-        take = candidates[np.argsort(v_lo[candidates], kind="stable")[: batch // 4]]
+        take = candidates[np.argsort(priority, kind="stable")[: batch // 4]]
         child_lo, child_hi = _split4(lo[take], hi[take])
         c_vlo, c_vhi, c_vdot, c_state, c_boundary = evaluate(child_lo, child_hi)
         keep = np.ones(len(lo), bool)
@@ -176,3 +190,13 @@ def certified_region(cells: GridCells, excluded_radius: float) -> Region:
     area = np.prod(cells.hi - cells.lo, axis=1)
     inside = cells.v_hi <= level
     return Region(level, inner_level, float(area[inside].sum()), limiting)
+
+
+def listed_cells(cells: GridCells, mask: np.ndarray, largest_first: bool = False) -> list[list[float]]:
+    """The cells selected by ``mask`` as ``[*lo, *hi]`` rows, at most :data:`LISTED_CELLS` of
+    them: lowest lower bound of V first (the cells that limit a certified level), or with
+    ``largest_first`` largest area first (the cells that hold most of the unproven area)."""
+    index = np.flatnonzero(mask)
+    key = -np.prod(cells.hi - cells.lo, axis=1)[index] if largest_first else cells.v_lo[index]
+    index = index[np.argsort(key, kind="stable")][:LISTED_CELLS]
+    return np.hstack([cells.lo[index], cells.hi[index]]).tolist()

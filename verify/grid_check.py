@@ -8,18 +8,13 @@ import numpy as np
 import torch
 from scipy import ndimage
 
+from coils.closed_loop import regular_grid
 from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify.extract import ModelSpec
-from verify.grid import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells
+from verify.grid import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.result import Check, Term
-
-
-def _grid(system: System, k: int) -> tuple[np.ndarray, list[np.ndarray]]:
-    axes = [np.linspace(lo, hi, k) for lo, hi in zip(system.x_lb, system.x_ub)]
-    mesh = np.meshgrid(*axes, indexing="ij")
-    return np.stack([m.ravel() for m in mesh], -1), axes
 
 
 @torch.no_grad()
@@ -34,7 +29,7 @@ def true_decrease_samples(model64: CoILSModel, system: System, points: np.ndarra
 def sampled_level(model64: CoILSModel, system: System, excluded_radius: float, k: int = 401) -> float:
     """Largest c that dense sampling cannot refute: min of V over sampled boundary points of X and
     over sampled points outside the excluded ball where the true Vdot >= 0 (an estimate)."""
-    points, _ = _grid(system, k)
+    points, _ = regular_grid(system, k)
     value, vdot = true_decrease_samples(model64, system, points)
     lo, hi = np.asarray(system.x_lb), np.asarray(system.x_ub)
     on_boundary = np.any(np.isclose(points, lo) | np.isclose(points, hi), axis=1)
@@ -44,7 +39,7 @@ def sampled_level(model64: CoILSModel, system: System, excluded_radius: float, k
 
 def region_mask(model64: CoILSModel, system: System, level: float, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Grid points (k^n) in the component of {V <= level} that contains the origin (an estimate)."""
-    points, axes = _grid(system, k)
+    points, axes = regular_grid(system, k)
     value, _ = true_decrease_samples(model64, system, points)
     below = (value <= level).reshape([k] * system.state_dim)
     labels, _ = ndimage.label(below)
@@ -58,7 +53,7 @@ def simulated_basin(model64: CoILSModel, system: System, radius: float, k: int =
     """Initial states on a k^n grid of X and whether the true closed loop from each ends within
     ``radius`` of the origin after ``t_final`` (simulation: an estimate of the basin); with
     ``return_peak_v`` also the largest V along each trajectory (inf where it escaped)."""
-    points, _ = _grid(system, k)
+    points, _ = regular_grid(system, k)
     result = rollout(true_closed_loop(system, model64), points, t_final, bound=system.escape_box())
     converged = (np.linalg.norm(result.final, axis=1) <= radius) & ~result.escaped
     if not return_peak_v:
@@ -141,12 +136,10 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     else:
         status, summary = "fail", (f"no sublevel set certified: the decrease of V is refuted or unproven at level "
                                    f"{region.level:.4g} <= {region.inner_level:.4g} (V on the excluded ball)")
-    failing = cells.state == FAIL
     details = {
         "cells": counts, "cells_evaluated": cells.cells_evaluated, "time_budget_spent": cells.out_of_time,
-        "failing_cells": [[*a, *b] for a, b in zip(cells.lo[failing][:200].tolist(), cells.hi[failing][:200].tolist())],
-        "unknown_cells": [[*a, *b] for a, b in zip(cells.lo[cells.state == UNKNOWN][:200].tolist(),
-                                                    cells.hi[cells.state == UNKNOWN][:200].tolist())],
+        "failing_cells": listed_cells(cells, cells.state == FAIL),
+        "unknown_cells": listed_cells(cells, cells.state == UNKNOWN),
         "claim": summary if status == "pass" else None,
     }
     return Check("grid", status, terms, summary, details, time.perf_counter() - start)

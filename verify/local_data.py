@@ -29,7 +29,7 @@ from coils.model import CoILSModel
 from coils.systems import System
 from verify import enclosures as enc
 from verify.extract import ModelSpec
-from verify.grid import DECREASE, EXCLUDED, UNKNOWN, certified_region, check_cells
+from verify.grid import DECREASE, EXCLUDED, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.interval import Interval, round_up
 from verify.lipschitz import true_system_lipschitz
 from verify.domain_lipschitz import interval_spectral_norm_bound
@@ -100,7 +100,8 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     stage("local_data: cells")
     enclose = local_enclosure(spec, points, errors, lf.value, settings.local_neighbours)
     cells = check_cells(spec, system, excluded, target_level=np.inf, initial=settings.local_initial,
-                        max_cells=settings.local_max_cells, deadline=deadline, enclosure=enclose)
+                        max_cells=settings.local_max_cells, deadline=deadline, enclosure=enclose,
+                        largest_first=True)
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
     area = np.prod(cells.hi - cells.lo, axis=1)
@@ -109,10 +110,10 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     open_cells = (cells.state != DECREASE) & (cells.state != EXCLUDED)
     far = np.sqrt((np.maximum(np.abs(cells.lo), np.abs(cells.hi)) ** 2).sum(1))
     r_local = float(round_up(far[open_cells].max())) if open_cells.any() else excluded
-    wanted = 0.5 * (cells.lo[open_cells] + cells.hi[open_cells])
+    listed = np.asarray(listed_cells(cells, open_cells, largest_first=True)).reshape(-1, 2 * system.state_dim)
+    wanted = 0.5 * (listed[:, :system.state_dim] + listed[:, system.state_dim:])
     with torch.no_grad():
-        wanted_u = model64.u_star(torch.as_tensor(wanted)).numpy() if len(wanted) else np.zeros((0, system.control_dim))
-    order = np.argsort(-far[open_cells])[:200] if open_cells.any() else np.zeros(0, int)
+        wanted_u = model64.u_star(torch.as_tensor(wanted)).numpy()
     terms = {
         "L_f": lf,
         "decrease_area_fraction": Term(float(area[decrease].sum()) / x_area, "lower_bound",
@@ -138,8 +139,7 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     details = {
         "cells": {"decrease": int(decrease.sum()), "unknown": int((cells.state == UNKNOWN).sum()),
                   "excluded": int((cells.state == EXCLUDED).sum())},
-        "data_wanted_at": [[*x, *u] for x, u in zip(wanted[order].tolist(), wanted_u[order].tolist())],
-        "unknown_cells": [[*a, *b] for a, b in zip(cells.lo[open_cells][order].tolist(),
-                                                    cells.hi[open_cells][order].tolist())],
+        "data_wanted_at": np.hstack([wanted, wanted_u]).tolist(),
+        "unknown_cells": listed.tolist(),
     }
     return Check("local_data", status, terms, summary, details, time.perf_counter() - start)

@@ -29,6 +29,7 @@ from markupsafe import Markup
 
 from coils.errors import InputError, OneLineArgumentParser
 from verify.certificate import SCHEMA_VERSION, EXIT_CODES, file_sha256, json_safe, read_certificate
+from verify.grid import LISTED_CELLS
 
 TEMPLATES = Path(__file__).with_name("templates")
 REPORT_MARK = '<meta name="generator" content="coils-verify report">'
@@ -353,7 +354,7 @@ def report_context(certificate: Mapping[str, Any], figures: Mapping[str, str] | 
         "versions": _flat(certificate.get("versions") or {}),
         "figures": _figures(figures or {}),
         "certificate_json": json.dumps(json_safe(certificate), indent=2, allow_nan=False),
-        "REPORT_MARK": Markup(REPORT_MARK),
+        "REPORT_MARK": Markup(REPORT_MARK), "listed_cells": LISTED_CELLS,
     }
 
 
@@ -387,6 +388,7 @@ def index_row(name: str, certificate: Mapping[str, Any], report: str, certificat
     cell = lambda check, term, fmt=show: {"value": fmt(value(check, term)) if value(check, term) is not None else "n/a",
                                           "kind": kind(check, term) if check in certificate.get("checks", {}) else ""}
     statuses = {n: c.get("status") for n, c in certificate.get("checks", {}).items()}
+    closed_loop = (certificate.get("model", {}).get("training_metrics") or {}).get("closed_loop") or {}
     return {"name": name, "verdict": certificate.get("verdict"),
             "verdict_word": STATUS_WORDS.get(certificate.get("verdict"), "?"),
             "statuses": list(statuses.items()), "report": report, "certificate_file": certificate_file,
@@ -396,6 +398,12 @@ def index_row(name: str, certificate: Mapping[str, Any], report: str, certificat
             "level": cell("grid", "level"), "area": cell("grid", "certified_area_fraction", percent),
             "area_lower": cell("grid", "certified_area_fraction_lower", percent),
             "basin": cell("grid", "simulated_basin_fraction", percent),
+            "over_basin": cell("grid", "certified_over_basin", percent),
+            "excluded": cell("grid", "excluded_radius"),
+            "local_area": cell("local_data", "decrease_area_fraction", percent),
+            "residual_max": {"value": show(closed_loop.get("residual", {}).get("max")) if closed_loop else "n/a",
+                             "kind": KIND_LABELS["estimate"] if closed_loop else ""},
+            "samples": show(certificate.get("dataset", {}).get("n")),
             "sha256": str(certificate.get("model", {}).get("sha256", ""))[:12]}
 
 
@@ -403,10 +411,20 @@ def render_index(entries: Iterable[Mapping[str, Any]], title: str = "CoILS certi
     """``reports/index.html``: one row per system (verdict, key numbers, links).
 
     Each entry has ``name``, ``certificate`` (dict), ``report`` (relative link) and optionally
-    ``certificate_file`` (relative link to the JSON).
+    ``certificate_file`` (relative link to the JSON); an entry refined by coils-refine also has
+    ``before`` (the same keys for the trained model), ``refinement`` (samples, rounds, seconds)
+    and ``figure`` (inline SVG of :func:`verify.figures_svg.refinement_figure`).
     """
+    entries = list(entries)
     rows = [index_row(e["name"], e["certificate"], e["report"], e.get("certificate_file")) for e in entries]
-    return _environment().get_template("index.html.j2").render(rows=rows, title=title, INDEX_MARK=Markup(INDEX_MARK))
+    refinements = [{"name": e["name"], "after": row,
+                    "before": index_row(e["name"], e["before"]["certificate"], e["before"]["report"],
+                                        e["before"].get("certificate_file")),
+                    "refinement": _flat(e.get("refinement") or {}),
+                    "figure": _figures({"refinement": e["figure"]})["refinement"] if e.get("figure") else None}
+                   for e, row in zip(entries, rows) if e.get("before")]
+    return _environment().get_template("index.html.j2").render(rows=rows, refinements=refinements, title=title,
+                                                               INDEX_MARK=Markup(INDEX_MARK))
 
 
 # --- files ------------------------------------------------------------------------------------

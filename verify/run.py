@@ -25,6 +25,26 @@ from verify.theorem2_check import theorem2_check
 CHECKS = ("model", "networks", "theorem2", "grid", "local_data")
 
 
+def _recorded_dataset(record: dict, system, model_dir: Path) -> tuple[Dataset, dict]:
+    """The dataset a model file's record describes (relative paths are relative to the model file)."""
+    kind = record.get("kind")
+    if kind == "sampled":
+        if not (system.has_component_form or system.torch_f is not None):
+            raise InputError("the model's dataset was sampled from a system without dynamics; pass --data")
+        return (sample_dataset(system, int(record["n"]), int(record["seed"])),
+                {"kind": "sampled", "seed": int(record["seed"]), "regenerated": True})
+    if kind == "file":
+        path = model_dir / record.get("path", "")
+        if not path.is_file():
+            raise InputError(f"the model's dataset {path} is missing; pass --data")
+        return load_dataset(path, system), {"kind": "file", "path": str(path)}
+    if kind == "refined":  # coils-refine: the original data plus the samples it added
+        base, base_source = _recorded_dataset(dict(record.get("base") or {}), system, model_dir)
+        added, added_source = _recorded_dataset({"kind": "file", "path": record.get("added", "")}, system, model_dir)
+        return base.concat(added), {"kind": "refined", "base": base_source, "added": added_source["path"]}
+    raise InputError("the model file records no dataset; pass --data")
+
+
 def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, dict]:
     """The dataset to verify against: ``data`` if given, else the one the checkpoint records."""
     system = checkpoint.model.system
@@ -32,19 +52,8 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
     if data is not None:
         dataset = load_dataset(data, system)
         source = {"kind": "file", "path": str(Path(data).resolve())}
-    elif recorded.get("kind") == "sampled":
-        if not (system.has_component_form or system.torch_f is not None):
-            raise InputError("the model's dataset was sampled from a system without dynamics; pass --data")
-        dataset = sample_dataset(system, int(recorded["n"]), int(recorded["seed"]))
-        source = {"kind": "sampled", "seed": int(recorded["seed"]), "regenerated": True}
-    elif recorded.get("kind") == "file":
-        path = Path(recorded.get("path", ""))
-        if not path.is_file():
-            raise InputError(f"the model's dataset {path} is missing; pass --data")
-        dataset = load_dataset(path, system)
-        source = {"kind": "file", "path": str(path)}
     else:
-        raise InputError("the model file records no dataset; pass --data")
+        dataset, source = _recorded_dataset(recorded, system, Path(checkpoint.path).resolve().parent)
     validate(dataset, system)
     matches = recorded.get("digest") == dataset.digest
     if data is None and not matches:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from coils.closed_loop import EXCLUDED_FRACTION
+
 
 @dataclass(frozen=True)
 class VerifySettings:
@@ -30,7 +32,16 @@ class VerifySettings:
     r_candidates : int
         Radii tried, log-spaced up to the half-width of X, for r_star.
     excluded_fraction : float
-        Radius of the ball around the origin the grid check excludes, in half-widths of X.
+        Radius of the ball around the origin that the grid and local-data checks exclude, in
+        half-widths of X (default 0.05, :data:`coils.closed_loop.EXCLUDED_FRACTION`). Near the
+        origin no CoILS model can be expected to decrease strictly: where ``s = g_V - g_V(0) < d``
+        the smoothed ReLU makes ``V ~ eps_pd ||x||^2`` (for Van der Pol ``||x||^2`` has
+        ``Vdot = 0`` on the z-axis under any controller); where ``||gradV||^2 < eps_proj``
+        Theorem 1 promises nothing (with ``V = eps_pd ||x||^2`` on Van der Pol that is
+        ``||x|| < 0.032 = 0.024`` half-widths); and any error in ``u*(0)`` moves the true
+        equilibrium off the origin. *Measured*: with 0.02 no bundled model was certifiable
+        (true Vdot >= 0 at 0.02-0.03 half-widths), with 0.05 the Van der Pol and pendulum
+        models were.
     grid_max_cells : int
         Cell budget of the grid check.
     local_neighbours, local_initial, local_max_cells : int
@@ -49,7 +60,7 @@ class VerifySettings:
     lipsdp_solver: str = "auto"
     samples: int = 20_000
     r_candidates: int = 12
-    excluded_fraction: float = 0.02
+    excluded_fraction: float = EXCLUDED_FRACTION
     grid_max_cells: int = 100_000
     local_neighbours: int = 4
     local_initial: int = 32

@@ -121,3 +121,23 @@ def test_split_without_training_samples_is_an_input_error():
     small = sample_dataset(SYSTEM, 10, seed=0)
     with pytest.raises(InputError):
         train(SYSTEM, small, CONFIG, TrainConfig(epochs=1, val_fraction=0.99, n_samples=10))
+
+
+@pytest.mark.parametrize("core", [0.0, 0.0025])
+def test_liveness_term_on_a_dead_lyapunov_function(core):
+    """With g_V = 0, s(x) = g_V(x) - g_V(0) = 0 everywhere: every state falls short of the bowl
+    m q(x), q = sum_i (x_i / h_i)^2, by exactly m q(x); the relative form divides by m (q + core)."""
+    from coils.train import _half_widths, _liveness
+
+    system = get_system("vanderpol")
+    model = CoILSModel(system, ModelConfig(hidden_f=(4,), hidden_u=(4,), hidden_v=(4,))).double()
+    with torch.no_grad():
+        for parameter in model.g_v.parameters():
+            parameter.zero_()
+    config = TrainConfig(v_live_margin=0.5, v_live_core=core)
+    x = torch.tensor([[0.013, 0.0], [1.3, -1.3], [0.0, 0.0]], dtype=torch.float64)
+    q = ((x / _half_widths(system, x.dtype)) ** 2).sum(-1)
+    expected = ((0.5 * q) ** 2 if core == 0 else (q / (q + core)) ** 2).mean()
+    assert _liveness(model, x, _half_widths(system, x.dtype), config).item() == pytest.approx(expected.item(), rel=1e-12)
+    if core:  # the state at 1% of the half-width counts (0.04 of the far one), not 1e-8 of it
+        assert (q[0] / (q[0] + core)) ** 2 / (q[1] / (q[1] + core)) ** 2 > 1e-3

@@ -383,6 +383,21 @@ def test_bad_radius(capsys, vdp_model, tmp_path, r):
     assert not (tmp_path / "c.json").exists()
 
 
+@pytest.mark.parametrize("fraction", ["0", "1", "-0.05", "nan"])
+def test_bad_excluded_fraction(capsys, vdp_model, tmp_path, fraction):
+    code, _, err = run(capsys, [vdp_model, "--excluded-fraction", fraction, "--json", tmp_path / "c.json"])
+    assert_usage_error(code, err, "--excluded-fraction")
+    assert not (tmp_path / "c.json").exists()
+
+
+def test_excluded_fraction_sets_the_excluded_ball(capsys, vdp_model, tmp_path):
+    code, _, _ = run(capsys, [vdp_model, "--checks", "grid", "--excluded-fraction", "0.1", "--json", tmp_path / "c.json",
+                              "--quiet"])
+    certificate = json.loads((tmp_path / "c.json").read_text())
+    assert certificate["settings"]["excluded_fraction"] == 0.1
+    assert certificate["checks"]["grid"]["terms"]["excluded_radius"]["value"] == pytest.approx(0.13)
+
+
 def test_required_check_not_run(capsys, vdp_model, tmp_path):
     code, _, err = run(capsys, [vdp_model, "--checks", "model", "--require", "theorem2", "--json", tmp_path / "c.json"])
     assert_usage_error(code, err, "not run")

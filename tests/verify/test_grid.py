@@ -282,7 +282,7 @@ def test_grid_check_terms_and_claim(coarse_rollouts):
     assert check.terms["certified_area_fraction_lower"].value <= math.pi * level / EPS_PD / 4
     assert check.terms["simulated_basin_fraction"].value == 1.0
     assert check.terms["certified_starts_leaving_region"].value == 0
-    assert check.terms["excluded_radius"].value == pytest.approx(0.02)
+    assert check.terms["excluded_radius"].value == pytest.approx(GRID_SETTINGS.excluded_fraction * system.half_width)
     claim = check.details["claim"]
     assert claim == check.summary and "stays in it and reaches the ball" in claim and f"{level:.4g}" in claim
     counts = check.details["cells"]
@@ -294,7 +294,7 @@ def test_grid_check_reports_a_bug_when_a_certified_start_diverges(monkeypatch):
     """If simulation shows a certified start leaving the certified region, the certificate
     contradicts itself: status fail, a "BUG" summary, no claim."""
     def nothing_converges(model64, system, radius, k=61, t_final=20.0, return_peak_v=False):
-        points, _ = grid_check_module._grid(system, k)
+        points, _ = grid_check_module.regular_grid(system, k)
         return points, np.zeros(len(points), bool), np.full(len(points), np.inf)
 
     monkeypatch.setattr(grid_check_module, "simulated_basin", nothing_converges)

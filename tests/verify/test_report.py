@@ -343,3 +343,26 @@ def test_regeneration_script_writes_the_index(certificate, tmp_path, capsys):
     write_certificate(tmp_path / "pendulum" / "certificate.json", dict(certificate, schema_version=0))
     assert module.main(["--index-only", "--out", str(tmp_path)]) == 2
     assert "schema version 0" in capsys.readouterr().err
+
+
+def test_index_shows_each_refined_system_before_and_after(certificate):
+    from verify.figures_svg import refinement_figure, svg_text
+
+    real = json.loads((DATA / "vanderpol_certificate.json").read_text())
+    model = coils.CoILSModel(coils.get_system("vanderpol"), coils.ModelConfig(hidden_f=(4,), hidden_u=(4,), hidden_v=(4,)))
+    figure = svg_text(refinement_figure((certificate, model), (real, model), grid=21), "refinement_vanderpol")
+    page = report.render_index([
+        {"name": "vanderpol", "certificate": real, "report": "vanderpol/report.html",
+         "before": {"certificate": certificate, "report": "vanderpol/trained/report.html"},
+         "refinement": {"rounds": 3, "samples added": 60000}, "figure": figure},
+        {"name": "pendulum", "certificate": certificate, "report": "pendulum/report.html"},
+    ])
+    after_part = page.split('id="refinement"')[1]
+    assert 'href="vanderpol/trained/report.html"' in after_part and 'href="vanderpol/report.html"' in after_part
+    assert "refinement-vanderpol" in after_part and "refinement-pendulum" not in after_part
+    assert "samples added 60000" in text_of(after_part) and "<svg" in after_part
+    assert "trained:" in after_part and "refined:" in after_part  # the figure's panel titles
+    with pytest.raises(ValueError, match="not a plain inline SVG"):
+        report.render_index([{"name": "v", "certificate": real, "report": "r.html",
+                              "before": {"certificate": real, "report": "t.html"},
+                              "figure": '<svg><script>alert(1)</script></svg>'}])

@@ -1,0 +1,159 @@
+"""Certificate-guided refinement (verify/refine.py, coils-refine): what it writes, where it samples,
+and that every certificate it reports is the one coils-verify gives for that round's model."""
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+import coils
+from coils.checkpoint import load_checkpoint, save_checkpoint
+from coils.config import ModelConfig, TrainConfig
+from coils.data import load_dataset, sample_dataset, save_dataset
+from coils.train import train
+from verify import refine_cli
+from verify.certificate import file_sha256, write_certificate
+from verify.refine import RefineSettings, closed_loop_controls, guiding_cells, refine, states_in_cells
+from verify.run import run_verification
+from verify.settings import VerifySettings
+
+#: the local-data check on a coarse partition: about a second per verification
+FAST = VerifySettings(local_max_cells=300, local_initial=8)
+ONE_ROUND = RefineSettings(rounds=1, samples_per_round=600, epochs=1)
+SYSTEM_FREE_KEYS = ("timings",)
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """A small Van der Pol model trained for one epoch on 2000 sampled tuples, and its certificate."""
+    torch.set_num_threads(1)
+    directory = tmp_path_factory.mktemp("tiny")
+    system = coils.get_system("vanderpol")
+    config = TrainConfig(epochs=1, n_samples=2000, warm_start_steps=20, v_warmup_steps=5)
+    data = sample_dataset(system, config.n_samples, config.seed)
+    result = train(system, data, ModelConfig(hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8)), config)
+    path = directory / "model.pt"
+    save_checkpoint(path, result.model, train_config=config, metrics=result.metrics,
+                    dataset={"kind": "sampled", "seed": config.seed, "n": len(data), "digest": data.digest})
+    certificate = run_verification(str(path), settings=FAST, checks=["local_data"])
+    assert certificate["checks"]["local_data"]["status"] == "fail"  # so there is something to refine
+    write_certificate(directory / "certificate.json", certificate)
+    return path, directory / "certificate.json", certificate
+
+
+def _without_timings(certificate: dict) -> dict:
+    return {k: v for k, v in certificate.items() if k not in SYSTEM_FREE_KEYS} | {
+        "checks": {name: {k: v for k, v in check.items() if k != "seconds"}
+                   for name, check in certificate["checks"].items()}}
+
+
+def test_every_round_certificate_is_reproduced_by_verifying_its_model(tiny_model, tmp_path):
+    model, certificate, _ = tiny_model
+    result = refine(str(model), tmp_path / "out", certificate_path=str(certificate), required=["local_data"],
+                    settings=RefineSettings(rounds=2, samples_per_round=600, epochs=1),
+                    verify_settings=FAST, log=lambda line: None)
+    assert [r["round"] for r in result["rounds"]] == [0, 1, 2]
+    for record in result["rounds"][1:]:
+        reported = json.loads(open(record["certificate"]).read())
+        again = run_verification(record["model"], settings=FAST, checks=["local_data"])
+        assert _without_timings(json.loads(json.dumps(again))) == _without_timings(reported)
+        assert record["verdict"] == again["verdict"]
+        share = again["checks"]["local_data"]["terms"]["decrease_area_fraction"]["value"]
+        assert record["local_data"]["decrease_area_fraction"] == share
+    # the round's model records its data file, which holds the old data plus the new samples
+    final = load_checkpoint(result["rounds"][-1]["model"])
+    added = load_dataset(tmp_path / "out" / "round_2" / final.dataset["added"], final.model.system)
+    assert final.dataset["kind"] == "refined" and final.dataset["base"]["kind"] == "sampled"
+    assert len(added) == 2 * 600 and final.dataset["n"] == 2000 + 2 * 600 == result["rounds"][-1]["samples_total"]
+    assert final.metrics["refinement"]["round"] == 2
+    summary = json.loads((tmp_path / "out" / "refine.json").read_text())
+    assert summary["best_round"] == result["best_round"]
+    # a round directory is self-contained: moved elsewhere, its model still verifies the same
+    moved = shutil.copytree(tmp_path / "out" / "round_2", tmp_path / "elsewhere")
+    again = run_verification(str(moved / "model.pt"), settings=FAST, checks=["local_data"])
+    assert again["checks"]["local_data"]["terms"] == reported["checks"]["local_data"]["terms"]
+
+
+def test_zero_rounds_changes_nothing(tiny_model, tmp_path):
+    model, certificate, _ = tiny_model
+    before = file_sha256(model), file_sha256(certificate)
+    out = tmp_path / "out"
+    code = refine_cli.main([str(model), "--certificate", str(certificate), "--rounds", "0", "--require",
+                            "local_data", "-o", str(out), "--quiet"])
+    assert code == 1  # the model's own certificate fails, and nothing was done about it
+    assert not out.exists()
+    assert (file_sha256(model), file_sha256(certificate)) == before
+
+
+def test_new_samples_lie_in_the_cells_the_certificate_left_open(tiny_model):
+    _, _, certificate = tiny_model
+    cells = guiding_cells(certificate, ["local_data"])
+    assert len(cells) == len(certificate["checks"]["local_data"]["details"]["unknown_cells"]) > 0
+    states = states_in_cells(cells, 5000, np.random.default_rng(0))
+    lo, hi = cells[:, None, :2], cells[:, None, 2:]
+    inside = np.all((states[None] >= lo) & (states[None] <= hi), axis=-1).any(0)
+    assert inside.all()
+    # and the certified cells get none: no sample lies in a cell the check proved
+    assert guiding_cells({"checks": {"local_data": {"status": "pass"}}}, ["local_data"]).size == 0
+
+
+def test_round_samples_follow_the_closed_loop(tiny_model, tmp_path):
+    model, certificate, _ = tiny_model
+    refine(str(model), tmp_path / "out", certificate_path=str(certificate), required=["local_data"],
+           settings=ONE_ROUND, verify_settings=FAST, log=lambda line: None)
+    parent = load_checkpoint(model).model
+    data = load_dataset(tmp_path / "out" / "round_1" / "added.npz", parent.system)
+    new_x, new_u = data.x, data.u
+    cells = guiding_cells(json.loads(open(certificate).read()), ["local_data"])
+    inside = np.all((new_x[None] >= cells[:, None, :2]) & (new_x[None] <= cells[:, None, 2:]), -1).any(0)
+    assert inside.all()
+    with torch.no_grad():
+        u_star = parent.double().u_star(torch.tensor(new_x)).numpy()
+    jitter = np.abs(new_u - u_star) / parent.system.u_lim[0]
+    assert np.median(jitter) < 3 * ONE_ROUND.control_jitter and np.abs(new_u).max() <= parent.system.u_lim[0]
+
+
+def test_controls_are_clipped_to_the_input_set():
+    model = coils.CoILSModel(coils.get_system("vanderpol"), ModelConfig(hidden_f=(4,), hidden_u=(4,), hidden_v=(4,)))
+    u = closed_loop_controls(model, np.zeros((1000, 2)), 10.0, np.random.default_rng(0))
+    assert np.abs(u).max() <= model.system.u_lim[0] and np.abs(u).max() == model.system.u_lim[0]
+
+
+def test_refuses_a_certificate_of_another_model_and_a_used_directory(tiny_model, tmp_path, capsys):
+    model, certificate, _ = tiny_model
+    other = tmp_path / "other.pt"
+    torch.save(torch.load(model, weights_only=True) | {"metrics": {"changed": 1}}, other)
+    assert refine_cli.main([str(other), "--certificate", str(certificate), "--require", "local_data",
+                            "-o", str(tmp_path / "a")]) == 2
+    assert "not a certificate of" in capsys.readouterr().err
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "keep.txt").write_text("mine")
+    assert refine_cli.main([str(model), "--certificate", str(certificate), "--require", "local_data",
+                            "-o", str(used)]) == 2
+    assert "never overwrites" in capsys.readouterr().err and (used / "keep.txt").read_text() == "mine"
+    assert refine_cli.main([str(model), "--rounds", "-1", "-o", str(tmp_path / "b")]) == 2
+
+
+def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny_model, tmp_path, monkeypatch):
+    model, certificate, _ = tiny_model
+    data_path = tmp_path / "data.npz"
+    save_dataset(data_path, sample_dataset(coils.get_system("vanderpol"), 2000, 0))
+
+    def no_simulator(self, x, u):
+        raise AssertionError("data-only refinement called the system's f")
+
+    monkeypatch.setattr(coils.System, "f", no_simulator)
+    result = refine(str(model), tmp_path / "out", data=str(data_path), certificate_path=str(certificate),
+                    required=["local_data"], settings=replace(ONE_ROUND, data_only=True), verify_settings=FAST,
+                    log=lambda line: None)
+    rows = np.loadtxt(result["data_needed"], delimiter=",", skiprows=1)
+    assert rows.shape == (ONE_ROUND.samples_per_round, 3)
+    cells = guiding_cells(json.loads(open(certificate).read()), ["local_data"])
+    inside = np.all((rows[None, :, :2] >= cells[:, None, :2]) & (rows[None, :, :2] <= cells[:, None, 2:]), -1)
+    assert inside.any(0).all()
+    assert len(result["rounds"]) == 1 and not (tmp_path / "out" / "round_1" / "model.pt").exists()
