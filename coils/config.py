@@ -91,7 +91,8 @@ class TrainConfig:
         to eq. (11) (0 disables it)
     v_live_core : if positive, each shortfall is divided by ``margin * (q(x) + v_live_core)``, so
         that a state near the origin whose V has gone dead counts as much as one far away (the
-        absolute shortfall there is of order q, negligible); 0 keeps the absolute form
+        absolute shortfall there is of order q, negligible); 0 keeps the absolute form. The
+        default 0.0025 is the square of the excluded ball's radius in half-widths (0.05)
     """
 
     epochs: int = 15
@@ -107,7 +108,7 @@ class TrainConfig:
     v_warmup_steps: int = 1000
     v_live_weight: float = 1.0
     v_live_margin: float = 0.5
-    v_live_core: float = 0.0
+    v_live_core: float = 0.0025
 
     def __post_init__(self) -> None:
         if self.epochs < 0 or self.batch_size < 1 or self.n_samples < 2:

@@ -25,13 +25,19 @@ Hence:
    parameter are ``lr * sign(gradient)`` whatever the gradient's size, a large coherent change
    of all of g_V at once (*measured*: a g_V merely frozen and then released lost half of X
    within 20 steps on the pendulum); during the ramp Adam's moment estimates accumulate;
-3. **liveness term**: the training objective is eq. (11) plus
-   ``v_live_weight * mean relu(v_live_margin * sum_i (x_i / h_i)^2 - s(x))^2`` on each batch.
-   It is zero wherever ``s`` stays above a small bowl, and where it does not it pulls ``s``
-   back up, with a gradient that, unlike sigma's, does not vanish for ``s <= 0``. It adds the
-   lower bound ``V(x) >= sigma(v_live_margin * sum (x_i/h_i)^2) + eps_pd ||x||^2`` as a soft
-   preference; it changes neither the model class nor what Theorem 1 guarantees. The recorded
-   loss history is eq. (11) alone.
+3. **liveness term**: the training objective is eq. (11) plus ``v_live_weight * mean
+   (relu(m q(x) - s(x)) / (m (q(x) + v_live_core)))^2`` on each batch, with ``q(x) = sum_i
+   (x_i / h_i)^2`` and ``m = v_live_margin``. It is zero wherever ``s`` stays above a small
+   bowl, and where it does not it pulls ``s`` back up, with a gradient that, unlike sigma's,
+   does not vanish for ``s <= 0``. Dividing by ``m (q + v_live_core)`` makes the shortfall
+   relative, so that V is kept alive also near the origin, where the absolute shortfall is of
+   order q and was ignored. *Measured* (seed 0, excluded ball 0.05 half-widths): with the
+   absolute form (``v_live_core = 0``) the bicycle model's V was dead (``V = eps_pd ||x||^2``,
+   so Vdot = 0 on the d_e axis) just outside the excluded ball and two refinement rounds could
+   not change that; with the relative form one round made its grid check pass on 58% of X.
+   It adds the lower bound ``V(x) >= sigma(m q(x)) + eps_pd ||x||^2`` as a soft preference; it
+   changes neither the model class nor what Theorem 1 guarantees. The recorded loss history is
+   eq. (11) alone.
 
 The paper specifies neither initialisation nor schedule, and trains with eq. (11) only; these
 three choices are recorded in the checkpoint with the rest of the TrainConfig, and
@@ -147,7 +153,8 @@ def _lyapunov_excess(model: CoILSModel, x: torch.Tensor) -> torch.Tensor:
 
 def _liveness(model: CoILSModel, x: torch.Tensor, half: torch.Tensor,
               config: TrainConfig) -> torch.Tensor:
-    """``mean relu(m sum_i (x_i / h_i)^2 - s(x))^2``, m = config.v_live_margin."""
+    """``mean (relu(m q(x) - s(x)) / (m (q(x) + core)))^2``, ``q(x) = sum_i (x_i / h_i)^2``,
+    ``m = config.v_live_margin``, ``core = config.v_live_core`` (without the division for core 0)."""
     bowl = ((x / half) ** 2).sum(-1)
     shortfall = torch.relu(config.v_live_margin * bowl - _lyapunov_excess(model, x))
     if config.v_live_core:

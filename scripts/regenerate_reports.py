@@ -45,10 +45,16 @@ QUICK_REFINE = ["--rounds", "1", "--samples", "2000", "--epochs", "1"]
 VERDICTS = {0: "pass", 1: "fail", 3: "inconclusive"}
 
 
-def _run(command: list[str]) -> int:
+def _run(command: list[str], log: Path | None = None) -> int:
+    """Run ``command`` from the repository root; its standard output is echoed and, with ``log``,
+    also written there (progress bars on standard error are only shown)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     print("$", " ".join(command), flush=True)
-    return subprocess.run(command, cwd=ROOT, env=env).returncode
+    done = subprocess.run(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
+    print(done.stdout, end="", flush=True)
+    if log is not None:
+        log.write_text(done.stdout)
+    return done.returncode
 
 
 def _verify(model: Path, folder: Path, name: str, checks: list[str] | None, quiet: bool) -> None:
@@ -65,7 +71,7 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
     trained.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     train = [sys.executable, "-m", "coils.cli", "--system", name, "-o", str(trained / "model.pt"), "--seed", "0"]
-    code = _run(train + (QUICK if quick else []) + (["--quiet"] if quiet else []))
+    code = _run(train + (QUICK if quick else []) + (["--quiet"] if quiet else []), trained / "train.log")
     if code != 0:
         raise SystemExit(f"regenerate_reports: coils-train failed for {name} (exit code {code})")
     _verify(trained / "model.pt", trained, name, checks, quiet)
@@ -75,12 +81,12 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
         shutil.rmtree(rounds)
     refine = [sys.executable, "-m", "verify.refine_cli", str(trained / "model.pt"), "--certificate",
               str(trained / "certificate.json"), "-o", str(rounds)] + (QUICK_REFINE if quick else [])
-    code = _run(refine)
+    code = _run(refine, folder / "refine.log")
     if code not in VERDICTS:
         raise SystemExit(f"regenerate_reports: coils-refine failed for {name} (exit code {code})")
     summary = json.loads((rounds / "refine.json").read_text()) if (rounds / "refine.json").is_file() else None
     best = summary["rounds"][summary["best_round"]] if summary else {"round": 0}
-    for stale in ("model.pt", "added.npz", "refine.json"):
+    for stale in ("model.pt", "added.npz", "refine.json", "train.log"):
         (folder / stale).unlink(missing_ok=True)
     source = Path(best["model"]).parent if best["round"] else trained
     shutil.copy2(source / "model.pt", folder / "model.pt")

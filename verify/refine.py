@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import copy
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -41,6 +42,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from coils.checkpoint import load_checkpoint, save_checkpoint
 from coils.closed_loop import closed_loop_metrics
@@ -157,8 +159,11 @@ def _write_needed_states(path: Path, states: np.ndarray, controls: np.ndarray, s
 def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, data: str | None = None,
            certificate_path: str | None = None, required: Sequence[str] = GUIDING_CHECKS,
            settings: RefineSettings = RefineSettings(), verify_settings: VerifySettings = VerifySettings(),
-           log: Callable[[str], None] = print) -> dict:
-    """Refine the model of ``model_path`` round by round (module docstring); returns ``refine.json``'s dict."""
+           log: Callable[[str], None] = print, show_progress: bool = False) -> dict:
+    """Refine the model of ``model_path`` round by round (module docstring); returns ``refine.json``'s dict.
+
+    ``log`` receives one line per round; ``show_progress`` shows progress bars on stderr.
+    """
     start = time.perf_counter()
     out_dir = Path(out_dir)
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
@@ -174,7 +179,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         certificate = _check_certificate(certificate_path, model_path, required)
     else:
         certificate = run_verification(model_path, system=system, data=data, settings=verify_settings,
-                                       checks=required)
+                                       checks=required, show_progress=show_progress)
     history = [{"round": 0, "model": str(Path(model_path).resolve()), "certificate": certificate_path,
                 "samples_added": 0, "samples_total": len(dataset), "fine_tuned": False,
                 "seconds": time.perf_counter() - start, **round_summary(certificate)}]
@@ -223,7 +228,9 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
             round_config = replace(train_config, seed=train_config.seed + index)
             train_part, validation = dataset.split(round_config.val_fraction, round_config.seed)
             model.train()
-            fit(model, train_part, round_config)
+            with tqdm(total=round_config.epochs, desc=f"round {index}: fine-tuning", unit="epoch", file=sys.stderr,
+                      disable=not show_progress) as bar:
+                fit(model, train_part, round_config, lambda epoch, epochs, loss: bar.update(1))
             model.eval()
             metrics = {"validation": residual_metrics(model, validation),
                        "closed_loop": closed_loop_metrics(model)}
@@ -233,7 +240,8 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         save_checkpoint(round_model, model, train_config=train_config, metrics=metrics,
                         dataset={"kind": "refined", "base": base_record, "added": "added.npz",
                                  "digest": dataset.digest, "n": len(dataset)})
-        certificate = run_verification(str(round_model), system=system, settings=verify_settings, checks=required)
+        certificate = run_verification(str(round_model), system=system, settings=verify_settings, checks=required,
+                                       show_progress=show_progress)
         round_certificate = round_dir / "certificate.json"
         write_certificate(round_certificate, certificate)
         record = {"round": index, "model": str(round_model.resolve()), "certificate": str(round_certificate.resolve()),

@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
             required = list(GUIDING_CHECKS) if sound else ["local_data"]
         result = refine(args.model, out, system=args.system, data=args.data, certificate_path=args.certificate,
                         required=required, settings=settings, verify_settings=VerifySettings(),
-                        log=(lambda line: None) if args.quiet else print)
+                        log=(lambda line: None) if args.quiet else print, show_progress=not args.quiet)
     except InputError as exc:
         print(f"coils-refine: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
