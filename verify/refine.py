@@ -5,7 +5,7 @@ closed-loop residual ``||f - f*||(x, u*(x))`` is at least ``alpha V / ||gradV||`
 :mod:`coils.closed_loop`), and where the local-data check stays open the samples are too far
 from the closed loop ``(x, u*(x))`` for Theorem 2's pointwise bound. Both are cured by data on
 the closed loop in exactly those cells, which a certificate lists (``failing_cells`` and
-``unknown_cells`` of the ``grid`` and ``local_data`` checks, lowest V first).
+``unknown_cells``: the grid check's lowest V first, the local-data check's largest first).
 
 One round, from the best model so far and all data so far:
 
@@ -14,11 +14,12 @@ One round, from the best model so far and all data so far:
    near the origin, where decrease is hardest, get their share), each with
    ``u = u*(x) + N(0, (control_jitter u_lim)^2)`` clipped to U, labelled by the system's f;
 2. **fine-tune** (while the grid check, if required, has not passed): ``epochs`` epochs of
-   eq. (11) on all data at learning rate ``lr``, no warm start (:func:`coils.train.fit`). Once
+   the model's training objective (eq. (11) and the liveness term, :func:`coils.train.fit`) on
+   all data but a held-out tenth, at learning rate ``lr``, without warm start. Once
    the true decrease is certified the model is kept and rounds only add data, since the
    local-data check needs data, not a different model;
 3. **re-verify** with :func:`verify.run.run_verification` and the given verification settings
-   on the round's model file, whose dataset record points at the round's data file, so
+   on the round's model file, whose dataset record points at the round's samples, so
    ``coils-verify`` on any round's model reproduces its certificate. The refinement's own time
    budget is checked between rounds (a round in progress is finished).
 
