@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from coils.model import CoILSModel
+from coils.systems import System
 
 #: Grid points over X used for the metrics (about; k per dimension with k^n <= this).
 GRID_POINTS = 40_000
@@ -27,7 +28,7 @@ GRID_POINTS = 40_000
 EXCLUDED_FRACTION = 0.05
 
 
-def regular_grid(system, k: int) -> tuple[np.ndarray, list[np.ndarray]]:
+def regular_grid(system: System, k: int) -> tuple[np.ndarray, list[np.ndarray]]:
     """The ``k^n`` points of a regular grid of X (rows, first axis slowest) and its axes."""
     axes = [np.linspace(lo, hi, k) for lo, hi in zip(system.x_lb, system.x_ub)]
     return np.stack([m.ravel() for m in np.meshgrid(*axes, indexing="ij")], -1), axes
