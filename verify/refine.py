@@ -48,7 +48,7 @@ from tqdm import tqdm
 from coils.checkpoint import load_checkpoint, save_checkpoint
 from coils.closed_loop import closed_loop_metrics
 from coils.config import TrainConfig
-from coils.data import Dataset, label, save_dataset
+from coils.data import label, load_dataset, save_dataset
 from coils.errors import InputError
 from coils.systems import System
 from coils.train import fit, residual_metrics
@@ -173,9 +173,14 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     checkpoint = load_checkpoint(model_path, system)
     system_obj = checkpoint.model.system
     dataset, source = resolve_dataset(checkpoint, data)
-    base_record = (dict(checkpoint.dataset) if data is None
-                   else {"kind": "file", "path": source["path"], "digest": dataset.digest, "n": len(dataset)})
-    added = None
+    recorded = dict(checkpoint.dataset)
+    if data is not None:
+        base_record, added = {"kind": "file", "path": source["path"], "digest": dataset.digest, "n": len(dataset)}, None
+    elif recorded.get("kind") == "refined":  # a refined model: keep one flat record, original data + all samples added
+        base_record = dict(recorded["base"])
+        added = load_dataset(Path(model_path).resolve().parent / recorded["added"], system_obj)
+    else:
+        base_record, added = recorded, None
     if certificate_path is not None:
         certificate = _check_certificate(certificate_path, model_path, required)
     else:

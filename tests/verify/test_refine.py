@@ -78,6 +78,22 @@ def test_every_round_certificate_is_reproduced_by_verifying_its_model(tiny_model
     assert again["checks"]["local_data"]["terms"] == reported["checks"]["local_data"]["terms"]
 
 
+def test_a_refined_model_can_be_refined_again(tiny_model, tmp_path):
+    model, certificate, _ = tiny_model
+    first = refine(str(model), tmp_path / "first", certificate_path=str(certificate), required=["local_data"],
+                   settings=ONE_ROUND, verify_settings=FAST, log=lambda line: None)
+    again = refine(first["rounds"][1]["model"], tmp_path / "again", certificate_path=first["rounds"][1]["certificate"],
+                   required=["local_data"], settings=replace(ONE_ROUND, seed=1), verify_settings=FAST,
+                   log=lambda line: None)
+    record = again["rounds"][1]
+    final = load_checkpoint(record["model"])
+    assert final.dataset["base"]["kind"] == "sampled"  # one flat record: the original data and every added sample
+    added = load_dataset(tmp_path / "again" / "round_1" / "added.npz", final.model.system)
+    assert len(added) == 2 * ONE_ROUND.samples_per_round and record["samples_total"] == 2000 + len(added)
+    reproduced = run_verification(record["model"], settings=FAST, checks=["local_data"])
+    assert reproduced["checks"]["local_data"]["terms"] == json.loads(open(record["certificate"]).read())["checks"]["local_data"]["terms"]
+
+
 def test_zero_rounds_changes_nothing(tiny_model, tmp_path):
     model, certificate, _ = tiny_model
     before = file_sha256(model), file_sha256(certificate)
