@@ -24,7 +24,6 @@ from verify.settings import VerifySettings
 #: the local-data check on a coarse partition: about a second per verification
 FAST = VerifySettings(local_max_cells=300, local_initial=8)
 ONE_ROUND = RefineSettings(rounds=1, samples_per_round=600, epochs=1)
-SYSTEM_FREE_KEYS = ("timings",)
 
 
 @pytest.fixture(scope="module")
@@ -46,9 +45,8 @@ def tiny_model(tmp_path_factory):
 
 
 def _without_timings(certificate: dict) -> dict:
-    return {k: v for k, v in certificate.items() if k not in SYSTEM_FREE_KEYS} | {
-        "checks": {name: {k: v for k, v in check.items() if k != "seconds"}
-                   for name, check in certificate["checks"].items()}}
+    """The certificate without its wall-clock times (the only part that may differ between runs)."""
+    return {k: v for k, v in certificate.items() if k != "timings"}
 
 
 def test_every_round_certificate_is_reproduced_by_verifying_its_model(tiny_model, tmp_path):
