@@ -34,7 +34,8 @@ Hence:
    order q and was ignored. *Measured* (seed 0, excluded ball 0.05 half-widths): with the
    absolute form (``v_live_core = 0``) the bicycle model's V was dead (``V = eps_pd ||x||^2``,
    so Vdot = 0 on the d_e axis) just outside the excluded ball and two refinement rounds could
-   not change that; with the relative form one round made its grid check pass on 58% of X.
+   not change that; with the relative form one round made its grid check pass on 58% of X
+   (Van der Pol, certified without refinement either way: 61.4% of X against 65.9%).
    It adds the lower bound ``V(x) >= sigma(m q(x)) + eps_pd ||x||^2`` as a soft preference; it
    changes neither the model class nor what Theorem 1 guarantees. The recorded loss history is
    eq. (11) alone.
