@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import coils
+from autograd_reference import value_and_jacobian
 from verify import enclosures as enc
 from verify.extract import model_spec
 from verify.interval import Jet
@@ -69,21 +70,6 @@ def assert_encloses(interval, values, what):
                              f"[{np.broadcast_to(lo, values.shape)[tuple(index)]!r}, "
                              f"{np.broadcast_to(hi, values.shape)[tuple(index)]!r}] at {tuple(index)} "
                              f"({int(bad.sum())} of {bad.size} entries)")
-
-
-def value_and_jacobian(fn, inputs):
-    """fn: list of (N, p_i) tensors -> (N, q); returns value (N, q) and Jacobian (N, q, sum p_i).
-
-    Rows are independent (the model's shared offsets are evaluated at constants), so the
-    Jacobian of row j is the gradient of the summed output component with respect to row j.
-    """
-    leaves = [torch.tensor(a, dtype=torch.float64, requires_grad=True) for a in inputs]
-    out = fn(*leaves)
-    rows = []
-    for i in range(out.shape[1]):
-        grads = torch.autograd.grad(out[:, i].sum(), leaves, retain_graph=True, allow_unused=True)
-        rows.append(torch.cat([torch.zeros_like(l) if g is None else g for g, l in zip(grads, leaves)], -1))
-    return out.detach().numpy(), torch.stack(rows, 1).detach().numpy()
 
 
 def reshape(values, boxes, per_box):

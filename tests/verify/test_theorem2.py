@@ -19,6 +19,7 @@ import pytest
 import torch
 
 import coils
+from autograd_reference import value_and_jacobian
 from verify.extract import model_spec
 from verify.gradient_bound import gradient_floor_partition, gradient_norm_partition
 from verify.lipschitz import controller_lipschitz, projected_model_lipschitz, true_system_lipschitz
@@ -33,17 +34,6 @@ SQRT2 = math.sqrt(2.0)
 
 
 # --- helpers ----------------------------------------------------------------------------------
-def jacobians(fn, inputs):
-    """Autograd Jacobians (N, q, sum p_i) of a row-wise fn(list of (N, p_i)) -> (N, q)."""
-    leaves = [torch.tensor(a, dtype=torch.float64, requires_grad=True) for a in inputs]
-    out = fn(*leaves)
-    rows = []
-    for i in range(out.shape[1]):
-        grads = torch.autograd.grad(out[:, i].sum(), leaves, retain_graph=True, allow_unused=True)
-        rows.append(torch.cat([torch.zeros_like(l) if g is None else g for g, l in zip(grads, leaves)], -1))
-    return torch.stack(rows, 1).detach().numpy()
-
-
 def points_per_box(partition, per_box, seed, mask=None):
     """Random points in the (selected) boxes, with the index of the box of each point."""
     index = np.flatnonzero(np.ones(len(partition.lo), bool) if mask is None else mask)
@@ -89,7 +79,7 @@ def test_true_system_lipschitz_boxes_bound_the_jacobian(random_model):
     assert result.bound.kind == "upper_bound"
     pts, box = points_per_box(result.partition, 3, 0)
     n = system.state_dim
-    norms = spectral(jacobians(system.f, [pts[:, :n], pts[:, n:]]))
+    norms = spectral(value_and_jacobian(system.f, [pts[:, :n], pts[:, n:]])[1])
     assert_below(norms, result.partition.upper[box], "L_f", 3, 0.5)
     assert norms.max() <= result.bound.value
     assert result.sampled.value <= result.bound.value
@@ -115,7 +105,7 @@ def test_controller_lipschitz_boxes_bound_the_jacobian(random_model):
     system, model, spec = random_model
     result = controller_lipschitz(spec, system, SMALL)
     pts, box = points_per_box(result.partition, 4, 1)
-    norms = spectral(jacobians(model.u_star, [pts]))
+    norms = spectral(value_and_jacobian(model.u_star, [pts])[1])
     assert_below(norms, result.partition.upper[box], "L_u", 4, 0.5)
     assert result.bound.value >= norms.max()
 
@@ -128,7 +118,7 @@ def test_projected_lipschitz_boxes_bound_the_jacobian(random_model, fraction):
     n = system.state_dim
     relevant = meets_outside_ball(result.partition.lo, result.partition.hi, n, inner)
     pts, box = points_per_box(result.partition, 4, 2, relevant)
-    norms = spectral(jacobians(model.f_star, [pts[:, :n], pts[:, n:]]))
+    norms = spectral(value_and_jacobian(model.f_star, [pts[:, :n], pts[:, n:]])[1])
     assert_below(norms, result.partition.upper[box], "L_f*")
     region = np.linalg.norm(pts[:, :n], axis=1) >= inner
     assert result.bound.value >= norms[region].max()
@@ -145,7 +135,7 @@ def test_projected_lipschitz_boxes_on_a_small_box(random_model):
     result = projected_model_lipschitz(spec, small, 0.0, SMALL)
     n = system.state_dim
     pts, box = points_per_box(result.partition, 4, 5)
-    norms = spectral(jacobians(model.f_star, [pts[:, :n], pts[:, n:]]))
+    norms = spectral(value_and_jacobian(model.f_star, [pts[:, :n], pts[:, n:]])[1])
     assert_below(norms, result.partition.upper[box], "L_f* (small box)", 4, 0.2)
 
 
