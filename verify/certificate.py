@@ -18,6 +18,8 @@ from verify.result import Check, combine_status
 SCHEMA_VERSION = 1
 EXIT_CODES = {"pass": 0, "fail": 1, "inconclusive": 3}
 EXIT_USAGE = 2
+#: The term of each region check that gives the share of X it certifies.
+AREA_TERMS = {"grid": "certified_area_fraction", "local_data": "decrease_area_fraction"}
 
 
 def file_sha256(path: str | Path) -> str:

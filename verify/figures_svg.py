@@ -34,6 +34,7 @@ from coils.closed_loop import EXCLUDED_FRACTION
 from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
+from verify.certificate import AREA_TERMS
 from verify.grid_check import simulated_basin
 
 PASS, FAIL, AMBER = "#1a7f37", "#cf222e", "#e08a00"
@@ -362,11 +363,10 @@ def build_figures(certificate: Mapping, model: CoILSModel, system: System | None
 
 def _area_words(certificate: Mapping) -> str:
     parts = []
-    for check, term, label in (("grid", "certified_area_fraction", "grid"),
-                               ("local_data", "decrease_area_fraction", "local_data")):
+    for check, term in AREA_TERMS.items():
         value = _term(certificate, check, term)
         if value is not None:
-            parts.append(f"{label} {100 * value:.1f}%")
+            parts.append(f"{check} {100 * value:.1f}%")
     return ", ".join(parts) + " of X" if parts else "no region checks"
 
 

@@ -52,7 +52,7 @@ from coils.data import label, load_dataset, save_dataset
 from coils.errors import InputError
 from coils.systems import System
 from coils.train import fit, residual_metrics
-from verify.certificate import file_sha256, json_safe, read_certificate, write_certificate
+from verify.certificate import AREA_TERMS, file_sha256, json_safe, read_certificate, write_certificate
 from verify.run import resolve_dataset, run_verification
 from verify.settings import VerifySettings
 
@@ -110,31 +110,27 @@ def closed_loop_controls(model, states: np.ndarray, jitter: float, rng: np.rando
     return np.clip(u + rng.normal(size=u.shape) * jitter * limit, -limit, limit)
 
 
-def _score(certificate: dict, required: Sequence[str]) -> tuple:
-    checks = certificate["checks"]
-    passed = sum(checks[name]["status"] == "pass" for name in required)
-    areas = [(checks.get(name, {}).get("terms", {}).get(term, {}) or {}).get("value") or 0.0
-             for name, term in (("grid", "certified_area_fraction"), ("local_data", "decrease_area_fraction"))]
-    return (passed, *areas)
-
-
 def round_summary(certificate: dict) -> dict:
     """Status and certified areas of a certificate's guiding checks (what each round prints)."""
     checks = certificate["checks"]
     summary = {"verdict": certificate["verdict"]}
-    for name, term in (("grid", "certified_area_fraction"), ("local_data", "decrease_area_fraction")):
+    for name, term in AREA_TERMS.items():
         if name in checks:
             summary[name] = {"status": checks[name]["status"], term: checks[name]["terms"][term]["value"]}
     return summary
 
 
+def _score(certificate: dict, required: Sequence[str]) -> tuple:
+    passed = sum(certificate["checks"][name]["status"] == "pass" for name in required)
+    summary = round_summary(certificate)
+    return (passed, *((summary.get(name) or {}).get(term) or 0.0 for name, term in AREA_TERMS.items()))
+
+
 def _describe(index: int, summary: dict, added: int, total: int, seconds: float) -> str:
     parts = [f"round {index}: verdict {summary['verdict']}"]
-    if "grid" in summary:
-        parts.append(f"grid {summary['grid']['status']} {100 * summary['grid']['certified_area_fraction']:.1f}% of X")
-    if "local_data" in summary:
-        share = summary["local_data"]["decrease_area_fraction"]
-        parts.append(f"local_data {summary['local_data']['status']} {100 * share:.1f}% of X")
+    for name, term in AREA_TERMS.items():
+        if name in summary:
+            parts.append(f"{name} {summary[name]['status']} {100 * summary[name][term]:.1f}% of X")
     parts.append(f"+{added} samples ({total} in all), {seconds:.0f} s")
     return ", ".join(parts)
 
