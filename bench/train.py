@@ -75,7 +75,7 @@ class AutogradGradModel(CoILSModel):
 
 
 BASELINE_CONFIG = dict(batch_size=1000, lr=1e-3, lr_final=1e-3, grad_clip=1.0, warm_start_steps=0,
-                       v_warmup_steps=0, v_live_weight=0.0)
+                       v_warmup_steps=0, v_live_weight=0.0, compile=False)  # a double backward cannot be compiled
 
 
 class _Stop(Exception):
@@ -93,14 +93,17 @@ class RunResult:
     first_epoch: int | None = None
     first_seconds: float | None = None
     warm_seconds: float = 0.0
+    compile_seconds: float = 0.0
+    compiled: bool = False
     best_p99: float = float("inf")
     final: dict | None = None
     convergence: float | None = None
 
     @property
     def throughput(self) -> float:
-        """Training samples per second of the epochs of eq. (11) (warm start excluded)."""
-        loop = self.seconds - self.warm_seconds
+        """Training samples per second of the epochs of eq. (11) (warm start and compilation
+        excluded; both are in ``seconds`` and shown on their own)."""
+        loop = self.seconds - self.warm_seconds - self.compile_seconds
         return self.samples / loop if loop > 0 else float("nan")
 
 
@@ -127,7 +130,7 @@ def timed_run(name: str, gradient: str, model_class: type, system: coils.System,
             raise _Stop
         last[0] = time.perf_counter()
 
-    library_warm_start = _train_module.warm_start
+    library_warm_start, library_objective = _train_module.warm_start, _train_module.TrainObjective
 
     def timed_warm_start(*args, **kwargs):
         start = time.perf_counter()
@@ -136,41 +139,55 @@ def timed_run(name: str, gradient: str, model_class: type, system: coils.System,
         finally:
             result.warm_seconds += time.perf_counter() - start
 
+    class TimedObjective(library_objective):
+        """The library's objective; its construction (compilation and probe step) is timed."""
+
+        def __init__(self, *args, **kwargs):
+            start = time.perf_counter()
+            super().__init__(*args, **kwargs)
+            result.compile_seconds += time.perf_counter() - start
+            result.compiled = self.compiled
+
     model.train()
-    _train_module.warm_start = timed_warm_start
+    _train_module.warm_start, _train_module.TrainObjective = timed_warm_start, TimedObjective
     try:
         fit(model, train, config, progress)
     except _Stop:
         pass
     finally:
-        _train_module.warm_start = library_warm_start
+        _train_module.warm_start, _train_module.TrainObjective = library_warm_start, library_objective
     model.eval()
     result.final = residual_metrics(model, validation)
     return result, model
 
 
 def step_throughput(system: coils.System, train: Dataset, model_config: ModelConfig,
-                    variants: list[tuple[str, type, int, int]], rounds: int, samples: int,
+                    variants: list[tuple[str, type, int, int, bool]], rounds: int, samples: int,
                     seed: int) -> dict:
-    """Median samples/s of one epoch of ``fit`` (the library's loop, warm start off) over
-    ``samples`` training samples for each variant ``(label, model class, batch, threads)``,
-    alternating the variants round by round so that outside load hits all alike."""
+    """Median samples/s of ``fit``'s second epoch (the library's loop, warm start off; the first
+    epoch absorbs compilation) over ``samples`` training samples for each variant ``(label,
+    model class, batch, threads, compiled)``, alternating the variants round by round so that
+    outside load hits all alike."""
     subset = Dataset(train.x[:samples], train.u[:samples], train.xdot[:samples])
     rates: dict = {}
-    default_threads = _train_module.TRAIN_THREADS
+    defaults = _train_module.TRAIN_THREADS, _train_module.COMPILE_MIN_STEPS
+    _train_module.COMPILE_MIN_STEPS = 1
     try:
         for _ in range(rounds):
-            for label, cls, batch, threads in variants:
+            for label, cls, batch, threads, compiled in variants:
                 torch.manual_seed(seed)
                 model = cls(system, model_config)
-                config = TrainConfig(epochs=1, batch_size=batch, seed=seed, warm_start_steps=0)
+                config = TrainConfig(epochs=2, batch_size=batch, seed=seed, warm_start_steps=0,
+                                     compile=compiled)
                 _train_module.TRAIN_THREADS = threads
-                start = time.perf_counter()
-                fit(model, subset, config)
-                rates.setdefault((label, batch, threads), []).append(
-                    len(subset) / (time.perf_counter() - start))
+                ends = []
+                fitted = fit(model, subset, config, lambda *_: ends.append(time.perf_counter()))
+                if fitted.compiled != compiled:
+                    raise RuntimeError(f"{label}: torch.compile failed, see the warning above")
+                rates.setdefault((label, batch, threads, compiled), []).append(
+                    len(subset) / (ends[1] - ends[0]))
     finally:
-        _train_module.TRAIN_THREADS = default_threads
+        _train_module.TRAIN_THREADS, _train_module.COMPILE_MIN_STEPS = defaults
     return {key: statistics.median(values) for key, values in rates.items()}
 
 
@@ -193,9 +210,9 @@ def _fmt(value, spec: str, missing: str = "-") -> str:
 
 def print_table(rows: list[RunResult], target: float, header: str) -> None:
     print(header)
-    columns = ("run", "gradV", "batch", "lr", "epochs", "train s", "warm s", "samples/s",
+    columns = ("run", "gradV", "batch", "lr", "epochs", "train s", "warm s", "compile s", "samples/s",
                f"p99<={target:g} at", "val mean", "val p99", "val max", "conv")
-    widths = (8, 12, 5, 15, 6, 7, 6, 9, 16, 8, 8, 8, 5)
+    widths = (8, 12, 5, 15, 6, 7, 6, 9, 9, 16, 8, 8, 8, 5)
     line = lambda cells: "  ".join(str(c).rjust(w) if i else str(c).ljust(w)
                                    for i, (c, w) in enumerate(zip(cells, widths)))
     print(line(columns))
@@ -203,7 +220,8 @@ def print_table(rows: list[RunResult], target: float, header: str) -> None:
         reached = (f"{r.first_seconds:.1f} s (ep {r.first_epoch})" if r.first_epoch is not None
                    else f"no (best {r.best_p99:.3f})")
         print(line((r.name, r.gradient, r.config.batch_size, _schedule(r.config), r.epochs,
-                    f"{r.seconds:.1f}", f"{r.warm_seconds:.1f}", f"{r.throughput:,.0f}", reached,
+                    f"{r.seconds:.1f}", f"{r.warm_seconds:.1f}",
+                    f"{r.compile_seconds:.1f}" if r.compiled else "eager", f"{r.throughput:,.0f}", reached,
                     f"{r.final['residual_mean']:.4f}", f"{r.final['residual_p99']:.4f}",
                     f"{r.final['residual_max']:.4f}", _fmt(r.convergence, ".3f"))))
 
@@ -267,24 +285,28 @@ def main(argv: list[str] | None = None) -> int:
         if args.throughput_rounds > 0 and not args.no_baseline:
             threads = _train_module.TRAIN_THREADS
             batches = sorted({1000, ours.batch_size})
-            variants = [(label, cls, batch, threads) for batch in batches
-                        for label, cls in (("coils", CoILSModel), ("baseline", AutogradGradModel))]
-            variants += [("coils", CoILSModel, ours.batch_size, 2)] if threads != 2 else []
+            variants = [(label, cls, batch, threads, compiled) for batch in batches
+                        for label, cls, compiled in (("coils", CoILSModel, True), ("coils", CoILSModel, False),
+                                                     ("baseline", AutogradGradModel, False))]
+            variants += [("coils", CoILSModel, ours.batch_size, 2, True)] if threads != 2 else []
             samples = min(len(train), 30_000)
             rates = step_throughput(system, train, model_config, variants, args.throughput_rounds,
                                     samples, args.seed)
             print(f"\nstep throughput of fit, samples/s (median of {args.throughput_rounds} "
-                  f"interleaved rounds of {samples} samples, no warm start; load average now "
-                  f"{_load()})")
-            print(f"{'batch':>6}  {'threads':>7}  {'coils':>10}  {'baseline':>10}  {'ratio':>6}")
+                  f"interleaved rounds of an epoch of {samples} samples, no warm start, compilation "
+                  f"excluded; load average now {_load()})")
+            print(f"{'batch':>6}  {'threads':>7}  {'compiled':>10}  {'eager':>10}  {'baseline':>10}  "
+                  f"{'compiled/baseline':>17}  {'eager/baseline':>14}")
             for batch in batches:
-                a, b = rates[("coils", batch, threads)], rates[("baseline", batch, threads)]
-                print(f"{batch:>6}  {threads:>7}  {a:>10,.0f}  {b:>10,.0f}  {a / b:>5.2f}x")
+                c, e = rates[("coils", batch, threads, True)], rates[("coils", batch, threads, False)]
+                b = rates[("baseline", batch, threads, False)]
+                print(f"{batch:>6}  {threads:>7}  {c:>10,.0f}  {e:>10,.0f}  {b:>10,.0f}  {c / b:>16.2f}x  "
+                      f"{e / b:>13.2f}x")
             if threads != 2:
-                a = rates[("coils", ours.batch_size, 2)]
-                one = rates[("coils", ours.batch_size, threads)]
-                print(f"{ours.batch_size:>6}  {2:>7}  {a:>10,.0f}  {'':>10}  "
-                      f"(coils at 2 threads: {a / one:.2f}x its {threads}-thread rate)")
+                two = rates[("coils", ours.batch_size, 2, True)]
+                one = rates[("coils", ours.batch_size, threads, True)]
+                print(f"{ours.batch_size:>6}  {2:>7}  {two:>10,.0f}  (compiled at 2 threads: "
+                      f"{two / one:.2f}x its {threads}-thread rate)")
     return 0
 
 

@@ -158,6 +158,8 @@ def load_checkpoint(path: str | Path, system: System | str | None = None) -> Che
     model.load_state_dict(state)
     model.eval()
     train_config = payload.get("train_config")
+    if train_config is not None:  # files written before TrainConfig.compile existed trained eagerly
+        train_config = {"compile": False, **train_config}
     return Checkpoint(
         model=model,
         train_config=None if train_config is None else config_from_dict(TrainConfig, train_config, strict=False),

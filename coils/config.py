@@ -93,6 +93,9 @@ class TrainConfig:
         that a state near the origin whose V has gone dead counts as much as one far away (the
         absolute shortfall there is of order q, negligible); 0 keeps the absolute form. The
         default 0.0025 is the square of the excluded ball's radius in half-widths (0.05)
+    compile : compile the training objective with ``torch.compile`` for runs of at least
+        ``coils.train.COMPILE_MIN_STEPS`` steps, falling back to eager execution if compilation
+        fails (the model's metrics record which one ran)
     """
 
     epochs: int = 15
@@ -109,6 +112,7 @@ class TrainConfig:
     v_live_weight: float = 1.0
     v_live_margin: float = 0.5
     v_live_core: float = 0.0025
+    compile: bool = True
 
     def __post_init__(self) -> None:
         if self.epochs < 0 or self.batch_size < 1 or self.n_samples < 2:

@@ -12,8 +12,14 @@ from torch import nn
 
 
 def smooth_relu(z: torch.Tensor, d: float) -> torch.Tensor:
-    """Smoothed ReLU of width ``d`` (paper Appendix A): 0, z^2/(2d) on (0, d), z - d/2 beyond."""
-    return torch.where(z <= 0, torch.zeros_like(z), torch.where(z < d, z * z / (2 * d), z - d / 2))
+    """Smoothed ReLU of width ``d`` (paper Appendix A): 0, z^2/(2d) on (0, d), z - d/2 beyond.
+
+    Written as ``c (z - c/2) / d`` with ``c = clip(z, 0, d)``: the same three pieces in four
+    elementwise operations instead of a nested ``where``, and autograd's derivative of this form
+    is exactly the slope ``c / d`` (the term in ``dc/dz`` vanishes: ``z - c = 0`` where c moves).
+    """
+    c = torch.clamp(z, 0.0, d)
+    return c * (z - 0.5 * c) / d
 
 
 def smooth_relu_slope(z: torch.Tensor, d: float) -> torch.Tensor:
@@ -58,14 +64,22 @@ class MLP(nn.Module):
         return self.linears[-1](h)
 
     def forward_with_jacobian(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Values (B, out) and input Jacobians (B, out, in) by forward-mode differentiation."""
+        """Values (B, out) and input Jacobians (B, out, in) by forward-mode differentiation.
+
+        The tangents are carried as ``(B, in, width)``, so each layer maps them with one
+        matrix product ``tangents @ W^T`` over all ``B * in`` rows, the same product as the
+        values' (a ``W @ J`` with ``J`` of shape ``(B, width, in)`` would broadcast ``W`` to
+        ``B`` copies, in the forward and in the backward pass).
+        """
         h = x
-        jac = None
+        tangents = None  # (B, in, width): d h / d x, transposed
         for layer in self.linears[:-1]:
             z = layer(h)
-            slope = self._slope(z).unsqueeze(-1)
-            jac = slope * (layer.weight if jac is None else layer.weight @ jac)
+            slope = self._slope(z).unsqueeze(1)
+            mapped = layer.weight.T if tangents is None else tangents @ layer.weight.T
+            tangents = slope * mapped
             h = self._act(z)
         last = self.linears[-1]
-        jac = last.weight.expand(x.shape[0], -1, -1) if jac is None else last.weight @ jac
-        return last(h), jac
+        if tangents is None:
+            return last(h), last.weight.expand(x.shape[0], -1, -1)
+        return last(h), (tangents @ last.weight.T).transpose(1, 2)

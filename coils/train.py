@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
@@ -72,6 +73,11 @@ Progress = Callable[[int, int, float], None]  # (epoch, epochs, mean training lo
 
 #: Intra-op threads used by :func:`fit` and :func:`train` (see module docstring).
 TRAIN_THREADS = 1
+
+#: Shortest run (optimizer steps) whose objective is compiled (:class:`TrainObjective`).
+#: *Measured* (bench/train.py, Van der Pol, batch 250, one thread): compilation takes about
+#: 20 s the first time and 3 s from torch's on-disk cache, and saves about 3 ms per step.
+COMPILE_MIN_STEPS = 2000
 
 
 @contextlib.contextmanager
@@ -196,20 +202,71 @@ def warm_start(model: CoILSModel, train: Dataset, config: TrainConfig,
     return objective
 
 
-def fit(model: CoILSModel, train: Dataset, config: TrainConfig,
-        progress: Progress | None = None) -> tuple[float, ...]:
-    """Warm-start V, then minimise the kernel-weighted loss in place (module docstring).
+@dataclass(frozen=True)
+class FitResult:
+    """What :func:`fit` did: the mean training loss of every epoch of eq. (11), and whether the
+    objective ran compiled by ``torch.compile`` (see :class:`TrainObjective`)."""
 
-    Returns the mean training loss of every epoch.
-    """
+    history: tuple[float, ...]
+    compiled: bool
+
+
+def fit(model: CoILSModel, train: Dataset, config: TrainConfig,
+        progress: Progress | None = None) -> FitResult:
+    """Warm-start V, then minimise the kernel-weighted loss in place (module docstring)."""
     with _threads(TRAIN_THREADS):
         return _fit(model, train, config, progress)
 
 
+def training_objective(model: CoILSModel, x: torch.Tensor, u: torch.Tensor, xdot: torch.Tensor,
+                       half: torch.Tensor, config: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The loss of eq. (11) on a batch, and the objective minimised (plus the liveness term)."""
+    loss, _ = coils_loss(model, x, u, xdot)
+    if not config.v_live_weight:
+        return loss, loss
+    return loss, loss + config.v_live_weight * _liveness(model, x, half, config)
+
+
+class TrainObjective:
+    """:func:`training_objective`, compiled by ``torch.compile`` where that pays and works.
+
+    Compiled (TorchInductor) when ``config.compile`` and the run takes at least
+    :data:`COMPILE_MIN_STEPS` steps: fusing the many small elementwise operations of the
+    projection and of the forward-mode gradV halves the step time, but compilation itself takes
+    seconds. The forward-mode gradV is what makes this possible at all: a double backward
+    (``autograd.grad(create_graph=True)``) cannot be compiled. Before the first step the
+    compiled objective and its backward pass run once on ``probe`` (gradients discarded,
+    parameters unchanged); if that raises (no C++ compiler, an unsupported torch build) the
+    failure is reported in a warning and training runs eagerly. Either way the result is
+    recorded (``compiled``), since compiled and eager training round differently.
+    """
+
+    def __init__(self, model: CoILSModel, half: torch.Tensor, config: TrainConfig, steps: int,
+                 probe: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> None:
+        self.model, self.half, self.config = model, half, config
+        self.function = training_objective
+        self.compiled = False
+        if config.compile and steps >= COMPILE_MIN_STEPS:
+            compiled = torch.compile(training_objective)
+            try:
+                compiled(model, *probe, half, config)[1].backward()
+            except Exception as error:  # noqa: BLE001 - any compiler failure means: train eagerly
+                warnings.warn(f"torch.compile failed ({type(error).__name__}: {str(error).splitlines()[0]}); "
+                              "training without compilation", RuntimeWarning, stacklevel=3)
+            else:
+                self.function, self.compiled = compiled, True
+            finally:
+                model.zero_grad(set_to_none=True)
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor, xdot: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.function(self.model, x, u, xdot, self.half, self.config)
+
+
 def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
-         progress: Progress | None) -> tuple[float, ...]:
+         progress: Progress | None) -> FitResult:
     if config.epochs == 0:
-        return ()
+        return FitResult((), False)
     generator = torch.Generator().manual_seed(config.seed)
     warm_start(model, train, config, generator)
     x, u, xdot = train.tensors(next(model.parameters()).dtype)
@@ -220,20 +277,17 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
     optimizer = _adam([{"params": [p for p in parameters if id(p) not in lyapunov]},
                        {"params": list(model.g_v.parameters())}], config.lr)
     others, lyapunov_group = optimizer.param_groups
-    half = _half_widths(model.system, x.dtype)
     steps_per_epoch = max(1, math.ceil(len(train) / config.batch_size))
     total, step, history = config.epochs * steps_per_epoch, 0, []
+    probe = rows[:config.batch_size].split(columns, 1)
+    objective_of = TrainObjective(model, _half_widths(model.system, x.dtype), config, total, probe)
     for epoch in range(config.epochs):
         order = torch.randperm(len(train), generator=generator)
         running = torch.zeros((), dtype=torch.float64)
         for batch in order.split(config.batch_size):
             others["lr"] = _learning_rate(config, step, total)
             lyapunov_group["lr"] = others["lr"] * min(1.0, step / max(config.v_warmup_steps, 1))
-            xb, ub, xdb = rows[batch].split(columns, 1)
-            loss, _ = coils_loss(model, xb, ub, xdb)
-            objective = loss
-            if config.v_live_weight:
-                objective = loss + config.v_live_weight * _liveness(model, xb, half, config)
+            loss, objective = objective_of(*rows[batch].split(columns, 1))
             optimizer.zero_grad(set_to_none=True)
             objective.backward()
             torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip, foreach=True)
@@ -243,7 +297,7 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
         history.append(running.item() / len(train))
         if progress is not None:
             progress(epoch + 1, config.epochs, history[-1])
-    return tuple(history)
+    return FitResult(tuple(history), objective_of.compiled)
 
 
 def train(system: System, dataset: Dataset, model_config: ModelConfig = ModelConfig(),
@@ -257,10 +311,11 @@ def train(system: System, dataset: Dataset, model_config: ModelConfig = ModelCon
     torch.manual_seed(train_config.seed)
     model = CoILSModel(system, model_config)
     train_part, validation = dataset.split(train_config.val_fraction, train_config.seed)
-    history = fit(model, train_part, train_config, progress)
+    fitted = fit(model, train_part, train_config, progress)
     model.eval()
     with _threads(TRAIN_THREADS):
         metrics = {"validation": residual_metrics(model, validation),
                    "closed_loop": closed_loop_metrics(model),
-                   "final_train_loss": history[-1] if history else None}
-    return TrainResult(model=model, metrics=metrics, loss_history=history)
+                   "final_train_loss": fitted.history[-1] if fitted.history else None,
+                   "compiled": fitted.compiled}
+    return TrainResult(model=model, metrics=metrics, loss_history=fitted.history)

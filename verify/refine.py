@@ -232,10 +232,10 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
             model.train()
             with tqdm(total=round_config.epochs, desc=f"round {index}: fine-tuning", unit="epoch", file=sys.stderr,
                       disable=not show_progress) as bar:
-                fit(model, train_part, round_config, lambda epoch, epochs, loss: bar.update(1))
+                fitted = fit(model, train_part, round_config, lambda epoch, epochs, loss: bar.update(1))
             model.eval()
             metrics = {"validation": residual_metrics(model, validation),
-                       "closed_loop": closed_loop_metrics(model)}
+                       "closed_loop": closed_loop_metrics(model), "compiled": fitted.compiled}
         metrics["refinement"] = {"round": index, "parent": best["path"], "samples_added": len(states),
                                  "fine_tuned": fine_tune}
         round_model = round_dir / "model.pt"

@@ -261,3 +261,11 @@ def test_float64_model_round_trip(tmp_path, make_model):
     loaded = load_model(tmp_path / "d.pt")
     for key, value in model.state_dict().items():
         np.testing.assert_allclose(loaded.state_dict()[key].double().numpy(), value.numpy(), rtol=1e-6)
+
+
+def test_files_from_before_the_compile_setting_record_eager_training(saved):
+    path, _ = saved
+    payload = torch.load(path, weights_only=True)
+    del payload["train_config"]["compile"]
+    torch.save(payload, path)
+    assert load_checkpoint(path).train_config == TrainConfig(epochs=3, seed=9, compile=False)

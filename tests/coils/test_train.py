@@ -1,6 +1,9 @@
 """Training: epochs=0, that a short fit helps, reproducibility, and the recorded metrics."""
 from __future__ import annotations
 
+import importlib
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +13,7 @@ from coils import CoILSModel, InputError, ModelConfig, TrainConfig, get_system, 
 SYSTEM = get_system("vanderpol")
 CONFIG = ModelConfig(hidden_f=(16, 16), hidden_u=(16, 16), hidden_v=(16, 16))
 SHORT = dict(batch_size=100, lr=1e-2, n_samples=2000, seed=0)
+TRAIN_MODULE = importlib.import_module("coils.train")  # the name coils.train is the function
 
 
 def _single_threaded(fn):
@@ -141,3 +145,74 @@ def test_liveness_term_on_a_dead_lyapunov_function(core):
     assert _liveness(model, x, _half_widths(system, x.dtype), config).item() == pytest.approx(expected.item(), rel=1e-12)
     if core:  # the state at 1% of the half-width counts (0.04 of the far one), not 1e-8 of it
         assert (q[0] / (q[0] + core)) ** 2 / (q[1] / (q[1] + core)) ** 2 > 1e-3
+
+
+def _fit_twice(monkeypatch, compile_function, data, config):
+    """fit with torch.compile replaced by ``compile_function``, and the same fit eagerly."""
+    results = []
+    for replacement in (compile_function, None):
+        torch.manual_seed(0)
+        model = CoILSModel(SYSTEM, CONFIG)
+        if replacement is not None:
+            monkeypatch.setattr(torch, "compile", replacement)
+        fitted = _single_threaded(lambda: TRAIN_MODULE.fit(
+            model, data, config if replacement is not None else replace(config, compile=False)))
+        monkeypatch.undo()
+        results.append((fitted, model))
+    return results
+
+
+def test_failed_compilation_warns_and_trains_eagerly(monkeypatch, data):
+    """A compiler that fails on the probe step: a warning, then exactly the eager run."""
+    def failing_compile(function):
+        def compiled(*args):
+            raise RuntimeError("no C++ compiler\ndetails")
+        return compiled
+
+    monkeypatch.setattr(TRAIN_MODULE, "COMPILE_MIN_STEPS", 1)
+    config = TrainConfig(epochs=2, **SHORT)
+    with pytest.warns(RuntimeWarning, match="torch.compile failed .RuntimeError: no C.. compiler.; training"):
+        (failed, model_a), (eager, model_b) = _fit_twice(monkeypatch, failing_compile, data, config)
+    assert failed.compiled is False and eager.compiled is False
+    assert failed.history == eager.history
+    for key, value in model_a.state_dict().items():
+        assert torch.equal(model_b.state_dict()[key], value), key
+
+
+@pytest.mark.parametrize("min_steps", [40, 41])
+def test_only_runs_of_at_least_the_minimum_steps_are_compiled(monkeypatch, data, min_steps):
+    calls = []
+
+    def recording_compile(function):  # returns the eager function: only the decision is tested
+        calls.append(function)
+        return function
+
+    monkeypatch.setattr(TRAIN_MODULE, "COMPILE_MIN_STEPS", min_steps)
+    config = TrainConfig(epochs=2, **SHORT)  # 2 epochs of 2000 / 100 = 20 batches
+    (fitted, _), _ = _fit_twice(monkeypatch, recording_compile, data, config)
+    assert fitted.compiled is (min_steps <= 40) and len(calls) == (min_steps <= 40)
+
+
+def test_compiled_probe_leaves_no_gradient(monkeypatch, data):
+    """The probe's backward pass must not leak into the first optimizer step: a 'compiler'
+    that returns the eager function gives bit-identical training, flagged as compiled."""
+    monkeypatch.setattr(TRAIN_MODULE, "COMPILE_MIN_STEPS", 1)
+    (probed, model_a), (eager, model_b) = _fit_twice(monkeypatch, lambda function: function, data,
+                                                     TrainConfig(epochs=1, **SHORT))
+    assert probed.compiled is True and eager.compiled is False
+    assert probed.history == eager.history
+    for key, value in model_a.state_dict().items():
+        assert torch.equal(model_b.state_dict()[key], value), key
+
+
+@pytest.mark.slow
+def test_compiled_training_matches_eager_training(monkeypatch, data):
+    """torch.compile really runs (TorchInductor) and rounds only a little differently."""
+    monkeypatch.setattr(TRAIN_MODULE, "COMPILE_MIN_STEPS", 1)
+    (compiled, model_a), (eager, model_b) = _fit_twice(monkeypatch, torch.compile, data,
+                                                       TrainConfig(epochs=2, **SHORT))
+    assert compiled.compiled is True
+    np.testing.assert_allclose(compiled.history, eager.history, rtol=1e-3)
+    x = data.tensors(torch.float32)[0]
+    with torch.no_grad():
+        torch.testing.assert_close(model_a.V(x), model_b.V(x), rtol=1e-3, atol=1e-4)
