@@ -29,10 +29,11 @@ Printed per model and method: cells evaluated, wall seconds, CPU seconds, cells 
 second, certified level c (None when nothing is certified), the certified area fraction
 (estimate: share of a 401^2 grid of X in the component of {V <= c} at the origin, as
 ``grid_check`` reports it) and its sound lower bound (area of cells with V <= c throughout).
-Then the wall time of ``coils-verify MODEL --checks model theorem2 grid`` for one model, with
-the load averages (os.getloadavg) before and after, with torch's default intra-op threads and
-with ``OMP_NUM_THREADS=1`` (on a loaded 2-core machine the small batched torch operations of
-the grid check's simulation run many times slower with 2 threads than with 1).
+Then the wall time of the whole ``coils-verify MODEL`` (every check) for one model, with the
+load averages (os.getloadavg) before and after, in one process (``--workers 1``) and in two
+(``--workers 2``: grid and local_data in the second; each process single-threaded, since the
+small batched operations run many times slower with two torch threads on a loaded 2-core
+machine).
 
 Usage::
 
@@ -255,21 +256,17 @@ def print_table(rows: list[Row]) -> None:
               f"{_fmt(r.level, '10.4g'):>10} {r.area:>6.3f} {r.area_lower:>7.3f}  {r.note}")
 
 
-def time_verify(path: Path, time_budget: float, single_thread: bool = False) -> str:
+def time_verify(path: Path, time_budget: float, workers: int) -> str:
+    """Wall time of ``coils-verify PATH`` with every check and ``--workers`` ``workers``."""
     out = Path(tempfile.mkdtemp(prefix="bench-grid-")) / "certificate.json"
-    command = _command("verify.cli", "coils-verify") + [str(path), "--checks", "model", "theorem2", "grid",
-                                                        "--json", str(out), "--quiet", "--time-budget",
-                                                        str(time_budget)]
-    env = _env()
-    if single_thread:  # torch (and BLAS) intra-op threads: one
-        env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    command = _command("verify.cli", "coils-verify") + [str(path), "--json", str(out), "--quiet", "--time-budget",
+                                                        str(time_budget), "--workers", str(workers)]
     before = os.getloadavg()
     start = time.perf_counter()
-    done = subprocess.run(command, env=env, capture_output=True, text=True)
+    done = subprocess.run(command, env=_env(), capture_output=True, text=True)
     wall = time.perf_counter() - start
     after = os.getloadavg()
-    threads = "OMP_NUM_THREADS=1" if single_thread else "default threads"
-    lines = [f"coils-verify {path} --checks model theorem2 grid ({threads}): {wall:.1f} s wall, "
+    lines = [f"coils-verify {path} (every check, --workers {workers}): {wall:.1f} s wall, "
              f"exit code {done.returncode}",
              f"  load average (1, 5, 15 min) before {before[0]:.2f} {before[1]:.2f} {before[2]:.2f}, "
              f"after {after[0]:.2f} {after[1]:.2f} {after[2]:.2f}; {os.cpu_count()} CPUs"]
@@ -300,8 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n-samples", type=int, default=20_000)
     p.add_argument("--verify-model", help="model to time coils-verify on (default: the first model)")
     p.add_argument("--no-verify", action="store_true", help="skip timing coils-verify")
-    p.add_argument("--verify-threads", choices=("default", "single", "both"), default="both",
-                   help="time coils-verify with torch's default threads, with OMP_NUM_THREADS=1, or both")
+    p.add_argument("--verify-workers", choices=("1", "2", "both"), default="both",
+                   help="time coils-verify with --workers 1, 2 or both, side by side (default both)")
     p.add_argument("--time-budget", type=float, default=defaults.time_budget, help="coils-verify --time-budget")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     p.add_argument("--no-synthetic", action="store_true",
@@ -328,8 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     print(load("after the table:"))
     if not args.no_verify:
         target = Path(args.verify_model) if args.verify_model else models[0]
-        for single in {"default": [False], "single": [True], "both": [False, True]}[args.verify_threads]:
-            print(time_verify(target, args.time_budget, single), flush=True)
+        for workers in {"1": [1], "2": [2], "both": [1, 2]}[args.verify_workers]:
+            print(time_verify(target, args.time_budget, workers), flush=True)
     return 0
 
 

@@ -54,6 +54,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--time-budget", type=float, default=defaults.time_budget,
                    help=f"seconds for the whole run; a spent budget ends checks inconclusive (default {defaults.time_budget:g})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="seed of verification's random samples")
+    p.add_argument("--workers", type=int, choices=(1, 2),
+                   help="processes for the checks; with 2, grid and local_data run in a second one "
+                        "(default: 2 where two CPU cores are available); the certificate is the same")
     p.add_argument("--force", action="store_true", help="overwrite output files that are not certificates")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
@@ -105,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
         settings = VerifySettings(r=args.r, lipsdp_solver=args.lipsdp_solver, time_budget=args.time_budget,
                                   seed=args.seed, excluded_fraction=args.excluded_fraction)
         certificate = run_verification(args.model, system=args.system, data=args.data, settings=settings,
-                                       checks=args.checks, required=args.require, show_progress=not args.quiet)
+                                       checks=args.checks, required=args.require, show_progress=not args.quiet,
+                                       workers=args.workers)
     except InputError as exc:
         print(f"coils-verify: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -137,19 +137,21 @@ def nominal(spec: ModelSpec, x: AnyJet, u: AnyJet) -> AnyJet:
     return drift + stack(rows)
 
 
-def projected(spec: ModelSpec, x2: AnyJet, u: AnyJet) -> AnyJet:
+def projected(spec: ModelSpec, x2: AnyJet, u: AnyJet | None = None, v2: AnyJet | None = None) -> AnyJet:
     """f*(x, u) (eq. (9), floor eq. (15)); ``x2`` an order-2 jet of x, ``u`` a jet of u.
 
     ``f* = f_hat(x, u) - gradV ReLU(gradV^T f_hat(x, u*(x)) + alpha V) / max(||gradV||^2, eps_proj)``.
+    ``u = None`` is the closed loop ``u = u*(x)``, where f_hat(x, u) is the f_hat(x, u*(x)) of
+    the correction (computed once); ``v2`` is ``lyapunov(spec, x2)`` if the caller has it.
     """
     n = spec.state_dim
-    v2 = lyapunov(spec, x2)
+    v2 = lyapunov(spec, x2) if v2 is None else v2
     grad_v = components(gradient(v2, n))
     x1 = first_order(x2)
     f_closed = components(nominal(spec, x1, controller(spec, x1)))
     violation = _sum([g * f for g, f in zip(grad_v, f_closed)]) + spec.alpha * first_order(v2)
     scale = relu(violation) / floor(_sum([g.square() for g in grad_v]), spec.eps_proj)
-    f_u = components(nominal(spec, x1, first_order(u)))
+    f_u = f_closed if u is None else components(nominal(spec, x1, first_order(u)))
     return stack([f - g * scale for f, g in zip(f_u, grad_v)])
 
 

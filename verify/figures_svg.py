@@ -35,7 +35,7 @@ from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify.certificate import AREA_TERMS
-from verify.grid_check import simulated_basin
+from verify.grid_check import BASIN_GRID, BASIN_SECONDS, simulated_basin
 
 PASS, FAIL, AMBER = "#1a7f37", "#cf222e", "#e08a00"
 SET_FILL, BASIN, EXCLUDED = "#2da44e", "#0969da", "#6e7781"
@@ -310,7 +310,7 @@ def training_figure(loss_history) -> Figure | None:
 
 # --- entry point ------------------------------------------------------------------------------
 def build_figures(certificate: Mapping, model: CoILSModel, system: System | None = None, *,
-                  grid: int = 201, basin_grid: int = 61, basin_t_final: float = 20.0,
+                  grid: int = 201, basin_grid: int = BASIN_GRID, basin_t_final: float = BASIN_SECONDS,
                   trajectories: int = 5, trajectory_t_final: float = 20.0,
                   loss_history=None) -> dict[str, str]:
     """Every figure of the report that applies, as inline SVG strings keyed by name.
@@ -319,7 +319,7 @@ def build_figures(certificate: Mapping, model: CoILSModel, system: System | None
     (if ``loss_history`` is given: the model file's per-epoch losses). Planar
     figures are drawn for two-state systems only; simulations need a system with dynamics. The
     simulated basin uses :func:`verify.grid_check.simulated_basin` (the grid check's own
-    definition; ``basin_grid`` and ``basin_t_final`` as there: 61 and 20 s).
+    definition; ``basin_grid`` and ``basin_t_final`` as there).
     """
     system = model.system if system is None else system
     figures: dict[str, str] = {}

@@ -51,7 +51,7 @@ def local_enclosure(spec: ModelSpec, points: np.ndarray, errors: np.ndarray, lf:
         v2 = enc.lyapunov(spec, x2)
         grad = enc.components(enc.gradient(v2, n))
         u = enc.controller(spec, enc.first_order(x2))
-        f_star = enc.components(enc.projected(spec, x2, u))
+        f_star = enc.components(enc.projected(spec, x2, v2=v2))  # the closed loop u = u*(x)
         model_decrease = grad[0] * f_star[0]
         for g_i, f_i in zip(grad[1:], f_star[1:]):
             model_decrease = model_decrease + g_i * f_i

@@ -83,7 +83,7 @@ TERM_LABELS = {
         "simulated_basin_fraction": "share of X from which simulation converges",
         "certified_over_basin": "certified area / simulated basin area",
         "certified_starts_leaving_region": "certified starts whose simulation leaves the region (must be 0)",
-        "certified_starts_not_yet_converged": "certified starts not yet near the origin after 20 s",
+        "certified_starts_not_yet_converged": "certified starts not yet near the origin when the simulation ends",
     },
     "local_data": {
         "L_f": "Lipschitz constant of the true f on X × U",

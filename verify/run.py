@@ -1,11 +1,18 @@
 """Orchestration of a verification run: inputs, checks, certificate (the CLI's engine)."""
 from __future__ import annotations
 
+import contextlib
 import copy
+import multiprocessing
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
+
+import torch
 
 from tqdm import tqdm
 
@@ -14,7 +21,7 @@ from coils.checkpoint import Checkpoint, library_versions, load_checkpoint
 from coils.data import Dataset, load_dataset, sample_dataset, validate
 from coils.errors import InputError
 from verify.certificate import build_certificate, file_sha256
-from verify.extract import model_spec
+from verify.extract import ModelSpec, model_spec
 from verify.grid_check import grid_check
 from verify.local_data import local_data_check
 from verify.model_checks import model_check
@@ -62,16 +69,80 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
                      "recorded_digest": recorded.get("digest"), "matches_training_data": matches}
 
 
+#: Checks that a second process runs when two are used (``workers=2``): together they take
+#: about as long as the others. *Measured* (vanderpol, every check, one process, load ~1):
+#: grid 20 s + local_data 41 s against model 0.6 s + networks 36 s + theorem2 29 s.
+SECOND_PROCESS_CHECKS = ("grid", "local_data")
+
+
+def default_workers() -> int:
+    """Processes for the checks: 2 where this process may use two CPU cores, else 1."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return min(2, cores)
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    """A model file's checkpoint, its float64 model and spec, and the dataset to verify against."""
+
+    checkpoint: Checkpoint
+    model64: coils.CoILSModel
+    spec: ModelSpec
+    dataset: Dataset
+    dataset_record: dict
+
+
+def _load_inputs(model_path: str, system: str | None, data: str | None) -> _Inputs:
+    checkpoint = load_checkpoint(model_path, system)
+    dataset, dataset_record = resolve_dataset(checkpoint, data)
+    model64 = copy.deepcopy(checkpoint.model).double()
+    return _Inputs(checkpoint, model64, model_spec(model64), dataset, dataset_record)
+
+
+def _run_checks(inputs: _Inputs, names: Sequence[str], r: float, settings: VerifySettings, deadline: float,
+                stage: Callable[[str], None] = lambda name: None, done: Callable[[], None] = lambda: None) -> dict:
+    """Run the checks ``names`` in order; each check's result by name."""
+    model64, spec, system = inputs.model64, inputs.spec, inputs.model64.system
+    results = {}
+    for name in names:
+        stage(name)
+        if name == "model":
+            results[name] = model_check(model64, spec, system, r, settings, deadline)
+        elif name == "networks":
+            results[name] = network_check(spec, system, settings, deadline, stage)
+        elif name == "theorem2":
+            results[name] = theorem2_check(model64, spec, system, inputs.dataset, r, settings, deadline, stage)
+        elif name == "grid":
+            results[name] = grid_check(model64, spec, system, settings, deadline, stage)
+        elif name == "local_data":
+            results[name] = local_data_check(model64, spec, system, inputs.dataset, settings, deadline, stage)
+        done()
+    return results
+
+
+def _second_process(model_path: str, system: str | None, data: str | None, names: Sequence[str], r: float,
+                    settings: VerifySettings, seconds_left: float) -> dict:
+    """Entry point of the second process: the same inputs loaded again, then ``names``."""
+    torch.set_num_threads(1)
+    deadline = time.monotonic() + seconds_left
+    return _run_checks(_load_inputs(model_path, system, data), names, r, settings, deadline)
+
+
 def run_verification(model_path: str, *, system: str | None = None, data: str | None = None,
                      settings: VerifySettings = VerifySettings(), checks: Sequence[str] | None = None,
-                     required: Sequence[str] | None = None, show_progress: bool = False) -> dict:
-    """Run the checks on a model file and return the certificate dict."""
+                     required: Sequence[str] | None = None, show_progress: bool = False,
+                     workers: int | None = None) -> dict:
+    """Run the checks on a model file and return the certificate dict.
+
+    With ``workers = 2`` (the default where two cores are available) the checks of
+    :data:`SECOND_PROCESS_CHECKS` run in a second process, started fresh (``spawn``) and
+    loading the same files, while this one runs the others. Every check is deterministic and
+    single-threaded, so the certificate is the one a single process writes (timings aside).
+    """
     start = time.perf_counter()
     deadline = time.monotonic() + settings.time_budget
-    checkpoint = load_checkpoint(model_path, system)
-    model = checkpoint.model
-    dataset, dataset_record = resolve_dataset(checkpoint, data)
-    system_obj = model.system
+    inputs = _load_inputs(model_path, system, data)
+    checkpoint, system_obj = inputs.checkpoint, inputs.model64.system
     r = settings.r if settings.r is not None else 0.1 * system_obj.half_width
     if not 0 < r < system_obj.half_width:
         raise InputError(f"--r must lie in (0, {system_obj.half_width:g}) for this domain, got {r:g}")
@@ -80,34 +151,36 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
     missing = set(required) - set(checks)
     if missing:
         raise InputError(f"required checks not run: {', '.join(sorted(missing))}")
-    model64 = copy.deepcopy(model).double()
-    spec = model_spec(model64)
     timings = {"load": time.perf_counter() - start}
+    second = [name for name in checks if name in SECOND_PROCESS_CHECKS]
+    if (workers or default_workers()) < 2 or len(second) == len(checks):
+        second = []
+    first = [name for name in checks if name not in second]
     bar = tqdm(total=len(checks), desc="coils-verify", unit="check", disable=not show_progress, file=sys.stderr)
-    stage = lambda name: bar.set_postfix_str(name)
-    results = {}
-    for name in checks:
-        stage(name)
-        if name == "model":
-            results[name] = model_check(model64, spec, system_obj, r, settings, deadline)
-        elif name == "networks":
-            results[name] = network_check(spec, system_obj, settings, deadline, stage)
-        elif name == "theorem2":
-            results[name] = theorem2_check(model64, spec, system_obj, dataset, r, settings, deadline, stage)
-        elif name == "grid":
-            results[name] = grid_check(model64, spec, system_obj, settings, deadline, stage)
-        elif name == "local_data":
-            results[name] = local_data_check(model64, spec, system_obj, dataset, settings, deadline, stage)
-        bar.update(1)
+    pending = f" ({', '.join(second)} in a second process)" if second else ""
+    stage = lambda name: bar.set_postfix_str(name + pending)
+    with contextlib.ExitStack() as stack:
+        future = None
+        if second:
+            pool = stack.enter_context(ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")))
+            future = pool.submit(_second_process, model_path, system, data, second, r, settings,
+                                 deadline - time.monotonic())
+        results = _run_checks(inputs, first, r, settings, deadline, stage, lambda: bar.update(1))
+        if future is not None:
+            bar.set_postfix_str(f"waiting for {', '.join(second)}")
+            results.update(future.result())
+            bar.update(len(second))
     bar.close()
+    results = {name: results[name] for name in checks}
     timings["total"] = time.perf_counter() - start
+    model = checkpoint.model
     model_record = {"path": str(Path(model_path).resolve()), "sha256": file_sha256(model_path),
                     "config": _plain_config(model.config), "train_config": _plain_config(checkpoint.train_config),
                     "training_metrics": {k: v for k, v in checkpoint.metrics.items() if k != "loss_history"},
                     "trained_with": dict(checkpoint.versions)}
     settings_record = {**_plain_config(settings), "r": r}
     versions = {**library_versions(), "coils_toolkit": _toolkit_version()}
-    return build_certificate(system=system_obj, model=model_record, dataset=dataset_record, checks=results,
+    return build_certificate(system=system_obj, model=model_record, dataset=inputs.dataset_record, checks=results,
                              required=required, settings=settings_record, versions=versions, timings=timings)
 
 

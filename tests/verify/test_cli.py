@@ -383,6 +383,13 @@ def test_bad_radius(capsys, vdp_model, tmp_path, r):
     assert not (tmp_path / "c.json").exists()
 
 
+@pytest.mark.parametrize("workers", ["0", "3", "two"])
+def test_bad_workers(capsys, vdp_model, tmp_path, workers):
+    code, _, err = run(capsys, [vdp_model, "--workers", workers, "--json", tmp_path / "c.json"])
+    assert_usage_error(code, err, "--workers")
+    assert not (tmp_path / "c.json").exists()
+
+
 @pytest.mark.parametrize("fraction", ["0", "1", "-0.05", "nan"])
 def test_bad_excluded_fraction(capsys, vdp_model, tmp_path, fraction):
     code, _, err = run(capsys, [vdp_model, "--excluded-fraction", fraction, "--json", tmp_path / "c.json"])
@@ -491,3 +498,30 @@ def test_data_outside_x_gives_infinite_delta_and_fails(capsys, vdp_model, tmp_pa
 def test_certificate_path_in_a_missing_directory(capsys, vdp_model, tmp_path):
     code, _, err = run(capsys, [vdp_model, "--checks", "model", "--json", tmp_path / "no" / "dir" / "c.json"])
     assert_usage_error(code, err, "no")
+
+
+def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_model, monkeypatch):
+    """workers=2 runs grid and local_data (here: local_data) in a spawned process that loads the
+    files again; the certificate (timings aside, checks in the order asked) is the single-process
+    one, and the second process was used."""
+    from verify import run
+
+    submitted = []
+
+    class RecordingPool(run.ProcessPoolExecutor):
+        def submit(self, function, *args, **kwargs):
+            submitted.append(args[3])
+            return super().submit(function, *args, **kwargs)
+
+    monkeypatch.setattr(run, "ProcessPoolExecutor", RecordingPool)
+    settings = FAST(local_max_cells=200, local_initial=8)
+    checks = ["model", "local_data", "theorem2"]
+    single, double = (run.run_verification(str(vdp_model), settings=settings, checks=checks, workers=workers)
+                      for workers in (1, 2))
+    assert submitted == [["local_data"]]
+    assert list(double["checks"]) == checks
+    for certificate in (single, double):
+        del certificate["timings"]
+        for check in certificate["checks"].values():
+            check.pop("seconds", None)
+    assert json.loads(json.dumps(double)) == json.loads(json.dumps(single))

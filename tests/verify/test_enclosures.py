@@ -275,3 +275,18 @@ def test_zero_model_encloses_the_closed_form(decay, centred):
     assert np.all(f.val.lo <= -b[:, :2] + 1e-12) and np.all(-a[:, :2] <= f.val.hi + 1e-12)
     jac_exact = np.broadcast_to(np.array([[-1.0, 0, 0], [0, -1.0, 0]]), (2, 2, 3))
     assert np.all(f.grad.contains(jac_exact))
+
+
+@CENTRED
+def test_projected_closed_loop_equals_projected_at_the_controller(model_and_spec, centred):
+    """``projected(x2)`` (u = u*(x), f_hat evaluated once, V passed in) is exactly
+    ``projected(x2, u*(x2))``, the enclosure the local-data check used before."""
+    model, spec = model_and_spec
+    rng = np.random.default_rng(4)
+    a, b = random_boxes(rng, model.system.x_lb, model.system.x_ub, 32, 0.2)
+    x2 = variables(a, b, 2, centred)
+    general = enc.projected(spec, x2, enc.controller(spec, enc.first_order(x2)))
+    closed = enc.projected(spec, x2, v2=enc.lyapunov(spec, x2))
+    for part in ("val", "grad"):
+        for end in ("lo", "hi"):
+            np.testing.assert_array_equal(getattr(getattr(closed, part), end), getattr(getattr(general, part), end))
