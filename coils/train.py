@@ -238,7 +238,9 @@ class TrainObjective:
     compiled objective and its backward pass run once on ``probe`` (gradients discarded,
     parameters unchanged); if that raises (no C++ compiler, an unsupported torch build) the
     failure is reported in a warning and training runs eagerly. Either way the result is
-    recorded (``compiled``), since compiled and eager training round differently.
+    recorded (``compiled``), since compiled and eager training round differently. Batches of
+    another size than the probe's (the last one of an epoch when the batch size does not divide
+    the data) run eagerly rather than trigger a second compilation.
     """
 
     def __init__(self, model: CoILSModel, half: torch.Tensor, config: TrainConfig, steps: int,
@@ -246,6 +248,7 @@ class TrainObjective:
         self.model, self.half, self.config = model, half, config
         self.function = training_objective
         self.compiled = False
+        self.batch_size = probe[0].shape[0]
         if config.compile and steps >= COMPILE_MIN_STEPS:
             compiled = torch.compile(training_objective)
             try:
@@ -260,7 +263,8 @@ class TrainObjective:
 
     def __call__(self, x: torch.Tensor, u: torch.Tensor, xdot: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.function(self.model, x, u, xdot, self.half, self.config)
+        function = self.function if x.shape[0] == self.batch_size else training_objective
+        return function(self.model, x, u, xdot, self.half, self.config)
 
 
 def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,

@@ -216,3 +216,20 @@ def test_compiled_training_matches_eager_training(monkeypatch, data):
     x = data.tensors(torch.float32)[0]
     with torch.no_grad():
         torch.testing.assert_close(model_a.V(x), model_b.V(x), rtol=1e-3, atol=1e-4)
+
+
+def test_a_last_partial_batch_runs_eagerly(monkeypatch, data):
+    """The compiled objective sees only full batches (no second compilation for the remainder)."""
+    sizes = []
+
+    def recording_compile(function):
+        def compiled(model, x, *args):
+            sizes.append(x.shape[0])
+            return function(model, x, *args)
+        return compiled
+
+    monkeypatch.setattr(TRAIN_MODULE, "COMPILE_MIN_STEPS", 1)
+    config = TrainConfig(epochs=1, **{**SHORT, "batch_size": 150})  # 13 batches of 150, one of 50
+    (fitted, model_a), (eager, model_b) = _fit_twice(monkeypatch, recording_compile, data, config)
+    assert fitted.compiled and sizes == [150] * 14  # the probe and 13 full batches
+    assert fitted.history == eager.history
