@@ -81,6 +81,15 @@ def default_workers() -> int:
     return min(2, cores)
 
 
+def split_checks(checks: Sequence[str], workers: int) -> tuple[list[str], list[str]]:
+    """The checks this process runs and those a second one runs (none with one worker). With
+    only second-process checks (as coils-refine asks), this process takes the first of them."""
+    second = [name for name in checks if name in SECOND_PROCESS_CHECKS] if workers >= 2 else []
+    if second and len(second) == len(checks):
+        second = second[1:]
+    return [name for name in checks if name not in second], second
+
+
 @dataclass(frozen=True)
 class _Inputs:
     """A model file's checkpoint, its float64 model and spec, and the dataset to verify against."""
@@ -136,7 +145,8 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
 
     With ``workers = 2`` (the default where two cores are available) the checks of
     :data:`SECOND_PROCESS_CHECKS` run in a second process, started fresh (``spawn``) and
-    loading the same files, while this one runs the others. Every check is deterministic and
+    loading the same files, while this one runs the others (or, if there are no others, the
+    first of them). Every check is deterministic and
     single-threaded, so the certificate is the one a single process writes (timings aside).
     """
     start = time.perf_counter()
@@ -152,10 +162,7 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
     if missing:
         raise InputError(f"required checks not run: {', '.join(sorted(missing))}")
     timings = {"load": time.perf_counter() - start}
-    second = [name for name in checks if name in SECOND_PROCESS_CHECKS]
-    if (workers or default_workers()) < 2 or len(second) == len(checks):
-        second = []
-    first = [name for name in checks if name not in second]
+    first, second = split_checks(checks, workers or default_workers())
     bar = tqdm(total=len(checks), desc="coils-verify", unit="check", disable=not show_progress, file=sys.stderr)
     pending = f" ({', '.join(second)} in a second process)" if second else ""
     stage = lambda name: bar.set_postfix_str(name + pending)

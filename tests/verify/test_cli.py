@@ -525,3 +525,17 @@ def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_mode
         for check in certificate["checks"].values():
             check.pop("seconds", None)
     assert json.loads(json.dumps(double)) == json.loads(json.dumps(single))
+
+
+@pytest.mark.parametrize("checks, workers, first, second", [
+    (["model", "networks", "theorem2", "grid", "local_data"], 2,
+     ["model", "networks", "theorem2"], ["grid", "local_data"]),
+    (["grid", "local_data"], 2, ["grid"], ["local_data"]),  # coils-refine's checks: still split
+    (["local_data"], 2, ["local_data"], []),
+    (["model", "theorem2"], 2, ["model", "theorem2"], []),
+    (["model", "grid", "local_data"], 1, ["model", "grid", "local_data"], []),
+])
+def test_split_of_the_checks_between_processes(checks, workers, first, second):
+    from verify.run import split_checks
+
+    assert split_checks(checks, workers) == (first, second)
