@@ -38,9 +38,9 @@ def network_check(spec: ModelSpec, system: System, settings, deadline=None, stag
     for name, (net, (lo, hi)) in networks.items():
         stage(f"LipSDP and domain bound of {name}")
         sdp = lipsdp_bound(net, solver=_solver(settings.lipsdp_solver))
-        remaining = 60.0 if deadline is None else max(1.0, min(60.0, deadline - time.monotonic()))
+        remaining = np.inf if deadline is None else max(1.0, deadline - time.monotonic())
         domain = domain_lipschitz_bound(net, lo, hi, rel_tol=settings.lipschitz_rel_tol,
-                                        max_boxes=settings.max_boxes, max_seconds=remaining)
+                                        max_boxes=settings.network_max_boxes, max_seconds=remaining)
         product = spectral_product_bound(net)
         sound = [v for v in (sdp.value, domain.upper, product.value) if v is not None]
         statuses.append("pass" if sdp.status == "certified" else "inconclusive")

@@ -23,6 +23,11 @@ class VerifySettings:
         Branch and bound stops when (upper - sampled) / sampled is below this.
     max_boxes : int
         Box budget of each branch and bound.
+    network_max_boxes : int
+        Box budget of each network's domain Lipschitz bound in the ``networks`` check (a count,
+        not seconds, so that the bound is the same on every machine). *Measured*: the bundled
+        Van der Pol networks converge within 13,311 boxes; the pendulum's g_f reaches 48.9
+        with 20,000 boxes and 40.7 with 40,000 (sampled 38.2-38.6), at about 700 boxes/s.
     fstar_max_boxes : int
         Box budget of the L_f* branch and bound (its jets are the most expensive). *Measured*
         (bundled Van der Pol model, sampled L_f* 3.8): 4096 boxes give 5.2e10 in 14.5 s, 1024
@@ -61,6 +66,7 @@ class VerifySettings:
     density_cells: int = 256
     lipschitz_rel_tol: float = 0.02
     max_boxes: int = 400_000
+    network_max_boxes: int = 20_000
     fstar_max_boxes: int = 1_024
     lipsdp_solver: str = "auto"
     samples: int = 20_000
