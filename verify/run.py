@@ -70,8 +70,8 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
 
 
 #: Checks that a second process runs when two are used (``workers=2``): together they take
-#: about as long as the others. *Measured* (vanderpol, every check, one process, load ~1):
-#: grid 20 s + local_data 41 s against model 0.6 s + networks 36 s + theorem2 29 s.
+#: about as long as the others. *Measured* (reports/vanderpol/model.pt, every check, load ~1):
+#: grid 13 s + local_data 35 s against model 0.5 s + networks 29 s + theorem2 19 s.
 SECOND_PROCESS_CHECKS = ("grid", "local_data")
 
 
@@ -146,8 +146,8 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
     With ``workers = 2`` (the default where two cores are available) the checks of
     :data:`SECOND_PROCESS_CHECKS` run in a second process, started fresh (``spawn``) and
     loading the same files, while this one runs the others (or, if there are no others, the
-    first of them). Every check is deterministic and
-    single-threaded, so the certificate is the one a single process writes (timings aside).
+    first of them). Every check is deterministic and single-threaded, so the certificate is the
+    one a single process writes (timings aside).
     """
     start = time.perf_counter()
     deadline = time.monotonic() + settings.time_budget
