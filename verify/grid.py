@@ -56,6 +56,12 @@ class GridCells:
     on_boundary: np.ndarray
     out_of_time: bool
     cells_evaluated: int
+    cell_budget_spent: bool = False  # stopped by max_cells while cells were still worth splitting
+
+    @property
+    def budget_spent(self) -> bool:
+        """Whether a time or cell budget, not the partition itself, ended the refinement."""
+        return self.out_of_time or self.cell_budget_spent
 
 
 def decrease_enclosure(spec: ModelSpec, system: System, lo: np.ndarray, hi: np.ndarray):
@@ -130,7 +136,7 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         return v_lo, v_hi, vdot_hi, state, boundary
 
     v_lo, v_hi, vdot_hi, state, boundary = evaluate(lo, hi)
-    evaluated, out_of_time = len(lo), False
+    evaluated, out_of_time, cell_budget_spent = len(lo), False, False
     while True:
         limiting = (boundary & (state != EXCLUDED)) | (state == UNKNOWN) | (state == FAIL)
         level = float(v_lo[limiting].min()) if limiting.any() else np.inf
@@ -144,7 +150,10 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         else:
             candidates = np.flatnonzero(limiting & (state != FAIL) & large & (v_lo < target_level))
             priority = v_lo[candidates]
-        if not candidates.size or evaluated >= max_cells:
+        if not candidates.size:
+            break
+        if evaluated >= max_cells:
+            cell_budget_spent = True
             break
         if deadline is not None and time.monotonic() > deadline:
             out_of_time = True
@@ -162,7 +171,7 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         evaluated += len(child_lo)
         if progress is not None:
             progress(len(child_lo))
-    return GridCells(lo, hi, v_lo, v_hi, vdot_hi, state, boundary, out_of_time, evaluated)
+    return GridCells(lo, hi, v_lo, v_hi, vdot_hi, state, boundary, out_of_time, evaluated, cell_budget_spent)
 
 
 @dataclass(frozen=True)

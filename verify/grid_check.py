@@ -131,22 +131,30 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                                                    f"certified initial states not within the basin radius after {BASIN_SECONDS:g} s "
                                                    "(slow, not a contradiction)"),
     }
+    claim = (f"every true trajectory starting in {{V <= {region.level:.4g}}} (component of the origin, "
+             f"{100 * area_fraction:.1f}% of X) stays in it and reaches the ball ||x|| <= {excluded:.3g}")
     if diverged:
         status, summary = "fail", (f"BUG: {diverged} simulated trajectories from inside the certified region leave it; "
                                    "the certificate contradicts the simulation and must not be trusted")
+    elif certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
+        status, summary = "inconclusive", (f"{_spent(cells)} before the sampled level {target:.4g} was reached; "
+                                           f"proven so far: {claim}")
     elif certified:
-        status = "pass"
-        summary = (f"every true trajectory starting in {{V <= {region.level:.4g}}} (component of the origin, "
-                   f"{100 * area_fraction:.1f}% of X) stays in it and reaches the ball ||x|| <= {excluded:.3g}")
-    elif cells.out_of_time:
-        status, summary = "inconclusive", "time budget spent before a region could be certified"
+        status, summary = "pass", claim
+    elif cells.budget_spent:
+        status, summary = "inconclusive", f"{_spent(cells)} before a region could be certified"
     else:
         status, summary = "fail", (f"no sublevel set certified: the decrease of V is refuted or unproven at level "
                                    f"{region.level:.4g} <= {region.inner_level:.4g} (V on the excluded ball)")
     details = {
         "cells": counts, "cells_evaluated": cells.cells_evaluated, "time_budget_spent": cells.out_of_time,
+        "cell_budget_spent": cells.cell_budget_spent,
         "failing_cells": listed_cells(cells, cells.state == FAIL),
         "unknown_cells": listed_cells(cells, cells.state == UNKNOWN),
-        "claim": summary if status == "pass" else None,
+        "claim": claim if status == "pass" else None,
     }
     return Check("grid", status, terms, summary, details, time.perf_counter() - start)
+
+
+def _spent(cells) -> str:
+    return "time budget spent" if cells.out_of_time else f"cell budget ({cells.cells_evaluated} cells) spent"

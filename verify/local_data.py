@@ -133,7 +133,7 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         summary = (f"from the data and L_f alone: every true trajectory starting in {{V <= {region.level:.4g}}} "
                    f"stays in it and reaches ||x|| <= {excluded:.3g}; decrease proven on {share:.1f}% of X")
     else:
-        status = "inconclusive" if cells.out_of_time else "fail"
+        status = "inconclusive" if cells.budget_spent else "fail"
         summary = (f"the data prove decrease on {share:.1f}% of X, but no sublevel set of V around the origin; "
                    f"samples along (x, u*(x)) in the {int(open_cells.sum())} open cells would shrink the gap")
     details = {

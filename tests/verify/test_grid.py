@@ -21,6 +21,7 @@ import json
 import math
 import time
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -354,3 +355,19 @@ def test_slow_but_certified_convergence_is_not_reported_as_a_bug(coarse_rollouts
     assert check.status == "pass"
     assert check.terms["certified_starts_leaving_region"].value == 0
     assert check.terms["certified_starts_not_yet_converged"].value > 0  # reported, not hidden
+
+
+def test_a_spent_cell_budget_is_never_a_pass():
+    """The closed-form saddle certifies with the default budget; with a budget smaller than the
+    partition needs, the region proven so far is reported (a lower bound), but the check is
+    inconclusive, and says why."""
+    system = saddle_system()
+    model = stabilising_model(system)
+    full = grid_check(model, model_spec(model), system, GRID_SETTINGS)
+    assert full.status == "pass" and not full.details["cell_budget_spent"]
+    assert full.details["cells_evaluated"] > 1500  # so a budget of 1500 cells stops it early
+    short = grid_check(model, model_spec(model), system, replace(GRID_SETTINGS, grid_max_cells=1500))
+    assert short.status == "inconclusive" and short.details["cell_budget_spent"]
+    assert "cell budget" in short.summary and short.details["claim"] is None
+    level = short.terms["level"]
+    assert level.kind == "lower_bound" and level.value <= full.terms["level"].value

@@ -39,7 +39,7 @@ def tiny_model(tmp_path_factory):
     save_checkpoint(path, result.model, train_config=config, metrics=result.metrics,
                     dataset={"kind": "sampled", "seed": config.seed, "n": len(data), "digest": data.digest})
     certificate = run_verification(str(path), settings=FAST, checks=["local_data"])
-    assert certificate["checks"]["local_data"]["status"] == "fail"  # so there is something to refine
+    assert certificate["checks"]["local_data"]["status"] != "pass"  # so there is something to refine
     write_certificate(directory / "certificate.json", certificate)
     return path, directory / "certificate.json", certificate
 
@@ -98,7 +98,7 @@ def test_zero_rounds_changes_nothing(tiny_model, tmp_path):
     out = tmp_path / "out"
     code = refine_cli.main([str(model), "--certificate", str(certificate), "--rounds", "0", "--require",
                             "local_data", "-o", str(out), "--quiet"])
-    assert code == 1  # the model's own certificate fails, and nothing was done about it
+    assert code == 3  # the model's own certificate: local_data inconclusive (its cell budget is spent)
     assert not out.exists()
     assert (file_sha256(model), file_sha256(certificate)) == before
 
