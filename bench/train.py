@@ -16,8 +16,10 @@ excluded from the clock; the warm start of coils.train is included, and also sho
 throughput in training samples per second of the epochs, the time and epoch at
 which the validation p99 of ``||xdot - f*(x, u)||`` first reaches the target (default 0.05),
 the final validation mean / p99 / max, and (optionally) ``coils.convergence_fraction``.
-A second table measures step throughput of both models at equal batch sizes, interleaving the
-two so that load from other processes hits both alike (median over rounds).
+A second table measures step throughput at equal batch sizes of the library (compiled and
+eager), the baseline, and the baseline's step with gradV's cost removed (``FreeGradientModel``,
+the most any gradV method could save), interleaving them so that load from other processes hits
+all alike (median over rounds).
 
 Timings on a shared machine are noisy: compare rows of one run, and read the load averages
 printed with the table.
@@ -72,6 +74,22 @@ class AutogradGradModel(CoILSModel):
         if not training:
             value, grad = value.detach(), grad.detach()
         return value, grad
+
+
+class FreeGradientModel(CoILSModel):
+    """Not a model: the step with the cost of gradV removed, to bound what any gradV method can save.
+
+    V by a plain forward pass of g_V (as the baseline), gradV the constant-plus-linear
+    ``2 eps_pd x + 0.1`` (no derivative of g_V at all); everything else is the library's. Its
+    samples/s over the baseline's is the largest throughput ratio that computing gradV in any
+    other way could give in eager mode.
+    """
+
+    def lyapunov(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c = self.config
+        g = V_OUTPUT_SCALE * torch.tanh(self.g_v(x)[:, 0])
+        g0 = V_OUTPUT_SCALE * torch.tanh(self.g_v(torch.zeros_like(x[:1]))[:, 0])
+        return smooth_relu(g - g0, c.d) + c.eps_pd * (x * x).sum(-1), 2 * c.eps_pd * x + 0.1
 
 
 BASELINE_CONFIG = dict(batch_size=1000, lr=1e-3, lr_final=1e-3, grad_clip=1.0, warm_start_steps=0,
@@ -287,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
             batches = sorted({1000, ours.batch_size})
             variants = [(label, cls, batch, threads, compiled) for batch in batches
                         for label, cls, compiled in (("coils", CoILSModel, True), ("coils", CoILSModel, False),
-                                                     ("baseline", AutogradGradModel, False))]
+                                                     ("baseline", AutogradGradModel, False),
+                                                     ("free", FreeGradientModel, False))]
             variants += [("coils", CoILSModel, ours.batch_size, 2, True)] if threads != 2 else []
             samples = min(len(train), 30_000)
             rates = step_throughput(system, train, model_config, variants, args.throughput_rounds,
@@ -296,12 +315,14 @@ def main(argv: list[str] | None = None) -> int:
                   f"interleaved rounds of an epoch of {samples} samples, no warm start, compilation "
                   f"excluded; load average now {_load()})")
             print(f"{'batch':>6}  {'threads':>7}  {'compiled':>10}  {'eager':>10}  {'baseline':>10}  "
-                  f"{'compiled/baseline':>17}  {'eager/baseline':>14}")
+                  f"{'compiled/baseline':>17}  {'eager/baseline':>14}  {'free gradV/baseline':>19}")
             for batch in batches:
                 c, e = rates[("coils", batch, threads, True)], rates[("coils", batch, threads, False)]
-                b = rates[("baseline", batch, threads, False)]
+                b, f = rates[("baseline", batch, threads, False)], rates[("free", batch, threads, False)]
                 print(f"{batch:>6}  {threads:>7}  {c:>10,.0f}  {e:>10,.0f}  {b:>10,.0f}  {c / b:>16.2f}x  "
-                      f"{e / b:>13.2f}x")
+                      f"{e / b:>13.2f}x  {f / b:>18.2f}x")
+            print("(free gradV: the eager step with gradV's cost removed, FreeGradientModel: no way of "
+                  "computing gradV can beat it in eager mode)")
             if threads != 2:
                 two = rates[("coils", ours.batch_size, 2, True)]
                 one = rates[("coils", ours.batch_size, threads, True)]
