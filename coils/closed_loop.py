@@ -51,14 +51,12 @@ def closed_loop_metrics(model: CoILSModel, excluded_fraction: float = EXCLUDED_F
     system = model64.system
     k = max(2, int(np.floor(GRID_POINTS ** (1.0 / system.state_dim) + 1e-9)))
     x = torch.as_tensor(regular_grid(system, k)[0])
-    value, grad = model64.lyapunov(x)
-    u = model64.u_star(x)
-    active = ((grad * model64.f_hat(x, u)).sum(-1) + model64.config.alpha * value) > 0
-    f_true = system.f(x, u)
-    residual = (f_true - model64.f_star(x, u)).norm(dim=-1).numpy()
+    closed = model64.evaluate(x)  # V, gradV, u*, f_hat and f* along u = u*(x), in one pass
+    f_true = system.f(x, closed.u_star)
+    residual = (f_true - closed.f_star).norm(dim=-1).numpy()
     outside = x.norm(dim=-1) > excluded_fraction * system.half_width
-    vdot = (grad * f_true).sum(-1)
-    return {"grid_points": int(len(x)), "projection_active_fraction": float(active.double().mean()),
+    vdot = (closed.grad_V * f_true).sum(-1)
+    return {"grid_points": int(len(x)), "projection_active_fraction": float(closed.projection_active.double().mean()),
             "residual": {"max": float(residual.max()), "p99": float(np.quantile(residual, 0.99))},
             "true_vdot_nonneg_fraction": float((vdot[outside] >= 0).double().mean()),
             "excluded_radius": excluded_fraction * system.half_width}
