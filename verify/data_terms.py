@@ -4,8 +4,9 @@
   Upper bound: on a grid of cells covering X, for x in a cell with centre c and half-diagonal
   rho, ``||(x, u*(x)) - (c, u*(c))|| <= rho sqrt(1 + L_u^2)`` (L_u a Lipschitz bound of u* on X),
   so by the triangle inequality ``dist((x, u*(x)), D) <= dist((c, u*(c)), D) + rho sqrt(1 + L_u^2)``.
-* ``e = max_i ||f(y_i, v_i) - f*(y_i, v_i)||`` over the dataset (the paper's e; not an MSE),
-  a finite maximum computed exactly in float64 from the dataset's xdot.
+* ``e = max_i ||f(y_i, v_i) - f*(y_i, v_i)||`` over the dataset (the paper's e; not an MSE):
+  a finite maximum, bounded above by enclosing f* at each sample in interval arithmetic (its
+  float64 value alone carries an unbounded rounding error).
 """
 from __future__ import annotations
 
@@ -15,11 +16,17 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
+from verify import enclosures as enc
+from verify.extract import ModelSpec
+from verify.interval import Interval, round_up
 from verify.result import Term
 
 #: relative allowance for the rounding of a float64 Euclidean distance in a few dimensions
 #: (at most (n + 2) unit roundoffs, n <= 10 here; 1e-12 covers it with room to spare)
 DISTANCE_ROUNDING = 1e-12
+
+#: samples per interval evaluation in :func:`sample_error_bounds` (fastest on this machine)
+ERROR_BOUND_BATCH = 1000
 
 Enclosure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -85,21 +92,45 @@ def data_density(x_lb, x_ub, u_lim, data_x: np.ndarray, data_u: np.ndarray,
         cells_per_dim=cells_per_dim, n_data_in_domain=int(inside.sum()))
 
 
+def sample_error_bounds(spec: ModelSpec, x: np.ndarray, u: np.ndarray, xdot: np.ndarray,
+                        batch: int = ERROR_BOUND_BATCH) -> np.ndarray:
+    """Upper bounds of ``||xdot_i - f*(x_i, u_i)||`` at every sample (B,).
+
+    f* is enclosed at each sample by interval arithmetic (:func:`verify.enclosures.projected_at_points`),
+    and the difference, squares, sum and square root are taken in outward-rounded intervals, so
+    each bound holds for the exact f*, not only for its float64 evaluation.
+    """
+    bounds = np.empty(len(x))
+    for start in range(0, len(x), batch):
+        part = slice(start, start + batch)
+        f_star = enc.projected_at_points(spec, x[part], u[part])
+        gap = Interval(np.asarray(xdot[part], np.float64)) - f_star
+        bounds[part] = round_up(np.sqrt(gap.square().sum(axis=1).hi))  # sqrt is correctly rounded
+    return bounds
+
+
 @dataclass(frozen=True)
 class DataErrorResult:
-    """e (exact maximum), its 99th percentile, and the worst sample."""
+    """e (upper bound), its float64 maximum and 99th percentile (estimates), and the worst sample."""
 
     e: Term
+    e_float: Term
     p99: Term
     worst_index: int
     worst_sample: tuple[float, ...]
 
 
-def data_error(xdot: np.ndarray, model_xdot: np.ndarray, x: np.ndarray, u: np.ndarray) -> DataErrorResult:
-    """``e = max_i ||xdot_i - f*(y_i, v_i)||`` (Theorem 2), ``model_xdot`` = f* at the samples (float64)."""
-    norms = np.linalg.norm(np.asarray(xdot, float) - np.asarray(model_xdot, float), axis=1)
-    worst = int(np.argmax(norms))
+def data_error(bounds: np.ndarray, norms: np.ndarray, x: np.ndarray, u: np.ndarray) -> DataErrorResult:
+    """``e = max_i ||xdot_i - f*(y_i, v_i)||`` (Theorem 2).
+
+    ``bounds`` are sound upper bounds at the samples (:func:`sample_error_bounds`), ``norms`` the
+    float64 values (for the percentile and the comparison; not part of the proof).
+    """
+    worst = int(np.argmax(bounds))
     return DataErrorResult(
-        e=Term(float(norms[worst]), "exact", f"maximum over the {len(norms)} samples of ||xdot - f*(x, u)|| in float64"),
+        e=Term(float(bounds[worst]), "upper_bound",
+               f"maximum over the {len(bounds)} samples of ||xdot - f*(x, u)||, f* enclosed by interval "
+               "arithmetic at each sample"),
+        e_float=Term(float(np.max(norms)), "estimate", "the same maximum evaluated in float64 (no rounding bound)"),
         p99=Term(float(np.quantile(norms, 0.99)), "estimate", "99th percentile over the samples (for scale; not the theorem's e)"),
         worst_index=worst, worst_sample=tuple(float(v) for v in np.concatenate([x[worst], u[worst]])))

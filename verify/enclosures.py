@@ -34,17 +34,30 @@ def _each(jet: AnyJet, fn) -> AnyJet:
     return jet.map(fn) if isinstance(jet, CenteredJet) else fn(jet)
 
 
-def stack(jets: Sequence[AnyJet]) -> AnyJet:
+def stack(jets: Sequence[AnyJet | Interval]) -> AnyJet | Interval:
+    """Stack scalar components (B, 1) into one jet (or interval) of shape (B, k)."""
+    if isinstance(jets[0], Interval):
+        return Interval.concatenate(list(jets), axis=1)
     return type(jets[0]).stack(list(jets))
 
 
-def first_order(jet: AnyJet) -> AnyJet:
-    """Drop the Hessian."""
+def first_order(jet: AnyJet | Interval) -> AnyJet | Interval:
+    """Drop the Hessian (an interval of values has none)."""
+    if isinstance(jet, Interval):
+        return jet
     return jet.first_order() if isinstance(jet, CenteredJet) else Jet(jet.val, jet.grad)
 
 
-def components(jet: Jet) -> list[Jet]:
+def components(jet: Jet | Interval) -> list[Jet | Interval]:
+    """The scalar components (B, 1) of a jet or of an interval of values (B, k)."""
+    if isinstance(jet, Interval):
+        return [jet[:, i:i + 1] for i in range(jet.shape[1])]
     return [jet.component(i) for i in range(jet.shape[1])]
+
+
+def _mlp(spec, z: AnyJet | Interval) -> AnyJet | Interval:
+    """A network over boxes: a jet in, a jet out; an interval of values in, values out."""
+    return mlp_interval(spec, z) if isinstance(z, Interval) else mlp_jet(spec, z)
 
 
 def _sum(jets: Sequence[Jet]) -> AnyJet:
@@ -59,7 +72,7 @@ def _kink_slope(lo: np.ndarray, hi: np.ndarray, at: float) -> Interval:
     return Interval((lo > at).astype(float), (hi > at).astype(float))
 
 
-def relu(jet: AnyJet) -> AnyJet:
+def relu(jet: AnyJet | Interval) -> AnyJet | Interval:
     """``ReLU`` of a scalar-component jet (first order, Clarke slope on kink-crossing boxes)."""
     return floor(jet, 0.0)
 
@@ -70,8 +83,10 @@ def _floor(jet: Jet, at: float) -> AnyJet:
     return Jet(Interval(np.maximum(lo, at), np.maximum(hi, at)), slope[..., None] * jet.grad)
 
 
-def floor(jet: AnyJet, at: float) -> AnyJet:
-    """``max(z, at)`` of a jet (first order): the eps_proj floor of the projection (eq. (15))."""
+def floor(jet: AnyJet | Interval, at: float) -> AnyJet | Interval:
+    """``max(z, at)`` of a jet (first order) or of values: the eps_proj floor of eq. (15)."""
+    if isinstance(jet, Interval):
+        return Interval(np.maximum(jet.lo, at), np.maximum(jet.hi, at))
     return _each(jet, lambda j: _floor(j, at))
 
 
@@ -102,11 +117,25 @@ def gradient(v: AnyJet, n: int) -> AnyJet:
     return _each(v, lambda j: _gradient(j, n))
 
 
-def controller(spec: ModelSpec, x: AnyJet) -> AnyJet:
+def controller(spec: ModelSpec, x: AnyJet | Interval) -> AnyJet | Interval:
     """``u*(x) = diag(u_lim) tanh(g_u(x))`` (general variant; the bang-bang u* has no jet)."""
     if spec.g_u is None:
         raise ValueError("the control-affine variant's bang-bang u* is discontinuous: no enclosure of its slope")
-    return mlp_jet(spec.g_u, x).tanh() * spec.u_lim
+    return _mlp(spec.g_u, x).tanh() * spec.u_lim
+
+
+def _bang_bang_values(spec: ModelSpec, x: Interval, grad_v: Sequence[Interval]) -> Interval:
+    """Values of the bang-bang ``u*_j = -sign((gradV^T F2(x))_j) u_lim_j`` (Appendix A).
+
+    Where the enclosure of the gain contains 0 the value is only known to lie in [-u_lim, u_lim].
+    """
+    n, m = spec.state_dim, spec.control_dim
+    matrix = components(mlp_interval(spec.g_f2, x))
+    gains = [_sum([grad_v[i] * matrix[i * m + j] for i in range(n)]) for j in range(m)]
+    u_lim = np.asarray(spec.u_lim, float).reshape(-1)
+    lo = np.hstack([np.where(g.hi < 0, u_lim[j], -u_lim[j]) for j, g in enumerate(gains)])
+    hi = np.hstack([np.where(g.lo > 0, -u_lim[j], u_lim[j]) for j, g in enumerate(gains)])
+    return Interval(lo, hi)
 
 
 def controller_bounds(spec: ModelSpec, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -123,18 +152,25 @@ def _u_star_at_origin(spec: ModelSpec) -> Interval:
     return mlp_interval(spec.g_u, Interval(np.zeros((1, spec.state_dim)))).tanh() * spec.u_lim
 
 
-def nominal(spec: ModelSpec, x: AnyJet, u: AnyJet) -> AnyJet:
+def nominal(spec: ModelSpec, x: AnyJet | Interval, u: AnyJet | Interval) -> AnyJet | Interval:
     """``f_hat(x, u) = g_f(x, u) - g_f(0, u*(0))``; control-affine: ``g_f1(x) - g_f1(0) + F2(x) u``."""
     n, m = spec.state_dim, spec.control_dim
     if spec.variant == "general":
         offset_input = Interval.concatenate([Interval(np.zeros((1, n))), _u_star_at_origin(spec)], axis=1)
         offset = mlp_interval(spec.g_f, offset_input)
-        return mlp_jet(spec.g_f, stack([x, u])) - offset
-    drift = mlp_jet(spec.g_f1, x) - _constant_output(spec.g_f1, np.zeros(n))
-    matrix = mlp_jet(spec.g_f2, x)
+        return _mlp(spec.g_f, stack([x, u])) - offset
+    drift = _mlp(spec.g_f1, x) - _constant_output(spec.g_f1, np.zeros(n))
+    matrix = components(_mlp(spec.g_f2, x))
     u_parts = components(u)
-    rows = [_sum([matrix.component(i * m + j) * u_parts[j] for j in range(m)]) for i in range(n)]
+    rows = [_sum([matrix[i * m + j] * u_parts[j] for j in range(m)]) for i in range(n)]
     return drift + stack(rows)
+
+
+def _correct(spec: ModelSpec, grad_v: list, v, f_closed: list, f_u: list):
+    """``f* = f_hat(x, u) - gradV ReLU(gradV^T f_hat(x, u*(x)) + alpha V) / max(||gradV||^2, eps_proj)``."""
+    violation = _sum([g * f for g, f in zip(grad_v, f_closed)]) + spec.alpha * v
+    scale = relu(violation) / floor(_sum([g.square() for g in grad_v]), spec.eps_proj)
+    return stack([f - g * scale for f, g in zip(f_u, grad_v)])
 
 
 def projected(spec: ModelSpec, x2: AnyJet, u: AnyJet | None = None, v2: AnyJet | None = None) -> AnyJet:
@@ -149,10 +185,24 @@ def projected(spec: ModelSpec, x2: AnyJet, u: AnyJet | None = None, v2: AnyJet |
     grad_v = components(gradient(v2, n))
     x1 = first_order(x2)
     f_closed = components(nominal(spec, x1, controller(spec, x1)))
-    violation = _sum([g * f for g, f in zip(grad_v, f_closed)]) + spec.alpha * first_order(v2)
-    scale = relu(violation) / floor(_sum([g.square() for g in grad_v]), spec.eps_proj)
     f_u = f_closed if u is None else components(nominal(spec, x1, first_order(u)))
-    return stack([f - g * scale for f, g in zip(f_u, grad_v)])
+    return _correct(spec, grad_v, first_order(v2), f_closed, f_u)
+
+
+def projected_at_points(spec: ModelSpec, x: np.ndarray, u: np.ndarray) -> Interval:
+    """Rigorous enclosure of the values f*(x_i, u_i) at points (eq. (9), floor eq. (15)).
+
+    Values only, so gradV needs V's first-order jet alone and the rest is interval arithmetic on
+    degenerate boxes: the width is rounding (about 1e-10). The bang-bang u* of the
+    control-affine variant enters through :func:`_bang_bang_values`.
+    """
+    box = Interval(np.asarray(x, dtype=np.float64))
+    v = lyapunov(spec, point_jet(box.lo, order=1))
+    grad_v = [v.grad[:, 0, i:i + 1] for i in range(spec.state_dim)]
+    u_closed = controller(spec, box) if spec.g_u is not None else _bang_bang_values(spec, box, grad_v)
+    f_closed = components(nominal(spec, box, u_closed))
+    f_u = components(nominal(spec, box, Interval(np.asarray(u, dtype=np.float64))))
+    return _correct(spec, grad_v, v.val, f_closed, f_u)
 
 
 def true_dynamics(system: System, x: AnyJet, u: AnyJet) -> AnyJet:

@@ -170,8 +170,12 @@ class Interval:
     @property
     def rad(self) -> np.ndarray:
         """Upper bound ``r`` with ``[lo, hi]`` inside ``[mid - r, mid + r]``."""
+        return self.mid_rad()[1]
+
+    def mid_rad(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(mid, rad)`` with the midpoint computed once."""
         c = self.mid
-        return round_up(np.maximum(self.hi - c, c - self.lo))  # exact <= next float above max
+        return c, round_up(np.maximum(self.hi - c, c - self.lo))  # exact <= next float above max
 
     @property
     def width(self) -> np.ndarray:
@@ -292,7 +296,7 @@ class Interval:
         out_dim, k = w.shape
         lead = self.shape[:-1]
         flat = Interval._raw(self.lo.reshape(-1, k), self.hi.reshape(-1, k))  # contiguous for BLAS
-        c, r = flat.mid, flat.rad
+        c, r = flat.mid_rad()
         aw = np.abs(w)
         m = c @ w.T
         # exact row sums <= fl (1 + gamma_2k); the extra (1 + gamma_k) from T: factor 1 + 4 gamma_2k

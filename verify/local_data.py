@@ -12,8 +12,9 @@ hull of the cell's graph box C x u*(C) and the sample). Hence
             <= max_C gradV^T f*(x, u*(x)) + max_C ||gradV|| min_i [e_i + (L_f + L_f*(H_i)) max_z ||z - z_i||],
 
 all terms enclosed rigorously over C (interval jets), the minimum taken over the k samples
-nearest the graph box. Local distances, local Lipschitz bounds and the nearest samples' errors
-replace the global delta, L and e of Theorem 2. The certified region is then built exactly as
+nearest the graph box, each e_i bounded by enclosing f*(z_i) in interval arithmetic. Local
+distances, local Lipschitz bounds and the nearest samples' errors replace the global delta, L
+and e of Theorem 2. The certified region is then built exactly as
 in the ``grid`` check. Only an L_f bound of the true system is needed (no formula of f).
 """
 from __future__ import annotations
@@ -33,15 +34,11 @@ from verify.grid import DECREASE, EXCLUDED, UNKNOWN, certified_region, check_cel
 from verify.interval import Interval, round_up
 from verify.lipschitz import true_system_lipschitz
 from verify.domain_lipschitz import interval_spectral_norm_bound
+from verify.data_terms import sample_error_bounds
 from verify.result import Check, Term
-from verify.theorem2_check import model_output
-
-#: allowance for the float64 evaluation of ||xdot_i - f*(z_i)|| (relative to the magnitudes
-#: involved; the rounding of a few small dense layers is below 1e-12 relative, 1e-9 covers it)
-ERROR_ROUNDING = 1e-9
 
 
-def local_enclosure(spec: ModelSpec, points: np.ndarray, errors: np.ndarray, lf: float, k: int):
+def local_enclosure(spec: ModelSpec, points: np.ndarray, errors: "SampleErrorBounds", lf: float, k: int):
     """``(lo, hi) -> (V, upper bound of the true Vdot, None)`` over boxes, from data."""
     n = spec.state_dim
     tree = cKDTree(points)
@@ -74,12 +71,27 @@ def local_enclosure(spec: ModelSpec, points: np.ndarray, errors: np.ndarray, lf:
     return enclose
 
 
-def sample_errors(model64: CoILSModel, data: Dataset) -> np.ndarray:
-    """Upper bounds of ||xdot_i - f*(z_i)|| at every sample (float64 plus a rounding allowance)."""
-    prediction = model_output(model64, data)
-    norms = np.linalg.norm(data.xdot - prediction, axis=1)
-    scale = np.linalg.norm(data.xdot, axis=1) + np.linalg.norm(prediction, axis=1)
-    return round_up(norms + ERROR_ROUNDING * (scale + 1.0))
+class SampleErrorBounds:
+    """Upper bounds of ``||xdot_i - f*(z_i)||`` (:func:`verify.data_terms.sample_error_bounds`),
+    computed on first use: the cells query the nearest samples only, a fraction of the data."""
+
+    def __init__(self, spec: ModelSpec, points: np.ndarray, xdot: np.ndarray) -> None:
+        self._spec, self._points, self._xdot = spec, points, xdot
+        self._bounds = np.zeros(len(points))
+        self._known = np.zeros(len(points), dtype=bool)
+
+    def __getitem__(self, index: np.ndarray) -> np.ndarray:
+        missing = np.unique(index[~self._known[index]])
+        if missing.size:
+            n = self._spec.state_dim
+            z = self._points[missing]
+            self._bounds[missing] = sample_error_bounds(self._spec, z[:, :n], z[:, n:], self._xdot[missing])
+            self._known[missing] = True
+        return self._bounds[index]
+
+    @property
+    def computed(self) -> int:
+        return int(self._known.sum())
 
 
 def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data: Dataset, settings,
@@ -92,11 +104,10 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         why = "no bound of L_f" if lf.value is None else "the bang-bang controller is discontinuous"
         return Check("local_data", "inconclusive", {"L_f": lf}, f"local data check not applicable: {why}",
                      {}, time.perf_counter() - start)
-    stage("local_data: sample errors")
     inside = (np.all((data.x >= system.x_lb) & (data.x <= system.x_ub), axis=1)
               & np.all(np.abs(data.u) <= np.asarray(system.u_lim), axis=1))
-    errors = sample_errors(model64, data)[inside]
     points = np.hstack([data.x, data.u])[inside]
+    errors = SampleErrorBounds(spec, points, data.xdot[inside])
     stage("local_data: cells")
     enclose = local_enclosure(spec, points, errors, lf.value, settings.local_neighbours)
     cells = check_cells(spec, system, excluded, target_level=np.inf, initial=settings.local_initial,
@@ -126,6 +137,8 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
                                               "area of cells with V <= c throughout, over the area of X"),
         "excluded_radius": Term(excluded, "exact", f"{settings.excluded_fraction} x half-width of X"),
         "samples_used": Term(int(inside.sum()), "exact", "samples inside X x U"),
+        "samples_enclosed": Term(errors.computed, "exact",
+                                 "samples whose error was bounded by interval arithmetic (the cells' nearest)"),
     }
     share = 100 * float(area[decrease].sum()) / x_area
     if certified:

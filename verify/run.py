@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
+import numpy as np
 import torch
-
 from tqdm import tqdm
 
 import coils
@@ -21,6 +21,7 @@ from coils.checkpoint import Checkpoint, library_versions, load_checkpoint
 from coils.data import Dataset, load_dataset, sample_dataset, validate
 from coils.errors import InputError
 from verify.certificate import build_certificate, file_sha256
+from verify.data_terms import ERROR_BOUND_BATCH, sample_error_bounds
 from verify.extract import ModelSpec, model_spec
 from verify.grid_check import grid_check
 from verify.local_data import local_data_check
@@ -109,8 +110,10 @@ def _load_inputs(model_path: str, system: str | None, data: str | None) -> _Inpu
 
 
 def _run_checks(inputs: _Inputs, names: Sequence[str], r: float, settings: VerifySettings, deadline: float,
-                stage: Callable[[str], None] = lambda name: None, done: Callable[[], None] = lambda: None) -> dict:
-    """Run the checks ``names`` in order; each check's result by name."""
+                stage: Callable[[str], None] = lambda name: None, done: Callable[[], None] = lambda: None,
+                error_bounds: Callable[[], np.ndarray] | None = None) -> dict:
+    """Run the checks ``names`` in order; each check's result by name (``error_bounds``: see
+    :func:`theorem2_check`)."""
     model64, spec, system = inputs.model64, inputs.spec, inputs.model64.system
     results = {}
     for name in names:
@@ -120,7 +123,8 @@ def _run_checks(inputs: _Inputs, names: Sequence[str], r: float, settings: Verif
         elif name == "networks":
             results[name] = network_check(spec, system, settings, deadline, stage)
         elif name == "theorem2":
-            results[name] = theorem2_check(model64, spec, system, inputs.dataset, r, settings, deadline, stage)
+            results[name] = theorem2_check(model64, spec, system, inputs.dataset, r, settings, deadline, stage,
+                                           error_bounds)
         elif name == "grid":
             results[name] = grid_check(model64, spec, system, settings, deadline, stage)
         elif name == "local_data":
@@ -135,6 +139,20 @@ def _second_process(model_path: str, system: str | None, data: str | None, names
     torch.set_num_threads(1)
     deadline = time.monotonic() + seconds_left
     return _run_checks(_load_inputs(model_path, system, data), names, r, settings, deadline)
+
+
+def error_bounds_split(samples: int, batch: int = ERROR_BOUND_BATCH) -> int:
+    """Where the samples' error bounds divide between two processes: half, on a batch boundary,
+    so that every batch, hence every bound, is the one a single process computes."""
+    return (samples // (2 * batch)) * batch
+
+
+def _error_bounds_from(model_path: str, system: str | None, data: str | None, start: int) -> np.ndarray:
+    """Second-process job: the error bounds of the samples from ``start`` on (Theorem 2's e)."""
+    torch.set_num_threads(1)
+    inputs = _load_inputs(model_path, system, data)
+    d = inputs.dataset
+    return sample_error_bounds(inputs.spec, d.x[start:], d.u[start:], d.xdot[start:])
 
 
 def run_verification(model_path: str, *, system: str | None = None, data: str | None = None,
@@ -167,12 +185,18 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
     pending = f" ({', '.join(second)} in a second process)" if second else ""
     stage = lambda name: bar.set_postfix_str(name + pending)
     with contextlib.ExitStack() as stack:
-        future = None
+        future, error_bounds = None, None
         if second:
             pool = stack.enter_context(ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")))
+            if "theorem2" in first:  # the second process bounds half the samples' errors first
+                split = error_bounds_split(len(inputs.dataset))
+                later = pool.submit(_error_bounds_from, model_path, system, data, split)
+                d = inputs.dataset
+                error_bounds = lambda: np.concatenate(
+                    [sample_error_bounds(inputs.spec, d.x[:split], d.u[:split], d.xdot[:split]), later.result()])
             future = pool.submit(_second_process, model_path, system, data, second, r, settings,
                                  deadline - time.monotonic())
-        results = _run_checks(inputs, first, r, settings, deadline, stage, lambda: bar.update(1))
+        results = _run_checks(inputs, first, r, settings, deadline, stage, lambda: bar.update(1), error_bounds)
         if future is not None:
             bar.set_postfix_str(f"waiting for {', '.join(second)}")
             results.update(future.result())

@@ -140,7 +140,7 @@ def test_exit_0_for_the_closed_form(capsys, closed_form_files, tmp_path):
     assert cert["dataset"]["digest"] == data.digest and cert["dataset"]["matches_training_data"] is True
     assert cert["settings"]["r"] == 0.9 and cert["settings"]["density_cells"] == 128
     terms = cert["checks"]["theorem2"]["terms"]
-    assert terms["e"]["value"] == 0.0 and terms["lhs"]["value"] < terms["rhs"]["value"]
+    assert 0.0 <= terms["e"]["value"] <= 1e-13 and terms["lhs"]["value"] < terms["rhs"]["value"]
     assert terms["r_star"]["value"] <= 0.9
 
 
@@ -207,7 +207,7 @@ def test_certificate_schema(vdp_runs):
     t2 = cert["checks"]["theorem2"]["terms"]
     for name in ("L_f", "L_f_star", "delta", "M_r", "L_u"):
         assert t2[name]["kind"] == "upper_bound"
-    assert t2["e"]["kind"] == "exact"
+    assert t2["e"]["kind"] == "upper_bound" and t2["e_float64"]["kind"] == "estimate"
     assert t2["M_r_sampled"]["kind"] == "estimate" and t2["L_f_sampled"]["kind"] == "estimate"
     assert cert["settings"]["r"] == pytest.approx(0.13)
     assert {"python", "torch", "numpy"} <= set(cert["versions"])
@@ -502,15 +502,16 @@ def test_certificate_path_in_a_missing_directory(capsys, vdp_model, tmp_path):
 
 def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_model, monkeypatch):
     """workers=2 runs grid and local_data (here: local_data) in a spawned process that loads the
-    files again; the certificate (timings aside, checks in the order asked) is the single-process
-    one, and the second process was used."""
+    files again, after bounding the errors of the second half of the samples for theorem2; the
+    certificate (timings aside, checks in the order asked) is the single-process one, and the
+    second process was used for both."""
     from verify import run
 
     submitted = []
 
     class RecordingPool(run.ProcessPoolExecutor):
         def submit(self, function, *args, **kwargs):
-            submitted.append(args[3])
+            submitted.append((function.__name__, args[3]))
             return super().submit(function, *args, **kwargs)
 
     monkeypatch.setattr(run, "ProcessPoolExecutor", RecordingPool)
@@ -518,7 +519,8 @@ def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_mode
     checks = ["model", "local_data", "theorem2"]
     single, double = (run.run_verification(str(vdp_model), settings=settings, checks=checks, workers=workers)
                       for workers in (1, 2))
-    assert submitted == [["local_data"]]
+    assert submitted == [("_error_bounds_from", run.error_bounds_split(N_DATA)), ("_second_process", ["local_data"])]
+    assert 0 < run.error_bounds_split(N_DATA) < N_DATA
     assert list(double["checks"]) == checks
     for certificate in (single, double):
         del certificate["timings"]

@@ -1,9 +1,9 @@
-"""verify/data_terms.py: the density delta (upper bound) and the data error e (exact maximum).
+"""verify/data_terms.py: the density delta (upper bound) and the data error e (upper bound).
 
 delta = sup_{x in X} dist((x, u*(x)), D) is checked against a dense sample of X (a lower
 estimate of the supremum, so the bound must be above it) and against the case where the data
 are the grid itself (the grid part vanishes and only the inflation is left). e is checked
-against hand-computed maxima.
+against hand-computed maxima and the float64 errors, which it must bound by at most rounding.
 """
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ from scipy.spatial import cKDTree
 
 import coils
 from coils.data import Dataset
-from verify.data_terms import cell_centres, data_density, data_error
-from verify.enclosures import controller_bounds
+from verify.data_terms import cell_centres, data_density, data_error, sample_error_bounds
+from verify.enclosures import controller_bounds, projected_at_points
 from verify.extract import model_spec
 from verify.lipschitz import controller_lipschitz
 from verify.settings import VerifySettings
@@ -134,28 +134,59 @@ def test_delta_of_the_closed_form_grid(decay, decay_data):
 
 
 # --- e ------------------------------------------------------------------------------------------
-def test_e_is_zero_when_the_data_come_from_f_star(vdp):
-    system, model, _, _ = vdp
-    data = coils.sample_dataset(system, 500, 6)
+def f_star64(model, data):
     with torch.no_grad():
-        xdot = model.f_star(torch.tensor(data.x), torch.tensor(data.u)).numpy()
-    own = Dataset(data.x, data.u, xdot)
-    result = data_error(own.xdot, model_output(model, own), own.x, own.u)
-    assert result.e.kind == "exact"
-    assert result.e.value <= 1e-12
+        return model.f_star(torch.tensor(data.x), torch.tensor(data.u)).numpy()
+
+
+def error_of(model, spec, data):
+    norms = np.linalg.norm(data.xdot - model_output(model, data), axis=1)
+    return data_error(sample_error_bounds(spec, data.x, data.u, data.xdot), norms, data.x, data.u)
+
+
+def test_e_is_rounding_small_when_the_data_come_from_f_star(vdp):
+    system, model, spec, _ = vdp
+    data = coils.sample_dataset(system, 500, 6)
+    own = Dataset(data.x, data.u, f_star64(model, data))
+    result = error_of(model, spec, own)
+    assert result.e.kind == "upper_bound" and result.e_float.kind == "estimate"
+    assert 0.0 < result.e.value <= 1e-9  # the rounding of f*'s evaluation, bounded, not ignored
+    assert result.e_float.value <= result.e.value
 
 
 def test_e_is_the_largest_error_not_a_mean(vdp):
-    system, model, _, _ = vdp
+    system, model, spec, _ = vdp
     data = coils.sample_dataset(system, 400, 7)
-    result = data_error(data.xdot, model_output(model, data), data.x, data.u)
-    with torch.no_grad():
-        f_star = model.f_star(torch.tensor(data.x), torch.tensor(data.u)).numpy()
-    norms = np.linalg.norm(data.xdot - f_star, axis=1)
-    assert result.e.value == pytest.approx(norms.max(), rel=1e-14)
+    result = error_of(model, spec, data)
+    norms = np.linalg.norm(data.xdot - f_star64(model, data), axis=1)
+    assert norms.max() <= result.e.value <= norms.max() + 1e-9
     assert result.worst_index == int(np.argmax(norms))
     assert result.e.value > np.sqrt(np.mean(norms**2))  # strictly above the RMS for a spread of errors
     assert result.p99.kind == "estimate" and result.p99.value <= result.e.value
+
+
+def test_sample_error_bounds_hold_at_every_sample_and_are_tight(vdp):
+    """Each bound is at least the float64 error and at most rounding above it; batches do not matter."""
+    system, model, spec, _ = vdp
+    data = coils.sample_dataset(system, 700, 8)
+    norms = np.linalg.norm(data.xdot - f_star64(model, data), axis=1)
+    bounds = sample_error_bounds(spec, data.x, data.u, data.xdot)
+    assert np.all(bounds >= norms) and np.all(bounds - norms <= 1e-9 * (1 + norms))
+    np.testing.assert_array_equal(sample_error_bounds(spec, data.x, data.u, data.xdot, batch=100)[:100], bounds[:100])
+
+
+@pytest.mark.parametrize("variant", ["general", "control_affine"])
+def test_projected_at_points_encloses_f_star(variant):
+    """The point enclosure contains the float64 f* (general and bang-bang control-affine u*)."""
+    torch.manual_seed(3)
+    system = coils.get_system("pendulum")
+    config = coils.ModelConfig(variant=variant, hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8))
+    model = coils.CoILSModel(system, config).double()
+    data = coils.sample_dataset(system, 300, 4)
+    f = projected_at_points(model_spec(model), data.x, data.u)
+    expected = f_star64(model, data)
+    assert np.all(f.lo <= expected) and np.all(expected <= f.hi)
+    assert np.max(f.hi - f.lo) <= 1e-9 * (1 + np.abs(expected).max())
 
 
 def test_e_by_hand_on_a_tiny_dataset(decay):
@@ -166,10 +197,9 @@ def test_e_by_hand_on_a_tiny_dataset(decay):
     u = np.array([[0.2], [-1.0], [0.7]])
     d = np.array([[0.0, 0.3], [0.4, 0.0], [-0.3, -0.4]])
     data = Dataset(x, u, -x + d)
-    out = model_output(model, data)
-    np.testing.assert_allclose(out, -x, atol=1e-15)
-    result = data_error(data.xdot, out, data.x, data.u)
-    assert result.e.value == pytest.approx(0.5, abs=1e-15)
+    np.testing.assert_allclose(model_output(model, data), -x, atol=1e-15)
+    result = error_of(model, model_spec(model), data)
+    assert 0.5 <= result.e.value <= 0.5 + 1e-14
     assert result.worst_index == 2
     assert result.worst_sample == pytest.approx((0.3, 0.4, 0.7))
     assert result.p99.value == pytest.approx(0.4 + 0.98 * 0.1, abs=1e-12)

@@ -273,10 +273,11 @@ def test_untrained_model_fails_with_consistent_terms(random_check, vanderpol_mod
     assert isinstance(check, Check) and check.status == "fail"
     assert check.terms["r_star"].value is None
     t = {k: v.value for k, v in check.terms.items()}
-    for name in ("L_f", "L_f_star", "L_u", "delta", "M_r"):
+    for name in ("L_f", "L_f_star", "L_u", "delta", "M_r", "e"):
         assert check.terms[name].kind == "upper_bound", name
-        assert t[name] >= t[f"{name}_sampled" if name != "delta" else "delta_grid"], name
-    assert check.terms["e"].kind == "exact" and check.terms["e_p99"].value <= t["e"]
+        estimate = {"delta": "delta_grid", "e": "e_float64"}.get(name, f"{name}_sampled")
+        assert t[name] >= t[estimate], name
+    assert t["e"] <= t["e_float64"] + 1e-9 and check.terms["e_p99"].value <= t["e"]
     lhs = (t["L_f"] + t["L_f_star"]) * t["delta"] + t["e"]
     rhs = spec.alpha * spec.eps_pd * r * r / t["M_r"]
     assert lhs <= t["lhs"] <= lhs * (1 + 1e-12)
@@ -342,8 +343,8 @@ def test_closed_form_dense_data_pass_with_hand_terms(closed_form_checks):
     assert 0.0 <= t["L_u"] <= 1e-100 and t["L_u_sampled"] == 0.0
     # delta: above the true value, and tight here (see test_data_terms)
     assert DENSE_TRUE_DELTA <= t["delta"] <= DENSE_TRUE_DELTA * (1 + 1e-6)
-    # e = 0: every sample is outside ||x||^2 < eps_proj, where f* = f exactly
-    assert t["e"] == 0.0 and check.terms["e"].kind == "exact"
+    # e = 0: every sample is outside ||x||^2 < eps_proj, where f* = f exactly (up to rounding, bounded)
+    assert 0.0 <= t["e"] <= 1e-13 and check.terms["e"].kind == "upper_bound"
     # M_r = max_X ||gradV|| = max_X ||x|| = sqrt(2), exact (gradV's enclosure is the box itself)
     assert SQRT2 <= t["M_r"] <= SQRT2 * (1 + 1e-9)
     assert all(SQRT2 <= row["M_r"] <= SQRT2 * (1 + 1e-9) for row in check.details["radii"])
@@ -379,7 +380,7 @@ def test_closed_form_sparse_data_fail(closed_form_checks):
     hand_lhs, hand_rhs = hand_condition(SPARSE_TRUE_DELTA, R)
     assert hand_lhs > hand_rhs  # by hand: 0.7071 > 0.5728
     assert SPARSE_TRUE_DELTA <= t["delta"] <= SPARSE_TRUE_DELTA * (1 + 1e-6)
-    assert t["e"] == 0.0 and SQRT2 <= t["M_r"] <= SQRT2 * (1 + 1e-9)
+    assert 0.0 <= t["e"] <= 1e-13 and SQRT2 <= t["M_r"] <= SQRT2 * (1 + 1e-9)
     assert t["lhs"] >= hand_lhs and not t["lhs"] < t["rhs"]
     assert check.status == "fail", check.summary
     assert check.terms["r_star"].value is None
