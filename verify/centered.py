@@ -21,11 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from verify.interval import Interval, Jet, round_down, round_up
-
-
-def _intersect(a: Interval, b: Interval) -> Interval:
-    return Interval(np.maximum(a.lo, b.lo), np.minimum(a.hi, b.hi))
+from verify.interval import Interval, Jet, intersect, round_down, round_up
 
 
 class CenteredJet:
@@ -59,10 +55,10 @@ class CenteredJet:
         return centre_part + (slope * offset).sum(-1)
 
     def _refined(self, box: Jet) -> Jet:
-        val = _intersect(box.val, self._mean_value(self.centre.val, box.grad))
+        val = intersect(box.val, self._mean_value(self.centre.val, box.grad))
         grad = box.grad
         if box.hess is not None and self.centre.grad is not None:
-            grad = _intersect(grad, self._mean_value(self.centre.grad, box.hess))
+            grad = intersect(grad, self._mean_value(self.centre.grad, box.hess))
         return Jet(val, grad, box.hess)
 
     # --- structure -------------------------------------------------------------------

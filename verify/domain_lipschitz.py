@@ -6,8 +6,8 @@ For a C1 map ``g`` on a convex box ``Z``, ``||g(z) - g(z')|| <= sup_{Z} ||J_g||_
 LipSDP 10.4 on a trained Van der Pol model).
 
 Bound on a sub-box: a first-order Taylor model ``J(c + d) in P + sum_l Q_l d_l + R``
-(:func:`taylor_jacobian_model`) or, for any composite function, an interval Jacobian and
-Hessian from a centred :class:`~verify.interval.Jet`. Two norm bounds are taken and the
+(:func:`taylor_jacobian_model`) or, for any composite function, an interval Jacobian from a
+centred jet (:class:`~verify.centered.CenteredJet`). Two norm bounds are taken and the
 smaller kept: (i) the largest spectral norm over the entrywise interval hull, attained at one
 of its corner matrices (the norm is convex in the entries and a convex function attains its
 maximum over a polytope at a vertex); for at most 8 entries every corner's norm is evaluated in
@@ -27,7 +27,7 @@ import numpy as np
 
 from . import interval as iv
 from .partition import refine_max
-from .interval import Interval, Jet, round_up, sqrt
+from .interval import Interval, round_up, sqrt
 from .network import MLPSpec
 
 _MAX_CORNER_ENTRIES = 8
@@ -203,18 +203,6 @@ def _matmul_axis(x: Interval, w: np.ndarray, axis: int) -> Interval:
         shape[axis] = w.shape[0]
         return _thin(np.zeros(shape))
     return x.moveaxis(axis, -1).matmul_point(w).moveaxis(-1, axis)
-
-
-def jet_jacobian_norm_bound(jet: Jet) -> np.ndarray:
-    """Upper bounds of ``sup_box ||J(x)||_2`` from a centred second-order jet, per box [B].
-
-    The smaller of :func:`interval_spectral_norm_bound` of the interval Jacobian and the
-    second-order form of :func:`_taylor_norm_bound`.
-    """
-    bound = interval_spectral_norm_bound(jet.grad)
-    if jet.hess is None or jet.centre is None:
-        return bound
-    return np.minimum(bound, _taylor_norm_bound(jet.centre.grad, jet.hess, jet.offset))
 
 
 def _taylor_norm_bound(jc: Interval, hess: Interval, offset: Interval) -> np.ndarray:

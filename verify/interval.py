@@ -538,35 +538,23 @@ class Jet:
     box ``b``, the exact value, gradient and Hessian of component ``i`` lie in
     ``val[b, i]``, ``grad[b, i]``, ``hess[b, i]``. Operations follow the chain and product
     rules on intervals, so the same code can be written for torch tensors and Jets:
-    Python numbers are accepted on either side and ``**2`` is :meth:`square`.
-
-    A *centred* jet also carries ``centre``, a first-order jet of the same function at the
-    box centres, and ``offset``, an enclosure of ``x - centre`` over the box. After affine
-    maps and products the enclosures are intersected with the mean-value forms
-    ``f(c) + grad(box) (x - c)`` and, at order 2, ``grad f(c) + hess(box) (x - c)``
-    (mean value theorem on the convex box; Clarke's version, Prop. 2.6.5, for the
-    Lipschitz gradient of smoothed-ReLU networks). Their widths shrink quadratically with the
-    box instead of linearly, which beats the dependency effect of interval matrix products.
+    Python numbers are accepted on either side and ``**2`` is :meth:`square`. The mean-value
+    (centred) refinement is :class:`verify.centered.CenteredJet`, a pair of Jets.
     """
 
-    __slots__ = ("val", "grad", "hess", "centre", "offset")
+    __slots__ = ("val", "grad", "hess")
     __array_ufunc__ = None
 
-    def __init__(self, val: Interval, grad: Interval, hess: Interval | None = None,
-                 centre: "Jet | None" = None, offset: Interval | None = None) -> None:
+    def __init__(self, val: Interval, grad: Interval, hess: Interval | None = None) -> None:
         if val.ndim != 2 or grad.ndim != 3 or grad.shape[:2] != val.shape:
             raise ValueError(f"jet shapes do not match: val {val.shape}, grad {grad.shape}")
         if hess is not None and hess.shape != grad.shape + grad.shape[-1:]:
             raise ValueError(f"jet Hessian shape {hess.shape} does not match grad {grad.shape}")
         self.val, self.grad, self.hess = val, grad, hess
-        self.centre, self.offset = (centre, offset) if centre is not None and offset is not None else (None, None)
 
     @classmethod
-    def variables(cls, lo, hi, order: int = 2, centred: bool = False) -> "Jet":
-        """Jet of the identity map over boxes ``[lo, hi]`` ([B, n]): gradient I, Hessian 0.
-
-        ``centred=True`` adds the mean-value tightening described in the class docstring.
-        """
+    def variables(cls, lo, hi, order: int = 2) -> "Jet":
+        """Jet of the identity map over boxes ``[lo, hi]`` ([B, n]): gradient I, Hessian 0."""
         if order not in (1, 2):
             raise ValueError(f"jet order must be 1 or 2, got {order}")
         val = Interval(lo, hi)
@@ -576,10 +564,7 @@ class Jet:
         eye = np.broadcast_to(np.eye(n), (b, n, n))
         grad = Interval._raw(eye, eye)
         hess = _zeros((b, n, n, n)) if order == 2 else None
-        if not centred:
-            return cls(val, grad, hess)
-        c = val.mid
-        return cls(val, grad, hess, cls.variables(c, c, order=1), val - c)
+        return cls(val, grad, hess)
 
     @property
     def order(self) -> int:
@@ -590,14 +575,10 @@ class Jet:
         """``(B, k)``: boxes and components."""
         return self.val.shape
 
-    def _like(self, val, grad, hess, centre) -> "Jet":
-        return Jet(val, grad, hess, centre, self.offset)
-
     def component(self, i: int) -> "Jet":
         """Component ``i`` as a jet with ``k = 1``."""
         sl = (slice(None), slice(i, i + 1))
-        centre = None if self.centre is None else self.centre.component(i)
-        return self._like(self.val[sl], self.grad[sl], None if self.hess is None else self.hess[sl], centre)
+        return Jet(self.val[sl], self.grad[sl], None if self.hess is None else self.hess[sl])
 
     @staticmethod
     def stack(jets: list["Jet"]) -> "Jet":
@@ -605,26 +586,8 @@ class Jet:
         hess = None
         if all(j.hess is not None for j in jets):
             hess = Interval.concatenate([j.hess for j in jets], axis=1)
-        centre = None
-        if all(j.centre is not None and j.offset is jets[0].offset for j in jets):
-            centre = Jet.stack([j.centre for j in jets])
-        return Jet(
-            Interval.concatenate([j.val for j in jets], axis=1),
-            Interval.concatenate([j.grad for j in jets], axis=1),
-            hess,
-            centre,
-            jets[0].offset,
-        )
-
-    def tighten(self) -> "Jet":
-        """Intersect with the mean-value forms (no-op for a jet without centre)."""
-        if self.centre is None:
-            return self
-        val = intersect(self.val, self.centre.val + (self.grad * self.offset[:, None, :]).sum(axis=-1))
-        grad = self.grad
-        if self.hess is not None:
-            grad = intersect(grad, self.centre.grad + (self.hess * self.offset[:, None, None, :]).sum(axis=-1))
-        return self._like(val, grad, self.hess, self.centre)
+        return Jet(Interval.concatenate([j.val for j in jets], axis=1),
+                   Interval.concatenate([j.grad for j in jets], axis=1), hess)
 
     # --- linear maps -----------------------------------------------------------------
     def affine(self, w: np.ndarray, b: np.ndarray | None = None) -> "Jet":
@@ -638,15 +601,13 @@ class Jet:
             hess = _zeros(grad.shape + grad.shape[-1:])  # W 0 = 0 exactly
         elif self.hess is not None:
             hess = self.hess.moveaxis(1, -1).matmul_point(w).moveaxis(-1, 1)
-        centre = None if self.centre is None else self.centre.affine(w, b)
-        return self._like(val, grad, hess, centre).tighten()
+        return Jet(val, grad, hess)
 
     # --- elementwise maps (chain rule) -----------------------------------------------
-    def _chain(self, f0: Interval, f1: Interval, f2, same_op) -> "Jet":
+    def _chain(self, f0: Interval, f1: Interval, f2) -> "Jet":
         """``y = s(z)``, ``y' = s'(z) z'``, ``y'' = s''(z) z' z'^T + s'(z) z''``.
 
-        ``f0``, ``f1`` enclose ``s``, ``s'`` over ``val``; ``f2()`` encloses ``s''`` (lazy);
-        ``same_op(jet)`` applies the operation to the centre jet.
+        ``f0``, ``f1`` enclose ``s``, ``s'`` over ``val``; ``f2()`` encloses ``s''`` (lazy).
         """
         grad = f1[..., None] * self.grad
         hess = None
@@ -654,14 +615,12 @@ class Jet:
             hess = f2()[..., None, None] * _outer(self.grad)
             if not is_zero(self.hess):
                 hess = hess + f1[..., None, None] * self.hess
-        centre = None if self.centre is None else same_op(self.centre)
-        return self._like(f0, grad, hess, centre)
+        return Jet(f0, grad, hess)
 
     def activation(self, name: str, d: float = 0.005) -> "Jet":
         """Hidden activation ``'tanh'`` or ``'smooth_relu'`` (width ``d``)."""
         s0, s1, s2 = _ACTIVATION_ENCLOSURES[name]
-        return self._chain(s0(self.val, d), s1(self.val, d), lambda: s2(self.val, d),
-                           lambda j: j.activation(name, d))
+        return self._chain(s0(self.val, d), s1(self.val, d), lambda: s2(self.val, d))
 
     def tanh(self) -> "Jet":
         return self.activation("tanh")
@@ -671,29 +630,29 @@ class Jet:
 
     def sin(self) -> "Jet":
         s = sin(self.val)
-        return self._chain(s, cos(self.val), lambda: -s, Jet.sin)
+        return self._chain(s, cos(self.val), lambda: -s)
 
     def cos(self) -> "Jet":
         c = cos(self.val)
-        return self._chain(c, -sin(self.val), lambda: -c, Jet.cos)
+        return self._chain(c, -sin(self.val), lambda: -c)
 
     def tan(self) -> "Jet":
         t = tan(self.val)
         sec2 = 1.0 + t.square()
-        return self._chain(t, sec2, lambda: 2.0 * t * sec2, Jet.tan)
+        return self._chain(t, sec2, lambda: 2.0 * t * sec2)
 
     def exp(self) -> "Jet":
         e = exp(self.val)
-        return self._chain(e, e, lambda: e, Jet.exp)
+        return self._chain(e, e, lambda: e)
 
     def square(self) -> "Jet":
-        return self._chain(self.val.square(), 2.0 * self.val, lambda: Interval(2.0), Jet.square)
+        return self._chain(self.val.square(), 2.0 * self.val, lambda: Interval(2.0))
 
     def reciprocal(self) -> "Jet":
         """``1 / z`` for values that exclude 0: ``-1/z**2``, ``2/z**3``."""
         r = self.val.reciprocal()
         r2 = r.square()
-        return self._chain(r, -r2, lambda: 2.0 * r * r2, Jet.reciprocal)
+        return self._chain(r, -r2, lambda: 2.0 * r * r2)
 
     def __pow__(self, p) -> "Jet":
         return _integer_power(self, p)
@@ -701,22 +660,18 @@ class Jet:
     # --- arithmetic ------------------------------------------------------------------
     def _scale(self, c: Interval) -> "Jet":
         hess = None if self.hess is None else c[..., None, None] * self.hess
-        centre = None if self.centre is None else self.centre._scale(c)
-        return self._like(c * self.val, c[..., None] * self.grad, hess, centre)
+        return Jet(c * self.val, c[..., None] * self.grad, hess)
 
     def _shift(self, c: Interval) -> "Jet":
-        centre = None if self.centre is None else self.centre._shift(c)
-        return self._like(self.val + c, self.grad, self.hess, centre)
+        return Jet(self.val + c, self.grad, self.hess)
 
     def __neg__(self) -> "Jet":
-        centre = None if self.centre is None else -self.centre
-        return self._like(-self.val, -self.grad, None if self.hess is None else -self.hess, centre)
+        return Jet(-self.val, -self.grad, None if self.hess is None else -self.hess)
 
     def __add__(self, other) -> "Jet":
         if isinstance(other, Jet):
-            centre = _centre_of(self, other, lambda a, b: a + b)
             return Jet(self.val + other.val, self.grad + other.grad,
-                       _both(self.hess, other.hess, lambda a, b: a + b), centre, self.offset)
+                       _both(self.hess, other.hess, lambda a, b: a + b))
         c = _constant(other)
         return c if c is NotImplemented else self._shift(c)
 
@@ -761,13 +716,6 @@ def _both(a, b, op):
     return None if a is None or b is None else op(a, b)
 
 
-def _centre_of(a: Jet, b: Jet, op):
-    """Centre of a binary result: only when both jets are centred on the same boxes."""
-    if a.centre is None or b.centre is None or a.offset is not b.offset:
-        return None
-    return op(a.centre, b.centre)
-
-
 def is_zero(x: Interval) -> bool:
     """Whether an interval array is exactly 0 (e.g. the Hessian of the box variables)."""
     return not (x.lo.any() or x.hi.any())
@@ -810,7 +758,7 @@ def _product(a: Jet, b: Jet) -> Jet:
             + cross
             + cross.moveaxis(-1, -2)
         )
-    return Jet(val, grad, hess, _centre_of(a, b, _product), a.offset).tighten()
+    return Jet(val, grad, hess)
 
 
 def mlp_interval(spec, box: Interval) -> Interval:

@@ -10,10 +10,10 @@ from hypothesis import strategies as st
 from verify.domain_lipschitz import (
     domain_lipschitz_bound,
     interval_spectral_norm_bound,
-    jet_jacobian_norm_bound,
     taylor_jacobian_model,
     taylor_jacobian_norm_bound,
 )
+from verify.centered import CenteredJet
 from verify.interval import Interval, Jet, mlp_jet
 from verify.network import MLPSpec
 
@@ -125,7 +125,7 @@ def test_taylor_model_and_jet_bounds_cover_sampled_norms(seed, activation, width
     points = lo[:, None] + rng.uniform(0, 1, (8, 300, 3)) * (hi - lo)[:, None]
     sampled = np.linalg.norm(spec.jacobian(points.reshape(-1, 3)), 2, axis=(1, 2)).reshape(8, 300).max(axis=1)
     assert np.all(taylor_jacobian_norm_bound(spec, lo, hi) >= sampled)
-    assert np.all(jet_jacobian_norm_bound(mlp_jet(spec, Jet.variables(lo, hi, order=2, centred=True))) >= sampled)
+    assert np.all(interval_spectral_norm_bound(mlp_jet(spec, CenteredJet.variables(lo, hi, order=2)).grad) >= sampled)
     pj, qj, rj, offset = taylor_jacobian_model(spec, lo, hi)
     d = points - 0.5 * (lo + hi)[:, None]
     jac = spec.jacobian(points.reshape(-1, 3)).reshape(8, 300, 2, 3)

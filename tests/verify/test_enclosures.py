@@ -21,22 +21,9 @@ from verify.interval import Jet
 #: float64 evaluation error allowance of the torch side (a few hundred ulps of the magnitude)
 SLACK = 1e-11
 
-#: plain Jet variables, CenteredJet variables (enclosures.variables' default) and Jet's own
-#: centred mode (Jet.variables(centred=True))
-CENTRED = pytest.mark.parametrize("centred", [False, True, "jet"], ids=["plain", "centred", "jet-centred"])
-
-
-def variables(a, b, order, centred):
-    if centred == "jet":
-        return Jet.variables(a, b, order, centred=True)
-    return enc.variables(a, b, order, centred)
-
-
-def split_variables(a, b, n, order, centred):
-    if centred == "jet":
-        parts = enc.components(Jet.variables(a, b, order, centred=True))
-        return enc.stack(parts[:n]), enc.stack(parts[n:])
-    return enc.split_variables(a, b, n, order, centred)
+#: plain Jet variables and CenteredJet variables (enclosures.variables' default)
+CENTRED = pytest.mark.parametrize("centred", [False, True], ids=["plain", "centred"])
+variables, split_variables = enc.variables, enc.split_variables
 
 
 def random_boxes(rng, lo, hi, count, max_fraction):

@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from verify import interval as iv
+from verify.centered import CenteredJet
 from verify.interval import Interval, Jet, mlp_interval, mlp_jet
 from verify.network import MLPSpec
 
@@ -204,7 +205,7 @@ def _assert_contains(enclosure: Interval, values: np.ndarray, rtol: float) -> No
 def test_mlp_jet_contains_values_gradients_and_hessians(spec, seed, width, centred):
     rng = np.random.default_rng(seed)
     lo, hi = _boxes(rng, spec.input_dim, 4, width)
-    jet = mlp_jet(spec, Jet.variables(lo, hi, order=2, centred=centred))
+    jet = mlp_jet(spec, (CenteredJet if centred else Jet).variables(lo, hi, order=2))
     value = mlp_interval(spec, Interval(lo, hi))
     h = 1e-6
     for _ in range(8):
@@ -222,7 +223,7 @@ def test_jet_widths_shrink_with_the_box(spec, seed):
     centre = rng.uniform(-1, 1, (1, spec.input_dim))
     widths = []
     for w in (0.4, 0.04, 0.004):
-        jet = mlp_jet(spec, Jet.variables(centre - w, centre + w, order=2, centred=True))
+        jet = mlp_jet(spec, CenteredJet.variables(centre - w, centre + w, order=2))
         widths.append(float(np.max(jet.grad.width)))
     assert widths[2] <= widths[1] <= widths[0]
     assert widths[2] <= 0.2 * widths[0] + 1e-12
@@ -239,7 +240,7 @@ def test_system_expressions_match_torch_autograd():
     torch = pytest.importorskip("torch")
     rng = np.random.default_rng(3)
     lo, hi = _boxes(rng, 3, 6, 0.4)
-    jet = Jet.variables(lo, hi, order=2, centred=True)
+    jet = Jet.variables(lo, hi, order=2)
     comps = _system([jet.component(i) for i in range(3)])
     out = Jet.stack(comps)
     for _ in range(10):
