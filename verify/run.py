@@ -72,7 +72,7 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
 
 #: Checks that a second process runs when two are used (``workers=2``): together they take
 #: about as long as the others. *Measured* (reports/vanderpol/model.pt, every check, load ~1):
-#: grid 13 s + local_data 35 s against model 0.5 s + networks 29 s + theorem2 19 s.
+#: grid 13 s + local_data 33 s against model 0.6 s + networks 31 s + theorem2 without e 22 s.
 SECOND_PROCESS_CHECKS = ("grid", "local_data")
 
 
@@ -141,10 +141,17 @@ def _second_process(model_path: str, system: str | None, data: str | None, names
     return _run_checks(_load_inputs(model_path, system, data), names, r, settings, deadline)
 
 
+#: Share of the samples' error bounds (Theorem 2's e) that the second process computes, before
+#: grid and local_data. *Measured* (reports/vanderpol/model.pt, 2e5 samples, about 11 s of
+#: bounds in all): without them the first process's checks take about 55 s, the second's 47 s
+#: plus 3 s to start; 65% evens the two (80% made the second the longer by 7 s).
+SECOND_PROCESS_ERROR_SHARE = 0.65
+
+
 def error_bounds_split(samples: int, batch: int = ERROR_BOUND_BATCH) -> int:
-    """Where the samples' error bounds divide between two processes: half, on a batch boundary,
-    so that every batch, hence every bound, is the one a single process computes."""
-    return (samples // (2 * batch)) * batch
+    """The first sample whose error bound the second process computes: on a batch boundary, so
+    that every batch, hence every bound, is the one a single process computes."""
+    return int(samples * (1 - SECOND_PROCESS_ERROR_SHARE)) // batch * batch
 
 
 def _error_bounds_from(model_path: str, system: str | None, data: str | None, start: int) -> np.ndarray:
@@ -188,7 +195,7 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
         future, error_bounds = None, None
         if second:
             pool = stack.enter_context(ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")))
-            if "theorem2" in first:  # the second process bounds half the samples' errors first
+            if "theorem2" in first:  # the second process bounds most samples' errors first
                 split = error_bounds_split(len(inputs.dataset))
                 later = pool.submit(_error_bounds_from, model_path, system, data, split)
                 d = inputs.dataset
