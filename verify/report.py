@@ -62,6 +62,7 @@ TERM_LABELS = {
         "delta": "δ: sup over X of the distance from (x, u*(x)) to the nearest sample",
         "delta_grid": "largest distance at the grid centres",
         "e": "max over the data of ‖f(y, v) − f*(y, v)‖ (not an MSE)",
+        "e_float64": "the same maximum evaluated in float64 (no rounding bound)",
         "e_p99": "99th percentile of the data error",
         "M_r": "sup of ‖∇V‖ over X \\ N_r",
         "M_r_sampled": "largest sampled ‖∇V‖ outside N_r",
@@ -93,6 +94,7 @@ TERM_LABELS = {
         "certified_area_fraction_lower": "share of X covered by cells wholly inside the certified set",
         "excluded_radius": "radius of the excluded ball around the origin",
         "samples_used": "samples inside X × U",
+        "samples_enclosed": "samples whose error was bounded in interval arithmetic (the cells' nearest)",
     },
     "model": {
         "V_at_origin": "|V(0)|",
