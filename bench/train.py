@@ -19,7 +19,8 @@ the final validation mean / p99 / max, and (optionally) ``coils.convergence_frac
 A second table measures step throughput at equal batch sizes of the library (compiled and
 eager), the baseline, and the baseline's step with gradV's cost removed (``FreeGradientModel``,
 the most any gradV method could save), interleaving them so that load from other processes hits
-all alike (median over rounds).
+all alike (median over rounds), and the share of the compiled step spent in matrix products
+(``torch.profiler``), which bounds what fusing or removing everything else could gain.
 
 Timings on a shared machine are noisy: compare rows of one run, and read the load averages
 printed with the table.
@@ -209,6 +210,33 @@ def step_throughput(system: coils.System, train: Dataset, model_config: ModelCon
     return {key: statistics.median(values) for key, values in rates.items()}
 
 
+MATRIX_PRODUCTS = ("aten::mm", "aten::addmm", "aten::bmm")
+
+
+def matrix_product_share(system: coils.System, train: Dataset, model_config: ModelConfig, batch: int,
+                         seed: int) -> float:
+    """Share of the CPU time of ``fit``'s second epoch (compiled, one thread, no warm start) spent
+    in matrix products, by ``torch.profiler`` (an estimate: the profiler's own overhead falls
+    mostly on the many small operations). ``1 / share`` bounds the speed-up that making every
+    other operation free could give."""
+    profiler = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
+
+    def progress(epoch: int, epochs: int, loss: float) -> None:
+        (profiler.start if epoch == 1 else profiler.stop)()
+
+    defaults = _train_module.TRAIN_THREADS, _train_module.COMPILE_MIN_STEPS
+    _train_module.TRAIN_THREADS, _train_module.COMPILE_MIN_STEPS = 1, 1
+    try:
+        torch.manual_seed(seed)
+        fit(CoILSModel(system, model_config), train,
+            TrainConfig(epochs=2, batch_size=batch, seed=seed, warm_start_steps=0), progress)
+    finally:
+        _train_module.TRAIN_THREADS, _train_module.COMPILE_MIN_STEPS = defaults
+    events = profiler.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    return sum(e.self_cpu_time_total for e in events if e.key in MATRIX_PRODUCTS) / total
+
+
 def _load() -> str:
     try:
         return "/".join(f"{v:.2f}" for v in os.getloadavg())
@@ -323,6 +351,13 @@ def main(argv: list[str] | None = None) -> int:
                       f"{e / b:>13.2f}x  {f / b:>18.2f}x")
             print("(free gradV: the eager step with gradV's cost removed, FreeGradientModel: no way of "
                   "computing gradV can beat it in eager mode)")
+            for batch in batches:
+                share = matrix_product_share(system, Dataset(train.x[:samples], train.u[:samples],
+                                                             train.xdot[:samples]), model_config, batch, args.seed)
+                ceiling = rates[("coils", batch, threads, True)] / share
+                print(f"batch {batch}: matrix products take {100 * share:.0f}% of the compiled step (torch.profiler, "
+                      f"estimate); with everything else free it could reach at most {ceiling:,.0f} samples/s, "
+                      f"{ceiling / rates[('baseline', batch, threads, False)]:.2f}x the baseline")
             if threads != 2:
                 two = rates[("coils", ours.batch_size, 2, True)]
                 one = rates[("coils", ours.batch_size, threads, True)]
