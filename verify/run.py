@@ -6,6 +6,7 @@ import copy
 import multiprocessing
 import os
 import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -133,12 +134,58 @@ def _run_checks(inputs: _Inputs, names: Sequence[str], r: float, settings: Verif
     return results
 
 
+#: In the second process: where its stages are reported (set by :func:`_report_stages_to`).
+_stage_queue = None
+
+
+def _report_stages_to(queue) -> None:
+    """Initializer of the second process: report its stage names to ``queue`` (None: nowhere)."""
+    global _stage_queue
+    _stage_queue = queue
+
+
+def _second_stage(name: str) -> None:
+    if _stage_queue is not None:
+        _stage_queue.put(name)
+
+
 def _second_process(model_path: str, system: str | None, data: str | None, names: Sequence[str], r: float,
                     settings: VerifySettings, seconds_left: float) -> dict:
     """Entry point of the second process: the same inputs loaded again, then ``names``."""
     torch.set_num_threads(1)
     deadline = time.monotonic() + seconds_left
-    return _run_checks(_load_inputs(model_path, system, data), names, r, settings, deadline)
+    return _run_checks(_load_inputs(model_path, system, data), names, r, settings, deadline, _second_stage)
+
+
+class _Progress:
+    """The run's progress bar: this process's stage and, read from a queue by a thread, the
+    second process's (the queue exists only when the bar is shown and a second process runs)."""
+
+    def __init__(self, total: int, show: bool, second: Sequence[str], context) -> None:
+        self.bar = tqdm(total=total, desc="coils-verify", unit="check", disable=not show, file=sys.stderr)
+        self.first, self.second = "", (f"{', '.join(second)}: starting" if second else "")
+        self.queue = context.Queue() if show and second else None
+        self._listener = threading.Thread(target=self._listen, daemon=True) if self.queue else None
+        if self._listener:
+            self._listener.start()
+
+    def stage(self, name: str) -> None:
+        self.first = name
+        self._show()
+
+    def _show(self) -> None:
+        self.bar.set_postfix_str(self.first + (f" | second process: {self.second}" if self.second else ""))
+
+    def _listen(self) -> None:
+        while (name := self.queue.get()) is not None:
+            self.second = name
+            self._show()
+
+    def close(self) -> None:
+        if self._listener:
+            self.queue.put(None)
+            self._listener.join()
+        self.bar.close()
 
 
 #: Share of the samples' error bounds (Theorem 2's e) that the second process computes, before
@@ -159,6 +206,7 @@ def _error_bounds_from(model_path: str, system: str | None, data: str | None, st
     torch.set_num_threads(1)
     inputs = _load_inputs(model_path, system, data)
     d = inputs.dataset
+    _second_stage(f"theorem2: error bounds of samples {start}-{len(d)}")
     return sample_error_bounds(inputs.spec, d.x[start:], d.u[start:], d.xdot[start:])
 
 
@@ -188,13 +236,14 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
         raise InputError(f"required checks not run: {', '.join(sorted(missing))}")
     timings = {"load": time.perf_counter() - start}
     first, second = split_checks(checks, workers or default_workers())
-    bar = tqdm(total=len(checks), desc="coils-verify", unit="check", disable=not show_progress, file=sys.stderr)
-    pending = f" ({', '.join(second)} in a second process)" if second else ""
-    stage = lambda name: bar.set_postfix_str(name + pending)
+    context = multiprocessing.get_context("spawn")
+    progress = _Progress(len(checks), show_progress, second, context)
     with contextlib.ExitStack() as stack:
+        stack.callback(progress.close)
         future, error_bounds = None, None
         if second:
-            pool = stack.enter_context(ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")))
+            pool = stack.enter_context(ProcessPoolExecutor(1, mp_context=context, initializer=_report_stages_to,
+                                                           initargs=(progress.queue,)))
             if "theorem2" in first:  # the second process bounds most samples' errors first
                 split = error_bounds_split(len(inputs.dataset))
                 later = pool.submit(_error_bounds_from, model_path, system, data, split)
@@ -203,12 +252,12 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
                     [sample_error_bounds(inputs.spec, d.x[:split], d.u[:split], d.xdot[:split]), later.result()])
             future = pool.submit(_second_process, model_path, system, data, second, r, settings,
                                  deadline - time.monotonic())
-        results = _run_checks(inputs, first, r, settings, deadline, stage, lambda: bar.update(1), error_bounds)
+        results = _run_checks(inputs, first, r, settings, deadline, progress.stage, lambda: progress.bar.update(1),
+                              error_bounds)
         if future is not None:
-            bar.set_postfix_str(f"waiting for {', '.join(second)}")
+            progress.stage("waiting")
             results.update(future.result())
-            bar.update(len(second))
-    bar.close()
+            progress.bar.update(len(second))
     results = {name: results[name] for name in checks}
     timings["total"] = time.perf_counter() - start
     model = checkpoint.model

@@ -529,6 +529,18 @@ def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_mode
     assert json.loads(json.dumps(double)) == json.loads(json.dumps(single))
 
 
+def test_progress_shows_the_second_process_stages(vdp_model, capsys):
+    """With the bar shown, the second process's stages (sent through a queue) appear beside this one's."""
+    from verify import run
+
+    settings = FAST(local_max_cells=200, local_initial=8)
+    run.run_verification(str(vdp_model), settings=settings, checks=["model", "theorem2", "local_data"],
+                         workers=2, show_progress=True)
+    shown = capsys.readouterr().err
+    assert "second process: theorem2: error bounds of samples" in shown
+    assert "second process: local_data: cells" in shown
+
+
 @pytest.mark.parametrize("checks, workers, first, second", [
     (["model", "networks", "theorem2", "grid", "local_data"], 2,
      ["model", "networks", "theorem2"], ["grid", "local_data"]),
