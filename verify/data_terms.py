@@ -5,8 +5,8 @@
   rho, ``||(x, u*(x)) - (c, u*(c))|| <= rho sqrt(1 + L_u^2)`` (L_u a Lipschitz bound of u* on X),
   so by the triangle inequality ``dist((x, u*(x)), D) <= dist((c, u*(c)), D) + rho sqrt(1 + L_u^2)``.
 * ``e = max_i ||f(y_i, v_i) - f*(y_i, v_i)||`` over the dataset (the paper's e; not an MSE):
-  a finite maximum, bounded above by enclosing f* at each sample in interval arithmetic (its
-  float64 value alone carries an unbounded rounding error).
+  a finite maximum, bounded above by enclosing f* at each sample in interval arithmetic (a
+  float64 evaluation alone carries no bound of its rounding error).
 """
 from __future__ import annotations
 
@@ -111,26 +111,22 @@ def sample_error_bounds(spec: ModelSpec, x: np.ndarray, u: np.ndarray, xdot: np.
 
 @dataclass(frozen=True)
 class DataErrorResult:
-    """e (upper bound), its float64 maximum and 99th percentile (estimates), and the worst sample."""
+    """e (upper bound), the 99th percentile of the samples' bounds (for scale), the worst sample."""
 
     e: Term
-    e_float: Term
     p99: Term
     worst_index: int
     worst_sample: tuple[float, ...]
 
 
-def data_error(bounds: np.ndarray, norms: np.ndarray, x: np.ndarray, u: np.ndarray) -> DataErrorResult:
-    """``e = max_i ||xdot_i - f*(y_i, v_i)||`` (Theorem 2).
-
-    ``bounds`` are sound upper bounds at the samples (:func:`sample_error_bounds`), ``norms`` the
-    float64 values (for the percentile and the comparison; not part of the proof).
-    """
+def data_error(bounds: np.ndarray, x: np.ndarray, u: np.ndarray) -> DataErrorResult:
+    """``e = max_i ||xdot_i - f*(y_i, v_i)||`` (Theorem 2) from sound upper bounds at the samples
+    (:func:`sample_error_bounds`)."""
     worst = int(np.argmax(bounds))
     return DataErrorResult(
         e=Term(float(bounds[worst]), "upper_bound",
                f"maximum over the {len(bounds)} samples of ||xdot - f*(x, u)||, f* enclosed by interval "
                "arithmetic at each sample"),
-        e_float=Term(float(np.max(norms)), "estimate", "the same maximum evaluated in float64 (no rounding bound)"),
-        p99=Term(float(np.quantile(norms, 0.99)), "estimate", "99th percentile over the samples (for scale; not the theorem's e)"),
+        p99=Term(float(np.quantile(bounds, 0.99)), "estimate",
+                 "99th percentile of the samples' errors (for scale; not the theorem's e)"),
         worst_index=worst, worst_sample=tuple(float(v) for v in np.concatenate([x[worst], u[worst]])))

@@ -62,7 +62,6 @@ TERM_LABELS = {
         "delta": "δ: sup over X of the distance from (x, u*(x)) to the nearest sample",
         "delta_grid": "largest distance at the grid centres",
         "e": "max over the data of ‖f(y, v) − f*(y, v)‖ (not an MSE)",
-        "e_float64": "the same maximum evaluated in float64 (no rounding bound)",
         "e_p99": "99th percentile of the data error",
         "M_r": "sup of ‖∇V‖ over X \\ N_r",
         "M_r_sampled": "largest sampled ‖∇V‖ outside N_r",

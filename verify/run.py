@@ -124,7 +124,7 @@ def _run_checks(inputs: _Inputs, names: Sequence[str], r: float, settings: Verif
         elif name == "networks":
             results[name] = network_check(spec, system, settings, deadline, stage)
         elif name == "theorem2":
-            results[name] = theorem2_check(model64, spec, system, inputs.dataset, r, settings, deadline, stage,
+            results[name] = theorem2_check(spec, system, inputs.dataset, r, settings, deadline, stage,
                                            error_bounds)
         elif name == "grid":
             results[name] = grid_check(model64, spec, system, settings, deadline, stage)
@@ -219,8 +219,9 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
     With ``workers = 2`` (the default where two cores are available) the checks of
     :data:`SECOND_PROCESS_CHECKS` run in a second process, started fresh (``spawn``) and
     loading the same files, while this one runs the others (or, if there are no others, the
-    first of them). Every check is deterministic and single-threaded, so the certificate is the
-    one a single process writes (timings aside).
+    first of them); when this one runs theorem2, the second first bounds the errors of
+    :data:`SECOND_PROCESS_ERROR_SHARE` of the samples for it. Every check is deterministic and
+    single-threaded, so the certificate is the one a single process writes (timings aside).
     """
     start = time.perf_counter()
     deadline = time.monotonic() + settings.time_budget

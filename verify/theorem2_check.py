@@ -5,10 +5,8 @@ import time
 from typing import Callable
 
 import numpy as np
-import torch
 
 from coils.data import Dataset
-from coils.model import CoILSModel
 from coils.systems import System
 from verify.data_terms import data_density, data_error, sample_error_bounds
 from verify.enclosures import controller_bounds
@@ -22,15 +20,7 @@ from verify.theorem2 import candidate_radii, condition
 Stage = Callable[[str], None]
 
 
-def model_output(model64: CoILSModel, data: Dataset, batch: int = 50_000) -> np.ndarray:
-    """f*(y_i, v_i) at every sample, in float64."""
-    x, u = torch.tensor(data.x), torch.tensor(data.u)
-    with torch.no_grad():
-        return torch.cat([model64.f_star(x[i:i + batch], u[i:i + batch])
-                          for i in range(0, len(data), batch)]).numpy()
-
-
-def theorem2_check(model64: CoILSModel, spec: ModelSpec, system: System, data: Dataset, r: float,
+def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                    settings, deadline: float | None = None, stage: Stage = lambda name: None,
                    error_bounds: Callable[[], np.ndarray] | None = None) -> Check:
     """Evaluate Theorem 2's condition at ``r`` and find r_star (DESIGN section 6).
@@ -53,9 +43,8 @@ def theorem2_check(model64: CoILSModel, spec: ModelSpec, system: System, data: D
                                lambda p: controller_bounds(spec, p), lu.bound.value, settings.density_cells)
         delta = density.delta
     stage("e (data error)")
-    norms = np.linalg.norm(data.xdot - model_output(model64, data), axis=1)
     bounds = error_bounds() if error_bounds else sample_error_bounds(spec, data.x, data.u, data.xdot)
-    err = data_error(bounds, norms, data.x, data.u)
+    err = data_error(bounds, data.x, data.u)
     radii = candidate_radii(r, system.half_width, settings.r_candidates)
     stage("M_r (gradient bound)")
     gradients = gradient_norm_partition(spec, system, float(radii[0]), settings, deadline)
@@ -103,14 +92,14 @@ def theorem2_check(model64: CoILSModel, spec: ModelSpec, system: System, data: D
         "L_u": lu.bound, "L_u_sampled": lu.sampled,
         "delta": delta,
         "delta_grid": density.grid_max if density else Term(None, "estimate", "not applicable"),
-        "e": err.e, "e_float64": err.e_float, "e_p99": err.p99,
+        "e": err.e, "e_p99": err.p99,
         "M_r": m_r, "M_r_sampled": gradient_sampled,
         "lhs": result.lhs, "rhs": result.rhs,
         "ratio": Term(result.ratio, "estimate" if not result.sound else "upper_bound", "lhs / rhs"),
         "r_star": r_star,
     }
     optimistic = condition(_or(lf.sampled, lf.bound), _or(lfs.sampled, lfs_r),
-                           density.grid_max if density else delta, err.e_float, _or(gradient_sampled, m_r),
+                           density.grid_max if density else delta, err.e, _or(gradient_sampled, m_r),
                            spec.alpha, spec.eps_pd, r)
     spent = any(p is not None and not p.converged for p in (lf.partition, lfs.partition, gradients))
     status, summary = _status(result, optimistic, floor, spent, r)

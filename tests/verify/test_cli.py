@@ -207,7 +207,7 @@ def test_certificate_schema(vdp_runs):
     t2 = cert["checks"]["theorem2"]["terms"]
     for name in ("L_f", "L_f_star", "delta", "M_r", "L_u"):
         assert t2[name]["kind"] == "upper_bound"
-    assert t2["e"]["kind"] == "upper_bound" and t2["e_float64"]["kind"] == "estimate"
+    assert t2["e"]["kind"] == "upper_bound"
     assert t2["M_r_sampled"]["kind"] == "estimate" and t2["L_f_sampled"]["kind"] == "estimate"
     assert cert["settings"]["r"] == pytest.approx(0.13)
     assert {"python", "torch", "numpy"} <= set(cert["versions"])

@@ -19,7 +19,6 @@ from verify.enclosures import controller_bounds, projected_at_points
 from verify.extract import model_spec
 from verify.lipschitz import controller_lipschitz
 from verify.settings import VerifySettings
-from verify.theorem2_check import model_output
 
 
 def u_star(model, x):
@@ -139,25 +138,23 @@ def f_star64(model, data):
         return model.f_star(torch.tensor(data.x), torch.tensor(data.u)).numpy()
 
 
-def error_of(model, spec, data):
-    norms = np.linalg.norm(data.xdot - model_output(model, data), axis=1)
-    return data_error(sample_error_bounds(spec, data.x, data.u, data.xdot), norms, data.x, data.u)
+def error_of(spec, data):
+    return data_error(sample_error_bounds(spec, data.x, data.u, data.xdot), data.x, data.u)
 
 
 def test_e_is_rounding_small_when_the_data_come_from_f_star(vdp):
     system, model, spec, _ = vdp
     data = coils.sample_dataset(system, 500, 6)
     own = Dataset(data.x, data.u, f_star64(model, data))
-    result = error_of(model, spec, own)
-    assert result.e.kind == "upper_bound" and result.e_float.kind == "estimate"
+    result = error_of(spec, own)
+    assert result.e.kind == "upper_bound"
     assert 0.0 < result.e.value <= 1e-9  # the rounding of f*'s evaluation, bounded, not ignored
-    assert result.e_float.value <= result.e.value
 
 
 def test_e_is_the_largest_error_not_a_mean(vdp):
     system, model, spec, _ = vdp
     data = coils.sample_dataset(system, 400, 7)
-    result = error_of(model, spec, data)
+    result = error_of(spec, data)
     norms = np.linalg.norm(data.xdot - f_star64(model, data), axis=1)
     assert norms.max() <= result.e.value <= norms.max() + 1e-9
     assert result.worst_index == int(np.argmax(norms))
@@ -197,8 +194,8 @@ def test_e_by_hand_on_a_tiny_dataset(decay):
     u = np.array([[0.2], [-1.0], [0.7]])
     d = np.array([[0.0, 0.3], [0.4, 0.0], [-0.3, -0.4]])
     data = Dataset(x, u, -x + d)
-    np.testing.assert_allclose(model_output(model, data), -x, atol=1e-15)
-    result = error_of(model, model_spec(model), data)
+    np.testing.assert_allclose(f_star64(model, data), -x, atol=1e-15)
+    result = error_of(model_spec(model), data)
     assert 0.5 <= result.e.value <= 0.5 + 1e-14
     assert result.worst_index == 2
     assert result.worst_sample == pytest.approx((0.3, 0.4, 0.7))

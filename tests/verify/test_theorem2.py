@@ -264,7 +264,7 @@ def random_check(vanderpol_model):
     system, model, spec = vanderpol_model
     data = coils.sample_dataset(system, 1500, 0)
     r = 0.5 * system.half_width
-    return r, theorem2_check(model, spec, system, data, r, SMALL)
+    return r, theorem2_check(spec, system, data, r, SMALL)
 
 
 def test_untrained_model_fails_with_consistent_terms(random_check, vanderpol_model):
@@ -273,11 +273,10 @@ def test_untrained_model_fails_with_consistent_terms(random_check, vanderpol_mod
     assert isinstance(check, Check) and check.status == "fail"
     assert check.terms["r_star"].value is None
     t = {k: v.value for k, v in check.terms.items()}
-    for name in ("L_f", "L_f_star", "L_u", "delta", "M_r", "e"):
+    for name in ("L_f", "L_f_star", "L_u", "delta", "M_r"):
         assert check.terms[name].kind == "upper_bound", name
-        estimate = {"delta": "delta_grid", "e": "e_float64"}.get(name, f"{name}_sampled")
-        assert t[name] >= t[estimate], name
-    assert t["e"] <= t["e_float64"] + 1e-9 and check.terms["e_p99"].value <= t["e"]
+        assert t[name] >= t[f"{name}_sampled" if name != "delta" else "delta_grid"], name
+    assert check.terms["e"].kind == "upper_bound" and check.terms["e_p99"].value <= t["e"]
     lhs = (t["L_f"] + t["L_f_star"]) * t["delta"] + t["e"]
     rhs = spec.alpha * spec.eps_pd * r * r / t["M_r"]
     assert lhs <= t["lhs"] <= lhs * (1 + 1e-12)
@@ -304,7 +303,7 @@ def test_control_affine_model_is_inconclusive():
     system = coils.get_system("vanderpol")
     model = coils.CoILSModel(system, coils.ModelConfig(variant="control_affine", hidden_f=(8, 8),
                                                        hidden_v=(8, 8))).double()
-    check = theorem2_check(model, model_spec(model), system, coils.sample_dataset(system, 500, 0), 0.3, SMALL)
+    check = theorem2_check(model_spec(model), system, coils.sample_dataset(system, 500, 0), 0.3, SMALL)
     assert check.status == "inconclusive"
     for name in ("delta", "L_u", "L_f_star"):
         assert check.terms[name].value is None and check.terms[name].kind == "estimate"
@@ -317,7 +316,7 @@ def test_black_box_system_with_a_stated_bound_never_passes(decay, decay_data, cl
     _, model, spec = decay
     system = coils.System(name="decay-bb", formula="xdot = -x", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
                           torch_f=lambda x, u: -x, lipschitz_bound=1.0)
-    check = theorem2_check(model, spec, system, decay_data["dense"](), 0.9, closed_form_settings)
+    check = theorem2_check(spec, system, decay_data["dense"](), 0.9, closed_form_settings)
     assert check.terms["L_f"].kind == "assumption"
     assert check.status == "inconclusive" and check.terms["lhs"].value < check.terms["rhs"].value
     assert check.terms["r_star"].value is None
@@ -448,7 +447,7 @@ def test_ring_counterexample_by_hand(ring):
 def test_theorem2_does_not_pass_when_the_projection_floor_is_active(ring):
     system, model, spec, make_data = ring
     settings = VerifySettings(density_cells=256, max_boxes=2000, fstar_max_boxes=512, samples=500, r_candidates=4)
-    check = theorem2_check(model, spec, system, make_data(256), 0.35, settings)
+    check = theorem2_check(spec, system, make_data(256), 0.35, settings)
     floor = model_check(model, spec, system, 0.35, SMALL)
     assert floor.details["checks"]["||gradV||^2 >= eps_proj outside N_r"] == "fail"  # correctly flagged here
     assert check.status != "pass", check.summary
