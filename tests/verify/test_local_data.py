@@ -13,20 +13,13 @@ import torch
 
 import coils
 from coils.data import Dataset
-from verify.data_terms import cell_centres, sample_error_bounds
+from verify.data_terms import sample_error_bounds
 from verify.extract import model_spec
 from verify.local_data import SampleErrorBounds, local_data_check, local_enclosure
 from verify.settings import VerifySettings
 
 #: a wide excluded ball (0.2): there -||x||^2 beats the data's spacing with a 3000-cell budget
 LOCAL = VerifySettings(local_initial=16, local_max_cells=3000, max_boxes=800, excluded_fraction=0.2)
-
-
-def dense_decay_data(cells: int) -> Dataset:
-    """Cell centres of a cells x cells grid on X outside ||x||^2 < eps_proj, u = 0, xdot = -x."""
-    centres, _ = cell_centres(np.array([-1.0, -1.0]), np.array([1.0, 1.0]), cells)
-    x = centres[(centres**2).sum(1) >= 1e-3]
-    return Dataset(x, np.zeros((len(x), 1)), -x)
 
 
 def test_error_bounds_are_computed_on_first_use_and_equal_the_full_computation(make_model):
@@ -44,9 +37,9 @@ def test_error_bounds_are_computed_on_first_use_and_equal_the_full_computation(m
     assert lazy.computed == len(np.unique(index))
 
 
-def test_exact_data_prove_decrease_on_the_closed_form(decay):
+def test_exact_data_prove_decrease_on_the_closed_form(decay, decay_data):
     system, model, spec = decay
-    check = local_data_check(model, spec, system, dense_decay_data(100), LOCAL)
+    check = local_data_check(model, spec, system, decay_data["dense"](100), LOCAL)
     terms = check.terms
     assert terms["decrease_area_fraction"].value >= 0.9, check.summary
     level = terms["level"].value
@@ -55,10 +48,10 @@ def test_exact_data_prove_decrease_on_the_closed_form(decay):
     assert terms["certified_area_fraction_lower"].value <= np.pi * 2 * level / 4  # area of the disc / area of X
 
 
-def test_contradicting_data_prove_nothing(decay):
+def test_contradicting_data_prove_nothing(decay, decay_data):
     """xdot = +x next to a model whose f* = -x: every sample's error is 2 ||x||, far above the decrease."""
     system, model, spec = decay
-    exact = dense_decay_data(40)
+    exact = decay_data["dense"](40)
     check = local_data_check(model, spec, system, Dataset(exact.x, exact.u, -exact.xdot), LOCAL)
     assert check.terms["decrease_area_fraction"].value == 0.0
     assert check.terms["level"].value is None and check.status != "pass"
