@@ -2,7 +2,7 @@
 
 A system writes its right-hand side once, in *component form*: ``rhs(x, u, m, p)`` receives the
 lists of state and control components, a namespace ``m`` of elementary functions
-(``m.sin``, ``m.cos``, ``m.tan``, ``m.tanh``) and the parameter mapping ``p``, and returns the
+(``m.sin``, ``m.cos``, ``m.tan``, ``m.tanh``, ``m.exp``) and the parameter mapping ``p``, and returns the
 list of state derivatives. The same code then
 runs on torch tensors (training, simulation) and on the interval jets of ``verify`` (sound bounds
 of f and of its Jacobian over boxes), so the certificate always uses the formula it prints.
@@ -28,6 +28,7 @@ ELEMENTARY = types.SimpleNamespace(
     sin=lambda a: a.sin(),
     cos=lambda a: a.cos(),
     tan=lambda a: a.tan(),
+    exp=lambda a: a.exp(),
     tanh=lambda a: a.tanh(),
 )
 

@@ -116,6 +116,9 @@ class CenteredJet:
     def tan(self) -> "CenteredJet":
         return self.map(Jet.tan)
 
+    def exp(self) -> "CenteredJet":
+        return self.map(Jet.exp)
+
     def square(self) -> "CenteredJet":
         return self.map(Jet.square)
 

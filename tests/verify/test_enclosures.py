@@ -217,6 +217,25 @@ def test_true_dynamics_encloses_f_and_its_jacobian(name, centred):
     assert_encloses(f_jet.grad, reshape(jac, 96, 12), f"{name} Jacobian of f in (x, u)")
 
 
+@CENTRED
+def test_true_dynamics_of_a_user_system_with_every_elementary_function(centred):
+    """A component form using m.sin, m.cos, m.tan, m.tanh and m.exp is enclosed with its Jacobian."""
+    def rhs(x, u, m, p):
+        return [m.tan(0.3 * x[1]) + m.tanh(u[0]), -p["c"] * m.exp(0.5 * x[0]) * x[1] + m.sin(x[0]) * m.cos(u[0])]
+
+    system = coils.System(name="elementary", formula="see rhs", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(2.0,),
+                          rhs=rhs, params={"c": 0.7})
+    rng = np.random.default_rng(18)
+    lo, hi = _xu_box(system)
+    a, b = random_boxes(rng, lo, hi, 64, 0.3)
+    pts = points_in(rng, a, b, 12).reshape(-1, lo.size)
+    x, u = split_variables(a, b, 2, 1, centred)
+    f_jet = enc.true_dynamics(system, x, u)
+    value, jac = value_and_jacobian(system.f, [pts[:, :2], pts[:, 2:]])
+    assert_encloses(f_jet.val, reshape(value, 64, 12), "f")
+    assert_encloses(f_jet.grad, reshape(jac, 64, 12), "Jacobian of f in (x, u)")
+
+
 def test_true_dynamics_refuses_a_system_without_component_form():
     system = coils.System(name="blackbox", formula="xdot = -x", x_lb=(-1,), x_ub=(1,), u_lim=(1.0,),
                           torch_f=lambda x, u: -x + u)
