@@ -91,19 +91,22 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                         deadline=deadline)
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
-    stage("grid: simulated basin")
     points, inside = region_mask(model64, system, region.level if certified else -np.inf, 401)
     x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
     area_fraction = float(inside.mean()) if certified else 0.0
     basin_radius = 0.1 * hw  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
-    starts, converged, peak_v = simulated_basin(model64, system, basin_radius, return_peak_v=True)
-    basin_fraction = float(converged.mean())
-    _, start_inside = region_mask(model64, system, region.level if certified else -np.inf, BASIN_GRID)
-    # a certified start contradicts the certificate if its trajectory escapes or leaves {V <= c}
-    # (V must not increase along it); slow convergence within the simulated time does not
-    tolerance = 1e-6 * max(abs(region.level), 1e-12)
-    diverged = int((start_inside & (peak_v > region.level + tolerance)).sum()) if certified else 0
-    slow = int((start_inside & ~converged).sum())
+    basin_fraction, diverged, slow = None, None, None
+    if not cells.out_of_time:  # a spent time budget makes the check inconclusive: no 10 s simulation more
+        stage("grid: simulated basin")
+        starts, converged, peak_v = simulated_basin(model64, system, basin_radius, return_peak_v=True)
+        basin_fraction = float(converged.mean())
+        _, start_inside = region_mask(model64, system, region.level if certified else -np.inf, BASIN_GRID)
+        # a certified start contradicts the certificate if its trajectory escapes or leaves {V <= c}
+        # (V must not increase along it); slow convergence within the simulated time does not
+        tolerance = 1e-6 * max(abs(region.level), 1e-12)
+        diverged = int((start_inside & (peak_v > region.level + tolerance)).sum()) if certified else 0
+        slow = int((start_inside & ~converged).sum())
+    not_simulated = " (not simulated: the time budget was spent)" if basin_fraction is None else ""
     counts = {name: int((cells.state == code).sum())
               for name, code in (("decrease", DECREASE), ("fail", FAIL), ("unknown", UNKNOWN), ("excluded", EXCLUDED))}
     terms = {
@@ -121,19 +124,20 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                                               "area of cells with V <= c throughout, over the area of X"),
         "simulated_basin_fraction": Term(basin_fraction, "estimate",
                                          f"share of a {BASIN_GRID}^n grid of initial states from which the true closed loop "
-                                         f"ends within 0.1 x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s"),
+                                         f"ends within 0.1 x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s"
+                                         + not_simulated),
         "certified_over_basin": Term(area_fraction / basin_fraction if basin_fraction else None, "estimate",
-                                     "certified area / simulated basin area"),
-        "certified_starts_leaving_region": Term(diverged, "exact",
+                                     "certified area / simulated basin area" + not_simulated),
+        "certified_starts_leaving_region": Term(diverged, "exact" if diverged is not None else "estimate",
                                                 "certified initial states whose simulated trajectory escapes or leaves "
-                                                "{V <= c} (must be 0)"),
-        "certified_starts_not_yet_converged": Term(slow, "exact",
+                                                "{V <= c} (must be 0)" + not_simulated),
+        "certified_starts_not_yet_converged": Term(slow, "exact" if slow is not None else "estimate",
                                                    f"certified initial states not within the basin radius after {BASIN_SECONDS:g} s "
-                                                   "(slow, not a contradiction)"),
+                                                   "(slow, not a contradiction)" + not_simulated),
     }
     claim = (f"every true trajectory starting in {{V <= {region.level:.4g}}} (component of the origin, "
              f"{100 * area_fraction:.1f}% of X) stays in it and reaches the ball ||x|| <= {excluded:.3g}")
-    if diverged:
+    if diverged:  # None (not simulated) or 0: no contradiction seen
         status, summary = "fail", (f"BUG: {diverged} simulated trajectories from inside the certified region leave it; "
                                    "the certificate contradicts the simulation and must not be trusted")
     elif certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass

@@ -357,6 +357,19 @@ def test_slow_but_certified_convergence_is_not_reported_as_a_bug(coarse_rollouts
     assert check.terms["certified_starts_not_yet_converged"].value > 0  # reported, not hidden
 
 
+def test_a_spent_time_budget_is_inconclusive_and_skips_the_simulation():
+    """Past its deadline the grid check reports the region proven so far as inconclusive and does
+    not spend another 10 s simulating the basin (those terms say so instead of giving a number)."""
+    system = saddle_system()
+    model = stabilising_model(system)
+    check = grid_check(model, model_spec(model), system, GRID_SETTINGS, deadline=time.monotonic() - 1.0)
+    assert check.status == "inconclusive" and check.details["time_budget_spent"]
+    assert "time budget spent" in check.summary
+    for name in ("simulated_basin_fraction", "certified_over_basin", "certified_starts_leaving_region"):
+        term = check.terms[name]
+        assert term.value is None and "not simulated" in term.method, name
+
+
 def test_a_spent_cell_budget_is_never_a_pass():
     """The closed-form saddle certifies with the default budget; with a budget smaller than the
     partition needs, the region proven so far is reported (a lower bound), but the check is
