@@ -77,16 +77,19 @@ def relu(jet: AnyJet | Interval) -> AnyJet | Interval:
     return floor(jet, 0.0)
 
 
+def _floor_values(z: Interval, at: float) -> Interval:
+    return Interval(np.maximum(z.lo, at), np.maximum(z.hi, at))
+
+
 def _floor(jet: Jet, at: float) -> AnyJet:
-    lo, hi = jet.val.lo, jet.val.hi
-    slope = _kink_slope(lo, hi, at)
-    return Jet(Interval(np.maximum(lo, at), np.maximum(hi, at)), slope[..., None] * jet.grad)
+    slope = _kink_slope(jet.val.lo, jet.val.hi, at)
+    return Jet(_floor_values(jet.val, at), slope[..., None] * jet.grad)
 
 
 def floor(jet: AnyJet | Interval, at: float) -> AnyJet | Interval:
     """``max(z, at)`` of a jet (first order) or of values: the eps_proj floor of eq. (15)."""
     if isinstance(jet, Interval):
-        return Interval(np.maximum(jet.lo, at), np.maximum(jet.hi, at))
+        return _floor_values(jet, at)
     return _each(jet, lambda j: _floor(j, at))
 
 

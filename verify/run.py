@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import multiprocessing
 import os
 import sys
@@ -149,12 +150,20 @@ def _second_stage(name: str) -> None:
         _stage_queue.put(name)
 
 
+@functools.lru_cache(maxsize=1)
+def _second_process_inputs(model_path: str, system: str | None, data: str | None) -> _Inputs:
+    """The inputs, loaded once in the second process for both of its jobs (its pool lives for one
+    run, so the cache never outlives the files it read)."""
+    torch.set_num_threads(1)
+    return _load_inputs(model_path, system, data)
+
+
 def _second_process(model_path: str, system: str | None, data: str | None, names: Sequence[str], r: float,
                     settings: VerifySettings, seconds_left: float) -> dict:
     """Entry point of the second process: the same inputs loaded again, then ``names``."""
-    torch.set_num_threads(1)
     deadline = time.monotonic() + seconds_left
-    return _run_checks(_load_inputs(model_path, system, data), names, r, settings, deadline, _second_stage)
+    return _run_checks(_second_process_inputs(model_path, system, data), names, r, settings, deadline,
+                       _second_stage)
 
 
 class _Progress:
@@ -203,8 +212,7 @@ def error_bounds_split(samples: int, batch: int = ERROR_BOUND_BATCH) -> int:
 
 def _error_bounds_from(model_path: str, system: str | None, data: str | None, start: int) -> np.ndarray:
     """Second-process job: the error bounds of the samples from ``start`` on (Theorem 2's e)."""
-    torch.set_num_threads(1)
-    inputs = _load_inputs(model_path, system, data)
+    inputs = _second_process_inputs(model_path, system, data)
     d = inputs.dataset
     _second_stage(f"theorem2: error bounds of samples {start}-{len(d)}")
     return sample_error_bounds(inputs.spec, d.x[start:], d.u[start:], d.xdot[start:])
