@@ -5,7 +5,8 @@
 * ``V(x) >= eps_pd ||x||^2``: holds by construction since the smoothed ReLU is nonnegative; the
   smallest sampled ``V(x) - eps_pd ||x||^2`` is reported as an estimate.
 * ``|u*| <= u_lim``: by construction for the general variant (tanh saturation), checked with
-  rigorous enclosures of u* on a grid; the bang-bang controller takes the values +-u_lim.
+  rigorous enclosures of u* over boxes covering X; the bang-bang controller takes the values
+  +-u_lim (and 0).
 * ``||gradV||^2 >= eps_proj`` on X minus N_r: rigorous lower bound of ||gradV|| over boxes
   covering the region (where it fails, eq. (15)'s floor is active and the projection no longer
   guarantees ``Vdot* <= -alpha V``).
@@ -19,10 +20,11 @@ import torch
 
 from coils.model import CoILSModel
 from coils.systems import System
-from verify.data_terms import cell_centres
-from verify.enclosures import controller_bounds
+from verify.enclosures import controller
 from verify.extract import ModelSpec
 from verify.gradient_bound import gradient_floor
+from verify.interval import Interval
+from verify.partition import grid_boxes
 from verify.result import Check, Term, combine_status
 
 
@@ -40,9 +42,11 @@ def model_check(model64: CoILSModel, spec: ModelSpec, system: System, r: float, 
         f0 = float(model64.f_hat(zero, u0).norm())
         x = torch.as_tensor(points)
         margin = (model64.V(x) - spec.eps_pd * (x * x).sum(-1)).min().item()
-    centres, _ = cell_centres(system.x_lb, system.x_ub, 64)
-    u_lo, u_hi = controller_bounds(spec, centres)
-    u_ratio = float(np.max(np.maximum(np.abs(u_lo), np.abs(u_hi)) / spec.u_lim))
+    if spec.g_u is None:  # bang-bang: u* takes the values -u_lim, 0, u_lim
+        u_ratio = 1.0
+    else:
+        u_star = controller(spec, Interval(*grid_boxes(system.x_lb, system.x_ub, 64)))
+        u_ratio = float(np.max(u_star.mag() / spec.u_lim))
     floor = gradient_floor(spec, system, r, settings, deadline)
     statuses = {
         "V(0) = 0": "pass" if v0 == 0.0 else "fail",
@@ -56,7 +60,8 @@ def model_check(model64: CoILSModel, spec: ModelSpec, system: System, r: float, 
         "f_hat_at_equilibrium": Term(f0, "exact", "||f_hat(0, u*(0))|| in float64; zero by construction"),
         "V_minus_quadratic_min": Term(margin, "estimate",
                                       f"smallest V(x) - eps_pd ||x||^2 over {settings.samples} samples; >= 0 by construction"),
-        "u_star_over_u_lim": Term(u_ratio, "upper_bound", "interval enclosure of u* at 64^n grid points"),
+        "u_star_over_u_lim": Term(u_ratio, "upper_bound", "interval enclosure of u* over 64^n boxes covering X"
+                                  if spec.g_u is not None else "bang-bang u* = -sign(.) u_lim: exact"),
         "grad_V_norm_min": floor.lower,
         "grad_V_norm_min_sampled": floor.sampled,
         "grad_V_norm_needed": Term(floor.needed, "exact", "sqrt(eps_proj)"),
