@@ -141,10 +141,12 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
                                  "samples whose error was bounded by interval arithmetic (the cells' nearest)"),
     }
     share = 100 * float(area[decrease].sum()) / x_area
-    if certified:
-        status = "pass"
-        summary = (f"from the data and L_f alone: every true trajectory starting in {{V <= {region.level:.4g}}} "
-                   f"stays in it and reaches ||x|| <= {excluded:.3g}; decrease proven on {share:.1f}% of X")
+    claim = (f"from the data and L_f alone: every true trajectory starting in {{V <= {region.level:.4g}}} "
+             f"stays in it and reaches ||x|| <= {excluded:.3g}; decrease proven on {share:.1f}% of X")
+    if certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
+        status, summary = "inconclusive", f"cell budget spent before every cell was decided; proven so far: {claim}"
+    elif certified:
+        status, summary = "pass", claim
     else:
         status = "inconclusive" if cells.budget_spent else "fail"
         summary = (f"the data prove decrease on {share:.1f}% of X, but no sublevel set of V around the origin; "

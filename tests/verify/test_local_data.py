@@ -48,6 +48,17 @@ def test_exact_data_prove_decrease_on_the_closed_form(decay, decay_data):
     assert terms["certified_area_fraction_lower"].value <= np.pi * 2 * level / 4  # area of the disc / area of X
 
 
+def test_a_spent_cell_budget_is_never_a_pass(decay, decay_data):
+    """Without data in the corner x > 0.7 of X its cells stay open and use up the cell budget: the
+    sublevel set proven away from the corner is reported, but the check is inconclusive."""
+    system, model, spec = decay
+    exact = decay_data["dense"](100)
+    keep = ~np.all(exact.x > 0.7, axis=1)
+    check = local_data_check(model, spec, system, Dataset(exact.x[keep], exact.u[keep], exact.xdot[keep]), LOCAL)
+    assert check.terms["level"].value is not None  # a region is proven ...
+    assert check.status == "inconclusive" and "proven so far" in check.summary  # ... yet no pass
+
+
 def test_contradicting_data_prove_nothing(decay, decay_data):
     """xdot = +x next to a model whose f* = -x: every sample's error is 2 ||x||, far above the decrease."""
     system, model, spec = decay
