@@ -48,25 +48,33 @@ def region_mask(model64: CoILSModel, system: System, level: float, k: int) -> tu
     return points, mask.ravel()
 
 
-#: Initial states per dimension and simulated seconds of the simulated basin. *Measured* on the
-#: three bundled models: 10 s gives the same basin (all of X), the same certified starts not yet
-#: converged (0) and leaving the region (0) as 20 s, in half the time (7 s against 14 s).
+#: Initial states per dimension, simulated seconds and RK4 step of the simulated basin.
+#: *Measured* on the three bundled models: 10 s gives the same basin (all of X), the same
+#: certified starts not yet converged (0) and leaving the region (0) as 20 s, in half the time;
+#: on the six bundled models (refined and trained), a step of 0.025 s ends every trajectory of
+#: the 61^2 grid within 2.2e-7 of where the step 0.01 s ends it (same basin), in 3.2-3.8 s
+#: instead of 7.5-9.2 s.
 BASIN_GRID = 61
 BASIN_SECONDS = 10.0
+BASIN_STEP = 0.025
+#: Spacing in seconds of the states at which V is read along each simulated trajectory.
+PEAK_V_SPACING = 0.1
 
 
 def simulated_basin(model64: CoILSModel, system: System, radius: float, k: int = BASIN_GRID,
                     t_final: float = BASIN_SECONDS, return_peak_v: bool = False):
     """Initial states on a k^n grid of X and whether the true closed loop from each ends within
     ``radius`` of the origin after ``t_final`` (simulation: an estimate of the basin); with
-    ``return_peak_v`` also the largest V along each trajectory (inf where it escaped)."""
+    ``return_peak_v`` also the largest V along each trajectory, read every
+    :data:`PEAK_V_SPACING` seconds (inf where it escaped)."""
     points, _ = regular_grid(system, k)
-    result = rollout(true_closed_loop(system, model64), points, t_final, bound=system.escape_box())
+    result = rollout(true_closed_loop(system, model64), points, t_final, dt=BASIN_STEP, bound=system.escape_box())
     converged = (np.linalg.norm(result.final, axis=1) <= radius) & ~result.escaped
     if not return_peak_v:
         return points, converged
+    every = max(1, round(PEAK_V_SPACING / BASIN_STEP))
     with torch.no_grad():
-        peak = np.max([model64.V(torch.as_tensor(x)).numpy() for x in result.x[::10]], axis=0)
+        peak = np.max([model64.V(torch.as_tensor(x)).numpy() for x in result.x[::every]], axis=0)
     return points, converged, np.where(result.escaped, np.inf, peak)
 
 
@@ -124,7 +132,8 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                                               "area of cells with V <= c throughout, over the area of X"),
         "simulated_basin_fraction": Term(basin_fraction, "estimate",
                                          f"share of a {BASIN_GRID}^n grid of initial states from which the true closed loop "
-                                         f"ends within 0.1 x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s"
+                                         f"ends within 0.1 x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s "
+                                         f"(RK4, step {BASIN_STEP:g} s)"
                                          + not_simulated),
         "certified_over_basin": Term(area_fraction / basin_fraction if basin_fraction else None, "estimate",
                                      "certified area / simulated basin area" + not_simulated),

@@ -15,6 +15,8 @@ subnormal ``eta = 2**-1074``):
   SVML kernels with a documented error of at most 4 ulp) are widened by ``8 ulp`` relative
   (``8 * 2**-52 * |y|``) plus ``8 eta`` absolute, twice the documented error (measured on this
   machine against mpmath: at most 1.13 ulp), then clipped to the function's known range.
+* Every absolute ``eta`` term above is applied as :data:`ROUNDING_FLOOR` (``2**-400``), larger and
+  therefore still sound, which keeps enclosures out of the slow subnormal range.
 
 Enclosures of non-monotone functions use their critical points; a critical point is taken as
 present whenever the interval meets a ``1e-9`` neighbourhood of it, which only adds the (global)
@@ -35,10 +37,15 @@ import numpy as np
 
 U = 2.0**-53
 ETA = 2.0**-1074
+#: Absolute part of every outward rounding step, in place of ``eta``: larger, hence still an
+#: outward step, and far above the subnormal range, so that thin enclosures (radius 0 rounded
+#: up) never carry subnormal radii: a multiplication with a subnormal operand or result is 15
+#: times slower on this machine (*measured*), and thin point evaluations were 3-6x slower for
+#: it. 2**-400 (1e-120) stays normal through products of two such numbers.
+ROUNDING_FLOOR = 2.0**-400
 _LIB_REL = 8 * 2.0**-52
-_LIB_ABS = 8 * ETA
+_LIB_ABS = 8 * ROUNDING_FLOOR
 _BIG = 1.7e308
-_MAX = float(np.finfo(np.float64).max)
 _FUZZ = 1e-9
 _TRIG_MAX_ARG = 1e6
 _TANH_D2_CRIT = 0.6584789484624084  # atanh(1/sqrt(3)), the extrema of tanh''
@@ -49,25 +56,29 @@ _TANH_D3_MAX = 0.6666666666666667  # >= 2/3, the maximum of the third derivative
 def round_up(x):
     """An upper bound, at least the next float above ``x``, of any real that rounds to ``x``.
 
-    ``fl(x + fl(fl(|x| 2**-52) + eta))``: for normal ``x`` the offset is at least the gap
-    ``2**(e-52)`` to the next float (a power of two, so the rounded product is not below it),
-    for subnormal ``x`` at least ``eta``; rounding is monotone, so the rounded sum is at least
-    the next float. Three times faster than ``np.nextafter``. ``-inf`` maps to ``+inf``.
+    ``fl(x + fl(fl(|x| 2**-52) + f))`` with ``f`` = :data:`ROUNDING_FLOOR` ``>= eta``: for
+    normal ``x`` the offset is at least the gap ``2**(e-52)`` to the next float (a power of two,
+    so the rounded product is not below it), for subnormal ``x`` at least ``eta``; rounding is
+    monotone, so the rounded sum is at least the next float. ``-inf`` (where the sum is
+    ``-inf + inf``) and NaN map to ``+inf``. One array, updated in place.
     """
-    d = np.abs(x) * 2.0**-52
-    d += ETA
-    y = np.maximum(x, -_MAX)
-    y += d
-    return y
+    y = np.abs(x, dtype=np.float64)
+    y *= 2.0**-52
+    y += ROUNDING_FLOOR
+    with np.errstate(over="ignore", invalid="ignore"):
+        y += x
+    return _nan_to(y, np.inf) if np.isnan(y).any() else y
 
 
 def round_down(x):
-    """A lower bound, at most the next float below ``x``, of any real that rounds to ``x``."""
-    d = np.abs(x) * 2.0**-52
-    d += ETA
-    y = np.minimum(x, _MAX)
-    y -= d
-    return y
+    """A lower bound, at most the next float below ``x``, of any real that rounds to ``x``
+    (``+inf`` and NaN map to ``-inf``)."""
+    y = np.abs(x, dtype=np.float64)
+    y *= -(2.0**-52)
+    y -= ROUNDING_FLOOR
+    with np.errstate(over="ignore", invalid="ignore"):
+        y += x
+    return _nan_to(y, -np.inf) if np.isnan(y).any() else y
 
 
 def gamma(k: int) -> float:
@@ -309,7 +320,7 @@ class Interval:
             if not np.all(np.isfinite(r)):
                 t = _nan_to(t, np.inf)  # inf * 0 from an unbounded input
         scale = round_up(np.max(np.abs(c) + r, axis=1, keepdims=True, initial=0.0))
-        slack = round_up(round_up(gamma(2 * k) * round_up(scale * row_sums)) + 3 * k * ETA)
+        slack = round_up(round_up(gamma(2 * k) * round_up(scale * row_sums)) + 3 * k * ROUNDING_FLOOR)
         rad = round_up(t + slack)
         shape = lead + (out_dim,)
         return Interval._raw(round_down(m - rad).reshape(shape), round_up(m + rad).reshape(shape))

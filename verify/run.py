@@ -73,8 +73,8 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
 
 
 #: Checks that a second process runs when two are used (``workers=2``): together they take
-#: about as long as the others. *Measured* (reports/vanderpol/model.pt, every check, load ~1):
-#: grid 13 s + local_data 33 s against model 0.6 s + networks 31 s + theorem2 without e 22 s.
+#: about as long as the others. *Measured* (reports/vanderpol/model.pt, every check, one
+#: process): grid 8 s + local_data 16 s against model 0.3 s + networks 25 s + theorem2 without e 7 s.
 SECOND_PROCESS_CHECKS = ("grid", "local_data")
 
 
@@ -198,10 +198,10 @@ class _Progress:
 
 
 #: Share of the samples' error bounds (Theorem 2's e) that the second process computes, before
-#: grid and local_data. *Measured* (reports/vanderpol/model.pt, 2e5 samples, about 11 s of
-#: bounds in all): without them the first process's checks take about 55 s, the second's 47 s
-#: plus 3 s to start; 65% evens the two (80% made the second the longer by 7 s).
-SECOND_PROCESS_ERROR_SHARE = 0.65
+#: grid and local_data. *Measured* (reports/vanderpol/model.pt, 2e5 samples, one process):
+#: the bounds take 12 s; the first process's other checks 32 s, the second's 24 s plus about
+#: 3 s to start; 75% evens the two.
+SECOND_PROCESS_ERROR_SHARE = 0.75
 
 
 def error_bounds_split(samples: int, batch: int = ERROR_BOUND_BATCH) -> int:

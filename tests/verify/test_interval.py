@@ -40,6 +40,21 @@ def test_round_up_down_bracket_next_floats():
     assert np.all(iv.round_down(x) <= np.nextafter(x, -np.inf))
 
 
+def test_rounding_of_special_values_and_no_subnormal_results():
+    """Unbounded and NaN ends widen to the whole line; rounding never leaves a result in the
+    subnormal range, where arithmetic is many times slower (thin enclosures start from 0)."""
+    special = np.array([-np.inf, np.inf, np.nan])
+    assert iv.round_up(special).tolist() == [np.inf, np.inf, np.inf]
+    assert iv.round_down(special).tolist() == [-np.inf, -np.inf, -np.inf]
+    tiny = np.finfo(np.float64).tiny
+    x = np.array([0.0, -0.0, 5e-324, -5e-324, tiny, -tiny])
+    assert np.all(np.abs(iv.round_up(x)) >= tiny) and np.all(np.abs(iv.round_down(x)) >= tiny)
+    point = Interval(np.random.default_rng(0).normal(size=(50, 3)))
+    product = point.matmul_point(np.ones((4, 3)))
+    assert np.all(product.hi - product.lo >= tiny)
+    assert float(iv.round_up(0.0)) == iv.ROUNDING_FLOOR and iv.ROUNDING_FLOOR >= iv.ETA
+
+
 @pytest.mark.parametrize(
     "name, fn, ref",
     [("tanh", np.tanh, mpmath.tanh), ("sin", np.sin, mpmath.sin), ("cos", np.cos, mpmath.cos),

@@ -339,7 +339,7 @@ def test_closed_form_dense_data_pass_with_hand_terms(closed_form_checks):
     # L_f = ||[-I, 0]|| = 1: exact for a linear map
     assert 1.0 <= t["L_f"] <= 1.0 + 1e-9 and t["L_f_sampled"] == pytest.approx(1.0, abs=1e-12)
     # u* = 0: L_u = 0
-    assert 0.0 <= t["L_u"] <= 1e-100 and t["L_u_sampled"] == 0.0
+    assert 0.0 <= t["L_u"] <= 1e-50 and t["L_u_sampled"] == 0.0  # rounding floor 2**-400, square-rooted
     # delta: above the true value, and tight here (see test_data_terms)
     assert DENSE_TRUE_DELTA <= t["delta"] <= DENSE_TRUE_DELTA * (1 + 1e-6)
     # e = 0: every sample is outside ||x||^2 < eps_proj, where f* = f exactly (up to rounding, bounded)
