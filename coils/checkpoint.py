@@ -77,12 +77,23 @@ def is_checkpoint(path: str | Path) -> bool:
     return True
 
 
+def check_writable(path: str | Path) -> None:
+    """Raise InputError unless a checkpoint can be written to ``path``: its folder exists and
+    the path is free or holds a checkpoint (never another file, never a folder)."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"output {path} is a directory")
+    if not (path.parent if str(path.parent) else Path(".")).is_dir():
+        raise InputError(f"the folder of {path} does not exist")
+    if path.exists() and not is_checkpoint(path):
+        raise InputError(f"{path} exists and is not a CoILS model file; not overwriting it")
+
+
 def save_checkpoint(path: str | Path, model: CoILSModel, *, train_config: TrainConfig | None,
                     dataset: Mapping[str, Any], metrics: Mapping[str, Any]) -> None:
     """Write ``model`` atomically; refuse to replace an existing file that is not a checkpoint."""
     path = Path(path)
-    if path.exists() and not is_checkpoint(path):
-        raise InputError(f"{path} exists and is not a CoILS model file; not overwriting it")
+    check_writable(path)
     payload = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from coils.checkpoint import save_checkpoint
+from coils.checkpoint import check_writable, save_checkpoint
 from coils.closed_loop import closed_loop_summary
 from coils.config import ModelConfig, TrainConfig
 from coils.data import Dataset, load_dataset, sample_dataset, save_dataset
@@ -35,6 +35,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--alpha", type=float, help="decay rate alpha (default: the system's)")
     p.add_argument("--variant", choices=("general", "control_affine"), default="general")
+    p.add_argument("--no-compile", action="store_true",
+                   help="train eagerly, without torch.compile (it rounds differently; the model file records which)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -53,10 +55,9 @@ def _dataset(args: argparse.Namespace, system: System, config: TrainConfig) -> t
 def run(args: argparse.Namespace) -> int:
     system = get_system(args.system)
     output = Path(args.output)
-    if output.is_dir():
-        raise InputError(f"output {output} is a directory")
+    check_writable(output)  # before training, so that a bad path costs nothing
     config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                         n_samples=args.n_samples, seed=args.seed)
+                         n_samples=args.n_samples, seed=args.seed, compile=not args.no_compile)
     model_config = ModelConfig(alpha=args.alpha, variant=args.variant)
     data, data_record = _dataset(args, system, config)
     if args.save_data:

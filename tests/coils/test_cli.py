@@ -1,0 +1,60 @@
+"""coils-train on the command line: what it writes, and its one-line errors (exit code 2)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coils.checkpoint import load_checkpoint
+from coils.cli import main
+
+TINY = ["--n-samples", "300", "--batch-size", "100", "--quiet"]
+
+
+def _one_line_error(capsys, code: int) -> str:
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and err.startswith("coils-train: error:"), err
+    assert "Traceback" not in err
+    return err
+
+
+def test_no_compile_is_recorded_and_the_model_is_written(tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    assert main(["--epochs", "0", "--no-compile", "-o", str(out), *TINY]) == 0
+    checkpoint = load_checkpoint(out)
+    assert checkpoint.train_config.compile is False and checkpoint.train_config.epochs == 0
+    assert checkpoint.dataset["n"] == 300 and "true_convergence_fraction" in checkpoint.metrics
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_refuses_to_overwrite_a_file_that_is_not_a_model(tmp_path, capsys):
+    out = tmp_path / "notes.pt"
+    out.write_text("my notes")
+    err = _one_line_error(capsys, main(["--epochs", "0", "-o", str(out), *TINY]))
+    assert "not overwriting" in err and out.read_text() == "my notes"
+
+
+@pytest.mark.parametrize("problem", ["nan", "columns", "missing"])
+def test_bad_data_is_one_line_and_writes_nothing(tmp_path, capsys, problem):
+    data = tmp_path / "data.npz"
+    x, u, xdot = np.zeros((20, 2)), np.zeros((20, 1)), np.zeros((20, 2))
+    if problem == "nan":
+        xdot[3, 1] = np.nan
+    if problem == "columns":
+        x = np.zeros((20, 3))
+    if problem != "missing":
+        np.savez(data, x=x, u=u, xdot=xdot)
+    out = tmp_path / "m.pt"
+    _one_line_error(capsys, main(["--data", str(data), "-o", str(out), *TINY]))
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [["--system", "no-such-system"], ["--epochs", "-1"], ["-o", "missing/m.pt"],
+                                  ["--batch-size", "x"]])
+def test_bad_arguments_are_one_line(tmp_path, capsys, monkeypatch, argv):
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main([*argv, *TINY])
+    except SystemExit as exit_:  # argparse's own usage errors
+        code = exit_.code
+    _one_line_error(capsys, code)
+    assert not list(tmp_path.iterdir())
