@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import functools
 import multiprocessing
 import os
 import sys
@@ -14,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -23,7 +21,6 @@ from coils.checkpoint import Checkpoint, library_versions, load_checkpoint
 from coils.data import Dataset, load_dataset, sample_dataset, validate
 from coils.errors import InputError
 from verify.certificate import build_certificate, file_sha256
-from verify.data_terms import ERROR_BOUND_BATCH, sample_error_bounds
 from verify.extract import ModelSpec, model_spec
 from verify.grid_check import grid_check
 from verify.local_data import local_data_check
@@ -74,7 +71,7 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
 
 #: Checks that a second process runs when two are used (``workers=2``): together they take
 #: about as long as the others. *Measured* (reports/vanderpol/model.pt, every check, one
-#: process): grid 8 s + local_data 16 s against model 0.3 s + networks 25 s + theorem2 without e 7 s.
+#: process): grid 8 s + local_data 31 s against model 0.3 s + networks 25 s + theorem2 19 s.
 SECOND_PROCESS_CHECKS = ("grid", "local_data")
 
 
@@ -112,10 +109,8 @@ def _load_inputs(model_path: str, system: str | None, data: str | None) -> _Inpu
 
 
 def _run_checks(inputs: _Inputs, names: Sequence[str], r: float, settings: VerifySettings, deadline: float,
-                stage: Callable[[str], None] = lambda name: None, done: Callable[[], None] = lambda: None,
-                error_bounds: Callable[[], np.ndarray] | None = None) -> dict:
-    """Run the checks ``names`` in order; each check's result by name (``error_bounds``: see
-    :func:`theorem2_check`)."""
+                stage: Callable[[str], None] = lambda name: None, done: Callable[[], None] = lambda: None) -> dict:
+    """Run the checks ``names`` in order; each check's result by name."""
     model64, spec, system = inputs.model64, inputs.spec, inputs.model64.system
     results = {}
     for name in names:
@@ -125,8 +120,7 @@ def _run_checks(inputs: _Inputs, names: Sequence[str], r: float, settings: Verif
         elif name == "networks":
             results[name] = network_check(spec, system, settings, deadline, stage)
         elif name == "theorem2":
-            results[name] = theorem2_check(spec, system, inputs.dataset, r, settings, deadline, stage,
-                                           error_bounds)
+            results[name] = theorem2_check(spec, system, inputs.dataset, r, settings, deadline, stage)
         elif name == "grid":
             results[name] = grid_check(model64, spec, system, settings, deadline, stage)
         elif name == "local_data":
@@ -150,20 +144,12 @@ def _second_stage(name: str) -> None:
         _stage_queue.put(name)
 
 
-@functools.lru_cache(maxsize=1)
-def _second_process_inputs(model_path: str, system: str | None, data: str | None) -> _Inputs:
-    """The inputs, loaded once in the second process for both of its jobs (its pool lives for one
-    run, so the cache never outlives the files it read)."""
-    torch.set_num_threads(1)
-    return _load_inputs(model_path, system, data)
-
-
 def _second_process(model_path: str, system: str | None, data: str | None, names: Sequence[str], r: float,
                     settings: VerifySettings, seconds_left: float) -> dict:
     """Entry point of the second process: the same inputs loaded again, then ``names``."""
     deadline = time.monotonic() + seconds_left
-    return _run_checks(_second_process_inputs(model_path, system, data), names, r, settings, deadline,
-                       _second_stage)
+    torch.set_num_threads(1)
+    return _run_checks(_load_inputs(model_path, system, data), names, r, settings, deadline, _second_stage)
 
 
 class _Progress:
@@ -197,27 +183,6 @@ class _Progress:
         self.bar.close()
 
 
-#: Share of the samples' error bounds (Theorem 2's e) that the second process computes, before
-#: grid and local_data. *Measured* (reports/vanderpol/model.pt, 2e5 samples, one process):
-#: the bounds take 12 s; the first process's other checks 32 s, the second's 24 s plus about
-#: 3 s to start; 75% evens the two.
-SECOND_PROCESS_ERROR_SHARE = 0.75
-
-
-def error_bounds_split(samples: int, batch: int = ERROR_BOUND_BATCH) -> int:
-    """The first sample whose error bound the second process computes: on a batch boundary, so
-    that every batch, hence every bound, is the one a single process computes."""
-    return int(samples * (1 - SECOND_PROCESS_ERROR_SHARE)) // batch * batch
-
-
-def _error_bounds_from(model_path: str, system: str | None, data: str | None, start: int) -> np.ndarray:
-    """Second-process job: the error bounds of the samples from ``start`` on (Theorem 2's e)."""
-    inputs = _second_process_inputs(model_path, system, data)
-    d = inputs.dataset
-    _second_stage(f"theorem2: error bounds of samples {start}-{len(d)}")
-    return sample_error_bounds(inputs.spec, d.x[start:], d.u[start:], d.xdot[start:])
-
-
 def run_verification(model_path: str, *, system: str | None = None, data: str | None = None,
                      settings: VerifySettings = VerifySettings(), checks: Sequence[str] | None = None,
                      required: Sequence[str] | None = None, show_progress: bool = False,
@@ -227,9 +192,8 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
     With ``workers = 2`` (the default where two cores are available) the checks of
     :data:`SECOND_PROCESS_CHECKS` run in a second process, started fresh (``spawn``) and
     loading the same files, while this one runs the others (or, if there are no others, the
-    first of them); when this one runs theorem2, the second first bounds the errors of
-    :data:`SECOND_PROCESS_ERROR_SHARE` of the samples for it. Every check is deterministic and
-    single-threaded, so the certificate is the one a single process writes (timings aside).
+    first of them). Every check is deterministic and single-threaded, so the certificate is the
+    one a single process writes (timings aside).
     """
     start = time.perf_counter()
     deadline = time.monotonic() + settings.time_budget
@@ -249,20 +213,13 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
     progress = _Progress(len(checks), show_progress, second, context)
     with contextlib.ExitStack() as stack:
         stack.callback(progress.close)
-        future, error_bounds = None, None
+        future = None
         if second:
             pool = stack.enter_context(ProcessPoolExecutor(1, mp_context=context, initializer=_report_stages_to,
                                                            initargs=(progress.queue,)))
-            if "theorem2" in first:  # the second process bounds most samples' errors first
-                split = error_bounds_split(len(inputs.dataset))
-                later = pool.submit(_error_bounds_from, model_path, system, data, split)
-                d = inputs.dataset
-                error_bounds = lambda: np.concatenate(
-                    [sample_error_bounds(inputs.spec, d.x[:split], d.u[:split], d.xdot[:split]), later.result()])
             future = pool.submit(_second_process, model_path, system, data, second, r, settings,
                                  deadline - time.monotonic())
-        results = _run_checks(inputs, first, r, settings, deadline, progress.stage, lambda: progress.bar.update(1),
-                              error_bounds)
+        results = _run_checks(inputs, first, r, settings, deadline, progress.stage, lambda: progress.bar.update(1))
         if future is not None:
             progress.stage("waiting")
             results.update(future.result())

@@ -4,8 +4,6 @@ from __future__ import annotations
 import time
 from typing import Callable
 
-import numpy as np
-
 from coils.data import Dataset
 from coils.systems import System
 from verify.data_terms import data_density, data_error, sample_error_bounds
@@ -21,13 +19,8 @@ Stage = Callable[[str], None]
 
 
 def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
-                   settings, deadline: float | None = None, stage: Stage = lambda name: None,
-                   error_bounds: Callable[[], np.ndarray] | None = None) -> Check:
-    """Evaluate Theorem 2's condition at ``r`` and find r_star (DESIGN section 6).
-
-    ``error_bounds`` returns :func:`verify.data_terms.sample_error_bounds` at every sample (a
-    caller may share the work with another process); by default they are computed here.
-    """
+                   settings, deadline: float | None = None, stage: Stage = lambda name: None) -> Check:
+    """Evaluate Theorem 2's condition at ``r`` and find r_star (DESIGN section 6)."""
     start = time.perf_counter()
     n = system.state_dim
     stage("L_f (true system)")
@@ -43,8 +36,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                                lambda p: controller_bounds(spec, p), lu.bound.value, settings.density_cells)
         delta = density.delta
     stage("e (data error)")
-    bounds = error_bounds() if error_bounds else sample_error_bounds(spec, data.x, data.u, data.xdot)
-    err = data_error(bounds, data.x, data.u)
+    err = data_error(sample_error_bounds(spec, data.x, data.u, data.xdot), data.x, data.u)
     radii = candidate_radii(r, system.half_width, settings.r_candidates)
     stage("M_r (gradient bound)")
     gradients = gradient_norm_partition(spec, system, float(radii[0]), settings, deadline)

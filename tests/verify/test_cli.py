@@ -519,8 +519,7 @@ def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_mode
     checks = ["model", "local_data", "theorem2"]
     single, double = (run.run_verification(str(vdp_model), settings=settings, checks=checks, workers=workers)
                       for workers in (1, 2))
-    assert submitted == [("_error_bounds_from", run.error_bounds_split(N_DATA)), ("_second_process", ["local_data"])]
-    assert 0 <= run.error_bounds_split(N_DATA) < N_DATA
+    assert submitted == [("_second_process", ["local_data"])]
     assert list(double["checks"]) == checks
     for certificate in (single, double):
         del certificate["timings"]
@@ -537,7 +536,6 @@ def test_progress_shows_the_second_process_stages(vdp_model, capsys):
     run.run_verification(str(vdp_model), settings=settings, checks=["model", "theorem2", "local_data"],
                          workers=2, show_progress=True)
     shown = capsys.readouterr().err
-    assert "second process: theorem2: error bounds of samples" in shown
     assert "second process: local_data: cells" in shown
 
 
