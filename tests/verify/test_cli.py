@@ -502,9 +502,8 @@ def test_certificate_path_in_a_missing_directory(capsys, vdp_model, tmp_path):
 
 def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_model, monkeypatch):
     """workers=2 runs grid and local_data (here: local_data) in a spawned process that loads the
-    files again, after bounding the errors of most samples for theorem2 (the last 75%); the
-    certificate (timings aside, checks in the order asked) is the single-process one, and the
-    second process was used for both."""
+    files again; the certificate (timings aside, checks in the order asked) is the
+    single-process one."""
     from verify import run
 
     submitted = []
