@@ -11,7 +11,7 @@ from tqdm import tqdm
 from coils.checkpoint import check_writable, save_checkpoint
 from coils.closed_loop import closed_loop_summary
 from coils.config import ModelConfig, TrainConfig
-from coils.data import Dataset, load_dataset, sample_dataset, save_dataset
+from coils.data import Dataset, check_dataset_writable, load_dataset, sample_dataset, save_dataset
 from coils.errors import InputError, OneLineArgumentParser
 from coils.simulate import convergence_fraction
 from coils.systems import System, get_system
@@ -56,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
     system = get_system(args.system)
     output = Path(args.output)
     check_writable(output)  # before training, so that a bad path costs nothing
+    if args.save_data:
+        check_dataset_writable(args.save_data)
     config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                          n_samples=args.n_samples, seed=args.seed, compile=not args.no_compile)
     model_config = ModelConfig(alpha=args.alpha, variant=args.variant)

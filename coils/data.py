@@ -109,7 +109,25 @@ def validate(dataset: Dataset, system: System) -> Dataset:
     return dataset
 
 
+def check_dataset_writable(path: str | Path) -> None:
+    """Raise InputError unless a dataset can be written to ``path``: an ``.npz`` name in an
+    existing folder, free or holding a dataset archive (never another file)."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise InputError(f"{path}: a dataset is written as an .npz archive; name it with .npz")
+    if not (path.parent if str(path.parent) else Path(".")).is_dir():
+        raise InputError(f"the folder of {path} does not exist")
+    if path.exists():
+        try:
+            _read_npz(path)
+        except InputError:
+            raise InputError(f"{path} exists and is not a dataset archive; not overwriting it") from None
+
+
 def save_dataset(path: str | Path, dataset: Dataset) -> None:
+    """Write ``dataset`` (x, u, xdot and its digest) to an ``.npz`` archive (see
+    :func:`check_dataset_writable`)."""
+    check_dataset_writable(path)
     np.savez(path, x=dataset.x, u=dataset.u, xdot=dataset.xdot, digest=np.array(dataset.digest))
 
 

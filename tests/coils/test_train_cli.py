@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from coils.checkpoint import load_checkpoint
+from coils.data import load_dataset
 from coils.cli import main
 
 TINY = ["--n-samples", "300", "--batch-size", "100", "--quiet"]
@@ -18,11 +19,12 @@ def _one_line_error(capsys, code: int) -> str:
 
 
 def test_no_compile_is_recorded_and_the_model_is_written(tmp_path, capsys):
-    out = tmp_path / "m.pt"
-    assert main(["--epochs", "0", "--no-compile", "-o", str(out), *TINY]) == 0
+    out, saved = tmp_path / "m.pt", tmp_path / "d.npz"
+    assert main(["--epochs", "0", "--no-compile", "-o", str(out), "--save-data", str(saved), *TINY]) == 0
     checkpoint = load_checkpoint(out)
     assert checkpoint.train_config.compile is False and checkpoint.train_config.epochs == 0
     assert checkpoint.dataset["n"] == 300 and "true_convergence_fraction" in checkpoint.metrics
+    assert load_dataset(saved, checkpoint.model.system).digest == checkpoint.dataset["digest"]
     assert "wrote" in capsys.readouterr().out
 
 
@@ -31,6 +33,18 @@ def test_refuses_to_overwrite_a_file_that_is_not_a_model(tmp_path, capsys):
     out.write_text("my notes")
     err = _one_line_error(capsys, main(["--epochs", "0", "-o", str(out), *TINY]))
     assert "not overwriting" in err and out.read_text() == "my notes"
+
+
+@pytest.mark.parametrize("name", ["notes.txt", "data.npz", "no-suffix"])
+def test_save_data_never_replaces_another_file(tmp_path, capsys, name):
+    """--save-data refuses a name without .npz (numpy would append it) and any existing file
+    that is not a dataset archive, before training."""
+    target = tmp_path / name
+    target.write_text("my notes")
+    err = _one_line_error(capsys, main(["--epochs", "0", "--save-data", str(target), "-o", str(tmp_path / "m.pt"),
+                                        *TINY]))
+    assert ("not overwriting" in err or ".npz" in err) and target.read_text() == "my notes"
+    assert not (tmp_path / "m.pt").exists()
 
 
 @pytest.mark.parametrize("problem", ["nan", "columns", "missing"])
