@@ -83,7 +83,7 @@ def check_writable(path: str | Path) -> None:
     path = Path(path)
     if path.is_dir():
         raise InputError(f"output {path} is a directory")
-    if not (path.parent if str(path.parent) else Path(".")).is_dir():
+    if not path.parent.is_dir():  # Path("m.pt").parent is Path(".")
         raise InputError(f"the folder of {path} does not exist")
     if path.exists() and not is_checkpoint(path):
         raise InputError(f"{path} exists and is not a CoILS model file; not overwriting it")

@@ -106,7 +106,7 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     basin_fraction, diverged, slow = None, None, None
     if not cells.out_of_time:  # a spent time budget makes the check inconclusive: no 10 s simulation more
         stage("grid: simulated basin")
-        starts, converged, peak_v = simulated_basin(model64, system, basin_radius, return_peak_v=True)
+        _, converged, peak_v = simulated_basin(model64, system, basin_radius, return_peak_v=True)
         basin_fraction = float(converged.mean())
         _, start_inside = region_mask(model64, system, region.level if certified else -np.inf, BASIN_GRID)
         # a certified start contradicts the certificate if its trajectory escapes or leaves {V <= c}
