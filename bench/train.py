@@ -36,9 +36,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 
@@ -63,7 +66,7 @@ class AutogradGradModel(CoILSModel):
     Everything else (controller, nominal model, projection, loss) is the library's.
     """
 
-    def lyapunov(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _lyapunov_terms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         c = self.config
         training = torch.is_grad_enabled()
         with torch.enable_grad():
@@ -73,8 +76,8 @@ class AutogradGradModel(CoILSModel):
             value = smooth_relu(g - g0, c.d) + c.eps_pd * (x_in * x_in).sum(-1)
             (grad,) = torch.autograd.grad(value.sum(), x_in, create_graph=training)
         if not training:
-            value, grad = value.detach(), grad.detach()
-        return value, grad
+            value, grad, g, g0 = value.detach(), grad.detach(), g.detach(), g0.detach()
+        return g - g0, value, grad
 
 
 class FreeGradientModel(CoILSModel):
@@ -86,11 +89,11 @@ class FreeGradientModel(CoILSModel):
     other way could give in eager mode.
     """
 
-    def lyapunov(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _lyapunov_terms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         c = self.config
         g = V_OUTPUT_SCALE * torch.tanh(self.g_v(x)[:, 0])
         g0 = V_OUTPUT_SCALE * torch.tanh(self.g_v(torch.zeros_like(x[:1]))[:, 0])
-        return smooth_relu(g - g0, c.d) + c.eps_pd * (x * x).sum(-1), 2 * c.eps_pd * x + 0.1
+        return g - g0, smooth_relu(g - g0, c.d) + c.eps_pd * (x * x).sum(-1), 2 * c.eps_pd * x + 0.1
 
 
 BASELINE_CONFIG = dict(batch_size=1000, lr=1e-3, lr_final=1e-3, grad_clip=1.0, warm_start_steps=0,
@@ -180,33 +183,43 @@ def timed_run(name: str, gradient: str, model_class: type, system: coils.System,
     return result, model
 
 
-def step_throughput(system: coils.System, train: Dataset, model_config: ModelConfig,
-                    variants: list[tuple[str, type, int, int, bool]], rounds: int, samples: int,
-                    seed: int) -> dict:
-    """Median samples/s of ``fit``'s second epoch (the library's loop, warm start off; the first
-    epoch absorbs compilation) over ``samples`` training samples for each variant ``(label,
-    model class, batch, threads, compiled)``, alternating the variants round by round so that
-    outside load hits all alike."""
-    subset = Dataset(train.x[:samples], train.u[:samples], train.xdot[:samples])
+MODEL_CLASSES = {"coils": CoILSModel, "baseline": AutogradGradModel, "free": FreeGradientModel}
+
+
+def _step_rate(spec: dict) -> float:
+    """Median samples/s of epochs 2-3 of ``fit`` (warm start off; epoch 1 absorbs compilation)
+    for one variant ``spec``, on the first ``spec["samples"]`` training samples."""
+    system = coils.get_system(spec["system"])
+    train, _ = coils.sample_dataset(system, spec["n_samples"], spec["seed"]).split(
+        TrainConfig().val_fraction, spec["seed"])
+    subset = Dataset(train.x[:spec["samples"]], train.u[:spec["samples"]], train.xdot[:spec["samples"]])
+    _train_module.TRAIN_THREADS, _train_module.COMPILE_MIN_STEPS = spec["threads"], 1
+    torch.manual_seed(spec["seed"])
+    model = MODEL_CLASSES[spec["label"]](system, ModelConfig())
+    config = TrainConfig(epochs=3, batch_size=spec["batch"], seed=spec["seed"], warm_start_steps=0,
+                         compile=spec["compiled"])
+    ends = []
+    fitted = fit(model, subset, config, lambda *_: ends.append(time.perf_counter()))
+    if fitted.compiled != spec["compiled"]:
+        raise RuntimeError(f"{spec['label']}: torch.compile failed, see the warning above")
+    return statistics.median(len(subset) / (b - a) for a, b in zip(ends, ends[1:]))
+
+
+def step_throughput(system: str, n_samples: int, variants: list[tuple[str, int, int, bool]],
+                    rounds: int, samples: int, seed: int) -> dict:
+    """Median over ``rounds`` of :func:`_step_rate` for each variant ``(label, batch, threads,
+    compiled)``. Every measurement runs in a fresh process of its own, as ``coils-train`` does
+    (sharing one process, a run's speed depended on what ran before it in that process, by up
+    to 1.5x), and the variants alternate round by round so that outside load hits all alike."""
     rates: dict = {}
-    defaults = _train_module.TRAIN_THREADS, _train_module.COMPILE_MIN_STEPS
-    _train_module.COMPILE_MIN_STEPS = 1
-    try:
-        for _ in range(rounds):
-            for label, cls, batch, threads, compiled in variants:
-                torch.manual_seed(seed)
-                model = cls(system, model_config)
-                config = TrainConfig(epochs=2, batch_size=batch, seed=seed, warm_start_steps=0,
-                                     compile=compiled)
-                _train_module.TRAIN_THREADS = threads
-                ends = []
-                fitted = fit(model, subset, config, lambda *_: ends.append(time.perf_counter()))
-                if fitted.compiled != compiled:
-                    raise RuntimeError(f"{label}: torch.compile failed, see the warning above")
-                rates.setdefault((label, batch, threads, compiled), []).append(
-                    len(subset) / (ends[1] - ends[0]))
-    finally:
-        _train_module.TRAIN_THREADS, _train_module.COMPILE_MIN_STEPS = defaults
+    for _ in range(rounds):
+        for label, batch, threads, compiled in variants:
+            spec = dict(system=system, n_samples=n_samples, seed=seed, samples=samples, label=label,
+                        batch=batch, threads=threads, compiled=compiled)
+            done = subprocess.run([sys.executable, __file__, "--step-worker", json.dumps(spec)],
+                                  check=True, capture_output=True, text=True)
+            rates.setdefault((label, batch, threads, compiled), []).append(
+                float(done.stdout.strip().splitlines()[-1]))
     return {key: statistics.median(values) for key, values in rates.items()}
 
 
@@ -288,7 +301,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="rounds of the equal-batch throughput table (0 skips it; default 7)")
     p.add_argument("--quick", action="store_true",
                    help="smoke run: N = 1e4, 2 epochs, baseline budget 10 s, 1 throughput round")
+    p.add_argument("--step-worker", metavar="SPEC", help=argparse.SUPPRESS)  # one step_throughput run
     args = p.parse_args(argv)
+    if args.step_worker:
+        print(_step_rate(json.loads(args.step_worker)))
+        return 0
     if args.quick:
         args.n_samples, args.epochs, args.budget = 10_000, 2, 10.0
         args.throughput_rounds, args.no_convergence = 1, True
@@ -331,17 +348,16 @@ def main(argv: list[str] | None = None) -> int:
         if args.throughput_rounds > 0 and not args.no_baseline:
             threads = _train_module.TRAIN_THREADS
             batches = sorted({1000, ours.batch_size})
-            variants = [(label, cls, batch, threads, compiled) for batch in batches
-                        for label, cls, compiled in (("coils", CoILSModel, True), ("coils", CoILSModel, False),
-                                                     ("baseline", AutogradGradModel, False),
-                                                     ("free", FreeGradientModel, False))]
-            variants += [("coils", CoILSModel, ours.batch_size, 2, True)] if threads != 2 else []
+            variants = [(label, batch, threads, compiled) for batch in batches
+                        for label, compiled in (("coils", True), ("coils", False), ("baseline", False),
+                                                ("free", False))]
+            variants += [("coils", ours.batch_size, 2, True)] if threads != 2 else []
             samples = min(len(train), 30_000)
-            rates = step_throughput(system, train, model_config, variants, args.throughput_rounds,
-                                    samples, args.seed)
+            rates = step_throughput(name, args.n_samples, variants, args.throughput_rounds, samples,
+                                    args.seed)
             print(f"\nstep throughput of fit, samples/s (median of {args.throughput_rounds} "
-                  f"interleaved rounds of an epoch of {samples} samples, no warm start, compilation "
-                  f"excluded; load average now {_load()})")
+                  f"interleaved rounds, each in a process of its own, of epochs of {samples} samples, "
+                  f"no warm start, compilation excluded; load average now {_load()})")
             print(f"{'batch':>6}  {'threads':>7}  {'compiled':>10}  {'eager':>10}  {'baseline':>10}  "
                   f"{'compiled/baseline':>17}  {'eager/baseline':>14}  {'free gradV/baseline':>19}")
             for batch in batches:

@@ -33,6 +33,7 @@ class Evaluation:
     """All model quantities at a batch of states ``x`` and inputs ``u``."""
 
     V: torch.Tensor          # (B,)
+    lyapunov_excess: torch.Tensor  # (B,): s(x) = g_V(x) - g_V(0), the argument of sigma in V
     grad_V: torch.Tensor     # (B, n)
     u_star: torch.Tensor     # (B, m)
     f_hat: torch.Tensor      # (B, n), at (x, u)
@@ -71,16 +72,20 @@ class CoILSModel(nn.Module):
     # --- Lyapunov function -------------------------------------------------------------
     def lyapunov(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``V(x)`` (B,) and ``gradV(x)`` (B, n), the gradient by forward-mode differentiation."""
+        return self._lyapunov_terms(x)[1:]
+
+    def _lyapunov_terms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``s(x) = g_V(x) - g_V(0)``, ``V(x) = sigma(s(x)) + eps_pd ||x||^2`` and ``gradV(x)``;
+        g_V runs once, on ``x`` and the origin together."""
         c = self.config
-        out, jac = self.g_v.forward_with_jacobian(x)
+        out, jac = self.g_v.forward_with_jacobian(torch.cat([x, x.new_zeros((1, x.shape[1]))]))
         squashed = torch.tanh(out[:, 0])
         g = V_OUTPUT_SCALE * squashed
-        grad_g = (V_OUTPUT_SCALE * (1 - squashed**2)).unsqueeze(-1) * jac[:, 0, :]
-        g0 = V_OUTPUT_SCALE * torch.tanh(self.g_v(torch.zeros_like(x[:1]))[:, 0])
-        s = g - g0
+        s = g[:-1] - g[-1]
+        grad_g = (V_OUTPUT_SCALE * (1 - squashed[:-1] ** 2)).unsqueeze(-1) * jac[:-1, 0, :]
         value = smooth_relu(s, c.d) + c.eps_pd * (x * x).sum(-1)
         grad = smooth_relu_slope(s, c.d).unsqueeze(-1) * grad_g + 2 * c.eps_pd * x
-        return value, grad
+        return s, value, grad
 
     def V(self, x: torch.Tensor) -> torch.Tensor:
         return self.lyapunov(x)[0]
@@ -124,7 +129,7 @@ class CoILSModel(nn.Module):
     # --- projected model ----------------------------------------------------------------
     def evaluate(self, x: torch.Tensor, u: torch.Tensor | None = None) -> Evaluation:
         """Everything at once; ``u=None`` evaluates the closed loop u = u*(x)."""
-        value, grad = self.lyapunov(x)
+        excess, value, grad = self._lyapunov_terms(x)
         u_star = self._u_star(x, grad)
         if u is None:
             (f_closed,) = self._f_hat_pairs(x, [u_star])
@@ -134,7 +139,7 @@ class CoILSModel(nn.Module):
         violation = (grad * f_closed).sum(-1) + self.config.alpha * value
         denominator = torch.clamp((grad * grad).sum(-1), min=self.config.eps_proj)
         correction = grad * (torch.relu(violation) / denominator).unsqueeze(-1)
-        return Evaluation(V=value, grad_V=grad, u_star=u_star, f_hat=f_at_u,
+        return Evaluation(V=value, lyapunov_excess=excess, grad_V=grad, u_star=u_star, f_hat=f_at_u,
                           f_star=f_at_u - correction, projection_active=violation > 0)
 
     def f_star(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

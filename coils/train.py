@@ -79,6 +79,15 @@ TRAIN_THREADS = 1
 #: 20 s the first time and 3 s from torch's on-disk cache, and saves about 3 ms per step.
 COMPILE_MIN_STEPS = 2000
 
+#: TorchInductor options of the compiled objective. ``cpp.use_decompose_tanh`` writes tanh as
+#: ``2 / (1 + exp(-2 z)) - 1`` (absolute error about 1e-7 in float32, like tanh's own rounding)
+#: instead of Inductor's vectorised Sleef tanh, which is 4-6 times slower on this hardware.
+#: *Measured* (one thread, float32, 2001 x 100 elements, g_f's hidden layers at batch 1000):
+#: 565 us Sleef, 126 us decomposed, 98 us ATen's eager tanh; the compiled step's two g_f tanh
+#: kernels went from 365 to 97 us each. The verifier never uses these rounded values: it bounds
+#: the exact tanh of the saved weights.
+COMPILE_OPTIONS = {"cpp.use_decompose_tanh": True}
+
 
 @contextlib.contextmanager
 def _threads(count: int | None):
@@ -158,12 +167,13 @@ def _lyapunov_excess(model: CoILSModel, x: torch.Tensor) -> torch.Tensor:
     return g[:-1] - g[-1]
 
 
-def _liveness(model: CoILSModel, x: torch.Tensor, half: torch.Tensor,
+def _liveness(excess: torch.Tensor, x: torch.Tensor, half: torch.Tensor,
               config: TrainConfig) -> torch.Tensor:
-    """``mean (relu(m q(x) - s(x)) / (m (q(x) + core)))^2``, ``q(x) = sum_i (x_i / h_i)^2``,
-    ``m = config.v_live_margin``, ``core = config.v_live_core`` (without the division for core 0)."""
+    """``mean (relu(m q(x) - s(x)) / (m (q(x) + core)))^2`` for ``excess`` = s(x) at the states
+    ``x``, ``q(x) = sum_i (x_i / h_i)^2``, ``m = config.v_live_margin``, ``core =
+    config.v_live_core`` (without the division for core 0)."""
     bowl = ((x / half) ** 2).sum(-1)
-    shortfall = torch.relu(config.v_live_margin * bowl - _lyapunov_excess(model, x))
+    shortfall = torch.relu(config.v_live_margin * bowl - excess)
     if config.v_live_core:
         shortfall = shortfall / (config.v_live_margin * (bowl + config.v_live_core))
     return (shortfall ** 2).mean()
@@ -221,17 +231,17 @@ def fit(model: CoILSModel, train: Dataset, config: TrainConfig,
 def training_objective(model: CoILSModel, x: torch.Tensor, u: torch.Tensor, xdot: torch.Tensor,
                        half: torch.Tensor, config: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """The loss of eq. (11) on a batch, and the objective minimised (plus the liveness term)."""
-    loss, _ = coils_loss(model, x, u, xdot)
+    loss, evaluation = coils_loss(model, x, u, xdot)
     if not config.v_live_weight:
         return loss, loss
-    return loss, loss + config.v_live_weight * _liveness(model, x, half, config)
+    return loss, loss + config.v_live_weight * _liveness(evaluation.lyapunov_excess, x, half, config)
 
 
 class TrainObjective:
     """:func:`training_objective`, compiled by ``torch.compile`` where that pays and works.
 
-    Compiled (TorchInductor) when ``config.compile`` and the run takes at least
-    :data:`COMPILE_MIN_STEPS` steps: fusing the many small elementwise operations of the
+    Compiled (TorchInductor, with :data:`COMPILE_OPTIONS`) when ``config.compile`` and the run
+    takes at least :data:`COMPILE_MIN_STEPS` steps: fusing the many small elementwise operations of the
     projection and of the forward-mode gradV halves the step time, but compilation itself takes
     seconds. The forward-mode gradV is what makes this possible at all: a double backward
     (``autograd.grad(create_graph=True)``) cannot be compiled. Before the first step the
@@ -250,7 +260,7 @@ class TrainObjective:
         self.compiled = False
         self.batch_size = probe[0].shape[0]
         if config.compile and steps >= COMPILE_MIN_STEPS:
-            compiled = torch.compile(training_objective)
+            compiled = torch.compile(training_objective, options=dict(COMPILE_OPTIONS))
             try:
                 compiled(model, *probe, half, config)[1].backward()
             except Exception as error:  # noqa: BLE001 - any compiler failure means: train eagerly
@@ -291,7 +301,7 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
         for batch in order.split(config.batch_size):
             others["lr"] = _learning_rate(config, step, total)
             lyapunov_group["lr"] = others["lr"] * min(1.0, step / max(config.v_warmup_steps, 1))
-            loss, objective = objective_of(*rows[batch].split(columns, 1))
+            loss, objective = objective_of(*rows.index_select(0, batch).split(columns, 1))
             optimizer.zero_grad(set_to_none=True)
             objective.backward()
             torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip, foreach=True)

@@ -131,7 +131,7 @@ def test_split_without_training_samples_is_an_input_error():
 def test_liveness_term_on_a_dead_lyapunov_function(core):
     """With g_V = 0, s(x) = g_V(x) - g_V(0) = 0 everywhere: every state falls short of the bowl
     m q(x), q = sum_i (x_i / h_i)^2, by exactly m q(x); the relative form divides by m (q + core)."""
-    from coils.train import _half_widths, _liveness
+    from coils.train import _half_widths, _lyapunov_excess, _liveness
 
     system = get_system("vanderpol")
     model = CoILSModel(system, ModelConfig(hidden_f=(4,), hidden_u=(4,), hidden_v=(4,))).double()
@@ -142,7 +142,9 @@ def test_liveness_term_on_a_dead_lyapunov_function(core):
     x = torch.tensor([[0.013, 0.0], [1.3, -1.3], [0.0, 0.0]], dtype=torch.float64)
     q = ((x / _half_widths(system, x.dtype)) ** 2).sum(-1)
     expected = ((0.5 * q) ** 2 if core == 0 else (q / (q + core)) ** 2).mean()
-    assert _liveness(model, x, _half_widths(system, x.dtype), config).item() == pytest.approx(expected.item(), rel=1e-12)
+    excess = _lyapunov_excess(model, x)
+    assert torch.equal(excess, model.evaluate(x).lyapunov_excess)
+    assert _liveness(excess, x, _half_widths(system, x.dtype), config).item() == pytest.approx(expected.item(), rel=1e-12)
     if core:  # the state at 1% of the half-width counts (0.04 of the far one), not 1e-8 of it
         assert (q[0] / (q[0] + core)) ** 2 / (q[1] / (q[1] + core)) ** 2 > 1e-3
 
@@ -164,7 +166,7 @@ def _fit_twice(monkeypatch, compile_function, data, config):
 
 def test_failed_compilation_warns_and_trains_eagerly(monkeypatch, data):
     """A compiler that fails on the probe step: a warning, then exactly the eager run."""
-    def failing_compile(function):
+    def failing_compile(function, **options):
         def compiled(*args):
             raise RuntimeError("no C++ compiler\ndetails")
         return compiled
@@ -183,21 +185,22 @@ def test_failed_compilation_warns_and_trains_eagerly(monkeypatch, data):
 def test_only_runs_of_at_least_the_minimum_steps_are_compiled(monkeypatch, data, min_steps):
     calls = []
 
-    def recording_compile(function):  # returns the eager function: only the decision is tested
-        calls.append(function)
+    def recording_compile(function, **options):  # returns the eager function: only the decision is tested
+        calls.append((function, options))
         return function
 
     monkeypatch.setattr(TRAIN_MODULE, "COMPILE_MIN_STEPS", min_steps)
     config = TrainConfig(epochs=2, **SHORT)  # 2 epochs of 2000 / 100 = 20 batches
     (fitted, _), _ = _fit_twice(monkeypatch, recording_compile, data, config)
     assert fitted.compiled is (min_steps <= 40) and len(calls) == (min_steps <= 40)
+    assert all(options == {"options": TRAIN_MODULE.COMPILE_OPTIONS} for _, options in calls)
 
 
 def test_compiled_probe_leaves_no_gradient(monkeypatch, data):
     """The probe's backward pass must not leak into the first optimizer step: a 'compiler'
     that returns the eager function gives bit-identical training, flagged as compiled."""
     monkeypatch.setattr(TRAIN_MODULE, "COMPILE_MIN_STEPS", 1)
-    (probed, model_a), (eager, model_b) = _fit_twice(monkeypatch, lambda function: function, data,
+    (probed, model_a), (eager, model_b) = _fit_twice(monkeypatch, lambda function, **options: function, data,
                                                      TrainConfig(epochs=1, **SHORT))
     assert probed.compiled is True and eager.compiled is False
     assert probed.history == eager.history
@@ -222,7 +225,7 @@ def test_a_last_partial_batch_runs_eagerly(monkeypatch, data):
     """The compiled objective sees only full batches (no second compilation for the remainder)."""
     sizes = []
 
-    def recording_compile(function):
+    def recording_compile(function, **options):
         def compiled(model, x, *args):
             sizes.append(x.shape[0])
             return function(model, x, *args)
