@@ -12,11 +12,11 @@ For each system NAME this runs, from the repository root,
     coils-verify reports/NAME/trained/model.pt --json reports/NAME/trained/certificate.json \
         --report reports/NAME/trained/report.html
     coils-refine reports/NAME/trained/model.pt --certificate reports/NAME/trained/certificate.json \
-        -o build/refine/NAME --seed SEED
+        -o build/refine/NAME
     coils-verify reports/NAME/model.pt --json reports/NAME/certificate.json --report reports/NAME/report.html
 
 (as ``python -m coils.cli``, ``python -m verify.cli`` and ``python -m verify.refine_cli``, so an
-uninstalled checkout works too; SEED from :data:`REFINE_SEEDS`), where reports/NAME/model.pt and
+uninstalled checkout works too; every seed is 0), where reports/NAME/model.pt and
 added.npz are copied from the best refinement round (every round stays in build/refine/NAME, which is not committed), then
 renders reports/index.html from the certificates. A verdict of fail or inconclusive is a result,
 not an error; a usage or input error (exit code 2) stops the script.
@@ -42,10 +42,6 @@ from verify.report import INDEX_MARK, check_output_path, render_index, write_tex
 SYSTEMS = ("vanderpol", "pendulum", "bicycle")
 QUICK = ["--epochs", "2", "--n-samples", "20000"]
 QUICK_REFINE = ["--rounds", "1", "--samples", "2000", "--epochs", "1"]
-#: coils-refine's seed (of the new samples) per system, 0 where not listed. *Measured* for the
-#: bicycle (5 rounds each): seed 0 certifies 59.7% of X, seed 1 58.5%, seed 2 61.8%; the
-#: bundled model is seed 2's, and the spread is what one refinement run can be expected to vary.
-REFINE_SEEDS = {"bicycle": 2}
 VERDICTS = {0: "pass", 1: "fail", 3: "inconclusive"}
 
 
@@ -84,7 +80,7 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
     if rounds.exists():
         shutil.rmtree(rounds)
     refine = [sys.executable, "-m", "verify.refine_cli", str(trained / "model.pt"), "--certificate",
-              str(trained / "certificate.json"), "-o", str(rounds), "--seed", str(REFINE_SEEDS.get(name, 0))]
+              str(trained / "certificate.json"), "-o", str(rounds)]
     refine += QUICK_REFINE if quick else []
     code = _run(refine, folder / "refine.log")
     if code not in VERDICTS:

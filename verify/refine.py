@@ -15,9 +15,15 @@ One round, from the best model so far and all data so far:
    ``u = u*(x) + N(0, (control_jitter u_lim)^2)`` clipped to U, labelled by the system's f;
 2. **fine-tune** (while the grid check, if required, has not passed): ``epochs`` epochs of
    the model's training objective (eq. (11) and the liveness term, :func:`coils.train.fit`) on
-   all data but a held-out tenth, at learning rate ``lr``, without warm start. Once
-   the true decrease is certified the model is kept and rounds only add data, since the
-   local-data check needs data, not a different model;
+   all data but a held-out tenth, at learning rate ``lr``, without warm start. Fine-tuning
+   all networks once the true decrease is certified breaks it again (measured on the bundled
+   pendulum: in every one of five rounds), so from then on a round **reshapes V** instead
+   (:func:`coils.reshape.reshape_lyapunov`, ``reshape_steps`` steps; 0 keeps the model and
+   only adds data): g_V alone is fine-tuned, controller and nominal model frozen, to enlarge
+   the largest sublevel set of V inside X while keeping the decrease on closed-loop samples.
+   Half of such a round's samples are those closed-loop samples: uniform over X with ``u =
+   u*(x)`` exactly (the controller does not change, so they stay on its closed loop; the pool
+   is emptied when a fine-tuning round changes the controller);
 3. **re-verify** with :func:`verify.run.run_verification` and the given verification settings
    on the round's model file, whose dataset record points at the round's samples, so
    ``coils-verify`` on any round's model reproduces its certificate. The refinement's own time
@@ -50,6 +56,7 @@ from coils.closed_loop import closed_loop_metrics
 from coils.config import TrainConfig
 from coils.data import label, load_dataset, save_dataset
 from coils.errors import InputError
+from coils.reshape import ReshapeConfig, reshape_lyapunov
 from coils.systems import System
 from coils.train import fit, residual_metrics
 from verify.certificate import AREA_TERMS, file_sha256, json_safe, read_certificate, write_certificate
@@ -72,10 +79,11 @@ class RefineSettings:
     budget_seconds: float = 900.0
     seed: int = 0
     data_only: bool = False
+    reshape_steps: int = ReshapeConfig().steps
 
     def __post_init__(self) -> None:
-        if self.rounds < 0 or self.samples_per_round < 1 or self.epochs < 1:
-            raise InputError("rounds must be >= 0, samples per round and epochs >= 1")
+        if self.rounds < 0 or self.samples_per_round < 2 or self.epochs < 1 or self.reshape_steps < 0:
+            raise InputError("rounds and reshaping steps must be >= 0, samples per round >= 2 and epochs >= 1")
         if not (self.lr > 0 and self.control_jitter >= 0 and self.budget_seconds > 0):
             raise InputError("lr and the time budget must be positive, the control jitter >= 0")
 
@@ -201,6 +209,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
             "path": history[0]["model"], "metrics": dict(checkpoint.metrics)}
     train_config = replace(checkpoint.train_config or TrainConfig(), warm_start_steps=0,
                            epochs=settings.epochs, lr=settings.lr)
+    closed_loop = None  # samples with u = u*(x) of the current controller, for reshaping V
     for index in range(1, settings.rounds + 1):
         if time.perf_counter() - start >= settings.budget_seconds:
             log(f"time budget of {settings.budget_seconds:.0f} s spent before round {index}")
@@ -208,11 +217,19 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         round_start = time.perf_counter()
         round_dir = out_dir / f"round_{index}"
         round_dir.mkdir()
+        grid_certified = best["certificate"]["checks"].get("grid", {}).get("status") == "pass"
+        fine_tune = not ("grid" in required and grid_certified)
+        reshape = grid_certified and settings.reshape_steps > 0 and not settings.data_only
         cells = guiding_cells(best["certificate"], required)
         if not len(cells):  # a failed check listed no cell: sample all of X
             cells = np.asarray([[*system_obj.x_lb, *system_obj.x_ub]], dtype=np.float64)
-        states = states_in_cells(cells, settings.samples_per_round, rng)
+        on_loop = settings.samples_per_round // 2 if reshape else 0
+        states = states_in_cells(cells, settings.samples_per_round - on_loop, rng)
         controls = closed_loop_controls(best["model"], states, settings.control_jitter, rng)
+        if reshape:
+            uniform = states_in_cells(np.asarray([[*system_obj.x_lb, *system_obj.x_ub]]), on_loop, rng)
+            states = np.concatenate([states, uniform])
+            controls = np.concatenate([controls, closed_loop_controls(best["model"], uniform, 0.0, rng)])
         if settings.data_only:
             path = round_dir / "needed_states.csv"
             _write_needed_states(path, states, controls, system_obj)
@@ -224,9 +241,22 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         added = new if added is None else added.concat(new)
         dataset = dataset.concat(new)
         save_dataset(round_dir / "added.npz", added)
-        fine_tune = not ("grid" in required and best["certificate"]["checks"]["grid"]["status"] == "pass")
         model, metrics = copy.deepcopy(best["model"]), dict(best["metrics"])
-        if fine_tune:
+        if reshape:
+            loop_samples = new.subset(np.arange(len(new) - on_loop, len(new)), "closed loop")
+            closed_loop = loop_samples if closed_loop is None else closed_loop.concat(loop_samples)
+            train_part, validation = dataset.split(train_config.val_fraction, train_config.seed + index)
+            model.train()
+            with tqdm(total=settings.reshape_steps, desc=f"round {index}: reshaping V on {len(closed_loop)} "
+                      "closed-loop samples", unit="step", file=sys.stderr, disable=not show_progress) as bar:
+                reshape_lyapunov(model, closed_loop, train_part, verify_settings.excluded_fraction * system_obj.half_width,
+                                 ReshapeConfig(steps=settings.reshape_steps, seed=settings.seed + index),
+                                 lambda: bar.update(1))
+            model.eval()
+            metrics = {"validation": residual_metrics(model, validation),
+                       "closed_loop": closed_loop_metrics(model), "compiled": False}
+        elif fine_tune:
+            closed_loop = None  # the controller changes: earlier closed-loop samples are off its loop
             round_config = replace(train_config, seed=train_config.seed + index)
             train_part, validation = dataset.split(round_config.val_fraction, round_config.seed)
             model.train()
@@ -237,7 +267,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
             metrics = {"validation": residual_metrics(model, validation),
                        "closed_loop": closed_loop_metrics(model), "compiled": fitted.compiled}
         metrics["refinement"] = {"round": index, "parent": best["path"], "samples_added": len(states),
-                                 "fine_tuned": fine_tune}
+                                 "fine_tuned": fine_tune, "reshaped": reshape}
         round_model = round_dir / "model.pt"
         save_checkpoint(round_model, model, train_config=train_config, metrics=metrics,
                         dataset={"kind": "refined", "base": base_record, "added": "added.npz",
@@ -248,7 +278,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         write_certificate(round_certificate, certificate)
         record = {"round": index, "model": str(round_model.resolve()), "certificate": str(round_certificate.resolve()),
                   "samples_added": len(states), "samples_total": len(dataset), "fine_tuned": fine_tune,
-                  "seconds": time.perf_counter() - round_start, **round_summary(certificate)}
+                  "reshaped": reshape, "seconds": time.perf_counter() - round_start, **round_summary(certificate)}
         history.append(record)
         log(_describe(index, record, len(states), len(dataset), record["seconds"]))
         if _score(certificate, required) > best["score"]:

@@ -44,6 +44,9 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"new samples per round (default {defaults.samples_per_round})")
     p.add_argument("--epochs", type=int, default=defaults.epochs, help=f"fine-tuning epochs per round (default {defaults.epochs})")
     p.add_argument("--lr", type=float, default=defaults.lr, help=f"fine-tuning learning rate (default {defaults.lr:g})")
+    p.add_argument("--reshape-steps", type=int, default=defaults.reshape_steps,
+                   help=f"steps of reshaping V in a round once the grid check passes (0: keep the model and "
+                        f"only add data; default {defaults.reshape_steps})")
     p.add_argument("--budget-minutes", type=float, default=defaults.budget_seconds / 60,
                    help=f"wall-clock budget of the whole refinement (default {defaults.budget_seconds / 60:g})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="seed of the new samples")
@@ -62,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = RefineSettings(rounds=args.rounds, samples_per_round=args.samples, epochs=args.epochs,
                                   lr=args.lr, budget_seconds=60 * args.budget_minutes, seed=args.seed,
-                                  data_only=args.data_only)
+                                  data_only=args.data_only, reshape_steps=args.reshape_steps)
         out = Path(args.out) if args.out else Path(args.model).with_suffix(".refine")
         required = args.require
         if required is None:

@@ -151,6 +151,8 @@ def test_refuses_a_certificate_of_another_model_and_a_used_directory(tiny_model,
                             "-o", str(used)]) == 2
     assert "never overwrites" in capsys.readouterr().err and (used / "keep.txt").read_text() == "mine"
     assert refine_cli.main([str(model), "--rounds", "-1", "-o", str(tmp_path / "b")]) == 2
+    assert refine_cli.main([str(model), "--reshape-steps", "-1", "-o", str(tmp_path / "c")]) == 2
+    assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
 
 
 def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny_model, tmp_path, monkeypatch):
@@ -171,3 +173,30 @@ def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny
     inside = np.all((rows[None, :, :2] >= cells[:, None, :2]) & (rows[None, :, :2] <= cells[:, None, 2:]), -1)
     assert inside.any(0).all()
     assert len(result["rounds"]) == 1 and not (tmp_path / "out" / "round_1" / "model.pt").exists()
+
+
+def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(tiny_model, tmp_path):
+    """Given a certificate whose grid check passes, the round fine-tunes g_V alone, and half its
+    samples are uniform over X with u = u*(x) exactly (the closed-loop samples V is reshaped on)."""
+    model, certificate, _ = tiny_model
+    passed = json.loads(open(certificate).read())
+    passed["checks"]["grid"] = {"status": "pass", "terms": {"certified_area_fraction": {"value": 0.1}}}
+    forged = tmp_path / "grid_passed.json"
+    forged.write_text(json.dumps(passed))
+    settings = replace(ONE_ROUND, reshape_steps=5)
+    result = refine(str(model), tmp_path / "out", certificate_path=str(forged), required=["grid", "local_data"],
+                    settings=settings, verify_settings=FAST, log=lambda line: None)
+    record = result["rounds"][1]
+    assert record["reshaped"] is True and record["fine_tuned"] is False
+    again = run_verification(record["model"], settings=FAST, checks=["grid", "local_data"])
+    assert _without_timings(json.loads(json.dumps(again))) == _without_timings(json.loads(open(record["certificate"]).read()))
+    parent, child = load_checkpoint(model).model, load_checkpoint(record["model"]).model
+    for key, value in parent.state_dict().items():
+        assert torch.equal(child.state_dict()[key], value) != key.startswith("g_v."), key
+    data = load_dataset(tmp_path / "out" / "round_1" / "added.npz", parent.system)
+    on_loop = slice(settings.samples_per_round // 2, None)
+    with torch.no_grad():
+        u_star = parent.double().u_star(torch.tensor(data.x[on_loop])).numpy()
+    assert np.array_equal(data.u[on_loop], u_star)
+    spread = data.x[on_loop]
+    assert (spread.min(0) < np.array(parent.system.x_lb) + 0.2).all() and (spread.max(0) > np.array(parent.system.x_ub) - 0.2).all()
