@@ -108,7 +108,7 @@ def reshape_lyapunov(model: CoILSModel, closed_loop: Dataset, data: Dataset, exc
     loss = torch.tensor(math.nan)
     with torch.no_grad():
         start_fit = coils_loss(model, x_data[:config.data_batch * 4], u_data[:config.data_batch * 4],
-                               xdot_data[:config.data_batch * 4])[0]
+                               xdot_data[:config.data_batch * 4])[0].clamp_min(1e-12)  # data fitted exactly
     try:
         for _ in range(config.steps):
             pick = torch.randint(0, len(x_cl), (config.states,), generator=generator)
