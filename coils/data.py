@@ -115,7 +115,7 @@ def check_dataset_writable(path: str | Path) -> None:
     path = Path(path)
     if path.suffix != ".npz":
         raise InputError(f"{path}: a dataset is written as an .npz archive; name it with .npz")
-    if not path.parent.is_dir():  # Path("m.pt").parent is Path(".")
+    if not path.parent.is_dir():  # Path("d.npz").parent is Path(".")
         raise InputError(f"the folder of {path} does not exist")
     if path.exists():
         try:

@@ -3,7 +3,7 @@
 The region the grid check certifies is the largest ``{V <= c}`` inside X on which the true V
 decreases (paper Section IV, DESIGN section 6). Training fits the dynamics and leaves the shape of
 V free: a trained V often decreases along the true closed loop almost everywhere, but its level
-sets are stretched, so the largest one inside X is small (the bundled pendulum: 49.5% of X). With
+sets are stretched, so the largest one inside X is small (the previously bundled pendulum: 49.5% of X). With
 the controller g_u and the nominal model g_f frozen -- so the true closed loop ``f(x, u*(x))``
 does not change -- this fine-tunes g_V on
 
@@ -38,6 +38,7 @@ import torch
 from coils.data import Dataset
 from coils.loss import coils_loss
 from coils.model import CoILSModel
+from coils.train import frozen_parameters
 
 
 @dataclass(frozen=True)
@@ -100,16 +101,13 @@ def reshape_lyapunov(model: CoILSModel, closed_loop: Dataset, data: Dataset, exc
     x_cl, _, xdot_cl = closed_loop.tensors(dtype)
     x_data, u_data, xdot_data = data.tensors(dtype)
     lyapunov = list(model.g_v.parameters())
-    frozen = [p for p in model.parameters() if all(p is not q for q in lyapunov)]
-    flags = [p.requires_grad for p in frozen]
-    for p in frozen:
-        p.requires_grad_(False)
+    others = [p for p in model.parameters() if all(p is not q for q in lyapunov)]
     optimizer = torch.optim.Adam(lyapunov, lr=config.lr)
     loss = torch.tensor(math.nan)
     with torch.no_grad():
         start_fit = coils_loss(model, x_data[:config.data_batch * 4], u_data[:config.data_batch * 4],
                                xdot_data[:config.data_batch * 4])[0].clamp_min(1e-12)  # data fitted exactly
-    try:
+    with frozen_parameters(others):
         for _ in range(config.steps):
             pick = torch.randint(0, len(x_cl), (config.states,), generator=generator)
             states, rates = x_cl[pick], xdot_cl[pick]
@@ -137,7 +135,4 @@ def reshape_lyapunov(model: CoILSModel, closed_loop: Dataset, data: Dataset, exc
             loss.backward()
             optimizer.step()
             progress()
-    finally:
-        for p, flag in zip(frozen, flags):
-            p.requires_grad_(flag)
     return float(loss.detach())

@@ -66,7 +66,7 @@ from coils.closed_loop import closed_loop_metrics
 from coils.config import ModelConfig, TrainConfig
 from coils.data import Dataset
 from coils.loss import coils_loss
-from coils.model import V_OUTPUT_SCALE, CoILSModel
+from coils.model import CoILSModel
 from coils.systems import System
 
 Progress = Callable[[int, int, float], None]  # (epoch, epochs, mean training loss)
@@ -142,7 +142,7 @@ def _batches(n: int, size: int, generator: torch.Generator) -> Iterator[torch.Te
 
 
 @contextlib.contextmanager
-def _frozen(parameters: list[torch.nn.Parameter], frozen: bool):
+def frozen_parameters(parameters: list[torch.nn.Parameter], frozen: bool = True):
     """Exclude ``parameters`` from autograd (and so from Adam's step) while ``frozen``."""
     flags = [p.requires_grad for p in parameters]
     if frozen:
@@ -163,8 +163,7 @@ def _half_widths(system: System, dtype: torch.dtype) -> torch.Tensor:
 
 def _lyapunov_excess(model: CoILSModel, x: torch.Tensor) -> torch.Tensor:
     """``s(x) = g_V(x) - g_V(0)`` after g_V's output ``10 tanh`` (the argument of sigma in V)."""
-    g = V_OUTPUT_SCALE * torch.tanh(model.g_v(torch.cat([x, torch.zeros_like(x[:1])]))[:, 0])
-    return g[:-1] - g[-1]
+    return model._lyapunov_terms(x)[0]
 
 
 def _liveness(excess: torch.Tensor, x: torch.Tensor, half: torch.Tensor,
@@ -198,7 +197,7 @@ def warm_start(model: CoILSModel, train: Dataset, config: TrainConfig,
     optimizer = _adam(parameters, config.lr)
     batches = _batches(len(x), config.batch_size, generator)
     objective = float("nan")
-    with _frozen(controller, True):
+    with frozen_parameters(controller):
         for _ in range(config.warm_start_steps):
             batch = next(batches)
             states = x[batch]

@@ -210,6 +210,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     train_config = replace(checkpoint.train_config or TrainConfig(), warm_start_steps=0,
                            epochs=settings.epochs, lr=settings.lr)
     closed_loop = None  # samples with u = u*(x) of the current controller, for reshaping V
+    whole_domain = np.asarray([[*system_obj.x_lb, *system_obj.x_ub]], dtype=np.float64)
     for index in range(1, settings.rounds + 1):
         if time.perf_counter() - start >= settings.budget_seconds:
             log(f"time budget of {settings.budget_seconds:.0f} s spent before round {index}")
@@ -222,12 +223,12 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         reshape = grid_certified and settings.reshape_steps > 0 and not settings.data_only
         cells = guiding_cells(best["certificate"], required)
         if not len(cells):  # a failed check listed no cell: sample all of X
-            cells = np.asarray([[*system_obj.x_lb, *system_obj.x_ub]], dtype=np.float64)
+            cells = whole_domain
         on_loop = settings.samples_per_round // 2 if reshape else 0
         states = states_in_cells(cells, settings.samples_per_round - on_loop, rng)
         controls = closed_loop_controls(best["model"], states, settings.control_jitter, rng)
         if reshape:
-            uniform = states_in_cells(np.asarray([[*system_obj.x_lb, *system_obj.x_ub]]), on_loop, rng)
+            uniform = states_in_cells(whole_domain, on_loop, rng)
             states = np.concatenate([states, uniform])
             controls = np.concatenate([controls, closed_loop_controls(best["model"], uniform, 0.0, rng)])
         if settings.data_only:
@@ -242,30 +243,28 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         dataset = dataset.concat(new)
         save_dataset(round_dir / "added.npz", added)
         model, metrics = copy.deepcopy(best["model"]), dict(best["metrics"])
-        if reshape:
-            loop_samples = new.subset(np.arange(len(new) - on_loop, len(new)), "closed loop")
-            closed_loop = loop_samples if closed_loop is None else closed_loop.concat(loop_samples)
+        if reshape or fine_tune:
             train_part, validation = dataset.split(train_config.val_fraction, train_config.seed + index)
             model.train()
-            with tqdm(total=settings.reshape_steps, desc=f"round {index}: reshaping V on {len(closed_loop)} "
-                      "closed-loop samples", unit="step", file=sys.stderr, disable=not show_progress) as bar:
-                reshape_lyapunov(model, closed_loop, train_part, verify_settings.excluded_fraction * system_obj.half_width,
-                                 ReshapeConfig(steps=settings.reshape_steps, seed=settings.seed + index),
-                                 lambda: bar.update(1))
+            if reshape:
+                loop_samples = new.subset(np.arange(len(new) - on_loop, len(new)), "closed loop")
+                closed_loop = loop_samples if closed_loop is None else closed_loop.concat(loop_samples)
+                with tqdm(total=settings.reshape_steps, desc=f"round {index}: reshaping V on {len(closed_loop)} "
+                          "closed-loop samples", unit="step", file=sys.stderr, disable=not show_progress) as bar:
+                    reshape_lyapunov(model, closed_loop, train_part,
+                                     verify_settings.excluded_fraction * system_obj.half_width,
+                                     ReshapeConfig(steps=settings.reshape_steps, seed=settings.seed + index),
+                                     lambda: bar.update(1))
+                compiled = False
+            else:
+                closed_loop = None  # the controller changes: earlier closed-loop samples are off its loop
+                round_config = replace(train_config, seed=train_config.seed + index)
+                with tqdm(total=round_config.epochs, desc=f"round {index}: fine-tuning", unit="epoch",
+                          file=sys.stderr, disable=not show_progress) as bar:
+                    compiled = fit(model, train_part, round_config, lambda epoch, epochs, loss: bar.update(1)).compiled
             model.eval()
             metrics = {"validation": residual_metrics(model, validation),
-                       "closed_loop": closed_loop_metrics(model), "compiled": False}
-        elif fine_tune:
-            closed_loop = None  # the controller changes: earlier closed-loop samples are off its loop
-            round_config = replace(train_config, seed=train_config.seed + index)
-            train_part, validation = dataset.split(round_config.val_fraction, round_config.seed)
-            model.train()
-            with tqdm(total=round_config.epochs, desc=f"round {index}: fine-tuning", unit="epoch", file=sys.stderr,
-                      disable=not show_progress) as bar:
-                fitted = fit(model, train_part, round_config, lambda epoch, epochs, loss: bar.update(1))
-            model.eval()
-            metrics = {"validation": residual_metrics(model, validation),
-                       "closed_loop": closed_loop_metrics(model), "compiled": fitted.compiled}
+                       "closed_loop": closed_loop_metrics(model), "compiled": compiled}
         metrics["refinement"] = {"round": index, "parent": best["path"], "samples_added": len(states),
                                  "fine_tuned": fine_tune, "reshaped": reshape}
         round_model = round_dir / "model.pt"

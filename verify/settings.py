@@ -56,7 +56,7 @@ class VerifySettings:
         Cell budget of the grid check.
     local_neighbours, local_initial, local_max_cells : int
         Samples used per cell, initial cells per dimension and cell budget of the local-data check.
-        *Measured* (the refined bundled models): 16,000 cells prove decrease on 87.6% / 78.6% /
+        *Measured* (the refined models bundled before V was reshaped): 16,000 cells prove decrease on 87.6% / 78.6% /
         6.1% of X (Van der Pol / pendulum / bicycle) in 29-31 s, against 65.9% / 65.6% / 1.8%
         with 8,000 cells in about 15 s.
     time_budget : float
