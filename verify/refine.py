@@ -218,8 +218,8 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         round_start = time.perf_counter()
         round_dir = out_dir / f"round_{index}"
         round_dir.mkdir()
-        grid_certified = best["certificate"]["checks"].get("grid", {}).get("status") == "pass"
-        fine_tune = not ("grid" in required and grid_certified)
+        grid_certified = "grid" in required and best["certificate"]["checks"]["grid"]["status"] == "pass"
+        fine_tune = not grid_certified
         reshape = grid_certified and settings.reshape_steps > 0 and not settings.data_only
         cells = guiding_cells(best["certificate"], required)
         if not len(cells):  # a failed check listed no cell: sample all of X

@@ -200,3 +200,17 @@ def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(ti
     assert np.array_equal(data.u[on_loop], u_star)
     spread = data.x[on_loop]
     assert (spread.min(0) < np.array(parent.system.x_lb) + 0.2).all() and (spread.max(0) > np.array(parent.system.x_ub) - 0.2).all()
+
+
+def test_a_grid_pass_that_is_not_required_does_not_stop_fine_tuning(tiny_model, tmp_path):
+    """Only a required grid check decides between fine-tuning and reshaping (the rounds verify
+    only the required checks)."""
+    model, certificate, _ = tiny_model
+    passed = json.loads(open(certificate).read())
+    passed["checks"]["grid"] = {"status": "pass", "terms": {"certified_area_fraction": {"value": 0.1}}}
+    forged = tmp_path / "grid_passed.json"
+    forged.write_text(json.dumps(passed))
+    result = refine(str(model), tmp_path / "out", certificate_path=str(forged), required=["local_data"],
+                    settings=replace(ONE_ROUND, reshape_steps=5), verify_settings=FAST, log=lambda line: None)
+    record = result["rounds"][1]
+    assert record["fine_tuned"] is True and record["reshaped"] is False
