@@ -2,8 +2,8 @@
 
 Prints one table comparing, in the same process and on the same data:
 
-* ``coils``    -- the library: ``CoILSModel`` (gradV by forward-mode differentiation in the
-  forward pass) trained by ``coils.train.fit`` with the ``TrainConfig()`` defaults;
+* ``coils``    -- the library: ``CoILSModel`` (gradV computed in the forward pass by g_V's
+  reverse sweep written out as tensor operations) trained by ``coils.train.fit`` with the ``TrainConfig()`` defaults;
 * ``baseline`` -- the straightforward implementation: the same model, but V by a plain forward
   pass of g_V and gradV by ``torch.autograd.grad(V.sum(), x, create_graph=True)`` (a double
   backward through the projection), trained by the same loop with batch 1000, a constant
@@ -322,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         data = coils.sample_dataset(system, args.n_samples, args.seed)
         train, validation = data.split(ours.val_fraction, ours.seed)
         rows = []
-        result, model = timed_run("coils", "forward-mode", CoILSModel, system, train, validation,
+        result, model = timed_run("coils", "forward pass", CoILSModel, system, train, validation,
                                   model_config, ours, args.target, None, stop_at_target=False)
         if not args.no_convergence:
             result.convergence = coils.convergence_fraction(system, model, seed=args.seed)

@@ -71,18 +71,19 @@ class CoILSModel(nn.Module):
 
     # --- Lyapunov function -------------------------------------------------------------
     def lyapunov(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``V(x)`` (B,) and ``gradV(x)`` (B, n), the gradient by forward-mode differentiation."""
+        """``V(x)`` (B,) and ``gradV(x)`` (B, n), the gradient computed in the forward pass
+        (:meth:`coils.networks.MLP.forward_with_gradient`)."""
         return self._lyapunov_terms(x)[1:]
 
     def _lyapunov_terms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``s(x) = g_V(x) - g_V(0)``, ``V(x) = sigma(s(x)) + eps_pd ||x||^2`` and ``gradV(x)``;
         g_V runs once, on ``x`` and the origin together."""
         c = self.config
-        out, jac = self.g_v.forward_with_jacobian(torch.cat([x, x.new_zeros((1, x.shape[1]))]))
-        squashed = torch.tanh(out[:, 0])
+        out, grad_out = self.g_v.forward_with_gradient(torch.cat([x, x.new_zeros((1, x.shape[1]))]))
+        squashed = torch.tanh(out)
         g = V_OUTPUT_SCALE * squashed
         s = g[:-1] - g[-1]
-        grad_g = (V_OUTPUT_SCALE * (1 - squashed[:-1] ** 2)).unsqueeze(-1) * jac[:-1, 0, :]
+        grad_g = (V_OUTPUT_SCALE * (1 - squashed[:-1] ** 2)).unsqueeze(-1) * grad_out[:-1]
         value = smooth_relu(s, c.d) + c.eps_pd * (x * x).sum(-1)
         grad = smooth_relu_slope(s, c.d).unsqueeze(-1) * grad_g + 2 * c.eps_pd * x
         return s, value, grad
@@ -109,11 +110,21 @@ class CoILSModel(nn.Module):
         """The saturated controller u*(x) (B, m); ``|u*| <= u_lim`` by construction."""
         return self._u_star(x)
 
-    def _f_hat_pairs(self, x: torch.Tensor, inputs: list[torch.Tensor]) -> list[torch.Tensor]:
-        """f_hat at (x, u) for each u in ``inputs``, sharing the equilibrium offset."""
+    def _u_star_and_origin(self, x: torch.Tensor, grad_v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """u*(x) and, for the general model, u*(0) (the input of f_hat's equilibrium offset), with
+        g_u run once on ``x`` and the origin together; the affine model's offset needs no u*(0)."""
+        if self.config.variant != "general":
+            return self._u_star(x, grad_v), None
+        both = self._u_star(torch.cat([x, torch.zeros_like(x[:1])]))
+        return both[:-1], both[-1:]
+
+    def _f_hat_pairs(self, x: torch.Tensor, inputs: list[torch.Tensor],
+                     u_origin: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """f_hat at (x, u) for each u in ``inputs``, sharing the equilibrium offset (``u_origin``:
+        u*(0) if already computed)."""
         zero = torch.zeros_like(x[:1])
         if self.config.variant == "general":
-            u0 = self._u_star(zero)
+            u0 = self._u_star(zero) if u_origin is None else u_origin
             batch = torch.cat([torch.cat([x, u], -1) for u in inputs] + [torch.cat([zero, u0], -1)])
             out = self.g_f(batch)
             offset = out[-1:]
@@ -130,12 +141,12 @@ class CoILSModel(nn.Module):
     def evaluate(self, x: torch.Tensor, u: torch.Tensor | None = None) -> Evaluation:
         """Everything at once; ``u=None`` evaluates the closed loop u = u*(x)."""
         excess, value, grad = self._lyapunov_terms(x)
-        u_star = self._u_star(x, grad)
+        u_star, u_origin = self._u_star_and_origin(x, grad)
         if u is None:
-            (f_closed,) = self._f_hat_pairs(x, [u_star])
+            (f_closed,) = self._f_hat_pairs(x, [u_star], u_origin)
             f_at_u = f_closed
         else:
-            f_at_u, f_closed = self._f_hat_pairs(x, [u, u_star])
+            f_at_u, f_closed = self._f_hat_pairs(x, [u, u_star], u_origin)
         violation = (grad * f_closed).sum(-1) + self.config.alpha * value
         denominator = torch.clamp((grad * grad).sum(-1), min=self.config.eps_proj)
         correction = grad * (torch.relu(violation) / denominator).unsqueeze(-1)

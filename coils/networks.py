@@ -1,9 +1,9 @@
-"""Fully connected networks with their input Jacobian computed in the forward pass.
+"""Fully connected networks, and a scalar network's input gradient computed in the forward pass.
 
 The Lyapunov gradient gradV enters the projection (paper eq. (9)) and so the loss. Computing it
-by forward-mode differentiation alongside the values keeps training to one first-order
-backward pass instead of a double backward through ``torch.autograd.grad(create_graph=True)``;
-for 2-3 input dimensions the forward-mode Jacobian is a few small batched matrix products.
+with ordinary tensor operations alongside the values (:meth:`MLP.forward_with_gradient`) keeps
+training to one first-order backward pass instead of a double backward through
+``torch.autograd.grad(create_graph=True)``, and lets ``torch.compile`` fuse it.
 """
 from __future__ import annotations
 
@@ -63,23 +63,24 @@ class MLP(nn.Module):
             h = self._act(layer(h))
         return self.linears[-1](h)
 
-    def forward_with_jacobian(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Values (B, out) and input Jacobians (B, out, in) by forward-mode differentiation.
+    def forward_with_gradient(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Values (B,) of a network with one output and their input gradients (B, in).
 
-        The tangents are carried as ``(B, in, width)``, so each layer maps them with one
-        matrix product ``tangents @ W^T`` over all ``B * in`` rows, the same product as the
-        values' (a ``W @ J`` with ``J`` of shape ``(B, width, in)`` would broadcast ``W`` to
-        ``B`` copies, in the forward and in the backward pass).
+        The gradient is the reverse (adjoint) sweep written out as forward operations:
+        ``a_L = W_L``, then ``a_(k-1) = (a_k * s'(z_k)) @ W_k`` down to the input, one ``(B, width)``
+        product per layer. Being made of ordinary tensor operations, it is differentiated by the
+        loss's first-order backward pass like the values. *Measured* (bench harness, Van der Pol,
+        batch 1000, compiled, one thread): 8% more training samples/s than the forward-mode
+        Jacobian it replaced, which carried ``in`` tangents, a ``(B * in, width)`` product per layer.
         """
-        h = x
-        tangents = None  # (B, in, width): d h / d x, transposed
+        if self.linears[-1].out_features != 1:
+            raise ValueError("forward_with_gradient needs a network with one output")
+        h, pre_activations = x, []
         for layer in self.linears[:-1]:
             z = layer(h)
-            slope = self._slope(z).unsqueeze(1)
-            mapped = layer.weight.T if tangents is None else tangents @ layer.weight.T
-            tangents = slope * mapped
+            pre_activations.append(z)
             h = self._act(z)
-        last = self.linears[-1]
-        if tangents is None:
-            return last(h), last.weight.expand(x.shape[0], -1, -1)
-        return last(h), (tangents @ last.weight.T).transpose(1, 2)
+        adjoint = self.linears[-1].weight  # (1, width): d output / d h
+        for layer, z in zip(reversed(self.linears[:-1]), reversed(pre_activations)):
+            adjoint = (adjoint * self._slope(z)) @ layer.weight
+        return self.linears[-1](h)[:, 0], adjoint.expand(x.shape[0], -1)

@@ -1,4 +1,4 @@
-"""Networks: the smoothed ReLU of Appendix A and the forward-mode input Jacobian."""
+"""Networks: the smoothed ReLU of Appendix A and the input gradient computed in the forward pass."""
 from __future__ import annotations
 
 import pytest
@@ -30,24 +30,39 @@ def test_smooth_relu_slope_is_its_derivative(d):
 
 @pytest.mark.parametrize("activation", ["tanh", "smooth_relu"])
 @pytest.mark.parametrize("hidden", [(), (5,), (7, 3, 4), (16, 16)])
-def test_forward_with_jacobian_matches_autograd(activation, hidden):
+def test_forward_with_gradient_matches_autograd(activation, hidden):
     torch.manual_seed(len(hidden) + (activation == "tanh"))
-    net = MLP(3, hidden, 2, activation, d=0.2).double()
-    x = torch.randn(9, 3, dtype=torch.float64)
-    values, jac = net.forward_with_jacobian(x)
-    assert values.shape == (9, 2) and jac.shape == (9, 2, 3)
-    torch.testing.assert_close(values, net(x), rtol=1e-13, atol=1e-13)
-    for b in range(x.shape[0]):
-        reference = torch.autograd.functional.jacobian(net, x[b:b + 1])[0, :, 0, :]
-        torch.testing.assert_close(jac[b], reference, rtol=1e-10, atol=1e-12)
+    net = MLP(3, hidden, 1, activation, d=0.2).double()
+    x = torch.randn(9, 3, dtype=torch.float64, requires_grad=True)
+    values, gradient = net.forward_with_gradient(x)
+    assert values.shape == (9,) and gradient.shape == (9, 3)
+    torch.testing.assert_close(values, net(x)[:, 0], rtol=1e-13, atol=1e-13)
+    (reference,) = torch.autograd.grad(net(x).sum(), x)
+    torch.testing.assert_close(gradient, reference, rtol=1e-10, atol=1e-12)
 
 
-def test_forward_with_jacobian_of_a_single_linear_layer_is_its_weight():
-    net = MLP(4, (), 3, "tanh").double()
-    x = torch.randn(5, 4, dtype=torch.float64)
-    _, jac = net.forward_with_jacobian(x)
-    for b in range(5):
-        torch.testing.assert_close(jac[b], net.linears[0].weight.detach())
+def test_forward_with_gradient_is_differentiable_like_autograds_double_backward():
+    """The loss's backward pass through the gradient equals a double backward."""
+    torch.manual_seed(0)
+    net = MLP(2, (6, 5), 1, "smooth_relu", d=0.3).double()
+    x = torch.randn(7, 2, dtype=torch.float64, requires_grad=True)
+    weights = list(net.parameters())
+    ours = torch.autograd.grad((net.forward_with_gradient(x)[1] ** 2).sum(), weights, materialize_grads=True)
+    (gradient,) = torch.autograd.grad(net(x).sum(), x, create_graph=True)
+    reference = torch.autograd.grad((gradient ** 2).sum(), weights, materialize_grads=True)
+    for a, b in zip(ours, reference):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_forward_with_gradient_of_a_single_linear_layer_is_its_weight():
+    net = MLP(4, (), 1, "tanh").double()
+    _, gradient = net.forward_with_gradient(torch.randn(5, 4, dtype=torch.float64))
+    torch.testing.assert_close(gradient, net.linears[0].weight.detach().expand(5, -1))
+
+
+def test_forward_with_gradient_needs_one_output():
+    with pytest.raises(ValueError, match="one output"):
+        MLP(2, (3,), 2, "tanh").forward_with_gradient(torch.zeros(1, 2))
 
 
 def test_unknown_activation():

@@ -236,3 +236,42 @@ def test_a_last_partial_batch_runs_eagerly(monkeypatch, data):
     (fitted, model_a), (eager, model_b) = _fit_twice(monkeypatch, recording_compile, data, config)
     assert fitted.compiled and sizes == [150] * 14  # the probe and 13 full batches
     assert fitted.history == eager.history
+
+
+def _loss(model, data):
+    x, u, xdot = data.tensors(torch.float32)
+    return ((model.f_star(x[:64], u[:64]) - xdot[:64]) ** 2).sum()
+
+
+def test_contiguous_parameters_are_views_of_the_optimised_leaves(data):
+    """Inside the block backward accumulates into the leaves' gradients and Adam on the two
+    leaves moves the model exactly as Adam on its parameters; afterwards each parameter has
+    storage of its own, keeps its values and has no gradient."""
+    torch.manual_seed(0)
+    model, reference = CoILSModel(SYSTEM, CONFIG), CoILSModel(SYSTEM, CONFIG)
+    reference.load_state_dict(model.state_dict())
+    groups = [list(model.g_u.parameters()) + list(model.g_f.parameters()), list(model.g_v.parameters())]
+    optimizer = torch.optim.Adam(reference.parameters(), lr=1e-2)
+    with TRAIN_MODULE.contiguous_parameters(groups) as leaves:
+        assert [leaf.numel() for leaf in leaves] == [sum(p.numel() for p in g) for g in groups]
+        for group, leaf in zip(groups, leaves):
+            assert all(p.untyped_storage().data_ptr() == leaf.untyped_storage().data_ptr() for p in group)
+        ours = torch.optim.Adam(leaves, lr=1e-2)
+        for _ in range(3):
+            ours.zero_grad(set_to_none=False)
+            _loss(model, data).backward()
+            optimizer.zero_grad()
+            _loss(reference, data).backward()
+            expected = [torch.cat([p.grad.reshape(-1) for p in getattr(reference, name).parameters()])
+                        for name in ("g_u", "g_f", "g_v")]
+            torch.testing.assert_close(leaves[0].grad, torch.cat(expected[:2]), rtol=0, atol=0)
+            torch.testing.assert_close(leaves[1].grad, expected[2], rtol=0, atol=0)
+            ours.step()
+            optimizer.step()
+        final = [leaf.detach().clone() for leaf in leaves]
+    for key, value in reference.state_dict().items():
+        assert torch.equal(model.state_dict()[key], value), key
+    parameters = [p for g in groups for p in g]
+    assert all(p.grad is None for p in parameters)
+    assert len({p.untyped_storage().data_ptr() for p in parameters}) == len(parameters)
+    torch.testing.assert_close(torch.cat([p.detach().reshape(-1) for p in groups[1]]), final[1], rtol=0, atol=0)
