@@ -69,9 +69,10 @@ class MLP(nn.Module):
         The gradient is the reverse (adjoint) sweep written out as forward operations:
         ``a_L = W_L``, then ``a_(k-1) = (a_k * s'(z_k)) @ W_k`` down to the input, one ``(B, width)``
         product per layer. Being made of ordinary tensor operations, it is differentiated by the
-        loss's first-order backward pass like the values. *Measured* (bench harness, Van der Pol,
-        batch 1000, compiled, one thread): 8% more training samples/s than the forward-mode
-        Jacobian it replaced, which carried ``in`` tangents, a ``(B * in, width)`` product per layer.
+        loss's first-order backward pass like the values. The forward-mode Jacobian it replaced
+        carried one tangent per input, a ``(B * in, width)`` product per layer; *measured*
+        (Van der Pol, batch 1000, compiled training steps, one thread, both versions alternating
+        in one process): 8% more samples/s with the reverse sweep.
         """
         if self.linears[-1].out_features != 1:
             raise ValueError("forward_with_gradient needs a network with one output")
