@@ -83,17 +83,17 @@ class AutogradGradModel(CoILSModel):
 class FreeGradientModel(CoILSModel):
     """Not a model: the step with the cost of gradV removed, to bound what any gradV method can save.
 
-    V by a plain forward pass of g_V (as the baseline), gradV the constant-plus-linear
-    ``2 eps_pd x + 0.1`` (no derivative of g_V at all); everything else is the library's. Its
-    samples/s over the baseline's is the largest throughput ratio that computing gradV in any
-    other way could give in eager mode.
+    V by one plain forward pass of g_V on the batch and the origin together (as the library
+    evaluates it), gradV the constant-plus-linear ``2 eps_pd x + 0.1`` (no derivative of g_V at
+    all); everything else is the library's. Its samples/s over the baseline's is the largest
+    throughput ratio that computing gradV in any other way could give in eager mode.
     """
 
     def _lyapunov_terms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         c = self.config
-        g = V_OUTPUT_SCALE * torch.tanh(self.g_v(x)[:, 0])
-        g0 = V_OUTPUT_SCALE * torch.tanh(self.g_v(torch.zeros_like(x[:1]))[:, 0])
-        return g - g0, smooth_relu(g - g0, c.d) + c.eps_pd * (x * x).sum(-1), 2 * c.eps_pd * x + 0.1
+        g = V_OUTPUT_SCALE * torch.tanh(self.g_v(torch.cat([x, x.new_zeros((1, x.shape[1]))]))[:, 0])
+        s = g[:-1] - g[-1]
+        return s, smooth_relu(s, c.d) + c.eps_pd * (x * x).sum(-1), 2 * c.eps_pd * x + 0.1
 
 
 BASELINE_CONFIG = dict(batch_size=1000, lr=1e-3, lr_final=1e-3, grad_clip=1.0, warm_start_steps=0,

@@ -15,15 +15,20 @@ One round, from the best model so far and all data so far:
    ``u = u*(x) + N(0, (control_jitter u_lim)^2)`` clipped to U, labelled by the system's f;
 2. **fine-tune** (while the grid check, if required, has not passed): ``epochs`` epochs of
    the model's training objective (eq. (11) and the liveness term, :func:`coils.train.fit`) on
-   all data but a held-out tenth, at learning rate ``lr``, without warm start. Fine-tuning
-   all networks once the true decrease is certified breaks it again (measured on the bundled
-   pendulum: in every one of five rounds), so from then on a round **reshapes V** instead
-   (:func:`coils.reshape.reshape_lyapunov`, ``reshape_steps`` steps; 0 keeps the model and
-   only adds data): g_V alone is fine-tuned, controller and nominal model frozen, to enlarge
-   the largest sublevel set of V inside X while keeping the decrease on closed-loop samples.
-   Half of such a round's samples are those closed-loop samples: uniform over X with ``u =
-   u*(x)`` exactly (the controller does not change, so they stay on its closed loop; the pool
-   is emptied when a fine-tuning round changes the controller);
+   all data but a held-out tenth, at learning rate ``lr``, without warm start; or **reshape V**
+   (:func:`coils.reshape.reshape_lyapunov`, ``reshape_steps`` steps; 0 keeps the model and only
+   adds data): g_V alone is fine-tuned, controller and nominal model frozen, to enlarge the
+   largest sublevel set of V inside X while keeping the decrease on closed-loop samples. A
+   round reshapes once the grid check passes (fine-tuning all networks then breaks the
+   certified decrease again: measured on the bundled pendulum in every one of five rounds), and
+   also right after a fine-tuning round that left it failing, so that while it fails the rounds
+   alternate. The pendulum trained by the current code is the case: five fine-tuning rounds
+   each left a refuted region of about 0.01 x 0.01 just outside the excluded ball (V there below
+   its maximum on the ball), which one reshaping round removed. Half of a reshaping round's
+   samples are closed-loop samples (``u = u*(x)`` exactly; the controller does not change, so
+   they stay on its closed loop, and the pool is emptied when a fine-tuning round changes the
+   controller): half uniform over X and half at log-uniform radii around the excluded ball
+   (:func:`states_around_origin`), where V is small and its decrease hardest to keep;
 3. **re-verify** with :func:`verify.run.run_verification` and the given verification settings
    on the round's model file, whose dataset record points at the round's samples, so
    ``coils-verify`` on any round's model reproduces its certificate. The refinement's own time
@@ -108,6 +113,16 @@ def states_in_cells(cells: np.ndarray, n: int, rng: np.random.Generator) -> np.n
     equal = rng.integers(0, len(cells), size=n - n // 2)
     box = np.concatenate([by_area, equal])
     return lo[box] + rng.uniform(size=(n, dim)) * (hi[box] - lo[box])
+
+
+def states_around_origin(system: System, inner_radius: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` states at radii log-uniform between ``inner_radius`` and X's largest half-width, in
+    uniformly random directions, clipped to X: as many samples in every ring ``[r, 2r]`` around
+    the excluded ball, where V and its decrease are smallest, as in the outermost one."""
+    directions = rng.normal(size=(n, system.state_dim))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    radii = np.exp(rng.uniform(np.log(inner_radius), np.log(system.half_width), size=(n, 1)))
+    return np.clip(radii * directions, system.x_lb, system.x_ub)
 
 
 @torch.no_grad()
@@ -210,6 +225,8 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     train_config = replace(checkpoint.train_config or TrainConfig(), warm_start_steps=0,
                            epochs=settings.epochs, lr=settings.lr)
     closed_loop = None  # samples with u = u*(x) of the current controller, for reshaping V
+    previous_fine_tuned = False
+    excluded_radius = verify_settings.excluded_fraction * system_obj.half_width
     whole_domain = np.asarray([[*system_obj.x_lb, *system_obj.x_ub]], dtype=np.float64)
     for index in range(1, settings.rounds + 1):
         if time.perf_counter() - start >= settings.budget_seconds:
@@ -219,8 +236,9 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         round_dir = out_dir / f"round_{index}"
         round_dir.mkdir()
         grid_certified = "grid" in required and best["certificate"]["checks"]["grid"]["status"] == "pass"
-        fine_tune = not grid_certified
-        reshape = grid_certified and settings.reshape_steps > 0 and not settings.data_only
+        reshape = (settings.reshape_steps > 0 and not settings.data_only
+                   and (grid_certified or (previous_fine_tuned and "grid" in required)))
+        fine_tune = not grid_certified and not reshape
         cells = guiding_cells(best["certificate"], required)
         if not len(cells):  # a failed check listed no cell: sample all of X
             cells = whole_domain
@@ -228,9 +246,11 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         states = states_in_cells(cells, settings.samples_per_round - on_loop, rng)
         controls = closed_loop_controls(best["model"], states, settings.control_jitter, rng)
         if reshape:
-            uniform = states_in_cells(whole_domain, on_loop, rng)
-            states = np.concatenate([states, uniform])
-            controls = np.concatenate([controls, closed_loop_controls(best["model"], uniform, 0.0, rng)])
+            loop_states = np.concatenate([states_in_cells(whole_domain, on_loop - on_loop // 2, rng),
+                                          states_around_origin(system_obj, excluded_radius, on_loop // 2, rng)])
+            states = np.concatenate([states, loop_states])
+            controls = np.concatenate([controls, closed_loop_controls(best["model"], loop_states, 0.0, rng)])
+        previous_fine_tuned = fine_tune
         if settings.data_only:
             path = round_dir / "needed_states.csv"
             _write_needed_states(path, states, controls, system_obj)
@@ -251,8 +271,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
                 closed_loop = loop_samples if closed_loop is None else closed_loop.concat(loop_samples)
                 with tqdm(total=settings.reshape_steps, desc=f"round {index}: reshaping V on {len(closed_loop)} "
                           "closed-loop samples", unit="step", file=sys.stderr, disable=not show_progress) as bar:
-                    reshape_lyapunov(model, closed_loop, train_part,
-                                     verify_settings.excluded_fraction * system_obj.half_width,
+                    reshape_lyapunov(model, closed_loop, train_part, excluded_radius,
                                      ReshapeConfig(steps=settings.reshape_steps, seed=settings.seed + index),
                                      lambda: bar.update(1))
                 compiled = False

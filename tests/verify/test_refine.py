@@ -17,7 +17,8 @@ from coils.data import load_dataset, sample_dataset, save_dataset
 from coils.train import train
 from verify import refine_cli
 from verify.certificate import file_sha256, write_certificate
-from verify.refine import RefineSettings, closed_loop_controls, guiding_cells, refine, states_in_cells
+from verify.refine import (RefineSettings, closed_loop_controls, guiding_cells, refine, states_around_origin,
+                           states_in_cells)
 from verify.run import run_verification
 from verify.settings import VerifySettings
 
@@ -177,7 +178,8 @@ def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny
 
 def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(tiny_model, tmp_path):
     """Given a certificate whose grid check passes, the round fine-tunes g_V alone, and half its
-    samples are uniform over X with u = u*(x) exactly (the closed-loop samples V is reshaped on)."""
+    samples have u = u*(x) exactly (the closed-loop samples V is reshaped on): half of those
+    uniform over X, half around the excluded ball."""
     model, certificate, _ = tiny_model
     passed = json.loads(open(certificate).read())
     passed["checks"]["grid"] = {"status": "pass", "terms": {"certified_area_fraction": {"value": 0.1}}}
@@ -198,8 +200,38 @@ def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(ti
     with torch.no_grad():
         u_star = parent.double().u_star(torch.tensor(data.x[on_loop])).numpy()
     assert np.array_equal(data.u[on_loop], u_star)
-    spread = data.x[on_loop]
+    spread = data.x[on_loop][:settings.samples_per_round // 4]
     assert (spread.min(0) < np.array(parent.system.x_lb) + 0.2).all() and (spread.max(0) > np.array(parent.system.x_ub) - 0.2).all()
+    near = np.linalg.norm(data.x[on_loop][settings.samples_per_round // 4:], axis=1)
+    excluded = FAST.excluded_fraction * parent.system.half_width
+    assert near.min() >= excluded and np.median(near) < np.sqrt(excluded * parent.system.half_width) * 1.5
+
+
+def test_states_around_origin_are_log_uniform_in_radius_and_inside_x():
+    system = coils.get_system("pendulum")  # X = [-4, 4]^2
+    states = states_around_origin(system, 0.2, 20_000, np.random.default_rng(0))
+    assert states.shape == (20_000, 2)
+    assert np.all(states >= system.x_lb) and np.all(states <= system.x_ub)
+    radii = np.linalg.norm(states, axis=1)
+    assert radii.min() >= 0.2 and radii.max() <= 4.0 + 1e-12
+    rings = np.histogram(np.log(radii), bins=4, range=(np.log(0.2), np.log(4.0)))[0]  # equal in log r
+    assert np.all(np.abs(rings / len(radii) - 0.25) < 0.02)
+    assert all(np.mean(np.sign(states[:, i]) > 0) == pytest.approx(0.5, abs=0.02) for i in range(2))
+
+
+def test_a_fine_tuning_round_that_leaves_the_grid_failing_is_followed_by_a_reshaping_round(tiny_model, tmp_path):
+    model, certificate, _ = tiny_model
+    failed = json.loads(open(certificate).read())
+    failed["checks"]["grid"] = {"status": "fail", "terms": {"certified_area_fraction": {"value": 0.0}},
+                                "details": {"failing_cells": [], "unknown_cells": []}}
+    forged = tmp_path / "grid_failed.json"
+    forged.write_text(json.dumps(failed))
+    result = refine(str(model), tmp_path / "out", certificate_path=str(forged), required=["grid", "local_data"],
+                    settings=replace(ONE_ROUND, rounds=2, reshape_steps=5), verify_settings=FAST,
+                    log=lambda line: None)
+    first, second = result["rounds"][1:]
+    assert first["fine_tuned"] and not first["reshaped"] and first["grid"]["status"] != "pass"
+    assert second["reshaped"] and not second["fine_tuned"]
 
 
 def test_a_grid_pass_that_is_not_required_does_not_stop_fine_tuning(tiny_model, tmp_path):
