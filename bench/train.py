@@ -365,8 +365,8 @@ def main(argv: list[str] | None = None) -> int:
                 b, f = rates[("baseline", batch, threads, False)], rates[("free", batch, threads, False)]
                 print(f"{batch:>6}  {threads:>7}  {c:>10,.0f}  {e:>10,.0f}  {b:>10,.0f}  {c / b:>16.2f}x  "
                       f"{e / b:>13.2f}x  {f / b:>18.2f}x")
-            print("(free gradV: the eager step with gradV's cost removed, FreeGradientModel: no way of "
-                  "computing gradV can beat it in eager mode)")
+            print("(free gradV: the eager step with gradV's cost removed, FreeGradientModel: it does strictly "
+                  "less work than any eager step that computes gradV, so an eager step above it is noise)")
             for batch in batches:
                 share = matrix_product_share(system, Dataset(train.x[:samples], train.u[:samples],
                                                              train.xdot[:samples]), model_config, batch, args.seed)
