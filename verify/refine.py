@@ -13,7 +13,7 @@ One round, from the best model so far and all data so far:
    (half spread by cell area, half shared equally among the cells, so that the small cells
    near the origin, where decrease is hardest, get their share), each with
    ``u = u*(x) + N(0, (control_jitter u_lim)^2)`` clipped to U, labelled by the system's f;
-2. **fine-tune** (while the grid check, if required, has not passed): ``epochs`` epochs of
+2. **fine-tune** (the grid check, if required, has not passed): ``epochs`` epochs of
    the model's training objective (eq. (11) and the liveness term, :func:`coils.train.fit`) on
    all data but a held-out tenth, at learning rate ``lr``, without warm start; or **reshape V**
    (:func:`coils.reshape.reshape_lyapunov`, ``reshape_steps`` steps; 0 keeps the model and only

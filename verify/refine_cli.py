@@ -45,8 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=defaults.epochs, help=f"fine-tuning epochs per round (default {defaults.epochs})")
     p.add_argument("--lr", type=float, default=defaults.lr, help=f"fine-tuning learning rate (default {defaults.lr:g})")
     p.add_argument("--reshape-steps", type=int, default=defaults.reshape_steps,
-                   help=f"steps of reshaping V in a round once the grid check passes (0: keep the model and "
-                        f"only add data; default {defaults.reshape_steps})")
+                   help=f"steps of reshaping V in a round once the grid check passes or after a fine-tuning round "
+                        f"that left it failing (0: keep the model and only add data; default {defaults.reshape_steps})")
     p.add_argument("--budget-minutes", type=float, default=defaults.budget_seconds / 60,
                    help=f"wall-clock budget of the whole refinement (default {defaults.budget_seconds / 60:g})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="seed of the new samples")
