@@ -234,10 +234,14 @@ def test_mlp_jet_contains_values_gradients_and_hessians(spec, seed, width, centr
 @settings(max_examples=20, deadline=None)
 @given(networks(), st.integers(0, 2**32 - 1))
 def test_jet_widths_shrink_with_the_box(spec, seed):
+    """The gradient enclosure narrows linearly once the box is small against the activation's
+    curvature scale: 1 for tanh, d for the smoothed ReLU (whose slope goes from 0 to 1 over a
+    width d, so a box of half-width 0.004 around a kink can still enclose all of [0, 1])."""
     rng = np.random.default_rng(seed)
     centre = rng.uniform(-1, 1, (1, spec.input_dim))
+    scale = spec.smooth_relu_width if spec.activation == "smooth_relu" else 1.0
     widths = []
-    for w in (0.4, 0.04, 0.004):
+    for w in (0.4 * scale, 0.04 * scale, 0.004 * scale):
         jet = mlp_jet(spec, CenteredJet.variables(centre - w, centre + w, order=2))
         widths.append(float(np.max(jet.grad.width)))
     assert widths[2] <= widths[1] <= widths[0]
