@@ -38,7 +38,7 @@ import torch
 from coils.data import Dataset
 from coils.loss import coils_loss
 from coils.model import CoILSModel
-from coils.train import frozen_parameters
+from coils.train import frozen_parameters, parameters_outside
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,7 @@ def reshape_lyapunov(model: CoILSModel, closed_loop: Dataset, data: Dataset, exc
     x_cl, _, xdot_cl = closed_loop.tensors(dtype)
     x_data, u_data, xdot_data = data.tensors(dtype)
     lyapunov = list(model.g_v.parameters())
-    others = [p for p in model.parameters() if all(p is not q for q in lyapunov)]
+    others = parameters_outside(model, lyapunov)
     optimizer = torch.optim.Adam(lyapunov, lr=config.lr)
     loss = torch.tensor(math.nan)
     with torch.no_grad():

@@ -141,6 +141,12 @@ def _batches(n: int, size: int, generator: torch.Generator) -> Iterator[torch.Te
         yield from torch.randperm(n, generator=generator).split(size)
 
 
+def parameters_outside(model: torch.nn.Module, excluded: list[torch.nn.Parameter]) -> list[torch.nn.Parameter]:
+    """``model``'s parameters, in order, except those in ``excluded``."""
+    ids = {id(p) for p in excluded}
+    return [p for p in model.parameters() if id(p) not in ids]
+
+
 @contextlib.contextmanager
 def frozen_parameters(parameters: list[torch.nn.Parameter], frozen: bool = True):
     """Exclude ``parameters`` from autograd (and so from Adam's step) while ``frozen``."""
@@ -225,9 +231,7 @@ def warm_start(model: CoILSModel, train: Dataset, config: TrainConfig,
     x, u, xdot = train.tensors(next(model.parameters()).dtype)
     half = _half_widths(model.system, x.dtype)
     controller = list(model.g_u.parameters()) if hasattr(model, "g_u") else []
-    excluded = {id(p) for p in controller}
-    parameters = [p for p in model.parameters() if id(p) not in excluded]
-    optimizer = _adam(parameters, config.lr)
+    optimizer = _adam(parameters_outside(model, controller), config.lr)
     batches = _batches(len(x), config.batch_size, generator)
     objective = float("nan")
     with frozen_parameters(controller):
@@ -320,7 +324,7 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
     columns = (x.shape[1], u.shape[1], xdot.shape[1])
     rows = torch.cat([x, u, xdot], 1)  # one gather per batch instead of three
     lyapunov = list(model.g_v.parameters())
-    others = [p for p in model.parameters() if all(p is not q for q in lyapunov)]
+    others = parameters_outside(model, lyapunov)
     steps_per_epoch = max(1, math.ceil(len(train) / config.batch_size))
     total, step, history = config.epochs * steps_per_epoch, 0, []
     probe = rows[:config.batch_size].split(columns, 1)
