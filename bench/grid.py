@@ -1,4 +1,4 @@
-"""Grid-check benchmark: the adaptive, mean-value refined ``verify.grid.check_cells`` against a
+"""Grid-check benchmark: the adaptive, mean-value refined ``verify.bounds._cells.check_cells`` against a
 fixed-grid, global-Lipschitz baseline, and the wall time of a whole ``coils-verify`` run.
 
 For each model (``reports/NAME/model.pt``, or paths given on the command line; when neither
@@ -7,14 +7,14 @@ temporary folder), both methods certify a sublevel set {V <= c} of the TRUE clos
 ``xdot = f(x, u*(x))`` outside the excluded ball (radius ``excluded_fraction`` x half-width of X,
 as in ``grid_check``):
 
-* ``adaptive`` -- ``verify.grid.check_cells``: interval jets of V and of Vdot = gradV^T f over
+* ``adaptive`` -- ``verify.bounds._cells.check_cells``: interval jets of V and of Vdot = gradV^T f over
   each cell, mean-value refined, unproven cells split in four, steered by the sampled level.
 * ``baseline`` -- a uniform k x k grid of cell centres; V and Vdot at the centres in float64
   (torch), and per-cell bounds ``V(c) +- L_V h`` and ``Vdot(c) + L_Vdot h`` with h the cell's
   half-diagonal. ``L_V = sup_X ||gradV||`` and
   ``L_Vdot = sup_X ||Hess V|| sup_X ||F|| + sup_X ||J_F|| sup_X ||gradV||`` (F the closed loop,
   J_F its Jacobian; spectral norms bounded by Frobenius norms of the interval magnitudes) come
-  from ``verify.enclosures`` on ONE box, all of X: a sound but crude global Lipschitz bound of
+  from ``verify.bounds._enclosures`` on ONE box, all of X: a sound but crude global Lipschitz bound of
   Vdot (the product rule of grad(gradV . F) = Hess V F + J_F^T gradV). The grid doubles
   (k = initial, 2 initial, ...) until its level reaches the adaptive level or the cell budget
   is spent. (Centre values are float64 evaluations, not rigorous enclosures; the bench only
@@ -64,12 +64,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from coils.checkpoint import load_checkpoint  # noqa: E402
-from verify import enclosures as enc  # noqa: E402
-from verify.extract import model_spec  # noqa: E402
-from verify.grid import DECREASE, EXCLUDED, FAIL, UNKNOWN, GridCells, certified_region, check_cells  # noqa: E402
-from verify.grid_check import region_mask, sampled_level, true_decrease_samples  # noqa: E402
-from verify.partition import grid_boxes  # noqa: E402
-from verify.settings import VerifySettings  # noqa: E402
+from verify.bounds import _enclosures as enc  # noqa: E402
+from verify.arithmetic._extract import model_spec  # noqa: E402
+from verify.bounds._cells import DECREASE, EXCLUDED, FAIL, UNKNOWN, GridCells, certified_region, check_cells  # noqa: E402
+from verify.checks._grid import region_mask, sampled_level, true_decrease_samples  # noqa: E402
+from verify.arithmetic._partition import grid_boxes  # noqa: E402
+from verify._settings import VerifySettings  # noqa: E402
 
 BUNDLED = ("vanderpol", "pendulum", "bicycle")
 
@@ -259,7 +259,7 @@ def print_table(rows: list[Row]) -> None:
 def time_verify(path: Path, time_budget: float, workers: int) -> str:
     """Wall time of ``coils-verify PATH`` with every check and ``--workers`` ``workers``."""
     out = Path(tempfile.mkdtemp(prefix="bench-grid-")) / "certificate.json"
-    command = _command("verify.cli", "coils-verify") + [str(path), "--json", str(out), "--quiet", "--time-budget",
+    command = _command("verify.commands._verify", "coils-verify") + [str(path), "--json", str(out), "--quiet", "--time-budget",
                                                         str(time_budget), "--workers", str(workers)]
     before = os.getloadavg()
     start = time.perf_counter()

@@ -3,7 +3,7 @@
 One run, for networks of the paper's shapes -- g_f 3-100-100-2 (and with three hidden layers,
 3-100-100-100-2), g_u and g_V 2-50-50-1 -- random and trained. For each network one row:
 
-* ``LipSDP``   -- :func:`verify.lipsdp.lipsdp_bound` (LipSDP-Neuron, default solver: CVXOPT
+* ``LipSDP``   -- :func:`verify.bounds._lipsdp.lipsdp_bound` (LipSDP-Neuron, default solver: CVXOPT
   above 40 LMI rows), the *certified* value (Schur complement + Rump 2006 PSD proof) and its
   wall time; ``solver`` is sqrt of the solver's own rho (unverified) and ``gap`` is
   certified / solver - 1;
@@ -12,14 +12,14 @@ One run, for networks of the paper's shapes -- g_f 3-100-100-2 (and with three h
   (``--clarabel-timeout``, 0 skips it) and an address-space limit; the solver's value and the child's
   seconds (the child's interpreter start is not counted). LMIs over 120 rows are skipped:
   clarabel needed 22 GB on the 203-row LMI (REFERENCES.md, "LipSDP");
-* ``domain``   -- :func:`verify.domain_lipschitz.domain_lipschitz_bound` on the network's box
+* ``domain``   -- :func:`verify.bounds._domain_lipschitz.domain_lipschitz_bound` on the network's box
   (X x U for g_f, X for g_u, g_V), value, seconds, boxes, converged;
-* ``spectral`` -- :func:`verify.lipsdp.spectral_product_bound`;
+* ``spectral`` -- :func:`verify.bounds._lipsdp.spectral_product_bound`;
 * ``sampled``  -- max of ``||J(x)||_2`` (:meth:`MLPSpec.jacobian`) over random points of the box
   and its corners (an estimate, a lower bound of the domain constant); ``dom/LB`` is the domain
   bound over the larger of that and the branch and bound's own sampled maximum.
 
-Then, for each model, L_f* (:func:`verify.lipschitz.projected_model_lipschitz`,
+Then, for each model, L_f* (:func:`verify.bounds._lipschitz.projected_model_lipschitz`,
 ``VerifySettings()``) beside its sampled estimates (box centres of its partition, and random
 points), with seconds. The inner radius of Theorem 2 is ``r - delta``; this benchmark uses
 ``r = 0.1 x half-width of X`` and ``delta = 0`` as a simple stand-in.
@@ -27,7 +27,7 @@ points), with seconds. The inner radius of Theorem 2 is ``r - delta``; this benc
 Random networks: weights and biases N(0, 1/fan_in), seeded; tanh hidden layers for g_f, g_u,
 smoothed ReLU (d = 0.005) for g_V; boxes of Van der Pol (X = [-1.3, 1.3]^2, U = [-5, 5]).
 Trained networks come from the model files (``coils.load_model``, ``model.double()``,
-``verify.extract.model_spec``); without ``reports/NAME/model.pt`` quick models are trained into
+``verify.arithmetic._extract.model_spec``); without ``reports/NAME/model.pt`` quick models are trained into
 ``/tmp/bench_models`` (10 epochs) and used instead.
 
 Timings on a shared machine are noisy: the load averages are printed at start and end.
@@ -67,8 +67,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from verify.lipsdp import LipSDPResult, lipsdp_bound, spectral_product_bound  # noqa: E402
-from verify.network import MLPSpec  # noqa: E402
+from verify.bounds._lipsdp import LipSDPResult, lipsdp_bound, spectral_product_bound  # noqa: E402
+from verify.arithmetic._network import MLPSpec  # noqa: E402
 
 BUNDLED_NAMES = ("vanderpol", "pendulum", "bicycle")
 FALLBACK_DIR = Path("/tmp/bench_models")
@@ -168,8 +168,8 @@ def trained_networks(label: str, path: Path):
     import torch
 
     import coils
-    from verify.extract import model_spec
-    from verify.lipschitz import xu_box
+    from verify.arithmetic._extract import model_spec
+    from verify.bounds._lipschitz import xu_box
 
     torch.set_num_threads(min(_THREADS, torch.get_num_threads()))
     model = coils.load_model(path)
@@ -237,7 +237,7 @@ def sampled_max(spec: MLPSpec, lo: np.ndarray, hi: np.ndarray, n: int, rng: np.r
 
 
 def measure(net: Network, args, run_clarabel: bool, skip_note: str, rng) -> dict:
-    from verify.domain_lipschitz import domain_lipschitz_bound
+    from verify.bounds._domain_lipschitz import domain_lipschitz_bound
 
     row = {"net": net}
     t = time.perf_counter()
@@ -261,8 +261,8 @@ def measure(net: Network, args, run_clarabel: bool, skip_note: str, rng) -> dict
 
 def fstar_sampled_random(spec, system, inner: float, n: int, rng) -> float:
     """Largest ||J_{f*}|| over n random points of {||x|| >= inner} x U (an estimate)."""
-    from verify import enclosures as enc
-    from verify.lipschitz import xu_box
+    from verify.bounds import _enclosures as enc
+    from verify.bounds._lipschitz import xu_box
 
     lo, hi = xu_box(system)
     k = spec.state_dim
@@ -385,12 +385,12 @@ def main(argv=None) -> int:
         rows.append(row)
         print(format_row(row), flush=True)
     print()
-    print("LipSDP: certified LipSDP-Neuron (verify.lipsdp, solver "
+    print("LipSDP: certified LipSDP-Neuron (verify.bounds._lipsdp, solver "
           f"{', '.join(sorted({r['sdp'].solver for r in rows}))}), s = wall time incl. certification; "
           "solver = sqrt(solver's rho), unverified; gap = certified/solver - 1.")
     print("clarabel: solver value of clarabel on the plain dense LMI (child process, s excludes interpreter "
           "start); cert/cl-1 = certified/clarabel - 1.")
-    print("domain: verify.domain_lipschitz branch and bound on the box (X x U for g_f, X for g_u/g_V; random: "
+    print("domain: verify.bounds._domain_lipschitz branch and bound on the box (X x U for g_f, X for g_u/g_V; random: "
           "Van der Pol's X = [-1.3,1.3]^2, U = [-5,5]).")
     print(f"sampled: max ||J||_2 over {args.samples} random points and the corners of the box (an estimate); "
           "dom/LB = domain / max(sampled, branch-and-bound box-centre samples).")
@@ -402,8 +402,8 @@ def main(argv=None) -> int:
     for line in targets(rows):
         print(line)
 
-    from verify.lipschitz import projected_model_lipschitz
-    from verify.settings import VerifySettings
+    from verify.bounds._lipschitz import projected_model_lipschitz
+    from verify._settings import VerifySettings
 
     print()
     print("L_f* of the projected model f* on {||x|| >= r - delta} x U, VerifySettings() "

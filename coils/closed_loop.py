@@ -24,7 +24,7 @@ from coils.systems import System
 #: Grid points over X used for the metrics (about; k per dimension with k^n <= this).
 GRID_POINTS = 40_000
 #: States closer to the origin than this many half-widths of X are left out of the Vdot share
-#: (the grid check excludes the same ball; see verify.settings.VerifySettings).
+#: (the grid check excludes the same ball; see verify._settings.VerifySettings).
 EXCLUDED_FRACTION = 0.05
 
 

@@ -25,7 +25,7 @@ does not change -- this fine-tunes g_V on
   level at which a sublevel set first touches that boundary.
 
 Nothing here is a certificate: the reshaped model is verified like any other, and
-``verify.refine`` keeps it only if its certificate is better.
+``workflows.refine._refine`` keeps it only if its certificate is better.
 """
 from __future__ import annotations
 

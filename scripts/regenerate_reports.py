@@ -15,7 +15,7 @@ For each system NAME this runs, from the repository root,
         -o build/refine/NAME
     coils-verify reports/NAME/model.pt --json reports/NAME/certificate.json --report reports/NAME/report.html
 
-(as ``python -m coils.cli``, ``python -m verify.cli`` and ``python -m verify.refine_cli``, so an
+(as ``python -m coils.cli``, ``python -m verify.commands._verify`` and ``python -m workflows.refine._cli``, so an
 uninstalled checkout works too; every seed is 0), where reports/NAME/model.pt and
 added.npz are copied from the best refinement round (every round stays in build/refine/NAME, which is not committed), then
 renders reports/index.html from the certificates. A verdict of fail or inconclusive is a result,
@@ -36,8 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coils.errors import InputError  # noqa: E402
-from verify.certificate import read_certificate  # noqa: E402
-from verify.report import INDEX_MARK, check_output_path, render_index, write_text_atomic  # noqa: E402
+from verify.certificate._certificate import read_certificate  # noqa: E402
+from verify.report._html import INDEX_MARK, check_output_path, render_index, write_text_atomic  # noqa: E402
 
 SYSTEMS = ("vanderpol", "pendulum", "bicycle")
 QUICK = ["--epochs", "2", "--n-samples", "20000"]
@@ -58,7 +58,7 @@ def _run(command: list[str], log: Path | None = None) -> int:
 
 
 def _verify(model: Path, folder: Path, name: str, checks: list[str] | None, quiet: bool) -> None:
-    command = [sys.executable, "-m", "verify.cli", str(model), "--system", name, "--json",
+    command = [sys.executable, "-m", "verify.commands._verify", str(model), "--system", name, "--json",
                str(folder / "certificate.json"), "--report", str(folder / "report.html")]
     code = _run(command + (["--checks", *checks] if checks else []) + (["--quiet"] if quiet else []))
     if code not in VERDICTS:
@@ -79,7 +79,7 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
     rounds = scratch / name
     if rounds.exists():
         shutil.rmtree(rounds)
-    refine = [sys.executable, "-m", "verify.refine_cli", str(trained / "model.pt"), "--certificate",
+    refine = [sys.executable, "-m", "workflows.refine._cli", str(trained / "model.pt"), "--certificate",
               str(trained / "certificate.json"), "-o", str(rounds)]
     refine += QUICK_REFINE if quick else []
     code = _run(refine, folder / "refine.log")
@@ -104,7 +104,7 @@ def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
     """reports/index.html from every NAME/certificate.json found under ``out`` (with the trained
     model's NAME/trained/certificate.json and the before/after figure where it exists)."""
     from coils.checkpoint import load_checkpoint
-    from verify.figures_svg import refinement_figure, svg_text
+    from verify.report._figures import refinement_figure, svg_text
 
     entries = []
     for name in systems:

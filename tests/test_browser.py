@@ -169,8 +169,8 @@ def browser(tmp_path_factory):
 
 def tiny_certificate(system, model) -> dict:
     """A certificate of ``model`` with a passed model check, a failed Theorem 2 and a passed grid."""
-    from verify.certificate import build_certificate, json_safe
-    from verify.result import Check, Term
+    from verify.certificate._certificate import build_certificate, json_safe
+    from verify.certificate._result import Check, Term
 
     checks = {
         "model": Check("model", "pass", {"V_at_origin": Term(0.0, "exact", "float64 evaluation")},
@@ -202,7 +202,7 @@ def site(tmp_path_factory):
     import torch
 
     import coils
-    from verify import report
+    from verify.report import _html as report
 
     torch.manual_seed(0)
     model = coils.CoILSModel(coils.get_system("vanderpol"),

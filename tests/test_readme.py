@@ -32,7 +32,7 @@ def _quick_start_commands() -> list[list[str]]:
 
 def _console(argv: list[str]) -> list[str]:
     """Run a console script of this package from the working tree (no install needed)."""
-    modules = {"coils-train": "coils.cli", "coils-verify": "verify.cli", "coils-figures": "coils.figures_cli"}
+    modules = {"coils-train": "coils.cli", "coils-verify": "verify.commands._verify", "coils-figures": "coils.figures_cli"}
     return [sys.executable, "-c", f"import sys; from {modules[argv[0]]} import main; sys.exit(main(sys.argv[1:]))",
             *argv[1:]]
 

@@ -16,9 +16,9 @@ import torch
 
 import coils
 from coils.data import Dataset
-from verify.data_terms import cell_centres
-from verify.extract import model_spec
-from verify.settings import VerifySettings
+from verify.bounds._data_terms import cell_centres
+from verify.arithmetic._extract import model_spec
+from verify._settings import VerifySettings
 
 TINY = dict(hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8))
 
@@ -201,7 +201,7 @@ def write_decay_file(tmp_path):
 @pytest.fixture(scope="session")
 def closed_form_checks():
     """theorem2_check of the closed form at r = 0.9 on the dense and the sparse dataset."""
-    from verify.theorem2_check import theorem2_check
+    from verify.checks._theorem2 import theorem2_check
 
     system = decay_system()
     model = zero_model(system)

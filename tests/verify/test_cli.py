@@ -1,8 +1,8 @@
-"""``coils-verify`` (verify.cli.main, in-process): exit codes, bad-input messages, certificate.
+"""``coils-verify`` (verify.commands._verify.main, in-process): exit codes, bad-input messages, certificate.
 
 Exit codes (DESIGN section 7): 0 every required check passed; 1 a required check failed;
 2 usage or input error (one clear line on stderr, no traceback); 3 inconclusive. The CLI's
-budgets are shrunk by replacing ``verify.cli.VerifySettings`` with a partial that keeps every
+budgets are shrunk by replacing ``verify.commands._verify.VerifySettings`` with a partial that keeps every
 command-line option (r, solver, time budget, seed) and sets small box and cell counts.
 """
 from __future__ import annotations
@@ -19,11 +19,11 @@ import torch
 
 import coils
 from coils.data import Dataset, save_dataset
-from verify import cli
-from verify.certificate import SCHEMA_VERSION, file_sha256
-from verify.data_terms import cell_centres
-from verify.result import KINDS, STATUSES
-from verify.settings import VerifySettings
+from verify.commands import _verify as cli
+from verify.certificate._certificate import SCHEMA_VERSION, file_sha256
+from verify.bounds._data_terms import cell_centres
+from verify.certificate._result import KINDS, STATUSES
+from verify._settings import VerifySettings
 
 N_DATA = 2000
 FAST = functools.partial(VerifySettings, density_cells=128, max_boxes=800, fstar_max_boxes=512, samples=500,
@@ -504,7 +504,7 @@ def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_mode
     """workers=2 runs grid and local_data (here: local_data) in a spawned process that loads the
     files again; the certificate (timings aside, checks in the order asked) is the
     single-process one."""
-    from verify import run
+    from verify import _certify as run
 
     submitted = []
 
@@ -529,7 +529,7 @@ def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_mode
 
 def test_progress_shows_the_second_process_stages(vdp_model, capsys):
     """With the bar shown, the second process's stages (sent through a queue) appear beside this one's."""
-    from verify import run
+    from verify import _certify as run
 
     settings = FAST(local_max_cells=200, local_initial=8)
     run.run_verification(str(vdp_model), settings=settings, checks=["model", "theorem2", "local_data"],
@@ -547,6 +547,6 @@ def test_progress_shows_the_second_process_stages(vdp_model, capsys):
     (["model", "grid", "local_data"], 1, ["model", "grid", "local_data"], []),
 ])
 def test_split_of_the_checks_between_processes(checks, workers, first, second):
-    from verify.run import split_checks
+    from verify._certify import split_checks
 
     assert split_checks(checks, workers) == (first, second)

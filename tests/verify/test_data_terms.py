@@ -14,11 +14,11 @@ from scipy.spatial import cKDTree
 
 import coils
 from coils.data import Dataset
-from verify.data_terms import cell_centres, data_density, data_error, sample_error_bounds
-from verify.enclosures import controller_bounds, projected_at_points
-from verify.extract import model_spec
-from verify.lipschitz import controller_lipschitz
-from verify.settings import VerifySettings
+from verify.bounds._data_terms import cell_centres, data_density, data_error, sample_error_bounds
+from verify.bounds._enclosures import controller_bounds, projected_at_points
+from verify.arithmetic._extract import model_spec
+from verify.bounds._lipschitz import controller_lipschitz
+from verify._settings import VerifySettings
 
 
 def u_star(model, x):

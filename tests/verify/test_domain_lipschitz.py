@@ -7,15 +7,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from verify.domain_lipschitz import (
+from verify.bounds._domain_lipschitz import (
     domain_lipschitz_bound,
     interval_spectral_norm_bound,
     taylor_jacobian_model,
     taylor_jacobian_norm_bound,
 )
-from verify.centered import CenteredJet
-from verify.interval import Interval, Jet, mlp_jet
-from verify.network import MLPSpec
+from verify.arithmetic._centered import CenteredJet
+from verify.arithmetic._interval import Interval, Jet, mlp_jet
+from verify.arithmetic._network import MLPSpec
 
 
 def _net(rng, sizes, activation="tanh"):

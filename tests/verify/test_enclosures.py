@@ -4,7 +4,7 @@ autograd derivative of the same quantity at random points of random boxes.
 The torch side is the coils model in float64 (``model.V``, ``model.grad_V``, ``model.u_star``,
 ``model.f_hat``, ``model.f_star``) and ``system.f``; derivatives are autograd Jacobians (the
 Hessian of V is the autograd Jacobian of ``model.grad_V``). Enclosures are checked with both
-plain :class:`verify.interval.Jet` variables and the centred (mean-value refined) ones.
+plain :class:`verify.arithmetic._interval.Jet` variables and the centred (mean-value refined) ones.
 """
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ import torch
 
 import coils
 from autograd_reference import value_and_jacobian
-from verify import enclosures as enc
-from verify.extract import model_spec
-from verify.interval import Jet
+from verify.bounds import _enclosures as enc
+from verify.arithmetic._extract import model_spec
+from verify.arithmetic._interval import Jet
 
 #: float64 evaluation error allowance of the torch side (a few hundred ulps of the magnitude)
 SLACK = 1e-11

@@ -27,16 +27,16 @@ import numpy as np
 import pytest
 import torch
 
-import verify.grid_check as grid_check_module
+import verify.checks._grid as grid_check_module
 from coils.simulate import rollout, true_closed_loop
 from grid_fixtures import (EPS_PD, bump_failing_point, bump_system, core_positive_radius, core_system,
                            linear_system, negate_last_layer, random_cubic_system, random_model,
                            saddle_system, stabilising_model, zero_model)
-from verify.extract import model_spec
-from verify.grid import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells
-from verify.grid_check import grid_check, region_mask, sampled_level, true_decrease_samples
-from verify.result import KINDS
-from verify.settings import VerifySettings
+from verify.arithmetic._extract import model_spec
+from verify.bounds._cells import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells
+from verify.checks._grid import grid_check, region_mask, sampled_level, true_decrease_samples
+from verify.certificate._result import KINDS
+from verify._settings import VerifySettings
 
 #: a small cell budget for grid_check (its initial grid is 32 x 32 = 1024 cells)
 GRID_SETTINGS = VerifySettings(grid_max_cells=2000)

@@ -1,4 +1,4 @@
-"""Enclosure tests of verify.interval: every enclosure must contain the exact value."""
+"""Enclosure tests of verify.arithmetic._interval: every enclosure must contain the exact value."""
 
 from fractions import Fraction
 
@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from verify import interval as iv
-from verify.centered import CenteredJet
-from verify.interval import Interval, Jet, mlp_interval, mlp_jet
-from verify.network import MLPSpec
+from verify.arithmetic import _interval as iv
+from verify.arithmetic._centered import CenteredJet
+from verify.arithmetic._interval import Interval, Jet, mlp_interval, mlp_jet
+from verify.arithmetic._network import MLPSpec
 
 mpmath = pytest.importorskip("mpmath")
 mpmath.mp.prec = 200

@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from verify.lipsdp import lipsdp_bound, spectral_product_bound
-from verify.network import MLPSpec
+from verify.bounds._lipsdp import lipsdp_bound, spectral_product_bound
+from verify.arithmetic._network import MLPSpec
 
 
 def _net(rng, sizes, activation="tanh", scale=1.0):

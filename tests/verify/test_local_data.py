@@ -13,10 +13,10 @@ import torch
 
 import coils
 from coils.data import Dataset
-from verify.data_terms import sample_error_bounds
-from verify.extract import model_spec
-from verify.local_data import SampleErrorBounds, local_data_check, local_enclosure
-from verify.settings import VerifySettings
+from verify.bounds._data_terms import sample_error_bounds
+from verify.arithmetic._extract import model_spec
+from verify.checks._local_data import SampleErrorBounds, local_data_check, local_enclosure
+from verify._settings import VerifySettings
 
 #: a wide excluded ball (0.2): there -||x||^2 beats the data's spacing with a 3000-cell budget
 LOCAL = VerifySettings(local_initial=16, local_max_cells=3000, max_boxes=800, excluded_fraction=0.2)

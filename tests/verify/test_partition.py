@@ -1,7 +1,7 @@
 """verify/partition.py: branch and bound of a supremum over a box, and the ball filter.
 
 The functions here have known maxima and sound box bounds built independently of the code
-under test (interval arithmetic of verify.interval, or a Lipschitz constant), so every claim
+under test (interval arithmetic of verify.arithmetic._interval, or a Lipschitz constant), so every claim
 of ``refine_max`` can be checked against the truth: the bound is above the function on a
 dense sample, the partition tiles the box exactly, and ``target`` decisions are correct.
 """
@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from verify.interval import Interval
-from verify.partition import bisect, grid_boxes, meets_outside_ball, refine_max
+from verify.arithmetic._interval import Interval
+from verify.arithmetic._partition import bisect, grid_boxes, meets_outside_ball, refine_max
 
 LO, HI = np.array([-1.0, -1.5]), np.array([2.0, 1.0])
 

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from verify.psd import certify_positive_definite
+from verify.arithmetic._psd import certify_positive_definite
 
 mpmath = pytest.importorskip("mpmath")
 

@@ -15,12 +15,12 @@ from coils.checkpoint import load_checkpoint, save_checkpoint
 from coils.config import ModelConfig, TrainConfig
 from coils.data import load_dataset, sample_dataset, save_dataset
 from coils.train import train
-from verify import refine_cli
-from verify.certificate import file_sha256, write_certificate
-from verify.refine import (RefineSettings, closed_loop_controls, guiding_cells, refine, states_around_origin,
+from workflows.refine import _cli as refine_cli
+from verify.certificate._certificate import file_sha256, write_certificate
+from workflows.refine._refine import (RefineSettings, closed_loop_controls, guiding_cells, refine, states_around_origin,
                            states_in_cells)
-from verify.run import run_verification
-from verify.settings import VerifySettings
+from verify._certify import run_verification
+from verify._settings import VerifySettings
 
 #: the local-data check on a coarse partition: about a second per verification
 FAST = VerifySettings(local_max_cells=300, local_initial=8)

@@ -1,6 +1,6 @@
 """The HTML certificate report (verify/report.py, verify/figures_svg.py, ``coils-verify --report``).
 
-A hand-made certificate (verify.certificate.build_certificate on Check/Term objects) checks the
+A hand-made certificate (verify.certificate._certificate.build_certificate on Check/Term objects) checks the
 content: verdict, every term name, value and kind, escaping, plain-word claims, no URL of another
 host. A real certificate of a small trained vanderpol model (tests/verify/data/) checks that a
 genuine one renders. Figures come from a tiny untrained model with small grids.
@@ -20,11 +20,12 @@ import torch
 
 import coils
 from coils.errors import InputError
-from verify import cli, report
-from verify.certificate import SCHEMA_VERSION, build_certificate, write_certificate
-from verify.figures_svg import build_figures
-from verify.result import Check, Term
-from verify.settings import VerifySettings
+from verify.commands import _verify as cli
+from verify.report import _html as report
+from verify.certificate._certificate import SCHEMA_VERSION, build_certificate, write_certificate
+from verify.report._figures import build_figures
+from verify.certificate._result import Check, Term
+from verify._settings import VerifySettings
 
 DATA = Path(__file__).with_name("data")
 EVIL = "<script>alert('x')</script>"
@@ -89,7 +90,7 @@ def hand_made_certificate(system_formula: str | None = None, method: str = "inte
 @pytest.fixture(scope="module")
 def certificate():
     """The hand-made certificate after a JSON round trip (non-finite floats as strings)."""
-    from verify.certificate import json_safe
+    from verify.certificate._certificate import json_safe
     return json.loads(json.dumps(json_safe(hand_made_certificate())))
 
 
@@ -346,7 +347,7 @@ def test_regeneration_script_writes_the_index(certificate, tmp_path, capsys):
 
 
 def test_index_shows_each_refined_system_before_and_after(certificate):
-    from verify.figures_svg import refinement_figure, svg_text
+    from verify.report._figures import refinement_figure, svg_text
 
     real = json.loads((DATA / "vanderpol_certificate.json").read_text())
     model = coils.CoILSModel(coils.get_system("vanderpol"), coils.ModelConfig(hidden_f=(4,), hidden_u=(4,), hidden_v=(4,)))

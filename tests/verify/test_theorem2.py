@@ -20,15 +20,15 @@ import torch
 
 import coils
 from autograd_reference import value_and_jacobian
-from verify.extract import model_spec
-from verify.gradient_bound import gradient_floor_partition, gradient_norm_partition
-from verify.lipschitz import controller_lipschitz, projected_model_lipschitz, true_system_lipschitz
-from verify.model_checks import model_check
-from verify.partition import meets_outside_ball
-from verify.result import KINDS, STATUSES, Check, Term
-from verify.settings import VerifySettings
-from verify.theorem2 import candidate_radii, condition
-from verify.theorem2_check import theorem2_check
+from verify.arithmetic._extract import model_spec
+from verify.bounds._gradient import gradient_floor_partition, gradient_norm_partition
+from verify.bounds._lipschitz import controller_lipschitz, projected_model_lipschitz, true_system_lipschitz
+from verify.checks._model import model_check
+from verify.arithmetic._partition import meets_outside_ball
+from verify.certificate._result import KINDS, STATUSES, Check, Term
+from verify._settings import VerifySettings
+from verify.bounds._condition import candidate_radii, condition
+from verify.checks._theorem2 import theorem2_check
 
 SQRT2 = math.sqrt(2.0)
 

@@ -1,0 +1,211 @@
+"""The ``grid`` check: sound decrease of V along the true closed loop and a region of attraction.
+
+For each cell C of a partition of X, interval jets enclose ``Vdot(x) = gradV(x)^T f(x, u*(x))``
+of the **true** system over the whole cell (mean-value refined, so the enclosure tightens
+quadratically as cells shrink), and V over the cell. A cell is
+
+* ``decrease`` when the upper bound of Vdot over C is < 0,
+* ``fail`` when the rigorous enclosure of Vdot at the cell centre is >= 0 (a counterexample),
+* ``unknown`` otherwise; unknown cells are split in four, those with the smallest lower bound of
+  V first (they limit the certified level), until none limits it or the budget is spent.
+
+Cells inside the excluded ball B (radius ``excluded_radius``) are not checked: near the
+equilibrium Vdot tends to 0 and no finite partition proves strict decrease there.
+
+Region of attraction (Khalil, *Nonlinear Systems*, Thm. 4.1 / LaSalle): let ``c_X`` be a lower
+bound of min V over the boundary of X and ``c_D`` a lower bound of V over every cell outside B
+that is not proven ``decrease``. For ``c < min(c_X, c_D)``, the connected component Omega_c of
+{V <= c} containing the origin lies inside X, and Vdot < 0 on Omega_c minus B. Hence every true
+trajectory starting in Omega_c stays in Omega_c and reaches B; if moreover ``max_B V < c``, it then
+stays in {V <= max_B V}.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from coils.model import CoILSModel
+from coils.systems import System
+from verify.bounds import _enclosures as enc
+from verify.arithmetic._extract import ModelSpec
+from verify.arithmetic._interval import round_down, round_up
+from verify.arithmetic._partition import grid_boxes
+from verify.certificate._result import Check, Term
+
+DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
+
+
+#: At most this many cells of each kind are listed in a certificate (the count of each kind is
+#: always given in full). coils-refine samples new data in the listed cells.
+LISTED_CELLS = 2000
+
+
+@dataclass(frozen=True)
+class GridCells:
+    """Final partition: boxes, V bounds, Vdot upper bounds and cell states."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    v_lo: np.ndarray
+    v_hi: np.ndarray
+    vdot_hi: np.ndarray
+    state: np.ndarray
+    on_boundary: np.ndarray
+    out_of_time: bool
+    cells_evaluated: int
+    cell_budget_spent: bool = False  # stopped by max_cells while cells were still worth splitting
+
+    @property
+    def budget_spent(self) -> bool:
+        """Whether a time or cell budget, not the partition itself, ended the refinement."""
+        return self.out_of_time or self.cell_budget_spent
+
+
+def decrease_enclosure(spec: ModelSpec, system: System, lo: np.ndarray, hi: np.ndarray):
+    """Bounds over boxes of V, of the true Vdot, and of Vdot at the box centres (rigorous)."""
+    n = spec.state_dim
+    x2 = enc.variables(lo, hi, 2)
+    v2 = enc.lyapunov(spec, x2)
+    grad = enc.components(enc.gradient(v2, n))
+    x1 = enc.first_order(x2)
+    f = enc.components(enc.true_dynamics(system, x1, enc.controller(spec, x1)))
+    vdot = grad[0] * f[0]
+    for g_i, f_i in zip(grad[1:], f[1:]):
+        vdot = vdot + g_i * f_i
+    return v2.val, vdot.val, vdot.centre.val
+
+
+def _inside_ball(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
+    """Boxes whose farthest point from the origin is within ``radius`` (rounded so as to err outward)."""
+    far = np.maximum(np.abs(lo), np.abs(hi))
+    return np.sqrt((far**2).sum(1)) * (1 + 1e-12) < radius
+
+
+def _split4(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split 2-D boxes into four (higher dimensions: into 2^n), sharing the cuts exactly."""
+    mid = 0.5 * (lo + hi)
+    n = lo.shape[1]
+    los, his = [], []
+    for corner in range(2**n):
+        pick = np.array([(corner >> j) & 1 for j in range(n)], bool)
+        los.append(np.where(pick, mid, lo))
+        his.append(np.where(pick, hi, mid))
+    return np.vstack(los), np.vstack(his)
+
+
+def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, target_level: float,
+                initial: int = 32, rel_tol: float = 0.01, min_size: float = 1e-4, max_cells: int = 200_000,
+                batch: int = 2048, deadline: float | None = None, progress=None,
+                enclosure=None, largest_first: bool = False) -> GridCells:
+    """Adaptive partition of X with every cell outside the excluded ball classified.
+
+    ``enclosure(lo, hi) -> (V, Vdot, Vdot at centres or None)`` encloses V and an upper bound
+    of the decrease over boxes; the default is the true closed loop's (:func:`decrease_enclosure`).
+
+    Refinement splits the cells that limit the certified level (boundary cells and unproven
+    cells below the sampled level, smallest lower bound of V first; cells with a proven
+    counterexample at their centre are not refined) until the level is within ``rel_tol`` of
+    ``target_level`` (the sampled level, an estimate), the sampled level shows that no region
+    can be certified, no limiting cell is larger than ``min_size`` times the width of X, or a
+    budget is spent. The estimate only steers the effort; the level is always the bound's.
+
+    With ``largest_first`` the unproven cells are split largest first instead, whatever their V,
+    until none is left or a budget is spent: this maximises the area where decrease is proven
+    (the local-data check's goal) rather than the certified level.
+    """
+    x_lb, x_ub = np.asarray(system.x_lb, float), np.asarray(system.x_ub, float)
+    lo, hi = grid_boxes(x_lb, x_ub, initial)
+    smallest = min_size * (x_ub - x_lb)
+    enclose = enclosure or (lambda a, b: decrease_enclosure(spec, system, a, b))
+
+    def evaluate(a, b):
+        out = []
+        for i in range(0, len(a), batch):
+            v, vdot, centre = enclose(a[i:i + batch], b[i:i + batch])
+            refuted = np.zeros(len(v.lo), bool) if centre is None else centre.lo[:, 0] >= 0
+            middle = 0.5 * (a[i:i + batch] + b[i:i + batch])  # a counterexample must lie outside the ball
+            refuted &= np.sqrt((middle**2).sum(1)) >= excluded_radius
+            state = np.where(vdot.hi[:, 0] < 0, DECREASE, np.where(refuted, FAIL, UNKNOWN))
+            out.append((v.lo[:, 0], v.hi[:, 0], vdot.hi[:, 0], state))
+        v_lo, v_hi, vdot_hi, state = (np.concatenate(p) for p in zip(*out))
+        state = np.where(_inside_ball(a, b, excluded_radius), EXCLUDED, state)
+        boundary = np.any((a <= x_lb) | (b >= x_ub), axis=1)
+        return v_lo, v_hi, vdot_hi, state, boundary
+
+    v_lo, v_hi, vdot_hi, state, boundary = evaluate(lo, hi)
+    evaluated, out_of_time, cell_budget_spent = len(lo), False, False
+    while True:
+        limiting = (boundary & (state != EXCLUDED)) | (state == UNKNOWN) | (state == FAIL)
+        level = float(v_lo[limiting].min()) if limiting.any() else np.inf
+        inner = float(v_hi[state == EXCLUDED].max()) if (state == EXCLUDED).any() else 0.0
+        if level >= (1 - rel_tol) * target_level or target_level <= inner:
+            break  # close enough to the sampled level, or sampling shows nothing can be certified
+        large = np.any(hi - lo > smallest, axis=1)
+        if largest_first:
+            candidates = np.flatnonzero((state == UNKNOWN) & large)
+            priority = -np.prod(hi - lo, axis=1)[candidates]
+        else:
+            candidates = np.flatnonzero(limiting & (state != FAIL) & large & (v_lo < target_level))
+            priority = v_lo[candidates]
+        if not candidates.size:
+            break
+        if evaluated >= max_cells:
+            cell_budget_spent = True
+            break
+        if deadline is not None and time.monotonic() > deadline:
+            out_of_time = True
+            break
+        take = candidates[np.argsort(priority, kind="stable")[: batch // 4]]
+        child_lo, child_hi = _split4(lo[take], hi[take])
+        c_vlo, c_vhi, c_vdot, c_state, c_boundary = evaluate(child_lo, child_hi)
+        keep = np.ones(len(lo), bool)
+        keep[take] = False
+        lo, hi = np.vstack([lo[keep], child_lo]), np.vstack([hi[keep], child_hi])
+        v_lo, v_hi = np.concatenate([v_lo[keep], c_vlo]), np.concatenate([v_hi[keep], c_vhi])
+        vdot_hi = np.concatenate([vdot_hi[keep], c_vdot])
+        state = np.concatenate([state[keep], c_state])
+        boundary = np.concatenate([boundary[keep], c_boundary])
+        evaluated += len(child_lo)
+        if progress is not None:
+            progress(len(child_lo))
+    return GridCells(lo, hi, v_lo, v_hi, vdot_hi, state, boundary, out_of_time, evaluated, cell_budget_spent)
+
+
+@dataclass(frozen=True)
+class Region:
+    """The certified sublevel set and what it rests on."""
+
+    level: float            # c: every cell meeting {V <= c} outside B is proven decreasing
+    inner_level: float      # upper bound of V over the excluded ball
+    area_lower: float       # area of cells with V_hi <= c (inside Omega_c's sublevel set)
+    limiting: str           # what bounds c: "boundary of X", "failing cell", "unproven cell"
+
+
+def certified_region(cells: GridCells, excluded_radius: float) -> Region:
+    """Largest certified level c and a sound lower bound of the area of {V <= c}."""
+    boundary_level = cells.v_lo[cells.on_boundary & (cells.state != EXCLUDED)]
+    c_x = float(boundary_level.min()) if boundary_level.size else np.inf
+    fail = cells.v_lo[cells.state == FAIL]
+    unknown = cells.v_lo[cells.state == UNKNOWN]
+    c_f = float(fail.min()) if fail.size else np.inf
+    c_u = float(unknown.min()) if unknown.size else np.inf
+    level = float(round_down(min(c_x, c_f, c_u)))
+    limiting = ["boundary of X", "failing cell", "unproven cell"][int(np.argmin([c_x, c_f, c_u]))]
+    inner = cells.v_hi[cells.state == EXCLUDED]
+    inner_level = float(round_up(inner.max())) if inner.size else 0.0
+    area = np.prod(cells.hi - cells.lo, axis=1)
+    inside = cells.v_hi <= level
+    return Region(level, inner_level, float(area[inside].sum()), limiting)
+
+
+def listed_cells(cells: GridCells, mask: np.ndarray, largest_first: bool = False) -> list[list[float]]:
+    """The cells selected by ``mask`` as ``[*lo, *hi]`` rows, at most :data:`LISTED_CELLS` of
+    them: lowest lower bound of V first (the cells that limit a certified level), or with
+    ``largest_first`` largest area first (the cells that hold most of the unproven area)."""
+    index = np.flatnonzero(mask)
+    key = -np.prod(cells.hi - cells.lo, axis=1)[index] if largest_first else cells.v_lo[index]
+    index = index[np.argsort(key, kind="stable")][:LISTED_CELLS]
+    return np.hstack([cells.lo[index], cells.hi[index]]).tolist()

@@ -1,0 +1,62 @@
+"""The sufficient condition of Theorem 2 (Min, Richards, Azizan 2023).
+
+If ``(L_f + L_f*) delta + e < alpha eps_pd r^2 / M_r`` then every true trajectory from X reaches
+the ball N_r. ``L_f*`` is needed on {||x|| >= r - delta} x U and ``M_r`` on X minus N_r, so both
+shrink as r grows; the condition is checked at the requested r and at log-spaced radii up to
+the half-width of X to find r_star, the smallest tried radius for which it holds.
+
+The left side is an upper bound when every term is an upper bound (or exact); the right side is
+then a lower bound, since M_r enters as an upper bound. The check passes only then; with a
+stated assumption or an estimate among the terms it can at best be inconclusive.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from verify.arithmetic._interval import round_down, round_up
+from verify.certificate._result import Term
+
+SOUND_KINDS = ("upper_bound", "exact")
+
+
+@dataclass(frozen=True)
+class ConditionResult:
+    """LHS, RHS, whether it holds, and whether the terms allow a proof."""
+
+    lhs: Term
+    rhs: Term
+    holds: bool
+    sound: bool
+    missing: tuple[str, ...] = ()
+
+    @property
+    def ratio(self) -> float:
+        return self.lhs.value / self.rhs.value if self.rhs.value else math.inf
+
+
+def condition(L_f: Term, L_f_star: Term, delta: Term, e: Term, M_r: Term,
+              alpha: float, eps_pd: float, r: float) -> ConditionResult:
+    """Evaluate Theorem 2's condition with outward rounding."""
+    terms = (L_f, L_f_star, delta, e, M_r)
+    if any(t.value is None for t in terms):
+        missing = [name for name, t in zip(("L_f", "L_f*", "delta", "e", "M_r"), terms) if t.value is None]
+        nan = Term(math.inf, "estimate", f"not computable: {', '.join(missing)} unavailable")
+        return ConditionResult(nan, Term(0.0, "estimate", nan.method), False, False, tuple(missing))
+    sound = all(t.kind in SOUND_KINDS for t in terms)
+    lhs = float(round_up(round_up(round_up(L_f.value + L_f_star.value) * delta.value) + e.value))
+    rhs = float(round_down(round_down(alpha * eps_pd * r * r) / M_r.value)) if M_r.value > 0 else math.inf
+    kind_l = "upper_bound" if sound else "estimate"
+    kind_r = "lower_bound" if sound else "estimate"
+    return ConditionResult(
+        Term(lhs, kind_l, "(L_f + L_f*) delta + e, rounded up"),
+        Term(rhs, kind_r, f"alpha eps_pd r^2 / M_r at r = {r:.4g}, rounded down"),
+        holds=lhs < rhs, sound=sound)
+
+
+def candidate_radii(r: float, half_width: float, count: int) -> np.ndarray:
+    """Log-spaced radii from r / 10 to the half-width of X, including r itself."""
+    low = max(min(r / 10, half_width / 100), 1e-6)
+    return np.unique(np.concatenate([np.geomspace(low, half_width, count), [r]]))

@@ -1,0 +1,132 @@
+"""The data terms of Theorem 2: the density delta and the data error e.
+
+* ``delta = sup_{x in X} dist((x, u*(x)), D)``: how far the closed loop strays from the data.
+  Upper bound: on a grid of cells covering X, for x in a cell with centre c and half-diagonal
+  rho, ``||(x, u*(x)) - (c, u*(c))|| <= rho sqrt(1 + L_u^2)`` (L_u a Lipschitz bound of u* on X),
+  so by the triangle inequality ``dist((x, u*(x)), D) <= dist((c, u*(c)), D) + rho sqrt(1 + L_u^2)``.
+* ``e = max_i ||f(y_i, v_i) - f*(y_i, v_i)||`` over the dataset (the paper's e; not an MSE):
+  a finite maximum, bounded above by enclosing f* at each sample in interval arithmetic (a
+  float64 evaluation alone carries no bound of its rounding error).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from verify.bounds import _enclosures as enc
+from verify.arithmetic._extract import ModelSpec
+from verify.arithmetic._interval import Interval, round_up
+from verify.certificate._result import Term
+
+#: relative allowance for the rounding of a float64 Euclidean distance in a few dimensions
+#: (at most (n + 2) unit roundoffs, n <= 10 here; 1e-12 covers it with room to spare)
+DISTANCE_ROUNDING = 1e-12
+
+#: samples per interval evaluation in :func:`sample_error_bounds` (fastest on this machine)
+ERROR_BOUND_BATCH = 1000
+
+Enclosure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class DensityResult:
+    """delta (upper bound), its grid part (estimate), the inflation, and where it peaks."""
+
+    delta: Term
+    grid_max: Term
+    inflation: float
+    worst_state: tuple[float, ...]
+    cells_per_dim: int
+    n_data_in_domain: int
+
+
+def cell_centres(x_lb: np.ndarray, x_ub: np.ndarray, cells_per_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Centres of a regular grid of ``cells_per_dim**n`` cells covering the box, and the cell size."""
+    x_lb, x_ub = np.asarray(x_lb, float), np.asarray(x_ub, float)
+    size = (x_ub - x_lb) / cells_per_dim
+    axes = [lo + size_j * (np.arange(cells_per_dim) + 0.5) for lo, size_j in zip(x_lb, size)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(x_lb)), size
+
+
+def data_density(x_lb, x_ub, u_lim, data_x: np.ndarray, data_u: np.ndarray,
+                 u_star_enclosure: Enclosure, u_lipschitz: float, cells_per_dim: int = 256
+                 ) -> DensityResult:
+    """Upper bound of delta on X (Theorem 2), from a grid and a Lipschitz bound of u*.
+
+    Parameters
+    ----------
+    u_star_enclosure : callable
+        Maps states (B, n) to rigorous bounds (lo, hi) of u* at those points.
+    u_lipschitz : float
+        Upper bound of the Lipschitz constant of u* on X (for the inflation term).
+
+    Only samples in X x U enter: the proof moves along the segment between (x, u*(x)) and the
+    nearest sample, and its Lipschitz constants are bounded on X x U only.
+    """
+    x_lb, x_ub, u_lim = (np.asarray(a, float) for a in (x_lb, x_ub, u_lim))
+    inside = (np.all((data_x >= x_lb) & (data_x <= x_ub), axis=1)
+              & np.all(np.abs(data_u) <= u_lim, axis=1))
+    if not inside.any():
+        return DensityResult(Term(np.inf, "upper_bound", "no data inside X x U"), Term(None, "estimate", "none"),
+                             np.inf, tuple(x_lb), cells_per_dim, 0)
+    tree = cKDTree(np.hstack([data_x[inside], data_u[inside]]))
+    centres, size = cell_centres(x_lb, x_ub, cells_per_dim)
+    lo, hi = u_star_enclosure(centres)
+    mid = 0.5 * (lo + hi)
+    radius = 0.5 * np.sqrt(((hi - lo) ** 2).sum(-1))  # >= ||u*(c) - mid||
+    distance, _ = tree.query(np.hstack([centres, mid]))
+    upper_at_centre = (distance + radius) * (1 + DISTANCE_ROUNDING)
+    half_diagonal = 0.5 * float(np.sqrt((size**2).sum()))
+    inflation = float(np.nextafter(half_diagonal * np.sqrt(1 + u_lipschitz**2) * (1 + DISTANCE_ROUNDING), np.inf))
+    worst = int(np.argmax(upper_at_centre))
+    value = float(np.nextafter(upper_at_centre[worst] + inflation, np.inf))
+    method = (f"KD-tree distance from (c, u*(c)) at {cells_per_dim}^{len(x_lb)} cell centres to the data in "
+              f"X x U, plus half-diagonal {half_diagonal:.3g} x sqrt(1 + L_u^2), L_u = {u_lipschitz:.4g}")
+    return DensityResult(
+        delta=Term(value, "upper_bound", method),
+        grid_max=Term(float(distance.max()), "estimate", "largest distance at the grid centres (a lower estimate of delta)"),
+        inflation=inflation, worst_state=tuple(float(v) for v in centres[worst]),
+        cells_per_dim=cells_per_dim, n_data_in_domain=int(inside.sum()))
+
+
+def sample_error_bounds(spec: ModelSpec, x: np.ndarray, u: np.ndarray, xdot: np.ndarray,
+                        batch: int = ERROR_BOUND_BATCH) -> np.ndarray:
+    """Upper bounds of ``||xdot_i - f*(x_i, u_i)||`` at every sample (B,).
+
+    f* is enclosed at each sample by interval arithmetic (:func:`verify.bounds._enclosures.projected_at_points`),
+    and the difference, squares, sum and square root are taken in outward-rounded intervals, so
+    each bound holds for the exact f*, not only for its float64 evaluation.
+    """
+    bounds = np.empty(len(x))
+    for start in range(0, len(x), batch):
+        part = slice(start, start + batch)
+        f_star = enc.projected_at_points(spec, x[part], u[part])
+        gap = Interval(np.asarray(xdot[part], np.float64)) - f_star
+        bounds[part] = round_up(np.sqrt(gap.square().sum(axis=1).hi))  # sqrt is correctly rounded
+    return bounds
+
+
+@dataclass(frozen=True)
+class DataErrorResult:
+    """e (upper bound), the 99th percentile of the samples' bounds (for scale), the worst sample."""
+
+    e: Term
+    p99: Term
+    worst_index: int
+    worst_sample: tuple[float, ...]
+
+
+def data_error(bounds: np.ndarray, x: np.ndarray, u: np.ndarray) -> DataErrorResult:
+    """``e = max_i ||xdot_i - f*(y_i, v_i)||`` (Theorem 2) from sound upper bounds at the samples
+    (:func:`sample_error_bounds`)."""
+    worst = int(np.argmax(bounds))
+    return DataErrorResult(
+        e=Term(float(bounds[worst]), "upper_bound",
+               f"maximum over the {len(bounds)} samples of ||xdot - f*(x, u)||, f* enclosed by interval "
+               "arithmetic at each sample"),
+        p99=Term(float(np.quantile(bounds, 0.99)), "estimate",
+                 "99th percentile of the samples' errors (for scale; not the theorem's e)"),
+        worst_index=worst, worst_sample=tuple(float(v) for v in np.concatenate([x[worst], u[worst]])))

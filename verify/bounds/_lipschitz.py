@@ -1,0 +1,112 @@
+"""Lipschitz constants on the domain: of the true f (L_f), of f* (L_f*), of u* (L_u).
+
+Every bound is the maximum, over boxes covering the region, of an upper bound of the spectral
+norm of the Jacobian enclosure on the box (mean-value refined interval jets; for the non-smooth
+ReLU and eps_proj floor of f*, Clarke generalised Jacobians, Clarke 1983 Thm. 2.6.5). Since a
+function whose (generalised) Jacobian norm is at most L on a convex set is L-Lipschitz there,
+these are upper bounds of the joint Lipschitz constants in (x, u) (DESIGN section 6). The
+sampled maximum of the Jacobian norm at the box centres is reported beside each bound as a
+lower estimate, so the looseness is visible.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from coils.systems import System
+from verify.bounds import _enclosures as enc
+from verify.arithmetic._extract import ModelSpec
+from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
+from verify.arithmetic._partition import Partition, meets_outside_ball, refine_max
+from verify.certificate._result import Term
+
+JacobianFn = Callable[[object, object], object]
+
+
+@dataclass(frozen=True)
+class LipschitzResult:
+    """A Lipschitz bound, the sampled lower estimate, and the partition that produced them."""
+
+    bound: Term
+    sampled: Term
+    partition: Partition | None
+
+
+def _jacobian_norm_max(jacobian: Callable, lo, hi, *, order: int, relevant=None, settings,
+                       max_boxes: int | None = None, deadline=None, progress=None) -> Partition:
+    def bound(box_lo, box_hi):
+        return interval_spectral_norm_bound(jacobian(enc.variables(box_lo, box_hi, order)).grad)
+
+    def sample(points):
+        grads = jacobian(enc.point_jet(points, order)).grad.mid
+        return np.linalg.norm(grads, ord=2, axis=(-2, -1))
+
+    return refine_max(bound, sample, lo, hi, relevant=relevant, rel_tol=settings.lipschitz_rel_tol,
+                      max_boxes=max_boxes or settings.max_boxes, deadline=deadline, progress=progress)
+
+
+def _result(partition: Partition, mask, what: str) -> LipschitzResult:
+    status = "converged" if partition.converged else ("time budget spent" if partition.out_of_time else "box budget spent")
+    method = (f"max over {len(partition.lo)} boxes of the spectral-norm bound of the interval Jacobian of {what} "
+              f"(mean-value refined jets, branch and bound, {status})")
+    return LipschitzResult(Term(partition.upper_bound(mask), "upper_bound", method),
+                           Term(partition.lower_estimate(mask), "estimate",
+                                "largest Jacobian norm sampled at box centres (a lower estimate)"),
+                           partition)
+
+
+def xu_box(system: System) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of X x U."""
+    return (np.concatenate([system.x_lb, -np.asarray(system.u_lim)]),
+            np.concatenate([system.x_ub, system.u_lim]))
+
+
+def true_system_lipschitz(system: System, settings, deadline=None, progress=None) -> LipschitzResult:
+    """L_f on X x U: sound for systems in component form, else the user's assumption or an estimate."""
+    if system.rhs is None:
+        if system.lipschitz_bound is not None:
+            return LipschitzResult(Term(system.lipschitz_bound, "assumption", "stated by the user's system file"),
+                                   Term(None, "estimate", "not sampled"), None)
+        return LipschitzResult(Term(None, "estimate", "no component form and no stated bound: L_f unknown"),
+                               Term(None, "estimate", "not sampled"), None)
+    n = system.state_dim
+
+    def jacobian(z):
+        x, u = enc.stack(enc.components(z)[:n]), enc.stack(enc.components(z)[n:])
+        return enc.true_dynamics(system, x, u)
+
+    lo, hi = xu_box(system)
+    partition = _jacobian_norm_max(jacobian, lo, hi, order=1, settings=settings, deadline=deadline, progress=progress)
+    return _result(partition, None, "the true f over X x U")
+
+
+def projected_model_lipschitz(spec: ModelSpec, system: System, inner_radius: float, settings,
+                              deadline=None, progress=None) -> LipschitzResult:
+    """L_f* on {x in X : ||x|| >= inner_radius} x U (Theorem 2 needs inner_radius = r - delta)."""
+    if not spec.continuous_controller:
+        return LipschitzResult(Term(None, "estimate", "not applicable: the bang-bang controller is discontinuous"),
+                               Term(None, "estimate", "not applicable"), None)
+    n = spec.state_dim
+
+    def jacobian(z):
+        parts = enc.components(z)
+        return enc.projected(spec, enc.stack(parts[:n]), enc.stack(parts[n:]))
+
+    lo, hi = xu_box(system)
+    relevant = lambda a, b: meets_outside_ball(a, b, n, inner_radius)
+    partition = _jacobian_norm_max(jacobian, lo, hi, order=2, relevant=relevant, settings=settings,
+                                   max_boxes=settings.fstar_max_boxes, deadline=deadline, progress=progress)
+    return _result(partition, relevant(partition.lo, partition.hi),
+                   f"f* over {{||x|| >= {inner_radius:.4g}}} x U")
+
+
+def controller_lipschitz(spec: ModelSpec, system: System, settings, deadline=None) -> LipschitzResult:
+    """L_u, the Lipschitz constant of u* on X (enters the delta bound)."""
+    if not spec.continuous_controller:
+        return LipschitzResult(Term(None, "estimate", "not applicable: the bang-bang controller is discontinuous"),
+                               Term(None, "estimate", "not applicable"), None)
+    partition = _jacobian_norm_max(lambda x: enc.controller(spec, x), np.asarray(system.x_lb),
+                                   np.asarray(system.x_ub), order=1, settings=settings, deadline=deadline)
+    return _result(partition, None, "u* over X")

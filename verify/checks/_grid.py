@@ -1,0 +1,173 @@
+"""The ``grid`` check as a certificate entry: the certified region, the sampled level and the
+simulated basin of the true closed loop, side by side."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from coils.closed_loop import regular_grid
+from coils.model import CoILSModel
+from coils.simulate import rollout, true_closed_loop
+from coils.systems import System
+from verify.arithmetic._extract import ModelSpec
+from verify.bounds._cells import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
+from verify.certificate._result import Check, Term
+
+
+@torch.no_grad()
+def true_decrease_samples(model64: CoILSModel, system: System, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """V and the true Vdot = gradV^T f(x, u*(x)) at points, in float64 (estimates)."""
+    x = torch.as_tensor(points)
+    value, grad = model64.lyapunov(x)
+    vdot = (grad * system.f(x, model64.u_star(x))).sum(-1)
+    return value.numpy(), vdot.numpy()
+
+
+def sampled_level(model64: CoILSModel, system: System, excluded_radius: float, k: int = 401) -> float:
+    """Largest c that dense sampling cannot refute: min of V over sampled boundary points of X and
+    over sampled points outside the excluded ball where the true Vdot >= 0 (an estimate)."""
+    points, _ = regular_grid(system, k)
+    value, vdot = true_decrease_samples(model64, system, points)
+    lo, hi = np.asarray(system.x_lb), np.asarray(system.x_ub)
+    on_boundary = np.any(np.isclose(points, lo) | np.isclose(points, hi), axis=1)
+    bad = (vdot >= 0) & (np.linalg.norm(points, axis=1) > excluded_radius)
+    return float(min(value[on_boundary].min(), value[bad].min() if bad.any() else np.inf))
+
+
+def region_mask(model64: CoILSModel, system: System, level: float, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Grid points (k^n) in the component of {V <= level} that contains the origin (an estimate)."""
+    points, axes = regular_grid(system, k)
+    value, _ = true_decrease_samples(model64, system, points)
+    below = (value <= level).reshape([k] * system.state_dim)
+    labels, _ = ndimage.label(below)
+    origin = tuple(int(np.argmin(np.abs(a))) for a in axes)
+    mask = (labels == labels[origin]) & below if below[origin] else np.zeros_like(below)
+    return points, mask.ravel()
+
+
+#: Initial states per dimension, simulated seconds and RK4 step of the simulated basin.
+#: *Measured* on the three bundled models: 10 s gives the same basin (all of X), the same
+#: certified starts not yet converged (0) and leaving the region (0) as 20 s, in half the time;
+#: on the six bundled models (refined and trained), a step of 0.025 s ends every trajectory of
+#: the 61^2 grid within 2.2e-7 of where the step 0.01 s ends it (same basin), in 3.2-3.8 s
+#: instead of 7.5-9.2 s.
+BASIN_GRID = 61
+BASIN_SECONDS = 10.0
+BASIN_STEP = 0.025
+#: Spacing in seconds of the states at which V is read along each simulated trajectory.
+PEAK_V_SPACING = 0.1
+
+
+def simulated_basin(model64: CoILSModel, system: System, radius: float, k: int = BASIN_GRID,
+                    t_final: float = BASIN_SECONDS, return_peak_v: bool = False):
+    """Initial states on a k^n grid of X and whether the true closed loop from each ends within
+    ``radius`` of the origin after ``t_final`` (simulation: an estimate of the basin); with
+    ``return_peak_v`` also the largest V along each trajectory, read every
+    :data:`PEAK_V_SPACING` seconds (inf where it escaped)."""
+    points, _ = regular_grid(system, k)
+    result = rollout(true_closed_loop(system, model64), points, t_final, dt=BASIN_STEP, bound=system.escape_box())
+    converged = (np.linalg.norm(result.final, axis=1) <= radius) & ~result.escaped
+    if not return_peak_v:
+        return points, converged
+    every = max(1, round(PEAK_V_SPACING / BASIN_STEP))
+    with torch.no_grad():
+        peak = np.max([model64.V(torch.as_tensor(x)).numpy() for x in result.x[::every]], axis=0)
+    return points, converged, np.where(result.escaped, np.inf, peak)
+
+
+def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, deadline=None,
+               stage=lambda name: None) -> Check:
+    start = time.perf_counter()
+    hw = system.half_width
+    excluded = settings.excluded_fraction * hw
+    if system.rhs is None or not spec.continuous_controller:
+        why = ("the system has no component form, so f has no sound bounds" if system.rhs is None
+               else "the bang-bang controller is discontinuous")
+        stage("grid (estimate only)")
+        level = sampled_level(model64, system, excluded)
+        return Check("grid", "inconclusive", {
+            "level": Term(None, "estimate", f"not certified: {why}"),
+            "sampled_level": Term(level, "estimate", "dense sampling of the true Vdot (not a proof)")},
+            f"grid check not sound here: {why}; only a sampled estimate is reported", {}, time.perf_counter() - start)
+    stage("grid: sampled level")
+    target = sampled_level(model64, system, excluded)
+    stage("grid: cells")
+    cells = check_cells(spec, system, excluded, target_level=target, max_cells=settings.grid_max_cells,
+                        deadline=deadline)
+    region = certified_region(cells, excluded)
+    certified = region.level > region.inner_level and np.isfinite(region.level)
+    points, inside = region_mask(model64, system, region.level if certified else -np.inf, 401)
+    x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
+    area_fraction = float(inside.mean()) if certified else 0.0
+    basin_radius = 0.1 * hw  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
+    basin_fraction, diverged, slow = None, None, None
+    if not cells.out_of_time:  # a spent time budget makes the check inconclusive: no 10 s simulation more
+        stage("grid: simulated basin")
+        _, converged, peak_v = simulated_basin(model64, system, basin_radius, return_peak_v=True)
+        basin_fraction = float(converged.mean())
+        _, start_inside = region_mask(model64, system, region.level if certified else -np.inf, BASIN_GRID)
+        # a certified start contradicts the certificate if its trajectory escapes or leaves {V <= c}
+        # (V must not increase along it); slow convergence within the simulated time does not
+        tolerance = 1e-6 * max(abs(region.level), 1e-12)
+        diverged = int((start_inside & (peak_v > region.level + tolerance)).sum()) if certified else 0
+        slow = int((start_inside & ~converged).sum())
+    not_simulated = " (not simulated: the time budget was spent)" if basin_fraction is None else ""
+    counts = {name: int((cells.state == code).sum())
+              for name, code in (("decrease", DECREASE), ("fail", FAIL), ("unknown", UNKNOWN), ("excluded", EXCLUDED))}
+    terms = {
+        "level": Term(region.level if certified else None, "lower_bound" if certified else "estimate",
+                      f"largest c with {{V <= c}} inside X and Vdot < 0 proven on every cell meeting it outside the "
+                      f"excluded ball (limited by: {region.limiting}); interval jets of the true closed loop"),
+        "sampled_level": Term(target, "estimate", "largest c that dense sampling (401^2) of the true Vdot cannot refute"),
+        "level_over_sampled": Term(region.level / target if certified and target > 0 else None, "estimate",
+                                   "certified level / sampled level"),
+        "inner_level": Term(region.inner_level, "upper_bound", "max of V over the excluded ball"),
+        "excluded_radius": Term(excluded, "exact", f"{settings.excluded_fraction} x half-width of X"),
+        "certified_area_fraction": Term(area_fraction, "estimate",
+                                        "share of a 401^2 grid of X in the component of {V <= c} at the origin"),
+        "certified_area_fraction_lower": Term(region.area_lower / x_area if certified else 0.0, "lower_bound",
+                                              "area of cells with V <= c throughout, over the area of X"),
+        "simulated_basin_fraction": Term(basin_fraction, "estimate",
+                                         f"share of a {BASIN_GRID}^n grid of initial states from which the true closed loop "
+                                         f"ends within 0.1 x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s "
+                                         f"(RK4, step {BASIN_STEP:g} s)"
+                                         + not_simulated),
+        "certified_over_basin": Term(area_fraction / basin_fraction if basin_fraction else None, "estimate",
+                                     "certified area / simulated basin area" + not_simulated),
+        "certified_starts_leaving_region": Term(diverged, "exact" if diverged is not None else "estimate",
+                                                "certified initial states whose simulated trajectory escapes or leaves "
+                                                "{V <= c} (must be 0)" + not_simulated),
+        "certified_starts_not_yet_converged": Term(slow, "exact" if slow is not None else "estimate",
+                                                   f"certified initial states not within the basin radius after {BASIN_SECONDS:g} s "
+                                                   "(slow, not a contradiction)" + not_simulated),
+    }
+    claim = (f"every true trajectory starting in {{V <= {region.level:.4g}}} (component of the origin, "
+             f"{100 * area_fraction:.1f}% of X) stays in it and reaches the ball ||x|| <= {excluded:.3g}")
+    if diverged:  # None (not simulated) or 0: no contradiction seen
+        status, summary = "fail", (f"BUG: {diverged} simulated trajectories from inside the certified region leave it; "
+                                   "the certificate contradicts the simulation and must not be trusted")
+    elif certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
+        status, summary = "inconclusive", (f"{_spent(cells)} before the sampled level {target:.4g} was reached; "
+                                           f"proven so far: {claim}")
+    elif certified:
+        status, summary = "pass", claim
+    elif cells.budget_spent:
+        status, summary = "inconclusive", f"{_spent(cells)} before a region could be certified"
+    else:
+        status, summary = "fail", (f"no sublevel set certified: the decrease of V is refuted or unproven at level "
+                                   f"{region.level:.4g} <= {region.inner_level:.4g} (V on the excluded ball)")
+    details = {
+        "cells": counts, "cells_evaluated": cells.cells_evaluated, "time_budget_spent": cells.out_of_time,
+        "cell_budget_spent": cells.cell_budget_spent,
+        "failing_cells": listed_cells(cells, cells.state == FAIL),
+        "unknown_cells": listed_cells(cells, cells.state == UNKNOWN),
+        "claim": claim if status == "pass" else None,
+    }
+    return Check("grid", status, terms, summary, details, time.perf_counter() - start)
+
+
+def _spent(cells) -> str:
+    return "time budget spent" if cells.out_of_time else f"cell budget ({cells.cells_evaluated} cells) spent"

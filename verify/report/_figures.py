@@ -1,0 +1,397 @@
+"""Inline SVG figures of the HTML report (verify/report.py).
+
+The certificate holds the numbers; the pictures need a little more: V on a grid, the simulated
+basin and a few trajectories of the true closed loop. :func:`build_figures` computes those from
+the model and the system and returns ``{name: svg}`` for :func:`verify.report._html.render_report`.
+
+Every figure is drawn on a :class:`matplotlib.figure.Figure` (no pyplot state) and written with
+the SVG backend: text kept as text (``svg.fonttype = none``), no date, a fixed hash salt (the
+same inputs give the same bytes), and with the XML prolog, the DTD link and the namespace
+attributes stripped, so the page holds no URL of another host. Element ids get a per-figure
+prefix so that several figures can share one HTML page.
+
+Simulations are estimates, never proofs; the figures say so in their legends.
+"""
+from __future__ import annotations
+
+import copy
+import io
+import math
+import re
+from typing import Any, Mapping
+
+import matplotlib
+import numpy as np
+import torch
+from matplotlib.backends.backend_svg import FigureCanvasSVG
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Patch, Rectangle
+from matplotlib.ticker import NullFormatter
+from scipy import ndimage
+
+from coils.closed_loop import EXCLUDED_FRACTION
+from coils.model import CoILSModel
+from coils.simulate import rollout, true_closed_loop
+from coils.systems import System
+from verify.certificate._certificate import AREA_TERMS
+from verify.checks._grid import BASIN_GRID, BASIN_SECONDS, simulated_basin
+
+PASS, FAIL, AMBER = "#1a7f37", "#cf222e", "#e08a00"
+SET_FILL, BASIN, EXCLUDED = "#2da44e", "#0969da", "#6e7781"
+_RC = {"svg.fonttype": "none", "svg.hashsalt": "coils-report", "font.size": 9.0}
+_METADATA = {"Date": None, "Creator": None, "Format": None, "Type": None}
+
+
+# --- SVG text ---------------------------------------------------------------------------------
+def svg_text(figure: Figure, prefix: str) -> str:
+    """``figure`` as an inline ``<svg>`` element without prolog, DTD or namespace URLs.
+
+    Ids and the references to them (``href="#id"``, ``url(#id)``) get ``prefix`` so that the
+    ids of several figures in one page never collide.
+    """
+    FigureCanvasSVG(figure)
+    buffer = io.StringIO()
+    with matplotlib.rc_context(_RC):
+        figure.savefig(buffer, format="svg", metadata=_METADATA)
+    text = buffer.getvalue()
+    text = text[text.index("<svg"):]
+    text = re.sub(r'\s+xmlns(:\w+)?="[^"]*"', "", text, count=0)
+    text = re.sub(r'\bid="([^"]+)"', rf'id="{prefix}-\1"', text)
+    text = re.sub(r'href="#([^"]+)"', rf'href="#{prefix}-\1"', text)
+    text = re.sub(r"url\(#([^)]+)\)", rf"url(#{prefix}-\1)", text)
+    text = re.sub(r'\bd="[^"]*"', _round_path, text)
+    text = re.sub(r'<svg\s+width="[^"]*"\s+height="[^"]*"', f'<svg class="figure" role="img" '
+                  f'aria-label="{prefix.replace("_", " ")}"', text, count=1)
+    return text.strip()
+
+
+def _round_path(match: re.Match) -> str:
+    """Path coordinates to 0.01 pt (invisible at any zoom; shrinks contour paths severalfold)."""
+    return re.sub(r"(\d+\.\d\d)\d+", r"\1", match.group(0))
+
+
+def _figure(width: float, height: float) -> Figure:
+    with matplotlib.rc_context(_RC):
+        return Figure(figsize=(width, height), layout="constrained")
+
+
+# --- certificate access -----------------------------------------------------------------------
+def _number(value: Any) -> float | None:
+    if isinstance(value, bool) or value is None:
+        return None
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            return None
+    return float(value) if isinstance(value, (int, float)) else None
+
+
+def _term(certificate: Mapping, check: str, name: str) -> float | None:
+    term = certificate.get("checks", {}).get(check, {}).get("terms", {}).get(name)
+    return None if term is None else _number(term.get("value"))
+
+
+def _cells(certificate: Mapping, check: str, key: str) -> np.ndarray:
+    cells = certificate.get("checks", {}).get(check, {}).get("details", {}).get(key) or []
+    array = np.asarray(cells, dtype=float)
+    return array.reshape(-1, 4) if array.size and array.shape[-1] == 4 else np.zeros((0, 4))
+
+
+# --- computations (estimates for display) -----------------------------------------------------
+class _Plane:
+    """V on a k x k grid of a planar X (indexing ``values[i, j] = V(xs[i], ys[j])``)."""
+
+    def __init__(self, model64: CoILSModel, system: System, k: int):
+        self.xs = np.linspace(system.x_lb[0], system.x_ub[0], k)
+        self.ys = np.linspace(system.x_lb[1], system.x_ub[1], k)
+        mesh = np.meshgrid(self.xs, self.ys, indexing="ij")
+        points = torch.as_tensor(np.stack([m.ravel() for m in mesh], -1))
+        with torch.no_grad():
+            self.values = model64.V(points).numpy().reshape(k, k)
+
+    def component(self, level: float) -> np.ndarray:
+        """Mask of the component of {V <= level} that contains the origin (as the grid check)."""
+        below = self.values <= level
+        labels, _ = ndimage.label(below)
+        origin = (int(np.argmin(np.abs(self.xs))), int(np.argmin(np.abs(self.ys))))
+        return (labels == labels[origin]) & below if below[origin] else np.zeros_like(below)
+
+
+def _trajectories(model64: CoILSModel, system: System, n: int, t_final: float, seed: int = 0) -> np.ndarray:
+    """States (T + 1, n, 2) of ``n`` true closed-loop trajectories from seeded uniform starts in X."""
+    x0 = np.random.default_rng(seed).uniform(system.x_lb, system.x_ub, (n, system.state_dim))
+    result = rollout(true_closed_loop(system, model64), x0, t_final, bound=system.escape_box())
+    return result.x
+
+
+def _simulates(system: System) -> bool:
+    return system.rhs is not None or system.torch_f is not None
+
+
+# --- drawing ----------------------------------------------------------------------------------
+def _rectangles(ax, cells: np.ndarray, colour: str, alpha: float) -> None:
+    for lo0, lo1, hi0, hi1 in cells:
+        ax.add_patch(Rectangle((lo0, lo1), hi0 - lo0, hi1 - lo1, facecolor=colour, edgecolor=colour,
+                               linewidth=0.3, alpha=alpha, zorder=3))
+
+
+def _labels(system: System) -> list[str]:
+    names = list(system.state_names) if len(system.state_names) == 2 else ["x1", "x2"]
+    return names
+
+
+def _frame(ax, system: System, title: str) -> None:
+    ax.set_xlim(system.x_lb[0], system.x_ub[0])
+    ax.set_ylim(system.x_lb[1], system.x_ub[1])
+    ax.set_aspect("equal", adjustable="box")
+    x_label, y_label = _labels(system)
+    ax.set_xlabel(x_label)
+    ax.set_ylabel(y_label)
+    ax.set_title(title, fontsize=10)
+    ax.plot([0.0], [0.0], marker="+", color="black", markersize=8, zorder=6)
+
+
+def _v_lines(ax, plane: _Plane, count: int = 12) -> None:
+    top = float(np.quantile(plane.values, 0.98))
+    if top > 0:
+        levels = top * np.linspace(0.0, 1.0, count + 1)[1:] ** 2
+        ax.contour(plane.xs, plane.ys, plane.values.T, levels=levels, colors="#8c959f",
+                   linewidths=0.5, zorder=1)
+
+
+def _region(ax, plane: _Plane, level: float | None, colour: str = SET_FILL) -> bool:
+    if level is None or not math.isfinite(level):
+        return False
+    mask = plane.component(level).astype(float)
+    if not mask.any():
+        return False
+    ax.contourf(plane.xs, plane.ys, mask.T, levels=[0.5, 1.5], colors=[colour], alpha=0.35, zorder=2)
+    ax.contour(plane.xs, plane.ys, mask.T, levels=[0.5], colors=[colour], linewidths=1.4, zorder=4)
+    return True
+
+
+def phase_portrait(certificate: Mapping, system: System, plane: _Plane, basin: tuple | None,
+                   paths: np.ndarray | None, check: str = "grid") -> Figure:
+    """Certified sublevel set, failing and unknown cells, excluded ball, simulated basin and
+    true trajectories over V's level lines (planar X)."""
+    figure = _figure(6.6, 5.6)
+    ax = figure.subplots()
+    _v_lines(ax, plane)
+    level = _term(certificate, check, "level")
+    handles = [Line2D([], [], color="#8c959f", lw=0.6, label="level lines of V")]
+    if _region(ax, plane, level):
+        handles.append(Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL,
+                             label=f"certified {{V <= {level:.4g}}}"))
+    sampled = _term(certificate, check, "sampled_level")
+    if sampled is not None and sampled > 0 and check == "grid":
+        mask = plane.component(sampled).astype(float)
+        if mask.any():
+            ax.contour(plane.xs, plane.ys, mask.T, levels=[0.5], colors=[PASS], linewidths=0.9,
+                       linestyles="dotted", zorder=4)
+            handles.append(Line2D([], [], color=PASS, lw=0.9, ls="dotted",
+                                  label=f"sampled level {sampled:.4g} (estimate)"))
+    failing = _cells(certificate, check, "failing_cells")
+    unknown = _cells(certificate, check, "unknown_cells")
+    _rectangles(ax, failing, FAIL, 0.75)
+    _rectangles(ax, unknown, AMBER, 0.6)
+    counts = certificate.get("checks", {}).get(check, {}).get("details", {}).get("cells", {})
+    if len(failing):
+        handles.append(Patch(color=FAIL, alpha=0.75, label=_shown("decrease refuted", len(failing), counts.get("fail"))))
+    if len(unknown):
+        handles.append(Patch(color=AMBER, alpha=0.6, label=_shown("inconclusive", len(unknown), counts.get("unknown"))))
+    wanted = certificate.get("checks", {}).get(check, {}).get("details", {}).get("data_wanted_at") or []
+    if wanted:
+        points = np.asarray(wanted, dtype=float)[:, :2]
+        ax.scatter(points[:, 0], points[:, 1], marker="x", s=10, color="#6639ba", linewidths=0.7, zorder=5)
+        handles.append(Line2D([], [], ls="none", marker="x", color="#6639ba", label="data wanted at (x, u*(x))"))
+    radius = _term(certificate, check, "excluded_radius")
+    if radius:
+        ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=5))
+        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {radius:.3g}"))
+    if basin is not None:
+        xs, ys, converged = basin
+        if converged.any():
+            ax.contourf(xs, ys, converged.T.astype(float), levels=[0.5, 1.5], colors="none", hatches=["...."],
+                        zorder=2)
+            ax.contour(xs, ys, converged.T.astype(float), levels=[0.5], colors=[BASIN], linewidths=1.2,
+                       linestyles="dashed", zorder=4)
+        handles.append(Line2D([], [], color=BASIN, lw=1.2, ls="dashed",
+                              label=f"simulated basin, {100 * converged.mean():.1f}% of starts (estimate)"))
+    if paths is not None:
+        for j in range(paths.shape[1]):
+            ax.plot(paths[:, j, 0], paths[:, j, 1], color="black", lw=1.0, zorder=6)
+            ax.plot(paths[0, j, 0], paths[0, j, 1], marker="o", color="black", markersize=3.5, zorder=6)
+            ax.plot(paths[-1, j, 0], paths[-1, j, 1], marker="s", color="black", markerfacecolor="white",
+                    markersize=3.5, zorder=6)
+        handles.append(Line2D([], [], color="black", lw=1.0, marker="o", markersize=3.5,
+                              label=f"{paths.shape[1]} true trajectories (simulated)"))
+    title = {"grid": "True closed loop: certified region (grid check)",
+             "local_data": "True closed loop: region certified from data (local-data check)"}.get(check, check)
+    _frame(ax, system, title)
+    figure.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=7.5, frameon=False)
+    return figure
+
+
+def _shown(label: str, drawn: int, total: Any) -> str:
+    total = int(total) if isinstance(total, (int, float)) else drawn
+    return f"{label}: {total} cell{'' if total == 1 else 's'}" + (f" ({drawn} drawn)" if drawn < total else "")
+
+
+def lyapunov_figure(certificate: Mapping, system: System, plane: _Plane) -> Figure:
+    """Filled contours of V with the certified level(s) of the grid and local-data checks."""
+    figure = _figure(6.2, 5.0)
+    ax = figure.subplots()
+    top = float(plane.values.max())
+    levels = (top if top > 0 else 1.0) * np.linspace(0.0, 1.0, 17) ** 2
+    filled = ax.contourf(plane.xs, plane.ys, plane.values.T, levels=levels, cmap="Blues", zorder=1)
+    ax.contour(plane.xs, plane.ys, plane.values.T, levels=levels, colors="#57606a", linewidths=0.35, zorder=2)
+    handles = []
+    for check, style in (("grid", "solid"), ("local_data", "dashed")):
+        level = _term(certificate, check, "level")
+        if level is not None and math.isfinite(level) and plane.component(level).any():
+            ax.contour(plane.xs, plane.ys, plane.component(level).T.astype(float), levels=[0.5], colors=[PASS],
+                       linewidths=1.6, linestyles=style, zorder=3)
+            handles.append(Line2D([], [], color=PASS, lw=1.6, ls=style, label=f"certified level c = {level:.4g} ({check})"))
+    figure.colorbar(filled, ax=ax, label="V(x)", format="%.3g")
+    _frame(ax, system, "Learned Lyapunov function V")
+    if handles:
+        ax.legend(handles=handles, loc="upper right", fontsize=7.5, framealpha=0.85)
+    return figure
+
+
+def theorem2_figure(certificate: Mapping) -> Figure | None:
+    """LHS and RHS of Theorem 2's condition against r (log-log), from the certificate alone."""
+    rows = certificate.get("checks", {}).get("theorem2", {}).get("details", {}).get("radii") or []
+    rows = [(_number(row.get("r")), _number(row.get("lhs")), _number(row.get("rhs"))) for row in rows]
+    rows = [row for row in rows if all(v is not None and math.isfinite(v) and v > 0 for v in row)]
+    if not rows:
+        return None
+    r, lhs, rhs = (np.array(column) for column in zip(*rows))
+    figure = _figure(6.2, 3.4)
+    ax = figure.subplots()
+    ax.loglog(r, lhs, "o-", color=FAIL, lw=1.4, markersize=3.5, label="LHS (L_f + L_f*) delta + e (upper bound)")
+    ax.loglog(r, rhs, "s-", color=PASS, lw=1.4, markersize=3.5, label="RHS alpha eps_pd r^2 / M_r (lower bound)")
+    holds = lhs < rhs
+    if holds.any():
+        ax.fill_between(r, lhs, rhs, where=holds, color=PASS, alpha=0.15, label="condition holds")
+    checked = _term(certificate, "theorem2", "r")
+    optimistic = _term(certificate, "theorem2", "lhs_with_sampled_values")
+    if checked and optimistic and math.isfinite(optimistic) and optimistic > 0:
+        ax.loglog([checked], [optimistic], marker="D", ls="none", color=FAIL, markerfacecolor="white",
+                  label=f"LHS with sampled values at r checked: {optimistic:.3g} (estimate)")
+    if checked:
+        ax.axvline(checked, color="#57606a", lw=0.8, ls=":", label=f"r checked = {checked:.3g}")
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel("radius r of the excluded ball N_r")
+    ax.set_ylabel("value")
+    ax.grid(alpha=0.3, which="both", lw=0.4)
+    ax.set_title("Theorem 2's condition LHS < RHS across radii", fontsize=10)
+    ax.legend(fontsize=7.5, loc="best", framealpha=0.85)
+    return figure
+
+
+def training_figure(loss_history) -> Figure | None:
+    """Training loss per epoch (log scale), from the model file's recorded history."""
+    loss = np.asarray([v for v in (loss_history or []) if _number(v) is not None], dtype=float)
+    loss = loss[np.isfinite(loss) & (loss > 0)]
+    if loss.size < 2:
+        return None
+    figure = _figure(6.2, 2.8)
+    ax = figure.subplots()
+    ax.semilogy(np.arange(1, loss.size + 1), loss, color=BASIN, lw=1.4)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("training loss")
+    ax.grid(alpha=0.3, which="both", lw=0.4)
+    ax.set_title("Training loss (kernel-weighted, as recorded in the model file)", fontsize=10)
+    return figure
+
+
+# --- entry point ------------------------------------------------------------------------------
+def build_figures(certificate: Mapping, model: CoILSModel, system: System | None = None, *,
+                  grid: int = 201, basin_grid: int = BASIN_GRID, basin_t_final: float = BASIN_SECONDS,
+                  trajectories: int = 5, trajectory_t_final: float = 20.0,
+                  loss_history=None) -> dict[str, str]:
+    """Every figure of the report that applies, as inline SVG strings keyed by name.
+
+    ``phase_portrait`` (grid check), ``local_data``, ``lyapunov``, ``theorem2`` and ``training``
+    (if ``loss_history`` is given: the model file's per-epoch losses). Planar
+    figures are drawn for two-state systems only; simulations need a system with dynamics. The
+    simulated basin uses :func:`verify.checks._grid.simulated_basin` (the grid check's own
+    definition; ``basin_grid`` and ``basin_t_final`` as there).
+    """
+    system = model.system if system is None else system
+    figures: dict[str, str] = {}
+    t2 = theorem2_figure(certificate)
+    if t2 is not None:
+        figures["theorem2"] = svg_text(t2, "theorem2")
+    losses = training_figure(loss_history)
+    if losses is not None:
+        figures["training"] = svg_text(losses, "training")
+    if system.state_dim != 2:
+        return figures
+    model64 = copy.deepcopy(model).double().eval()
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny batches, thousands of calls: one thread is much faster
+    try:
+        with torch.no_grad():
+            plane = _Plane(model64, system, grid)
+            figures["lyapunov"] = svg_text(lyapunov_figure(certificate, system, plane), "lyapunov")
+            checks = certificate.get("checks", {})
+            if not any(name in checks for name in ("grid", "local_data")):
+                return figures
+            basin = paths = None
+            if _simulates(system):
+                radius = _term(certificate, "grid", "excluded_radius") or _term(certificate, "local_data",
+                                                                                 "excluded_radius")
+                radius = radius or EXCLUDED_FRACTION * system.half_width
+                points, converged = simulated_basin(model64, system, radius, k=basin_grid, t_final=basin_t_final)
+                xs = np.linspace(system.x_lb[0], system.x_ub[0], basin_grid)
+                ys = np.linspace(system.x_lb[1], system.x_ub[1], basin_grid)
+                basin = (xs, ys, converged.reshape(basin_grid, basin_grid))
+                if trajectories:
+                    paths = _trajectories(model64, system, trajectories, trajectory_t_final)
+            for name, check in (("phase_portrait", "grid"), ("local_data", "local_data")):
+                if check in checks:
+                    figure = phase_portrait(certificate, system, plane, basin, paths, check)
+                    figures[name] = svg_text(figure, name)
+    finally:
+        torch.set_num_threads(previous)
+    return figures
+
+
+def _area_words(certificate: Mapping) -> str:
+    parts = []
+    for check, term in AREA_TERMS.items():
+        value = _term(certificate, check, term)
+        if value is not None:
+            parts.append(f"{check} {100 * value:.1f}%")
+    return ", ".join(parts) + " of X" if parts else "no region checks"
+
+
+def refinement_figure(before: tuple[Mapping, CoILSModel], after: tuple[Mapping, CoILSModel],
+                      grid: int = 161) -> Figure:
+    """Before and after coils-refine, side by side: the grid check's certified sublevel set
+    (green), its refuted (red) and inconclusive (orange) cells and the excluded ball, over V's
+    level lines; the titles give the certified shares of X (grid and local-data checks)."""
+    figure = _figure(7.4, 3.9)
+    axes = figure.subplots(1, 2)
+    for ax, (certificate, model), word in zip(axes, (before, after), ("trained", "refined")):
+        system = model.system
+        with torch.no_grad():
+            plane = _Plane(copy.deepcopy(model).double().eval(), system, grid)
+        _v_lines(ax, plane)
+        _region(ax, plane, _term(certificate, "grid", "level"))
+        _rectangles(ax, _cells(certificate, "grid", "failing_cells"), FAIL, 0.75)
+        _rectangles(ax, _cells(certificate, "grid", "unknown_cells"), AMBER, 0.6)
+        radius = _term(certificate, "grid", "excluded_radius")
+        if radius:
+            ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6,
+                                zorder=5))
+        _frame(ax, system, f"{word}: {_area_words(certificate)}")
+    handles = [Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL, label="certified {V <= c} (grid)"),
+               Patch(color=FAIL, alpha=0.75, label="decrease refuted"), Patch(color=AMBER, alpha=0.6, label="inconclusive"),
+               Patch(facecolor=EXCLUDED, alpha=0.6, label="excluded ball")]
+    figure.legend(handles=handles, loc="outside lower center", ncols=4, fontsize=7.5, frameon=False)
+    return figure

@@ -1,0 +1,90 @@
+"""``coils-refine``: certificate-guided refinement of a trained model (see :mod:`workflows.refine._refine`).
+
+Exit codes as for ``coils-verify``: 0 the best round passes every required check, 1 it fails
+one, 2 usage or input error, 3 inconclusive (budget spent, or data needed that only the user
+can measure).
+"""
+from __future__ import annotations
+
+import os
+
+for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")  # as coils-verify: many small operations, one thread
+
+import argparse  # noqa: E402  (after the thread settings)
+import sys
+from pathlib import Path
+
+import torch  # noqa: E402
+
+from coils.checkpoint import load_checkpoint
+from coils.errors import InputError, OneLineArgumentParser
+from verify.certificate._certificate import EXIT_CODES, EXIT_USAGE
+from workflows.refine._refine import GUIDING_CHECKS, RefineSettings, refine
+from verify._settings import VerifySettings
+
+
+def _parser() -> argparse.ArgumentParser:
+    defaults = RefineSettings()
+    p = OneLineArgumentParser(
+        prog="coils-refine",
+        description="Sample new data where a model's certificate failed, fine-tune, re-verify, repeat.",
+        epilog="every round's data, model and certificate are kept in OUT/round_K/; OUT/refine.json lists them")
+    p.add_argument("model", help="model file written by coils-train (never modified)")
+    p.add_argument("--certificate", help="its certificate from coils-verify (default: verify it first)")
+    p.add_argument("--system", help="vanderpol, pendulum, bicycle or path/to/file.py:NAME (default: recorded)")
+    p.add_argument("--data", help="dataset .npz/.csv the model was trained on (default: the recorded one)")
+    p.add_argument("-o", "--out", help="directory for the rounds (default: MODEL with suffix .refine); "
+                                       "must not exist or be empty")
+    p.add_argument("--require", nargs="+", metavar="CHECK", choices=GUIDING_CHECKS,
+                   help="checks that must pass (default: grid and local_data where the system has sound "
+                        "bounds of f, else local_data)")
+    p.add_argument("--rounds", type=int, default=defaults.rounds, help=f"at most this many rounds (default {defaults.rounds})")
+    p.add_argument("--samples", type=int, default=defaults.samples_per_round,
+                   help=f"new samples per round (default {defaults.samples_per_round})")
+    p.add_argument("--epochs", type=int, default=defaults.epochs, help=f"fine-tuning epochs per round (default {defaults.epochs})")
+    p.add_argument("--lr", type=float, default=defaults.lr, help=f"fine-tuning learning rate (default {defaults.lr:g})")
+    p.add_argument("--reshape-steps", type=int, default=defaults.reshape_steps,
+                   help=f"steps of reshaping V in a round once the grid check passes or after a fine-tuning round "
+                        f"that left it failing (0: keep the model and only add data; default {defaults.reshape_steps})")
+    p.add_argument("--budget-minutes", type=float, default=defaults.budget_seconds / 60,
+                   help=f"wall-clock budget of the whole refinement (default {defaults.budget_seconds / 60:g})")
+    p.add_argument("--seed", type=int, default=defaults.seed, help="seed of the new samples")
+    p.add_argument("--data-only", action="store_true",
+                   help="never simulate the system: write the states where data is needed and stop")
+    p.add_argument("--quiet", action="store_true", help="no per-round output")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    torch.set_num_threads(1)
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:
+        return EXIT_USAGE if exc.code else 0
+    try:
+        settings = RefineSettings(rounds=args.rounds, samples_per_round=args.samples, epochs=args.epochs,
+                                  lr=args.lr, budget_seconds=60 * args.budget_minutes, seed=args.seed,
+                                  data_only=args.data_only, reshape_steps=args.reshape_steps)
+        out = Path(args.out) if args.out else Path(args.model).with_suffix(".refine")
+        required = args.require
+        if required is None:
+            sound = load_checkpoint(args.model, args.system).model.system.has_component_form
+            required = list(GUIDING_CHECKS) if sound else ["local_data"]
+        result = refine(args.model, out, system=args.system, data=args.data, certificate_path=args.certificate,
+                        required=required, settings=settings, verify_settings=VerifySettings(),
+                        log=(lambda line: None) if args.quiet else print, show_progress=not args.quiet)
+    except InputError as exc:
+        print(f"coils-refine: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    best = result["rounds"][result["best_round"]]
+    if not args.quiet:
+        print(f"best: round {best['round']} ({best['model']}), verdict {best['verdict']}"
+              + (f"; rounds in {out}" if len(result["rounds"]) > 1 else "; nothing written"))
+    if result["data_needed"]:
+        return EXIT_CODES["inconclusive"]
+    return EXIT_CODES[best["verdict"]]
+
+
+if __name__ == "__main__":
+    sys.exit(main())
