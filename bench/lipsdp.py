@@ -11,7 +11,7 @@ One run, for networks of the paper's shapes -- g_f 3-100-100-2 (and with three h
   (``lipsdp_bound(spec, solver='CLARABEL')``) in a child process with a wall-clock limit
   (``--clarabel-timeout``, 0 skips it) and an address-space limit; the solver's value and the child's
   seconds (the child's interpreter start is not counted). LMIs over 120 rows are skipped:
-  clarabel needed 22 GB on the 203-row LMI (REFERENCES.md, "LipSDP");
+  clarabel needed 22 GB on the 203-row LMI (docs/design.md section 6, "LipSDP");
 * ``domain``   -- :func:`verify.bounds._domain_lipschitz.domain_lipschitz_bound` on the network's box
   (X x U for g_f, X for g_u, g_V), value, seconds, boxes, converged;
 * ``spectral`` -- :func:`verify.bounds._lipsdp.spectral_product_bound`;
@@ -244,7 +244,7 @@ def measure(net: Network, args, run_clarabel: bool, skip_note: str, rng) -> dict
     row["sdp"] = lipsdp_bound(net.spec)
     row["sdp_wall"] = time.perf_counter() - t
     if net.rows > CLARABEL_MAX_ROWS:
-        row["clar"], row["clar_note"] = None, "skipped (memory: REFERENCES.md)"
+        row["clar"], row["clar_note"] = None, "skipped (memory: docs/design.md section 6)"
     elif args.clarabel_timeout <= 0:
         row["clar"], row["clar_note"] = None, "skipped (--clarabel-timeout 0)"
     elif not run_clarabel:

@@ -1,14 +1,12 @@
-"""Model files (DESIGN section 8): a dict of tensors and plain values, read without unpickling.
+"""Model files (docs/design.md section 8): a dict of tensors and plain values, read without unpickling.
 
 ``torch.load(weights_only=True)`` only rebuilds tensors and plain containers, so a file whose
 unpickling would run code is rejected instead of executed.
 """
 from __future__ import annotations
 
-import os
 import pickle
 import platform
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -18,6 +16,7 @@ import torch
 
 from coils.config import ModelConfig, TrainConfig, config_from_dict
 from coils.errors import InputError
+from coils.files import guard_output, write_atomic
 from coils.model import CoILSModel
 from coils.systems import System, get_system
 
@@ -80,13 +79,16 @@ def is_checkpoint(path: str | Path) -> bool:
 def check_writable(path: str | Path) -> None:
     """Raise InputError unless a checkpoint can be written to ``path``: its folder exists and
     the path is free or holds a checkpoint (never another file, never a folder)."""
-    path = Path(path)
-    if path.is_dir():
-        raise InputError(f"output {path} is a directory")
-    if not path.parent.is_dir():  # Path("m.pt").parent is Path(".")
-        raise InputError(f"the folder of {path} does not exist")
-    if path.exists() and not is_checkpoint(path):
-        raise InputError(f"{path} exists and is not a CoILS model file; not overwriting it")
+    guard_output(path, "model file", is_checkpoint, force=None)
+
+
+def model_payload(model: CoILSModel) -> dict[str, Any]:
+    """The part of a model file that rebuilds the model: weights, configuration, system spec
+    and u_lim (tensors and plain values only, so it can be saved or sent to another process)."""
+    return {"format": FORMAT, "format_version": FORMAT_VERSION,
+            "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+            "model_config": plain(asdict(model.config)), "system": plain(model.system.spec),
+            "u_lim": plain(model.system.u_lim)}
 
 
 def save_checkpoint(path: str | Path, model: CoILSModel, *, train_config: TrainConfig | None,
@@ -94,28 +96,9 @@ def save_checkpoint(path: str | Path, model: CoILSModel, *, train_config: TrainC
     """Write ``model`` atomically; refuse to replace an existing file that is not a checkpoint."""
     path = Path(path)
     check_writable(path)
-    payload = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
-        "model_config": plain(asdict(model.config)),
-        "train_config": None if train_config is None else plain(asdict(train_config)),
-        "system": plain(model.system.spec),
-        "u_lim": plain(model.system.u_lim),
-        "dataset": plain(dataset),
-        "metrics": plain(metrics),
-        "versions": library_versions(),
-    }
-    directory = path.parent if str(path.parent) else Path(".")
-    descriptor, temporary = tempfile.mkstemp(dir=directory, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(descriptor)
-    try:
-        torch.save(payload, temporary)
-        os.chmod(temporary, 0o644)  # mkstemp creates 0600; a model file is an ordinary artefact
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
+    payload = {**model_payload(model), "train_config": None if train_config is None else plain(asdict(train_config)),
+               "dataset": plain(dataset), "metrics": plain(metrics), "versions": library_versions()}
+    write_atomic(path, lambda handle: torch.save(payload, handle))
 
 
 def _read(path: Path) -> dict:
@@ -152,22 +135,7 @@ def load_checkpoint(path: str | Path, system: System | str | None = None) -> Che
     """
     path = Path(path)
     payload = _read(path)
-    system = get_system(payload["system"] if system is None else system)
-    config = config_from_dict(ModelConfig, payload["model_config"])
-    model = CoILSModel(system, config)
-    state = payload["state_dict"]
-    expected = model.state_dict()
-    if set(state) != set(expected) or any(state[k].shape != expected[k].shape for k in expected):
-        raise InputError(f"{path} does not fit system {system.name} "
-                         f"(state dim {system.state_dim}, control dim {system.control_dim})")
-    if not all(torch.isfinite(v).all() for v in state.values()):
-        raise InputError(f"{path} has NaN or Inf weights")
-    if [float(v) for v in payload["u_lim"]] != list(system.u_lim):
-        raise InputError(f"{path} was trained with u_lim {payload['u_lim']}, "
-                         f"system {system.name} has {list(system.u_lim)}")
-    model.to(next(iter(state.values())).dtype)
-    model.load_state_dict(state)
-    model.eval()
+    model = model_from_payload(payload, get_system(payload["system"] if system is None else system), str(path))
     train_config = payload.get("train_config")
     if train_config is not None:  # files written before TrainConfig.compile existed trained eagerly
         train_config = {"compile": False, **train_config}
@@ -176,6 +144,26 @@ def load_checkpoint(path: str | Path, system: System | str | None = None) -> Che
         train_config=None if train_config is None else config_from_dict(TrainConfig, train_config, strict=False),
         dataset=payload.get("dataset", {}), metrics=payload.get("metrics", {}),
         versions=payload.get("versions", {}), path=path)
+
+
+def model_from_payload(payload: Mapping[str, Any], system: System, source: str = "the model") -> CoILSModel:
+    """Rebuild the model of :func:`model_payload` for ``system`` (InputError where it does not fit)."""
+    config = config_from_dict(ModelConfig, payload["model_config"])
+    model = CoILSModel(system, config)
+    state = payload["state_dict"]
+    expected = model.state_dict()
+    if set(state) != set(expected) or any(state[k].shape != expected[k].shape for k in expected):
+        raise InputError(f"{source} does not fit system {system.name} "
+                         f"(state dim {system.state_dim}, control dim {system.control_dim})")
+    if not all(torch.isfinite(v).all() for v in state.values()):
+        raise InputError(f"{source} has NaN or Inf weights")
+    if [float(v) for v in payload["u_lim"]] != list(system.u_lim):
+        raise InputError(f"{source} was trained with u_lim {payload['u_lim']}, "
+                         f"system {system.name} has {list(system.u_lim)}")
+    model.to(next(iter(state.values())).dtype)
+    model.load_state_dict(state)
+    model.eval()
+    return model
 
 
 def load_model(path: str | Path, system: System | str | None = None) -> CoILSModel:

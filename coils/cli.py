@@ -12,7 +12,8 @@ from coils.checkpoint import check_writable, save_checkpoint
 from coils.closed_loop import closed_loop_summary
 from coils.config import ModelConfig, TrainConfig
 from coils.data import Dataset, check_dataset_writable, load_dataset, sample_dataset, save_dataset
-from coils.errors import InputError, OneLineArgumentParser
+from coils.commandline import OneLineArgumentParser, run_command
+from coils.errors import InputError
 from coils.simulate import convergence_fraction
 from coils.systems import System, get_system
 from coils.train import train
@@ -89,12 +90,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    try:
-        return run(args)
-    except InputError as exc:
-        print(f"coils-train: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(_parser(), run, argv)
 
 
 if __name__ == "__main__":

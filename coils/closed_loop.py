@@ -5,7 +5,7 @@ eps_proj``); for the true system
 ``Vdot = gradV^T f(x, u*(x)) <= -alpha V(x) + ||gradV(x)|| ||f - f*||(x, u*(x))``. So the true
 decrease can fail only where the closed-loop residual ``||f - f*||`` along ``(x, u*(x))`` is at
 least ``alpha V / ||gradV||``, and it is that residual, not the residual on uniformly drawn
-``(x, u)``, that decides what a verifier can certify (``../shared/REFERENCES.md``, "Certificate
+``(x, u)``, that decides what a verifier can certify (``bench/RESULTS.md``, "Certificate
 strength depends on training quality").
 
 All numbers here are estimates on a regular grid of X (never a training point: the training data

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from coils.errors import InputError
+from coils.files import guard_output, write_atomic
 from coils.systems import System
 
 
@@ -115,20 +116,23 @@ def check_dataset_writable(path: str | Path) -> None:
     path = Path(path)
     if path.suffix != ".npz":
         raise InputError(f"{path}: a dataset is written as an .npz archive; name it with .npz")
-    if not path.parent.is_dir():  # Path("d.npz").parent is Path(".")
-        raise InputError(f"the folder of {path} does not exist")
-    if path.exists():
-        try:
-            _read_npz(path)
-        except InputError:
-            raise InputError(f"{path} exists and is not a dataset archive; not overwriting it") from None
+    guard_output(path, "dataset archive", _is_dataset_archive, force=None)
+
+
+def _is_dataset_archive(path: Path) -> bool:
+    try:
+        _read_npz(path)
+    except InputError:
+        return False
+    return True
 
 
 def save_dataset(path: str | Path, dataset: Dataset) -> None:
     """Write ``dataset`` (x, u, xdot and its digest) to an ``.npz`` archive (see
     :func:`check_dataset_writable`)."""
     check_dataset_writable(path)
-    np.savez(path, x=dataset.x, u=dataset.u, xdot=dataset.xdot, digest=np.array(dataset.digest))
+    write_atomic(path, lambda handle: np.savez(handle, x=dataset.x, u=dataset.u, xdot=dataset.xdot,
+                                               digest=np.array(dataset.digest)))
 
 
 def _read_npz(path: Path) -> Dataset:

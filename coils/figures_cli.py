@@ -14,7 +14,8 @@ import sys
 from pathlib import Path
 
 from coils.checkpoint import load_checkpoint
-from coils.errors import InputError, OneLineArgumentParser
+from coils.commandline import OneLineArgumentParser, run_command
+from coils.errors import InputError
 
 PROG = "coils-figures"
 
@@ -47,33 +48,25 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _fail(message: str) -> int:
-    one_line = " ".join(part.strip() for part in message.splitlines() if part.strip())
-    print(f"{PROG}: error: {one_line}", file=sys.stderr)
-    return 2
+def _run(args) -> int:
+    out_dir: Path = args.out_dir
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"output path {out_dir} exists and is not a directory")
+    checkpoint = load_checkpoint(args.model, args.system)
+    from coils.figures import save_all  # matplotlib loads only once the inputs are good
+
+    try:
+        paths = save_all(checkpoint.model, checkpoint.model.system, out_dir, seed=args.seed)
+    except OSError as exc:
+        raise InputError(f"cannot write figures to {out_dir}: {exc.strerror or exc}") from None
+    for path in paths:
+        print(path)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``coils-figures``; returns the exit code."""
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exc:  # argparse printed its usage error (or the help)
-        return 2 if exc.code else 0
-    out_dir: Path = args.out_dir
-    try:
-        if out_dir.exists() and not out_dir.is_dir():
-            raise InputError(f"output path {out_dir} exists and is not a directory")
-        checkpoint = load_checkpoint(args.model, args.system)
-        from coils.figures import save_all  # matplotlib loads only once the inputs are good
-
-        paths = save_all(checkpoint.model, checkpoint.model.system, out_dir, seed=args.seed)
-    except InputError as exc:
-        return _fail(str(exc))
-    except OSError as exc:
-        return _fail(f"cannot write figures to {out_dir}: {exc.strerror or exc}")
-    for path in paths:
-        print(path)
-    return 0
+    return run_command(_parser(), _run, argv)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The CoILS model: nominal dynamics, saturated controller, Lyapunov function, projection.
 
-Paper Section III and Appendix A (DESIGN section 4):
+Paper Section III and Appendix A (docs/design.md section 4):
 
 * ``f_hat(x, u) = g_f(x, u) - g_f(0, u*(0))``, the offset recomputed in every pass;
 * ``u*(x) = diag(u_lim) tanh(g_u(x))``;

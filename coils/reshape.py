@@ -1,7 +1,7 @@
 """Reshaping V: fine-tune g_V alone so that a larger sublevel set of V is a certifiable region.
 
 The region the grid check certifies is the largest ``{V <= c}`` inside X on which the true V
-decreases (paper Section IV, DESIGN section 6). Training fits the dynamics and leaves the shape of
+decreases (paper Section IV, docs/design.md section 6). Training fits the dynamics and leaves the shape of
 V free: a trained V often decreases along the true closed loop almost everywhere, but its level
 sets are stretched, so the largest one inside X is small (the previously bundled pendulum: 49.5% of X). With
 the controller g_u and the nominal model g_f frozen -- so the true closed loop ``f(x, u*(x))``

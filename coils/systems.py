@@ -42,7 +42,7 @@ class System:
     name : str
         Identifier printed in certificates.
     formula : str
-        The exact equations, printed in every certificate (DESIGN section 5).
+        The exact equations, printed in every certificate (docs/design.md section 5).
     x_lb, x_ub : sequence of float
         Corners of the state domain X.
     u_lim : sequence of float
@@ -119,7 +119,7 @@ class System:
 
     @property
     def half_width(self) -> float:
-        """Largest half-width of X (the unit of the radii in DESIGN and the issues)."""
+        """Largest half-width of X (the unit of the radii of the excluded balls)."""
         return max((hi - lo) / 2 for lo, hi in zip(self.x_lb, self.x_ub))
 
     def f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

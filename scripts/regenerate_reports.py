@@ -1,6 +1,6 @@
 """Regenerate reports/: per bundled system the trained model, its certificate and report, the
 model after certificate-guided refinement with its certificate and report, and reports/index.html
-with the before/after comparison (DESIGN section 2, "report browsing").
+with the before/after comparison (docs/design.md section 2, "report browsing").
 
     python scripts/regenerate_reports.py            # default settings, seed 0 (about 10 min a system)
     python scripts/regenerate_reports.py --quick    # 2 epochs on 20000 samples, 1 round, for development
@@ -36,8 +36,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coils.errors import InputError  # noqa: E402
-from verify.certificate._certificate import read_certificate  # noqa: E402
-from verify.report._html import INDEX_MARK, check_output_path, render_index, write_text_atomic  # noqa: E402
+from coils.files import write_text_atomic  # noqa: E402
+from verify.certificate import Certificate  # noqa: E402
+from verify.report import INDEX_MARK, check_output_path, render_index  # noqa: E402
 
 SYSTEMS = ("vanderpol", "pendulum", "bicycle")
 QUICK = ["--epochs", "2", "--n-samples", "20000"]
@@ -104,7 +105,7 @@ def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
     """reports/index.html from every NAME/certificate.json found under ``out`` (with the trained
     model's NAME/trained/certificate.json and the before/after figure where it exists)."""
     from coils.checkpoint import load_checkpoint
-    from verify.report._figures import refinement_figure, svg_text
+    from verify.report import refinement_figure, svg_text
 
     entries = []
     for name in systems:
@@ -112,11 +113,11 @@ def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
         if not path.is_file():
             print(f"regenerate_reports: {path} missing; {name} left out of the index", file=sys.stderr)
             continue
-        entry = {"name": name, "certificate": read_certificate(path), "report": f"{name}/report.html",
+        entry = {"name": name, "certificate": Certificate.read(path), "report": f"{name}/report.html",
                  "certificate_file": f"{name}/certificate.json"}
         before = out / name / "trained" / "certificate.json"
         if before.is_file():
-            entry["before"] = {"certificate": read_certificate(before), "report": f"{name}/trained/report.html",
+            entry["before"] = {"certificate": Certificate.read(before), "report": f"{name}/trained/report.html",
                                "certificate_file": f"{name}/trained/certificate.json"}
             models = [load_checkpoint(out / name / where / "model.pt").model for where in ("trained", ".")]
             figure = refinement_figure((entry["before"]["certificate"], models[0]), (entry["certificate"], models[1]))

@@ -167,10 +167,9 @@ def browser(tmp_path_factory):
     chromium.close()
 
 
-def tiny_certificate(system, model) -> dict:
+def tiny_certificate(system, model):
     """A certificate of ``model`` with a passed model check, a failed Theorem 2 and a passed grid."""
-    from verify.certificate._certificate import build_certificate, json_safe
-    from verify.certificate._result import Check, Term
+    from verify.certificate import Certificate, Check, Term
 
     checks = {
         "model": Check("model", "pass", {"V_at_origin": Term(0.0, "exact", "float64 evaluation")},
@@ -190,10 +189,10 @@ def tiny_certificate(system, model) -> dict:
                       {"cells": {"fail": 1, "unknown": 1}, "failing_cells": [[0.8, 0.8, 1.1, 1.1]],
                        "unknown_cells": [[-1.1, -1.1, -0.8, -0.8]]}),
     }
-    certificate = build_certificate(system=system, model={"path": "m.pt", "sha256": "0" * 64, "config": {}},
-                                    dataset={"n": 1}, checks=checks, required=list(checks), settings={},
-                                    versions={}, timings={})
-    return json.loads(json.dumps(json_safe(certificate)))
+    certificate = Certificate.create(system=system, model={"path": "m.pt", "sha256": "0" * 64, "config": {}},
+                                     dataset={"n": 1}, checks=checks, required=list(checks), settings={},
+                                     versions={}, timings={})
+    return Certificate.from_json(json.loads(certificate.dumps()))
 
 
 @pytest.fixture(scope="module")
@@ -212,7 +211,7 @@ def site(tmp_path_factory):
     certificate = tiny_certificate(model.system, model)
     report.write_report(folder / "vanderpol" / "report.html", certificate, model, grid=41, basin_grid=9,
                         basin_t_final=1.0, trajectories=2, trajectory_t_final=1.0, loss_history=[1.0, 0.4])
-    (folder / "vanderpol" / "certificate.json").write_text(json.dumps(certificate))
+    (folder / "vanderpol" / "certificate.json").write_text(certificate.dumps())
     entries = [{"name": "vanderpol", "certificate": certificate, "report": "vanderpol/report.html",
                 "certificate_file": "vanderpol/certificate.json"}]
     (folder / "index.html").write_text(report.render_index(entries))

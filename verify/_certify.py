@@ -1,36 +1,39 @@
-"""Orchestration of a verification run: inputs, checks, certificate (the CLI's engine)."""
+"""Certification of a model: inputs, the registered checks, the certificate.
+
+:func:`certify` works on a model in memory; :func:`certify_file` on a model file (the dataset
+it records, its SHA-256), and is what ``coils-verify`` runs. Both run every registered check
+that was asked for (:mod:`verify.checks`) in registration order, optionally the long ones in a
+second process, and return a :class:`~verify.certificate.Certificate`.
+"""
 from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
 import multiprocessing
 import os
 import sys
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from tqdm import tqdm
 
 import coils
-from coils.checkpoint import Checkpoint, library_versions, load_checkpoint
+from coils.checkpoint import Checkpoint, library_versions, load_checkpoint, model_from_payload, model_payload
 from coils.data import Dataset, load_dataset, sample_dataset, validate
 from coils.errors import InputError
-from verify.certificate._certificate import build_certificate, file_sha256
-from verify.arithmetic._extract import ModelSpec, model_spec
-from verify.checks._grid import grid_check
-from verify.checks._local_data import local_data_check
-from verify.checks._model import model_check
-from verify.checks._networks import network_check
+from coils.files import file_sha256
+from coils.systems import System, get_system
+from verify import checks as registry
 from verify._settings import VerifySettings
-from verify.checks._theorem2 import theorem2_check
-
-CHECKS = ("model", "networks", "theorem2", "grid", "local_data")
-
+from verify.arithmetic._extract import model_spec
+from verify.certificate import Certificate, Check
+from verify.checks import CheckContext
 
 def _recorded_dataset(record: dict, system, model_dir: Path) -> tuple[Dataset, dict]:
     """The dataset a model file's record describes (relative paths are relative to the model file)."""
@@ -69,12 +72,6 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
                      "recorded_digest": recorded.get("digest"), "matches_training_data": matches}
 
 
-#: Checks that a second process runs when two are used (``workers=2``): together they take
-#: about as long as the others. *Measured* (reports/vanderpol/model.pt, every check, one
-#: process): grid 8 s + local_data 31 s against model 0.3 s + networks 25 s + theorem2 19 s.
-SECOND_PROCESS_CHECKS = ("grid", "local_data")
-
-
 def default_workers() -> int:
     """Processes for the checks: 2 where this process may use two CPU cores, else 1."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -82,51 +79,30 @@ def default_workers() -> int:
 
 
 def split_checks(checks: Sequence[str], workers: int) -> tuple[list[str], list[str]]:
-    """The checks this process runs and those a second one runs (none with one worker). With
-    only second-process checks (as coils-refine asks), this process takes the first of them."""
-    second = [name for name in checks if name in SECOND_PROCESS_CHECKS] if workers >= 2 else []
+    """The checks this process runs and those a second one runs (none with one worker): the
+    checks registered as ``second_process``. With only such checks (as coils-refine asks), this
+    process takes the first of them."""
+    second = [name for name in checks if workers >= 2 and registry.definition(name).second_process]
     if second and len(second) == len(checks):
         second = second[1:]
     return [name for name in checks if name not in second], second
 
 
-@dataclass(frozen=True)
-class _Inputs:
-    """A model file's checkpoint, its float64 model and spec, and the dataset to verify against."""
-
-    checkpoint: Checkpoint
-    model64: coils.CoILSModel
-    spec: ModelSpec
-    dataset: Dataset
-    dataset_record: dict
-
-
-def _load_inputs(model_path: str, system: str | None, data: str | None) -> _Inputs:
-    checkpoint = load_checkpoint(model_path, system)
-    dataset, dataset_record = resolve_dataset(checkpoint, data)
-    model64 = copy.deepcopy(checkpoint.model).double()
-    return _Inputs(checkpoint, model64, model_spec(model64), dataset, dataset_record)
-
-
-def _run_checks(inputs: _Inputs, names: Sequence[str], r: float, settings: VerifySettings, deadline: float,
-                stage: Callable[[str], None] = lambda name: None, done: Callable[[], None] = lambda: None) -> dict:
-    """Run the checks ``names`` in order; each check's result by name."""
-    model64, spec, system = inputs.model64, inputs.spec, inputs.model64.system
+def _run_checks(context: CheckContext, names: Sequence[str], done: Callable[[], None] = lambda: None) -> dict:
+    """Run the registered checks ``names`` in order; each check's result by name."""
     results = {}
     for name in names:
-        stage(name)
-        if name == "model":
-            results[name] = model_check(model64, spec, system, r, settings, deadline)
-        elif name == "networks":
-            results[name] = network_check(spec, system, settings, deadline, stage)
-        elif name == "theorem2":
-            results[name] = theorem2_check(spec, system, inputs.dataset, r, settings, deadline, stage)
-        elif name == "grid":
-            results[name] = grid_check(model64, spec, system, settings, deadline, stage)
-        elif name == "local_data":
-            results[name] = local_data_check(model64, spec, system, inputs.dataset, settings, deadline, stage)
+        context.stage(name)
+        results[name] = registry.definition(name).run(context)
         done()
     return results
+
+
+def _context(model: coils.CoILSModel, system: System, dataset: Dataset | None, r: float, settings: VerifySettings,
+             deadline: float, stage: Callable[[str], None]) -> CheckContext:
+    model64 = copy.deepcopy(model).double().eval()
+    return CheckContext(model64=model64, spec=model_spec(model64), system=system, dataset=dataset, r=r,
+                        settings=settings, deadline=deadline, stage=stage)
 
 
 #: In the second process: where its stages are reported (set by :func:`_report_stages_to`).
@@ -144,12 +120,13 @@ def _second_stage(name: str) -> None:
         _stage_queue.put(name)
 
 
-def _second_process(model_path: str, system: str | None, data: str | None, names: Sequence[str], r: float,
-                    settings: VerifySettings, seconds_left: float) -> dict:
-    """Entry point of the second process: the same inputs loaded again, then ``names``."""
+def _second_process(payload: dict, system_spec: Mapping[str, str], dataset: Dataset | None, names: Sequence[str],
+                    r: float, settings: VerifySettings, seconds_left: float) -> dict:
+    """Entry point of the second process: the same model rebuilt from its payload, then ``names``."""
     deadline = time.monotonic() + seconds_left
     torch.set_num_threads(1)
-    return _run_checks(_load_inputs(model_path, system, data), names, r, settings, deadline, _second_stage)
+    model = model_from_payload(payload, get_system(system_spec))
+    return _run_checks(_context(model, model.system, dataset, r, settings, deadline, _second_stage), names)
 
 
 class _Progress:
@@ -183,32 +160,82 @@ class _Progress:
         self.bar.close()
 
 
-def run_verification(model_path: str, *, system: str | None = None, data: str | None = None,
-                     settings: VerifySettings = VerifySettings(), checks: Sequence[str] | None = None,
-                     required: Sequence[str] | None = None, show_progress: bool = False,
-                     workers: int | None = None) -> dict:
-    """Run the checks on a model file and return the certificate dict.
-
-    With ``workers = 2`` (the default where two cores are available) the checks of
-    :data:`SECOND_PROCESS_CHECKS` run in a second process, started fresh (``spawn``) and
-    loading the same files, while this one runs the others (or, if there are no others, the
-    first of them). Every check is deterministic and single-threaded, so the certificate is the
-    one a single process writes (timings aside).
-    """
-    start = time.perf_counter()
-    deadline = time.monotonic() + settings.time_budget
-    inputs = _load_inputs(model_path, system, data)
-    checkpoint, system_obj = inputs.checkpoint, inputs.model64.system
-    r = settings.r if settings.r is not None else 0.1 * system_obj.half_width
-    if not 0 < r < system_obj.half_width:
-        raise InputError(f"--r must lie in (0, {system_obj.half_width:g}) for this domain, got {r:g}")
-    checks = list(checks or CHECKS)
+def _checks_asked(system: System, settings: VerifySettings, checks: Sequence[str] | None,
+                 required: Sequence[str] | None) -> tuple[float, list[str], list[str]]:
+    r = settings.r if settings.r is not None else 0.1 * system.half_width
+    if not 0 < r < system.half_width:
+        raise InputError(f"--r must lie in (0, {system.half_width:g}) for this domain, got {r:g}")
+    checks = list(checks or registry.names())
+    unknown = [name for name in checks if registry.definition(name) is None]
+    if unknown:
+        raise InputError(f"unknown checks: {', '.join(unknown)} (known: {', '.join(registry.names())})")
     required = list(required or checks)
     missing = set(required) - set(checks)
     if missing:
         raise InputError(f"required checks not run: {', '.join(sorted(missing))}")
+    return r, checks, required
+
+
+def needs_data(checks: Sequence[str] | None) -> bool:
+    """Whether any of ``checks`` (None: every registered check) reads the dataset."""
+    return any(registry.definition(name).needs_data for name in (checks or registry.names()))
+
+
+def _weights_sha256(model: coils.CoILSModel) -> str:
+    digest = hashlib.sha256()
+    for name, tensor in model.state_dict().items():
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def certify(model: coils.CoILSModel, system: System | str | None = None, data: Dataset | None = None, *,
+            settings: VerifySettings = VerifySettings(), checks: Sequence[str] | None = None,
+            required: Sequence[str] | None = None, workers: int = 1, show_progress: bool = False,
+            model_record: Mapping[str, Any] | None = None,
+            dataset_record: Mapping[str, Any] | None = None) -> Certificate:
+    """Certify ``model`` (in memory) against the true ``system`` and the dataset ``data``.
+
+    Parameters
+    ----------
+    model : coils.CoILSModel
+    system : System, str or None
+        The true system (a bundled name or ``path.py:NAME``); None: the model's own.
+    data : coils.Dataset or None
+        Samples of the true system; needed only by checks registered with ``needs_data``.
+    settings : VerifySettings
+    checks, required : sequences of check names or None
+        Which registered checks run (default: all) and which decide the verdict (default: those run).
+    workers : int
+        2 runs the checks registered as ``second_process`` in a second process (a model whose
+        system has no reloadable spec always runs in one); the certificate is the same.
+    show_progress : bool
+        A progress bar on stderr.
+    model_record, dataset_record : mappings or None
+        What the certificate records of the model and the data (:func:`certify_file` passes the
+        file's path and SHA-256); by default the SHA-256 of the weights and the data's digest.
+
+    Raises
+    ------
+    InputError
+        Bad settings or check names, a needed dataset missing, or data that do not fit the system.
+    """
+    start = time.perf_counter()
+    deadline = time.monotonic() + settings.time_budget
+    system = model.system if system is None else get_system(system)
+    r, checks, required = _checks_asked(system, settings, checks, required)
+    if needs_data(checks):
+        if data is None:
+            raise InputError(f"the checks {', '.join(c for c in checks if registry.definition(c).needs_data)} "
+                             "need data; pass a dataset")
+        validate(data, system)
+    else:
+        data = None
+    if model.system is not system:  # the same weights against another (true) system of the same shape
+        model = model_from_payload(model_payload(model), system)
     timings = {"load": time.perf_counter() - start}
-    first, second = split_checks(checks, workers or default_workers())
+    reloadable = dict(system.spec).get("kind") in ("bundled", "file")
+    first, second = split_checks(checks, workers if reloadable else 1)
     context = multiprocessing.get_context("spawn")
     progress = _Progress(len(checks), show_progress, second, context)
     with contextlib.ExitStack() as stack:
@@ -217,28 +244,58 @@ def run_verification(model_path: str, *, system: str | None = None, data: str | 
         if second:
             pool = stack.enter_context(ProcessPoolExecutor(1, mp_context=context, initializer=_report_stages_to,
                                                            initargs=(progress.queue,)))
-            future = pool.submit(_second_process, model_path, system, data, second, r, settings,
-                                 deadline - time.monotonic())
-        results = _run_checks(inputs, first, r, settings, deadline, progress.stage, lambda: progress.bar.update(1))
+            future = pool.submit(_second_process, model_payload(model), dict(system.spec), data, second, r,
+                                 settings, deadline - time.monotonic())
+        results = _run_checks(_context(model, system, data, r, settings, deadline, progress.stage), first,
+                              lambda: progress.bar.update(1))
         if future is not None:
             progress.stage("waiting")
             results.update(future.result())
             progress.bar.update(len(second))
-    results = {name: results[name] for name in checks}
+    results: dict[str, Check] = {name: results[name] for name in checks}
     timings["total"] = time.perf_counter() - start
+    if model_record is None:
+        model_record = {"path": None, "sha256": None, "weights_sha256": _weights_sha256(model),
+                        "config": _plain_config(model.config)}
+    if dataset_record is None:
+        dataset_record = ({"kind": "in memory", "digest": data.digest, "n": len(data)} if data is not None
+                          else {"kind": "not used"})
+    versions = {**library_versions(), "coils_toolkit": _toolkit_version()}
+    return Certificate.create(system=system, model=model_record, dataset=dataset_record, checks=results,
+                              required=required, settings={**_plain_config(settings), "r": r}, versions=versions,
+                              timings=timings)
+
+
+def certify_file(model_path: str | Path, *, system: str | None = None, data: str | None = None,
+                 settings: VerifySettings = VerifySettings(), checks: Sequence[str] | None = None,
+                 required: Sequence[str] | None = None, show_progress: bool = False,
+                 workers: int | None = None) -> Certificate:
+    """:func:`certify` for a model file: the dataset it records (or ``data``), and its path,
+    SHA-256, configurations and training metrics in the certificate.
+
+    The dataset is read only when a check asked for needs it. With ``workers = 2`` (the default
+    where two cores are available) the checks registered as ``second_process`` run in a second
+    process, started fresh (``spawn``); every check is deterministic and single-threaded, so the
+    certificate is the one a single process writes (timings aside).
+    """
+    start = time.perf_counter()
+    checkpoint = load_checkpoint(model_path, system)
+    if needs_data(checks):
+        dataset, dataset_record = resolve_dataset(checkpoint, data)
+    else:
+        dataset, dataset_record = None, {"kind": "not used", "recorded_digest": dict(checkpoint.dataset).get("digest")}
     model = checkpoint.model
     model_record = {"path": str(Path(model_path).resolve()), "sha256": file_sha256(model_path),
                     "config": _plain_config(model.config), "train_config": _plain_config(checkpoint.train_config),
                     "training_metrics": {k: v for k, v in checkpoint.metrics.items() if k != "loss_history"},
                     "trained_with": dict(checkpoint.versions)}
-    settings_record = {**_plain_config(settings), "r": r}
-    versions = {**library_versions(), "coils_toolkit": _toolkit_version()}
-    return build_certificate(system=system_obj, model=model_record, dataset=inputs.dataset_record, checks=results,
-                             required=required, settings=settings_record, versions=versions, timings=timings)
+    certificate = certify(model, model.system, dataset, settings=settings, checks=checks, required=required,
+                          workers=workers or default_workers(), show_progress=show_progress,
+                          model_record=model_record, dataset_record=dataset_record)
+    return certificate
 
 
 def _plain_config(config) -> dict | None:
-    from dataclasses import asdict
     return None if config is None else {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
 
 

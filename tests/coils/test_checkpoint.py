@@ -1,4 +1,4 @@
-"""Model files (DESIGN section 8): round trip, weights_only loading, and every rejected file."""
+"""Model files (docs/design.md section 8): round trip, weights_only loading, and every rejected file."""
 from __future__ import annotations
 
 import os

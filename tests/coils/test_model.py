@@ -1,4 +1,4 @@
-"""The CoILS construction (DESIGN section 4) on random untrained models."""
+"""The CoILS construction (docs/design.md section 4) on random untrained models."""
 from __future__ import annotations
 
 import itertools
@@ -15,7 +15,7 @@ DTYPES = [torch.float32, torch.float64]
 
 
 def sigma(z, d):
-    """Smoothed ReLU written out from DESIGN section 4 (independent of coils.networks)."""
+    """Smoothed ReLU written out from docs/design.md section 4 (independent of coils.networks)."""
     return torch.where(z <= 0, 0 * z, torch.where(z < d, z**2 / (2 * d), z - d / 2))
 
 

@@ -1,4 +1,4 @@
-"""Bundled systems against the equations of DESIGN section 5, and loading of user systems."""
+"""Bundled systems against the equations of docs/design.md section 5, and loading of user systems."""
 from __future__ import annotations
 
 import math
@@ -67,7 +67,7 @@ def test_literal_values_computed_by_hand():
     pend = get_system("pendulum").f(torch.tensor([[0.0, 2.0]], dtype=torch.float64),
                                     torch.tensor([[1.0]], dtype=torch.float64))
     torch.testing.assert_close(pend, torch.tensor([[2.0, 64.0 / 3.0]], dtype=torch.float64))
-    # bicycle: the origin is an equilibrium for u = atan(L) = pi/4 (DESIGN section 5 notes)
+    # bicycle: the origin is an equilibrium for u = atan(L) = pi/4 (docs/design.md section 5 notes)
     bike = get_system("bicycle").f(torch.zeros(1, 2, dtype=torch.float64),
                                    torch.tensor([[math.pi / 4]], dtype=torch.float64))
     torch.testing.assert_close(bike, torch.zeros(1, 2, dtype=torch.float64), atol=1e-14, rtol=0)
@@ -78,7 +78,7 @@ def test_literal_values_computed_by_hand():
 
 
 def test_vanderpol_origin_unstable_focus_with_zero_input():
-    # DESIGN section 5 note: with u = 0 the linearisation [[0, 1], [-1, mu]] has eigenvalues
+    # docs/design.md section 5 note: with u = 0 the linearisation [[0, 1], [-1, mu]] has eigenvalues
     # (mu +- sqrt(mu^2 - 4)) / 2 = 0.5 +- i sqrt(3)/2: an unstable focus.
     system = get_system("vanderpol")
     x = torch.zeros(1, 2, dtype=torch.float64, requires_grad=True)

@@ -1,6 +1,6 @@
 """``coils-verify`` (verify.commands._verify.main, in-process): exit codes, bad-input messages, certificate.
 
-Exit codes (DESIGN section 7): 0 every required check passed; 1 a required check failed;
+Exit codes (docs/design.md section 7): 0 every required check passed; 1 a required check failed;
 2 usage or input error (one clear line on stderr, no traceback); 3 inconclusive. The CLI's
 budgets are shrunk by replacing ``verify.commands._verify.VerifySettings`` with a partial that keeps every
 command-line option (r, solver, time budget, seed) and sets small box and cell counts.
@@ -18,9 +18,11 @@ import pytest
 import torch
 
 import coils
+import verify
 from coils.data import Dataset, save_dataset
 from verify.commands import _verify as cli
-from verify.certificate._certificate import SCHEMA_VERSION, file_sha256
+from coils.files import file_sha256
+from verify.certificate import SCHEMA_VERSION
 from verify.bounds._data_terms import cell_centres
 from verify.certificate._result import KINDS, STATUSES
 from verify._settings import VerifySettings
@@ -175,7 +177,7 @@ def test_required_subset_gates_the_exit_code(capsys, vdp_model, tmp_path):
                               "--json", out_path, "--quiet"])
     cert = load(out_path)
     assert cert["required"] == ["model"] and cert["checks"]["theorem2"]["status"] == "fail"
-    assert code == cli.EXIT_CODES[cert["checks"]["model"]["status"]]
+    assert code == verify.ExitCode.of(cert["checks"]["model"]["status"])
 
 
 # --- the certificate ---------------------------------------------------------------------------------
@@ -225,7 +227,7 @@ def test_an_existing_certificate_is_replaced(capsys, vdp_model, tmp_path):
     out_path.write_text(json.dumps({"schema_version": SCHEMA_VERSION, "verdict": "pass"}))
     code, _, _ = run(capsys, [vdp_model, "--checks", "model", "--json", out_path, "--quiet"])
     cert = load(out_path)
-    assert set(cert["checks"]) == {"model"} and code == cli.EXIT_CODES[cert["verdict"]]
+    assert set(cert["checks"]) == {"model"} and code == verify.ExitCode.of(cert["verdict"])
 
 
 def test_force_overwrites_a_non_certificate(capsys, vdp_model, tmp_path):
@@ -233,7 +235,7 @@ def test_force_overwrites_a_non_certificate(capsys, vdp_model, tmp_path):
     out_path.write_text("precious\n")
     code, _, _ = run(capsys, [vdp_model, "--checks", "model", "--json", out_path, "--force", "--quiet"])
     cert = load(out_path)
-    assert cert["schema_version"] == SCHEMA_VERSION and code == cli.EXIT_CODES[cert["verdict"]]
+    assert cert["schema_version"] == SCHEMA_VERSION and code == verify.ExitCode.of(cert["verdict"])
 
 
 # --- exit code 2 -------------------------------------------------------------------------------------
@@ -367,7 +369,7 @@ def test_existing_non_certificate_output_is_kept(capsys, vdp_model, tmp_path, co
     out_path = tmp_path / "keep.json"
     out_path.write_text(content)
     code, _, err = run(capsys, [vdp_model, "--json", out_path])
-    assert_usage_error(code, err, "not a certificate")
+    assert_usage_error(code, err, "not a CoILS certificate")
     assert out_path.read_text() == content
 
 
@@ -516,15 +518,12 @@ def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_mode
     monkeypatch.setattr(run, "ProcessPoolExecutor", RecordingPool)
     settings = FAST(local_max_cells=200, local_initial=8)
     checks = ["model", "local_data", "theorem2"]
-    single, double = (run.run_verification(str(vdp_model), settings=settings, checks=checks, workers=workers)
+    single, double = (run.certify_file(str(vdp_model), settings=settings, checks=checks, workers=workers)
                       for workers in (1, 2))
     assert submitted == [("_second_process", ["local_data"])]
-    assert list(double["checks"]) == checks
-    for certificate in (single, double):
-        del certificate["timings"]
-        for check in certificate["checks"].values():
-            check.pop("seconds", None)
-    assert json.loads(json.dumps(double)) == json.loads(json.dumps(single))
+    assert list(double.checks) == checks
+    single, double = ({k: v for k, v in c.to_json().items() if k != "timings"} for c in (single, double))
+    assert double == single
 
 
 def test_progress_shows_the_second_process_stages(vdp_model, capsys):
@@ -532,7 +531,7 @@ def test_progress_shows_the_second_process_stages(vdp_model, capsys):
     from verify import _certify as run
 
     settings = FAST(local_max_cells=200, local_initial=8)
-    run.run_verification(str(vdp_model), settings=settings, checks=["model", "theorem2", "local_data"],
+    run.certify_file(str(vdp_model), settings=settings, checks=["model", "theorem2", "local_data"],
                          workers=2, show_progress=True)
     shown = capsys.readouterr().err
     assert "second process: local_data: cells" in shown

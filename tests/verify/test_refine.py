@@ -16,10 +16,12 @@ from coils.config import ModelConfig, TrainConfig
 from coils.data import load_dataset, sample_dataset, save_dataset
 from coils.train import train
 from workflows.refine import _cli as refine_cli
-from verify.certificate._certificate import file_sha256, write_certificate
-from workflows.refine._refine import (RefineSettings, closed_loop_controls, guiding_cells, refine, states_around_origin,
-                           states_in_cells)
-from verify._certify import run_verification
+from coils.files import file_sha256
+from verify.certificate import Certificate
+from workflows.refine import RefineSettings, refine
+from workflows.refine._collect import closed_loop_controls, states_around_origin, states_in_cells
+from workflows.refine._plan import guiding_cells
+from verify import certify_file
 from verify._settings import VerifySettings
 
 #: the local-data check on a coarse partition: about a second per verification
@@ -39,10 +41,15 @@ def tiny_model(tmp_path_factory):
     path = directory / "model.pt"
     save_checkpoint(path, result.model, train_config=config, metrics=result.metrics,
                     dataset={"kind": "sampled", "seed": config.seed, "n": len(data), "digest": data.digest})
-    certificate = run_verification(str(path), settings=FAST, checks=["local_data"])
-    assert certificate["checks"]["local_data"]["status"] != "pass"  # so there is something to refine
-    write_certificate(directory / "certificate.json", certificate)
-    return path, directory / "certificate.json", certificate
+    certificate = certify_file(str(path), settings=FAST, checks=["local_data"])
+    assert certificate.checks["local_data"].status != "pass"  # so there is something to refine
+    certificate.write(directory / "certificate.json")
+    return path, directory / "certificate.json", certificate.to_json()
+
+
+def run_verification(*args, **kwargs) -> dict:
+    """The JSON document of :func:`verify.certify_file`'s certificate."""
+    return certify_file(*args, **kwargs).to_json()
 
 
 def _without_timings(certificate: dict) -> dict:
@@ -104,16 +111,23 @@ def test_zero_rounds_changes_nothing(tiny_model, tmp_path):
     assert (file_sha256(model), file_sha256(certificate)) == before
 
 
+def _passed_local_data() -> Certificate:
+    from verify import Check
+
+    return Certificate(required=("local_data",), system={}, model={"sha256": None}, dataset={},
+                       checks={"local_data": Check("local_data", "pass", {}, "proven")}, settings={}, versions={})
+
+
 def test_new_samples_lie_in_the_cells_the_certificate_left_open(tiny_model):
     _, _, certificate = tiny_model
-    cells = guiding_cells(certificate, ["local_data"])
+    cells = guiding_cells(Certificate.from_json(certificate), ["local_data"])
     assert len(cells) == len(certificate["checks"]["local_data"]["details"]["unknown_cells"]) > 0
     states = states_in_cells(cells, 5000, np.random.default_rng(0))
     lo, hi = cells[:, None, :2], cells[:, None, 2:]
     inside = np.all((states[None] >= lo) & (states[None] <= hi), axis=-1).any(0)
     assert inside.all()
     # and the certified cells get none: no sample lies in a cell the check proved
-    assert guiding_cells({"checks": {"local_data": {"status": "pass"}}}, ["local_data"]).size == 0
+    assert guiding_cells(_passed_local_data(), ["local_data"]).size == 0
 
 
 def test_round_samples_follow_the_closed_loop(tiny_model, tmp_path):
@@ -123,7 +137,7 @@ def test_round_samples_follow_the_closed_loop(tiny_model, tmp_path):
     parent = load_checkpoint(model).model
     data = load_dataset(tmp_path / "out" / "round_1" / "added.npz", parent.system)
     new_x, new_u = data.x, data.u
-    cells = guiding_cells(json.loads(open(certificate).read()), ["local_data"])
+    cells = guiding_cells(Certificate.read(certificate), ["local_data"])
     inside = np.all((new_x[None] >= cells[:, None, :2]) & (new_x[None] <= cells[:, None, 2:]), -1).any(0)
     assert inside.all()
     with torch.no_grad():
@@ -170,7 +184,7 @@ def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny
                     log=lambda line: None)
     rows = np.loadtxt(result["data_needed"], delimiter=",", skiprows=1)
     assert rows.shape == (ONE_ROUND.samples_per_round, 3)
-    cells = guiding_cells(json.loads(open(certificate).read()), ["local_data"])
+    cells = guiding_cells(Certificate.read(certificate), ["local_data"])
     inside = np.all((rows[None, :, :2] >= cells[:, None, :2]) & (rows[None, :, :2] <= cells[:, None, 2:]), -1)
     assert inside.any(0).all()
     assert len(result["rounds"]) == 1 and not (tmp_path / "out" / "round_1" / "model.pt").exists()
@@ -182,7 +196,8 @@ def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(ti
     uniform over X, half around the excluded ball."""
     model, certificate, _ = tiny_model
     passed = json.loads(open(certificate).read())
-    passed["checks"]["grid"] = {"status": "pass", "terms": {"certified_area_fraction": {"value": 0.1}}}
+    passed["checks"]["grid"] = {"status": "pass", "summary": "forged", "details": {}, "terms": {
+        "certified_area_fraction": {"value": 0.1, "kind": "estimate", "method": "forged"}}}
     forged = tmp_path / "grid_passed.json"
     forged.write_text(json.dumps(passed))
     settings = replace(ONE_ROUND, reshape_steps=5)
@@ -222,7 +237,8 @@ def test_states_around_origin_are_log_uniform_in_radius_and_inside_x():
 def test_a_fine_tuning_round_that_leaves_the_grid_failing_is_followed_by_a_reshaping_round(tiny_model, tmp_path):
     model, certificate, _ = tiny_model
     failed = json.loads(open(certificate).read())
-    failed["checks"]["grid"] = {"status": "fail", "terms": {"certified_area_fraction": {"value": 0.0}},
+    failed["checks"]["grid"] = {"status": "fail", "summary": "forged", "terms": {
+        "certified_area_fraction": {"value": 0.0, "kind": "estimate", "method": "forged"}},
                                 "details": {"failing_cells": [], "unknown_cells": []}}
     forged = tmp_path / "grid_failed.json"
     forged.write_text(json.dumps(failed))
@@ -239,7 +255,8 @@ def test_a_grid_pass_that_is_not_required_does_not_stop_fine_tuning(tiny_model, 
     only the required checks)."""
     model, certificate, _ = tiny_model
     passed = json.loads(open(certificate).read())
-    passed["checks"]["grid"] = {"status": "pass", "terms": {"certified_area_fraction": {"value": 0.1}}}
+    passed["checks"]["grid"] = {"status": "pass", "summary": "forged", "details": {}, "terms": {
+        "certified_area_fraction": {"value": 0.1, "kind": "estimate", "method": "forged"}}}
     forged = tmp_path / "grid_passed.json"
     forged.write_text(json.dumps(passed))
     result = refine(str(model), tmp_path / "out", certificate_path=str(forged), required=["local_data"],

@@ -1,6 +1,6 @@
 """The HTML certificate report (verify/report.py, verify/figures_svg.py, ``coils-verify --report``).
 
-A hand-made certificate (verify.certificate._certificate.build_certificate on Check/Term objects) checks the
+A hand-made certificate (verify.Certificate.create on Check/Term objects) checks the
 content: verdict, every term name, value and kind, escaping, plain-word claims, no URL of another
 host. A real certificate of a small trained vanderpol model (tests/verify/data/) checks that a
 genuine one renders. Figures come from a tiny untrained model with small grids.
@@ -19,10 +19,12 @@ import pytest
 import torch
 
 import coils
+import verify
 from coils.errors import InputError
 from verify.commands import _verify as cli
+from verify.commands import _report as report_command
 from verify.report import _html as report
-from verify.certificate._certificate import SCHEMA_VERSION, build_certificate, write_certificate
+from verify.certificate import SCHEMA_VERSION, Certificate
 from verify.report._figures import build_figures
 from verify.certificate._result import Check, Term
 from verify._settings import VerifySettings
@@ -41,6 +43,7 @@ def tiny_model(seed: int = 0) -> coils.CoILSModel:
 
 
 def hand_made_certificate(system_formula: str | None = None, method: str = "interval bound") -> dict:
+    """The JSON document of a hand-made certificate."""
     system = coils.get_system("vanderpol")
     if system_formula is not None:
         import dataclasses
@@ -81,27 +84,42 @@ def hand_made_certificate(system_formula: str | None = None, method: str = "inte
             "claim": "every true trajectory starting in {V <= 0.2} stays in it and reaches the ball ||x|| <= 0.026"},
             1.0),
     }
-    return build_certificate(system=system, model={"path": "/m.pt", "sha256": "ab" * 32, "config": {"alpha": 1.0}},
+    return Certificate.create(system=system, model={"path": "/m.pt", "sha256": "ab" * 32, "config": {"alpha": 1.0}},
                              dataset={"kind": "sampled", "n": 100, "digest": "cd" * 32}, checks=checks,
                              required=["model", "theorem2", "grid"], settings={"seed": 0},
-                             versions={"python": "3"}, timings={"total": 3.5})
+                             versions={"python": "3"}, timings={"total": 3.5}).to_json()
 
 
 @pytest.fixture(scope="module")
 def certificate():
     """The hand-made certificate after a JSON round trip (non-finite floats as strings)."""
-    from verify.certificate._certificate import json_safe
-    return json.loads(json.dumps(json_safe(hand_made_certificate())))
+    return json.loads(json.dumps(hand_made_certificate()))
+
+
+def render(document: dict, figures: dict | None = None) -> str:
+    """The report page of a certificate's JSON document."""
+    return report.render_html(Certificate.from_json(document), figures)
+
+
+def render_index(entries) -> str:
+    entries = [dict(e, certificate=Certificate.from_json(e["certificate"]),
+                    **({"before": dict(e["before"], certificate=Certificate.from_json(e["before"]["certificate"]))}
+                       if e.get("before") else {})) for e in entries]
+    return report.render_index(entries)
+
+
+def write_certificate(path: Path, document: dict) -> None:
+    path.write_text(json.dumps(document))
 
 
 @pytest.fixture(scope="module")
 def figures(certificate):
-    return build_figures(certificate, tiny_model(), **SMALL_FIGURES, loss_history=[1.0, 0.5, 0.2])
+    return build_figures(Certificate.from_json(certificate), tiny_model(), **SMALL_FIGURES, loss_history=[1.0, 0.5, 0.2])
 
 
 @pytest.fixture(scope="module")
 def page(certificate, figures):
-    return report.render_report(certificate, figures)
+    return render(certificate, figures)
 
 
 def text_of(page: str) -> str:
@@ -169,7 +187,7 @@ def test_no_request_to_another_host(page):
 
 def test_user_supplied_url_stays_text(tmp_path):
     certificate = hand_made_certificate(system_formula="xdot = -x, see https://example.org/doc")
-    page = report.render_report(certificate, {})
+    page = render(certificate, {})
     assert "https://example.org/doc" in page
     for attribute in re.findall(r'\b(?:src|href)\s*=\s*"([^"]*)"', page):
         assert attribute.startswith("#"), attribute
@@ -177,7 +195,7 @@ def test_user_supplied_url_stays_text(tmp_path):
 
 def test_malicious_strings_are_escaped():
     certificate = hand_made_certificate(system_formula=f'<img src=x onerror="alert(1)"> {EVIL}', method=EVIL)
-    page = report.render_report(certificate, {})
+    page = render(certificate, {})
     assert "<script" not in page and "<img" not in page
     assert html.escape(EVIL) in page or "&lt;script&gt;" in page
     assert EVIL in text_of(page)
@@ -188,24 +206,24 @@ def test_a_figure_with_a_script_or_url_is_refused(certificate):
                 '<svg onload="alert(1)"></svg>', "<div>not svg</div>", '<svg><use href="//x.org/s.svg#a"/></svg>',
                 '<svg><path style="fill: url(http://x.org/p.svg#h)"/></svg>'):
         with pytest.raises(ValueError, match="plain inline SVG"):
-            report.render_report(certificate, {"lyapunov": bad})
+            render(certificate, {"lyapunov": bad})
 
 
 def test_missing_figures_are_noted(certificate):
-    text = text_of(report.render_report(certificate, {}))
+    text = text_of(render(certificate, {}))
     assert "Phase portrait not drawn" in text and "Contours of V not drawn" in text
 
 
 def test_rendering_is_deterministic(certificate):
     small = dict(SMALL_FIGURES, grid=15, basin_grid=5)
-    first = report.render_report(certificate, build_figures(certificate, tiny_model(), **small))
-    again = report.render_report(certificate, build_figures(certificate, tiny_model(), **small))
+    first = render(certificate, build_figures(Certificate.from_json(certificate), tiny_model(), **small))
+    again = render(certificate, build_figures(Certificate.from_json(certificate), tiny_model(), **small))
     assert first == again
 
 
 def test_real_certificate_renders():
     certificate = json.loads((DATA / "vanderpol_certificate.json").read_text())
-    page = report.render_report(certificate)
+    page = render(certificate)
     text = text_of(page)
     assert text.count("FAIL") >= 2 and "Theorem 2's condition" in text
     for name in certificate["checks"]["theorem2"]["terms"]:
@@ -217,15 +235,15 @@ def test_real_certificate_renders():
 def test_other_schema_version_is_refused(certificate, tmp_path, capsys):
     other = dict(certificate, schema_version=SCHEMA_VERSION + 1)
     with pytest.raises(ValueError, match="schema version") as error:
-        report.render_report(other, {})
+        render(other, {})
     assert "\n" not in str(error.value)
     with pytest.raises(ValueError, match="schema version"):
-        report.render_index([{"name": "x", "certificate": other, "report": "x/report.html"}])
+        render_index([{"name": "x", "certificate": other, "report": "x/report.html"}])
     path = tmp_path / "old.json"
     path.write_text(json.dumps(other))
     model = tmp_path / "m.pt"
     coils.save_checkpoint(model, tiny_model(), train_config=None, dataset={}, metrics={})
-    code = report.main([str(path), str(model), "-o", str(tmp_path / "r.html")])
+    code = report_command.main([str(path), str(model), "-o", str(tmp_path / "r.html")])
     err = capsys.readouterr().err
     assert code == 2 and not (tmp_path / "r.html").exists()
     lines = [line for line in err.splitlines() if line.strip()]
@@ -237,7 +255,7 @@ def test_rerender_from_files_checks_the_model_digest(certificate, tmp_path, caps
     write_certificate(path, certificate)
     model = tmp_path / "m.pt"
     coils.save_checkpoint(model, tiny_model(), train_config=None, dataset={}, metrics={})
-    code = report.main([str(path), str(model), "-o", str(tmp_path / "r.html")])
+    code = report_command.main([str(path), str(model), "-o", str(tmp_path / "r.html")])
     assert code == 2 and "SHA-256 differs" in capsys.readouterr().err
 
 
@@ -252,7 +270,7 @@ def test_output_path_rules(tmp_path):
         report.check_output_path(foreign, False)
     assert report.check_output_path(foreign, True) == foreign
     ours = tmp_path / "r.html"
-    ours.write_text(report.render_report(hand_made_certificate(), {}))
+    ours.write_text(render(hand_made_certificate(), {}))
     assert report.check_output_path(ours, False) == ours
     with pytest.raises(InputError, match="not a CoILS index"):
         report.check_output_path(ours, False, mark=report.INDEX_MARK)
@@ -293,13 +311,13 @@ def test_cli_writes_the_report(model_file, tmp_path, monkeypatch):
     out = tmp_path / "report.html"
     code, stdout, err = run_cli([model_file, "--checks", "model", "--json", tmp_path / "c.json", "--report", out])
     certificate = json.loads((tmp_path / "c.json").read_text())
-    assert code == cli.EXIT_CODES[certificate["verdict"]], err
+    assert code == verify.ExitCode.of(certificate["verdict"]), err
     page = out.read_text()
     assert report.REPORT_MARK in page and f"Verdict: {certificate['verdict'].upper()}" in text_of(page)
     assert "Learned Lyapunov function V" in page and "<svg" in page
     assert f"report: {out}" in stdout
     code, _, _ = run_cli([model_file, "--checks", "model", "--json", tmp_path / "c.json", "--report", out, "--quiet"])
-    assert code == cli.EXIT_CODES[certificate["verdict"]], "a report may replace a report"
+    assert code == verify.ExitCode.of(certificate["verdict"]), "a report may replace a report"
     foreign = tmp_path / "notes.html"
     foreign.write_text("notes")
     code, _, _ = run_cli([model_file, "--checks", "model", "--json", tmp_path / "c.json", "--report", foreign,
@@ -310,7 +328,7 @@ def test_cli_writes_the_report(model_file, tmp_path, monkeypatch):
 # --- index ----------------------------------------------------------------------------------------
 def test_index_lists_every_system(certificate):
     real = json.loads((DATA / "vanderpol_certificate.json").read_text())
-    page = report.render_index([
+    page = render_index([
         {"name": "vanderpol", "certificate": real, "report": "vanderpol/report.html",
          "certificate_file": "vanderpol/certificate.json"},
         {"name": "pendulum", "certificate": certificate, "report": "pendulum/report.html"},
@@ -351,8 +369,9 @@ def test_index_shows_each_refined_system_before_and_after(certificate):
 
     real = json.loads((DATA / "vanderpol_certificate.json").read_text())
     model = coils.CoILSModel(coils.get_system("vanderpol"), coils.ModelConfig(hidden_f=(4,), hidden_u=(4,), hidden_v=(4,)))
-    figure = svg_text(refinement_figure((certificate, model), (real, model), grid=21), "refinement_vanderpol")
-    page = report.render_index([
+    figure = svg_text(refinement_figure((Certificate.from_json(certificate), model), (Certificate.from_json(real), model),
+                                        grid=21), "refinement_vanderpol")
+    page = render_index([
         {"name": "vanderpol", "certificate": real, "report": "vanderpol/report.html",
          "before": {"certificate": certificate, "report": "vanderpol/trained/report.html"},
          "refinement": {"rounds": 3, "samples added": 60000}, "figure": figure},
@@ -364,6 +383,6 @@ def test_index_shows_each_refined_system_before_and_after(certificate):
     assert "samples added 60000" in text_of(after_part) and "<svg" in after_part
     assert "trained:" in after_part and "refined:" in after_part  # the figure's panel titles
     with pytest.raises(ValueError, match="not a plain inline SVG"):
-        report.render_index([{"name": "v", "certificate": real, "report": "r.html",
+        render_index([{"name": "v", "certificate": real, "report": "r.html",
                               "before": {"certificate": real, "report": "t.html"},
                               "figure": '<svg><script>alert(1)</script></svg>'}])

@@ -24,7 +24,7 @@ def mlp_spec(mlp: MLP) -> MLPSpec:
 
 @dataclass(frozen=True, eq=False)
 class ModelSpec:
-    """The parts of a CoILS model (DESIGN section 4) as float64 networks and constants.
+    """The parts of a CoILS model (docs/design.md section 4) as float64 networks and constants.
 
     ``g_f`` maps (x, u) to R^n (general variant); ``g_f1``, ``g_f2`` are the control-affine
     parts; ``g_u`` is None for the control-affine variant (its u* is bang-bang).

@@ -2,7 +2,7 @@
 
 For a C1 map ``g`` on a convex box ``Z``, ``||g(z) - g(z')|| <= sup_{Z} ||J_g||_2 ||z - z'||``
 (mean value inequality), so an upper bound of ``sup_Z ||J_g(z)||_2`` is a Lipschitz constant of
-``g`` on ``Z``. With 2-3 inputs this is far tighter than any global bound (REFERENCES.md: 4.06 vs
+``g`` on ``Z``. With 2-3 inputs this is far tighter than any global bound (docs/design.md section 6: 4.06 vs
 LipSDP 10.4 on a trained Van der Pol model).
 
 Bound on a sub-box: a first-order Taylor model ``J(c + d) in P + sum_l Q_l d_l + R``

@@ -4,7 +4,7 @@ Every bound is the maximum, over boxes covering the region, of an upper bound of
 norm of the Jacobian enclosure on the box (mean-value refined interval jets; for the non-smooth
 ReLU and eps_proj floor of f*, Clarke generalised Jacobians, Clarke 1983 Thm. 2.6.5). Since a
 function whose (generalised) Jacobian norm is at most L on a convex set is L-Lipschitz there,
-these are upper bounds of the joint Lipschitz constants in (x, u) (DESIGN section 6). The
+these are upper bounds of the joint Lipschitz constants in (x, u) (docs/design.md section 6). The
 sampled maximum of the Jacobian norm at the box centres is reported beside each bound as a
 lower estimate, so the looseness is visible.
 """

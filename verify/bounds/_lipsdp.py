@@ -91,7 +91,7 @@ def lipsdp_bound(
         clarabel up to ``clarabel_max_rows`` LMI rows, CVXOPT beyond. Clarabel factors a dense
         block of size ``(r(r+1)/2)^2`` per iteration (r LMI rows): measured here 13 s at 62
         rows and 40-210 s at 102 rows against about 1-3 s for CVXOPT, and it does not fit in
-        memory at 203 rows (REFERENCES.md); hence the low default.
+        memory at 203 rows (docs/design.md section 6); hence the low default.
     nudge : float
         Multipliers below ``nudge * max(lambda)`` are raised to it before certification.
 

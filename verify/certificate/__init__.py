@@ -1,1 +1,27 @@
-"""placeholder"""
+"""The certificate: typed results, the frozen :class:`Certificate`, its schema and its numbers."""
+from verify.certificate._certificate import (
+    SCHEMA_VERSION as SCHEMA_VERSION,
+    Certificate as Certificate,
+    CertificateError as CertificateError,
+    guard_certificate_path as guard_certificate_path,
+    is_certificate_file as is_certificate_file,
+    system_record as system_record,
+    validate as validate,
+)
+from verify.certificate._numbers import (
+    full as full,
+    json_safe as json_safe,
+    number as number,
+    percent as percent,
+    sentence as sentence,
+    show as show,
+)
+from verify.certificate._result import (
+    KINDS as KINDS,
+    STATUSES as STATUSES,
+    Check as Check,
+    ExitCode as ExitCode,
+    Term as Term,
+    Verdict as Verdict,
+    combine_status as combine_status,
+)

@@ -1,33 +1,190 @@
-"""The machine-readable certificate (DESIGN section 7) and the exit code derived from it.
+"""The machine-readable certificate (docs/design.md section 7), typed.
 
-``certificate.json`` is the source of truth: the HTML report is rendered from it. Timings are
-kept apart under ``timings`` so that the same inputs and settings give the same certificate,
-timings aside.
+``certificate.json`` is the source of truth: the HTML report is rendered from it. A
+:class:`Certificate` is frozen; :meth:`Certificate.to_json` gives the JSON document (keys in a
+fixed order, non-finite numbers as the strings ``"inf"``, ``"-inf"``, ``"nan"``) and
+:meth:`Certificate.from_json` reads one back, validated against ``schema.json`` and checked for
+consistency (every required check present, the verdict the one its required checks give).
+Timings are kept apart under ``timings`` so that the same inputs and settings give the same
+certificate, timings aside.
 """
 from __future__ import annotations
 
-import hashlib
 import json
-import math
+from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Mapping, Sequence
 
+import jsonschema
+
+from coils.errors import InputError
+from coils.files import guard_output, write_text_atomic
 from coils.systems import System
-from verify.certificate._result import Check, combine_status
+from verify.certificate._numbers import json_safe, number
+from verify.certificate._result import Check, ExitCode, Term, Verdict, combine_status
 
 SCHEMA_VERSION = 1
-EXIT_CODES = {"pass": 0, "fail": 1, "inconclusive": 3}
-EXIT_USAGE = 2
-#: The term of each region check that gives the share of X it certifies.
-AREA_TERMS = {"grid": "certified_area_fraction", "local_data": "decrease_area_fraction"}
+_SCHEMA_FILE = Path(__file__).with_name("schema.json")
 
 
-def file_sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+class CertificateError(ValueError):
+    """A document that is not a valid certificate of this toolkit's schema version (one line)."""
+
+
+@lru_cache(maxsize=1)
+def _validator() -> jsonschema.Draft202012Validator:
+    return jsonschema.Draft202012Validator(json.loads(_SCHEMA_FILE.read_text()))
+
+
+def validate(document: Any) -> None:
+    """Raise :class:`CertificateError` unless ``document`` is a certificate of this schema version."""
+    found = document.get("schema_version") if isinstance(document, Mapping) else None
+    if found != SCHEMA_VERSION:
+        raise CertificateError(f"certificate schema version {found} is not supported: this toolkit reads version "
+                               f"{SCHEMA_VERSION}; re-run coils-verify to make a new certificate")
+    error = jsonschema.exceptions.best_match(_validator().iter_errors(document))
+    if error is not None:
+        where = "/".join(str(part) for part in error.absolute_path) or "the top level"
+        raise CertificateError(f"not a valid certificate: at {where}: {error.message}")
+    missing = [name for name in document["required"] if name not in document["checks"]]
+    if missing:
+        raise CertificateError(f"not a valid certificate: required checks without a result: {', '.join(missing)}")
+    expected = combine_status(document["checks"][name]["status"] for name in document["required"])
+    if document["verdict"] != expected.value:
+        raise CertificateError(f"not a valid certificate: verdict {document['verdict']!r} is not the one its "
+                               f"required checks give ({expected.value!r})")
+
+
+def _frozen(value: Any) -> Any:
+    """Nested mappings as read-only views (lists stay lists: they are JSON arrays)."""
+    if isinstance(value, Mapping):
+        return MappingProxyType({k: _frozen(v) for k, v in value.items()})
+    return value
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """What was proven about one model file, as written to ``certificate.json``.
+
+    Build one with :meth:`create` (from checks just run) or :meth:`from_json` (from a file's
+    document). ``verdict`` is derived from the required checks: pass only if every one passed,
+    and a fail outranks an inconclusive.
+    """
+
+    required: tuple[str, ...]
+    system: Mapping[str, Any]
+    model: Mapping[str, Any]
+    dataset: Mapping[str, Any]
+    checks: Mapping[str, Check]
+    settings: Mapping[str, Any]
+    versions: Mapping[str, str]
+    timings: Mapping[str, float] = field(default_factory=dict)
+    schema_version: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        missing = [name for name in self.required if name not in self.checks]
+        if missing:
+            raise CertificateError(f"required checks without a result: {', '.join(missing)}")
+        object.__setattr__(self, "required", tuple(self.required))
+        object.__setattr__(self, "checks", MappingProxyType(dict(self.checks)))
+        for name in ("system", "model", "dataset", "settings", "versions", "timings"):
+            object.__setattr__(self, name, _frozen(dict(getattr(self, name))))
+
+    # --- construction -------------------------------------------------------------------------
+    @classmethod
+    def create(cls, *, system: System, model: Mapping[str, Any], dataset: Mapping[str, Any],
+               checks: Mapping[str, Check], required: Sequence[str], settings: Mapping[str, Any],
+               versions: Mapping[str, str], timings: Mapping[str, float]) -> "Certificate":
+        """The certificate of checks just run (each check's seconds go to ``timings``)."""
+        timings = {k: round(v, 3) for k, v in {**timings, **{f"check.{n}": c.seconds for n, c in checks.items()}}.items()}
+        return cls(required=tuple(required), system=system_record(system), model=model, dataset=dataset,
+                   checks=checks, settings=settings, versions=versions, timings=timings)
+
+    @classmethod
+    def from_json(cls, document: Any) -> "Certificate":
+        """A certificate from its JSON document (raises :class:`CertificateError`, one line)."""
+        validate(document)
+        timings = document["timings"]
+        checks = {name: Check(name, check["status"],
+                              {t: Term(number(term["value"]), term["kind"], term["method"])
+                               for t, term in check["terms"].items()},
+                              check["summary"], check["details"], timings.get(f"check.{name}", 0.0))
+                  for name, check in document["checks"].items()}
+        return cls(required=tuple(document["required"]), system=document["system"], model=document["model"],
+                   dataset=document["dataset"], checks=checks, settings=document["settings"],
+                   versions=document["versions"], timings=timings)
+
+    @classmethod
+    def read(cls, path: str | Path) -> "Certificate":
+        """Read ``certificate.json`` (raises :class:`InputError`, one line)."""
+        try:
+            document = json.loads(Path(path).read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputError(f"cannot read certificate {path}: {exc}") from None
+        try:
+            return cls.from_json(document)
+        except CertificateError as exc:
+            raise InputError(f"{path}: {exc}") from None
+
+    # --- reading --------------------------------------------------------------------------------
+    @property
+    def verdict(self) -> Verdict:
+        return combine_status(self.checks[name].status for name in self.required)
+
+    @property
+    def exit_code(self) -> ExitCode:
+        return ExitCode.of(self.verdict)
+
+    def term(self, check: str, name: str) -> Term | None:
+        """Term ``name`` of ``check``, or None where that check did not run or has no such term."""
+        result = self.checks.get(check)
+        return None if result is None else result.terms.get(name)
+
+    def value(self, check: str, name: str) -> float | None:
+        """The value of :meth:`term` (None where it is missing or has no value)."""
+        term = self.term(check, name)
+        return None if term is None else term.value
+
+    # --- writing --------------------------------------------------------------------------------
+    def to_json(self) -> dict[str, Any]:
+        """The JSON document (JSON-safe, keys in a fixed order)."""
+        return json_safe({
+            "schema_version": self.schema_version,
+            "verdict": self.verdict.value,
+            "required": list(self.required),
+            "system": self.system,
+            "model": self.model,
+            "dataset": self.dataset,
+            "checks": {name: check.to_json() for name, check in self.checks.items()},
+            "settings": self.settings,
+            "versions": self.versions,
+            "timings": self.timings,
+        })
+
+    def dumps(self) -> str:
+        return json.dumps(self.to_json(), indent=2, allow_nan=False) + "\n"
+
+    def write(self, path: str | Path, force: bool = False, reserved: Sequence[str | Path] = ()) -> Path:
+        """Write atomically to ``path``, never over a file that is not a certificate (unless ``force``)."""
+        path = guard_certificate_path(path, force, reserved)
+        write_text_atomic(path, self.dumps())
+        return path
+
+
+def is_certificate_file(path: Path) -> bool:
+    """Whether ``path`` holds a JSON document that names a certificate schema version."""
+    try:
+        document = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(document, dict) and "schema_version" in document
+
+
+def guard_certificate_path(path: str | Path, force: bool = False, reserved: Sequence[str | Path] = ()) -> Path:
+    """:func:`coils.files.guard_output` for a certificate."""
+    return guard_output(path, "certificate", is_certificate_file, force=force, reserved=reserved)
 
 
 def system_record(system: System) -> dict[str, Any]:
@@ -37,54 +194,3 @@ def system_record(system: System) -> dict[str, Any]:
             "state_names": list(system.state_names), "spec": dict(system.spec),
             "sound_bounds_of_f": system.has_component_form,
             "stated_lipschitz_bound": system.lipschitz_bound}
-
-
-def verdict(checks: Mapping[str, Check], required: Sequence[str]) -> str:
-    """pass only if every required check passed; a fail outranks an inconclusive."""
-    return combine_status([checks[name].status for name in required])
-
-
-def build_certificate(*, system: System, model: Mapping[str, Any], dataset: Mapping[str, Any],
-                      checks: Mapping[str, Check], required: Sequence[str],
-                      settings: Mapping[str, Any], versions: Mapping[str, str],
-                      timings: Mapping[str, float]) -> dict[str, Any]:
-    """Assemble the certificate dict (JSON-serialisable, keys in a fixed order)."""
-    return {
-        "schema_version": SCHEMA_VERSION,
-        "verdict": verdict(checks, required),
-        "required": list(required),
-        "system": system_record(system),
-        "model": dict(model),
-        "dataset": dict(dataset),
-        "checks": {name: check.to_json() for name, check in checks.items()},
-        "settings": dict(settings),
-        "versions": dict(versions),
-        "timings": {k: round(v, 3) for k, v in {**timings, **{f"check.{n}": c.seconds for n, c in checks.items()}}.items()},
-    }
-
-
-def json_safe(value: Any) -> Any:
-    """Non-finite floats as the strings "inf", "-inf", "nan" (JSON has no such numbers)."""
-    if isinstance(value, Mapping):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
-    return value
-
-
-def write_certificate(path: str | Path, certificate: Mapping[str, Any]) -> None:
-    Path(path).write_text(json.dumps(json_safe(certificate), indent=2, allow_nan=False) + "\n")
-
-
-def read_certificate(path: str | Path) -> dict[str, Any]:
-    """Read a certificate and refuse other schema versions (ValueError with one line)."""
-    try:
-        certificate = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"cannot read certificate {path}: {exc}") from None
-    if not isinstance(certificate, dict) or certificate.get("schema_version") != SCHEMA_VERSION:
-        found = certificate.get("schema_version") if isinstance(certificate, dict) else None
-        raise ValueError(f"{path} has certificate schema version {found}, this toolkit reads {SCHEMA_VERSION}")
-    return certificate

@@ -1,17 +1,45 @@
-"""Result objects shared by every check: a term (value, kind, method) and a check's outcome.
+"""What every check returns: terms (value, kind, method), a status, and the verdict of several.
 
-Kinds (DESIGN section 6): ``upper_bound`` and ``lower_bound`` hold mathematically (rounding
-included); ``exact`` is computed without approximation beyond float64 evaluation of a finite
-formula; ``estimate`` comes from sampling or a solver's unchecked output and never decides a
-verdict; ``assumption`` is stated by the user and recorded as such.
+Kinds (docs/design.md section 6): ``upper_bound`` and ``lower_bound`` hold mathematically
+(rounding included); ``exact`` is computed without approximation beyond float64 evaluation of a
+finite formula; ``estimate`` comes from sampling or a solver's unchecked output and never
+decides a verdict; ``assumption`` is stated by the user and recorded as such.
 """
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 KINDS = ("upper_bound", "lower_bound", "exact", "estimate", "assumption")
-STATUSES = ("pass", "fail", "inconclusive")
+
+
+class Verdict(str, enum.Enum):
+    """Status of one check, and the verdict of a certificate (the required checks' status)."""
+
+    PASS = "pass"
+    FAIL = "fail"
+    INCONCLUSIVE = "inconclusive"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class ExitCode(enum.IntEnum):
+    """Exit codes of ``coils-verify`` and ``coils-refine`` (docs/design.md section 7)."""
+
+    PASS = 0
+    FAIL = 1
+    USAGE = 2
+    INCONCLUSIVE = 3
+
+    @classmethod
+    def of(cls, verdict: Verdict | str) -> "ExitCode":
+        """The exit code of a verdict: never 0 unless every required check passed."""
+        return {Verdict.PASS: cls.PASS, Verdict.FAIL: cls.FAIL, Verdict.INCONCLUSIVE: cls.INCONCLUSIVE}[Verdict(verdict)]
+
+
+STATUSES = tuple(v.value for v in Verdict)
 
 
 @dataclass(frozen=True)
@@ -40,26 +68,29 @@ class Check:
     """
 
     name: str
-    status: str
+    status: Verdict
     terms: Mapping[str, Term]
     summary: str
     details: Mapping[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.status not in STATUSES:
-            raise ValueError(f"unknown status {self.status!r}")
+        try:
+            object.__setattr__(self, "status", Verdict(self.status))
+        except ValueError:
+            raise ValueError(f"unknown status {self.status!r}") from None
 
     def to_json(self) -> dict[str, Any]:
-        return {"status": self.status, "summary": self.summary,
+        return {"status": self.status.value, "summary": self.summary,
                 "terms": {k: t.to_json() for k, t in self.terms.items()},
                 "details": dict(self.details)}
 
 
-def combine_status(statuses: list[str]) -> str:
+def combine_status(statuses: Iterable[Verdict | str]) -> Verdict:
     """Verdict of several required checks: any fail -> fail, else any inconclusive -> inconclusive."""
-    if "fail" in statuses:
-        return "fail"
-    if "inconclusive" in statuses:
-        return "inconclusive"
-    return "pass"
+    statuses = [Verdict(s) for s in statuses]
+    if Verdict.FAIL in statuses:
+        return Verdict.FAIL
+    if Verdict.INCONCLUSIVE in statuses:
+        return Verdict.INCONCLUSIVE
+    return Verdict.PASS

@@ -13,8 +13,29 @@ from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
-from verify.bounds._cells import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
+from verify.bounds._cells import LISTED_CELLS, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.certificate._result import Check, Term
+from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
+from verify.checks._regions import region_claims
+
+
+NAME = "grid"
+#: Points per dimension of the regular grids of the sampled level and the certified area (estimates).
+SAMPLING_GRID = 401
+TITLE = "Grid check of the true closed loop"
+TERMS = {
+    "level": "certified level c of the sublevel set {V ≤ c}",
+    "sampled_level": "largest c that dense sampling cannot refute",
+    "level_over_sampled": "certified level / sampled level",
+    "inner_level": "max of V over the excluded ball",
+    "excluded_radius": "radius of the excluded ball around the origin",
+    "certified_area_fraction": "share of X inside the certified set",
+    "certified_area_fraction_lower": "share of X covered by cells wholly inside the certified set",
+    "simulated_basin_fraction": "share of X from which simulation converges",
+    "certified_over_basin": "certified area / simulated basin area",
+    "certified_starts_leaving_region": "certified starts whose simulation leaves the region (must be 0)",
+    "certified_starts_not_yet_converged": "certified starts not yet near the origin when the simulation ends",
+}
 
 
 @torch.no_grad()
@@ -26,7 +47,7 @@ def true_decrease_samples(model64: CoILSModel, system: System, points: np.ndarra
     return value.numpy(), vdot.numpy()
 
 
-def sampled_level(model64: CoILSModel, system: System, excluded_radius: float, k: int = 401) -> float:
+def sampled_level(model64: CoILSModel, system: System, excluded_radius: float, k: int = SAMPLING_GRID) -> float:
     """Largest c that dense sampling cannot refute: min of V over sampled boundary points of X and
     over sampled points outside the excluded ball where the true Vdot >= 0 (an estimate)."""
     points, _ = regular_grid(system, k)
@@ -57,6 +78,8 @@ def region_mask(model64: CoILSModel, system: System, level: float, k: int) -> tu
 BASIN_GRID = 61
 BASIN_SECONDS = 10.0
 BASIN_STEP = 0.025
+#: Radius, in half-widths of X, that a simulated trajectory must end within to count as converged.
+BASIN_RADIUS_FRACTION = 0.1
 #: Spacing in seconds of the states at which V is read along each simulated trajectory.
 PEAK_V_SPACING = 0.1
 
@@ -88,7 +111,7 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                else "the bang-bang controller is discontinuous")
         stage("grid (estimate only)")
         level = sampled_level(model64, system, excluded)
-        return Check("grid", "inconclusive", {
+        return Check(NAME, "inconclusive", {
             "level": Term(None, "estimate", f"not certified: {why}"),
             "sampled_level": Term(level, "estimate", "dense sampling of the true Vdot (not a proof)")},
             f"grid check not sound here: {why}; only a sampled estimate is reported", {}, time.perf_counter() - start)
@@ -99,10 +122,10 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                         deadline=deadline)
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
-    points, inside = region_mask(model64, system, region.level if certified else -np.inf, 401)
+    points, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID)
     x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
     area_fraction = float(inside.mean()) if certified else 0.0
-    basin_radius = 0.1 * hw  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
+    basin_radius = BASIN_RADIUS_FRACTION * hw  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
     basin_fraction, diverged, slow = None, None, None
     if not cells.out_of_time:  # a spent time budget makes the check inconclusive: no 10 s simulation more
         stage("grid: simulated basin")
@@ -121,18 +144,18 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
         "level": Term(region.level if certified else None, "lower_bound" if certified else "estimate",
                       f"largest c with {{V <= c}} inside X and Vdot < 0 proven on every cell meeting it outside the "
                       f"excluded ball (limited by: {region.limiting}); interval jets of the true closed loop"),
-        "sampled_level": Term(target, "estimate", "largest c that dense sampling (401^2) of the true Vdot cannot refute"),
+        "sampled_level": Term(target, "estimate", f"largest c that dense sampling ({SAMPLING_GRID}^{system.state_dim}) of the true Vdot cannot refute"),
         "level_over_sampled": Term(region.level / target if certified and target > 0 else None, "estimate",
                                    "certified level / sampled level"),
         "inner_level": Term(region.inner_level, "upper_bound", "max of V over the excluded ball"),
         "excluded_radius": Term(excluded, "exact", f"{settings.excluded_fraction} x half-width of X"),
         "certified_area_fraction": Term(area_fraction, "estimate",
-                                        "share of a 401^2 grid of X in the component of {V <= c} at the origin"),
+                                        f"share of a {SAMPLING_GRID}^{system.state_dim} grid of X in the component of {{V <= c}} at the origin"),
         "certified_area_fraction_lower": Term(region.area_lower / x_area if certified else 0.0, "lower_bound",
                                               "area of cells with V <= c throughout, over the area of X"),
         "simulated_basin_fraction": Term(basin_fraction, "estimate",
                                          f"share of a {BASIN_GRID}^n grid of initial states from which the true closed loop "
-                                         f"ends within 0.1 x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s "
+                                         f"ends within {BASIN_RADIUS_FRACTION:g} x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s "
                                          f"(RK4, step {BASIN_STEP:g} s)"
                                          + not_simulated),
         "certified_over_basin": Term(area_fraction / basin_fraction if basin_fraction else None, "estimate",
@@ -166,8 +189,40 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
         "unknown_cells": listed_cells(cells, cells.state == UNKNOWN),
         "claim": claim if status == "pass" else None,
     }
-    return Check("grid", status, terms, summary, details, time.perf_counter() - start)
+    return Check(NAME, status, terms, summary, details, time.perf_counter() - start)
 
 
 def _spent(cells) -> str:
     return "time budget spent" if cells.out_of_time else f"cell budget ({cells.cells_evaluated} cells) spent"
+
+
+def _run(context: CheckContext) -> Check:
+    return grid_check(context.model64, context.spec, context.system, context.settings, context.deadline,
+                      context.stage)
+
+
+def _figure(inputs):
+    from verify.report._figures import region_portrait  # matplotlib only where a report is drawn
+
+    return region_portrait(inputs, NAME, "True closed loop: certified region (grid check)")
+
+
+DEFINITION = register(CheckDefinition(
+    name=NAME, title=TITLE, run=_run, terms=TERMS,
+    claims=region_claims(TITLE, "grid check, using the true system's formula shown below"),
+    figure=Figure("phase_portrait", "Phase plane of the true closed loop f(x, u*(x)): green, the certified sublevel "
+                  "set (component of the origin); red, cells where the decrease of V is refuted; orange, cells where "
+                  "it is unproven; grey, the excluded ball; dashed blue, the boundary of the simulated basin (dotted "
+                  "area, an estimate); black, true trajectories (simulated, 20 s; dot at the start, square at the "
+                  f"end). The certificate lists at most {LISTED_CELLS} cells of each kind, lowest V first.",
+                  "Phase portrait not drawn (it needs a two-state system and the model file).", _figure),
+    second_process=True, requires_formula=True,
+    region=Region(level_term="level", area_term="certified_area_fraction", line_style="solid"),
+    index_columns=(
+        IndexColumn("level", "grid level c", "level", "Grid level c: the certified sublevel set {V ≤ c} of the true "
+                    "closed loop;"),
+        IndexColumn("area", "certified area", "certified_area_fraction", "certified area: its share of X.",
+                    percent=True, table="both"),
+        IndexColumn("over_basin", "certified / simulated basin", "certified_over_basin", percent=True,
+                    table="refinement"),
+        IndexColumn("excluded", "excluded radius", "excluded_radius", table="refinement"))))

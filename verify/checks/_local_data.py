@@ -30,12 +30,28 @@ from coils.model import CoILSModel
 from coils.systems import System
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
-from verify.bounds._cells import DECREASE, EXCLUDED, UNKNOWN, certified_region, check_cells, listed_cells
+from verify.bounds._cells import LISTED_CELLS, DECREASE, EXCLUDED, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.arithmetic._interval import Interval, round_up
 from verify.bounds._lipschitz import true_system_lipschitz
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
 from verify.bounds._data_terms import sample_error_bounds
 from verify.certificate._result import Check, Term
+from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
+from verify.checks._regions import region_claims
+
+
+NAME = "local_data"
+TITLE = "Local data-driven check"
+TERMS = {
+    "L_f": "Lipschitz constant of the true f on X × U",
+    "decrease_area_fraction": "share of X where the data prove Vdot < 0",
+    "r_local": "radius outside which the data prove Vdot < 0 everywhere",
+    "level": "certified level c of {V ≤ c}, from the data",
+    "certified_area_fraction_lower": "share of X covered by cells wholly inside the certified set",
+    "excluded_radius": "radius of the excluded ball around the origin",
+    "samples_used": "samples inside X × U",
+    "samples_enclosed": "samples whose error was bounded in interval arithmetic (the cells' nearest)",
+}
 
 
 def local_enclosure(spec: ModelSpec, points: np.ndarray, errors: "SampleErrorBounds", lf: float, k: int):
@@ -102,7 +118,7 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     lf = true_system_lipschitz(system, settings, deadline).bound
     if lf.value is None or not spec.continuous_controller:
         why = "no bound of L_f" if lf.value is None else "the bang-bang controller is discontinuous"
-        return Check("local_data", "inconclusive", {"L_f": lf}, f"local data check not applicable: {why}",
+        return Check(NAME, "inconclusive", {"L_f": lf}, f"local data check not applicable: {why}",
                      {}, time.perf_counter() - start)
     inside = (np.all((data.x >= system.x_lb) & (data.x <= system.x_ub), axis=1)
               & np.all(np.abs(data.u) <= np.asarray(system.u_lim), axis=1))
@@ -157,4 +173,29 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         "data_wanted_at": np.hstack([wanted, wanted_u]).tolist(),
         "unknown_cells": listed.tolist(),
     }
-    return Check("local_data", status, terms, summary, details, time.perf_counter() - start)
+    return Check(NAME, status, terms, summary, details, time.perf_counter() - start)
+
+
+def _run(context: CheckContext) -> Check:
+    return local_data_check(context.model64, context.spec, context.system, context.dataset, context.settings,
+                            context.deadline, context.stage)
+
+
+def _figure(inputs):
+    from verify.report._figures import region_portrait  # matplotlib only where a report is drawn
+
+    return region_portrait(inputs, NAME, "True closed loop: region certified from data (local-data check)")
+
+
+DEFINITION = register(CheckDefinition(
+    name=NAME, title=TITLE, run=_run, terms=TERMS,
+    claims=region_claims(TITLE, "local-data check, using only the data and the bound on L_f"),
+    figure=Figure("local_data", "Region certified from the data and the L_f bound alone: green, the certified "
+                  f"sublevel set; orange, cells the data leave open (the certificate lists at most {LISTED_CELLS}, "
+                  "largest first); purple crosses, where new samples (x, u*(x)) would help most; dashed blue, the "
+                  "simulated basin (an estimate).",
+                  "Local-data figure not drawn (it needs a two-state system and the model file).", _figure),
+    needs_data=True, second_process=True,
+    region=Region(level_term="level", area_term="decrease_area_fraction", line_style="dashed"),
+    index_columns=(IndexColumn("local_area", "local_data decrease area", "decrease_area_fraction", percent=True,
+                               table="refinement"),)))

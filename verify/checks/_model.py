@@ -1,4 +1,4 @@
-"""Theorem 1's preconditions on the trained model (DESIGN section 6, "Model checks").
+"""The ``model`` check: Theorem 1's preconditions on the trained model (docs/design.md section 6).
 
 * ``V(0) = 0`` and ``f_hat(0, u*(0)) = 0``: hold by construction (the offsets are subtracted in
   every pass); their float64 values are reported.
@@ -25,7 +25,22 @@ from verify.arithmetic._extract import ModelSpec
 from verify.bounds._gradient import gradient_floor
 from verify.arithmetic._interval import Interval
 from verify.arithmetic._partition import grid_boxes
-from verify.certificate._result import Check, Term, combine_status
+from verify.certificate._result import Check, Term, Verdict, combine_status
+from verify.checks._registry import CheckContext, CheckDefinition, Claims, register
+
+
+NAME = "model"
+#: Boxes per state dimension over which u* is enclosed for |u*| <= u_lim.
+CONTROLLER_BOXES = 64
+TERMS = {
+    "V_at_origin": "|V(0)|",
+    "f_hat_at_equilibrium": "‖f̂(0, u*(0))‖",
+    "V_minus_quadratic_min": "min of V(x) − eps_pd ‖x‖²",
+    "u_star_over_u_lim": "max |u*| / u_lim",
+    "grad_V_norm_min": "min of ‖∇V‖ outside N_r",
+    "grad_V_norm_min_sampled": "smallest sampled ‖∇V‖ outside N_r",
+    "grad_V_norm_needed": "√eps_proj, the floor ‖∇V‖ must clear",
+}
 
 
 def model_check(model64: CoILSModel, spec: ModelSpec, system: System, r: float, settings,
@@ -45,7 +60,7 @@ def model_check(model64: CoILSModel, spec: ModelSpec, system: System, r: float, 
     if spec.g_u is None:  # bang-bang: u* takes the values -u_lim, 0, u_lim
         u_ratio = 1.0
     else:
-        u_star = controller(spec, Interval(*grid_boxes(system.x_lb, system.x_ub, 64)))
+        u_star = controller(spec, Interval(*grid_boxes(system.x_lb, system.x_ub, CONTROLLER_BOXES)))
         u_ratio = float(np.max(u_star.mag() / spec.u_lim))
     floor = gradient_floor(spec, system, r, settings, deadline)
     statuses = {
@@ -60,7 +75,7 @@ def model_check(model64: CoILSModel, spec: ModelSpec, system: System, r: float, 
         "f_hat_at_equilibrium": Term(f0, "exact", "||f_hat(0, u*(0))|| in float64; zero by construction"),
         "V_minus_quadratic_min": Term(margin, "estimate",
                                       f"smallest V(x) - eps_pd ||x||^2 over {settings.samples} samples; >= 0 by construction"),
-        "u_star_over_u_lim": Term(u_ratio, "upper_bound", "interval enclosure of u* over 64^n boxes covering X"
+        "u_star_over_u_lim": Term(u_ratio, "upper_bound", f"interval enclosure of u* over {CONTROLLER_BOXES}^n boxes covering X"
                                   if spec.g_u is not None else "bang-bang u* = -sign(.) u_lim: exact"),
         "grad_V_norm_min": floor.lower,
         "grad_V_norm_min_sampled": floor.sampled,
@@ -72,5 +87,30 @@ def model_check(model64: CoILSModel, spec: ModelSpec, system: System, r: float, 
     failed = [k for k, s in statuses.items() if s != "pass"]
     summary = ("Theorem 1 preconditions hold" if not failed else
                "Theorem 1 preconditions not all established: " + "; ".join(f"{k} ({statuses[k]})" for k in failed))
-    return Check("model", combine_status(list(statuses.values())), terms, summary, details,
+    return Check(NAME, combine_status(list(statuses.values())), terms, summary, details,
                  time.perf_counter() - start)
+
+
+def _run(context: CheckContext) -> Check:
+    return model_check(context.model64, context.spec, context.system, context.r, context.settings, context.deadline)
+
+
+def _claims(certificate, check: Check) -> Claims:
+    if check.status == Verdict.PASS:
+        return Claims(proven=("Theorem 1's preconditions hold for this model (V(0) = 0, V ≥ eps_pd ‖x‖², "
+                              "f̂(0, u*(0)) = 0, |u*| ≤ u_lim, ‖∇V‖² ≥ eps_proj outside N_r): the learned closed "
+                              "loop f*(x, u*(x)) is exponentially stable by construction. This is a statement "
+                              "about the learned model, not about the true system.",))
+    failed = [k for k, s in (check.details.get("checks") or {}).items() if s != "pass"]
+    return Claims(not_proven=("Theorem 1's preconditions are not all established"
+                              + (f": {', '.join(failed)}." if failed else f": {check.summary}"),))
+
+
+def _view(certificate) -> dict:
+    check = certificate.checks[NAME]
+    return {"preconditions": list((check.details.get("checks") or {}).items())}
+
+
+DEFINITION = register(CheckDefinition(
+    name=NAME, title="Model checks (Theorem 1 preconditions)", run=_run, terms=TERMS, claims=_claims,
+    template="checks/model.html.j2", view=_view))

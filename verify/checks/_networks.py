@@ -17,7 +17,20 @@ from verify.bounds._domain_lipschitz import domain_lipschitz_bound
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._lipsdp import lipsdp_bound, spectral_product_bound
 from verify.bounds._lipschitz import xu_box
-from verify.certificate._result import Check, Term
+from verify.certificate._result import Check, Term, Verdict
+from verify.checks._registry import CheckContext, CheckDefinition, Claims, register
+
+
+NAME = "networks"
+#: The networks of the general and of the control-affine variant.
+NETWORKS = ("g_v", "g_u", "g_f", "g_f1", "g_f2")
+#: What each of a network's terms is (term name = network + suffix).
+SUFFIXES = {"_lipsdp": "LipSDP-Neuron bound of the Lipschitz constant",
+            "_lipsdp_solver_value": "the solver's unchecked value",
+            "_domain": "bound of the Jacobian norm on the network's input domain",
+            "_spectral_product": "product of spectral norms (naive)",
+            "_sampled": "largest sampled Jacobian norm", "_tightest": "smallest sound bound"}
+TERMS = {f"{net}{suffix}": f"{net}: {text}" for net in NETWORKS for suffix, text in SUFFIXES.items()}
 
 
 def _solver(name: str):
@@ -57,4 +70,19 @@ def network_check(spec: ModelSpec, system: System, settings, deadline=None, stag
     status = "pass" if all(s == "pass" for s in statuses) else "inconclusive"
     summary = ("network Lipschitz bounds certified" if status == "pass" else
                "a LipSDP solve failed or could not be certified: its bound is missing (inconclusive)")
-    return Check("networks", status, terms, summary, details, time.perf_counter() - start)
+    return Check(NAME, status, terms, summary, details, time.perf_counter() - start)
+
+
+def _run(context: CheckContext) -> Check:
+    return network_check(context.spec, context.system, context.settings, context.deadline, context.stage)
+
+
+def _claims(certificate, check: Check) -> Claims:
+    if check.status == Verdict.PASS:
+        return Claims(proven=("The Lipschitz constants of the networks are bounded soundly (LipSDP-Neuron re-certified "
+                              "from the solver's multipliers, and bounds on the input domain); see the table.",))
+    return Claims(not_proven=(f"Network Lipschitz bounds ({check.status.value}): {check.summary}.",))
+
+
+DEFINITION = register(CheckDefinition(name=NAME, title="Network Lipschitz bounds", run=_run, terms=TERMS,
+                                      claims=_claims))

@@ -1,6 +1,7 @@
-"""The ``theorem2`` check: every term of Theorem 2 with its kind and method, and r_star."""
+"""The ``theorem2`` check: every term of Theorem 2 with its kind and method, and r_star (docs/design.md section 6)."""
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable
 
@@ -12,15 +13,39 @@ from verify.arithmetic._extract import ModelSpec
 from verify.bounds._gradient import gradient_floor, gradient_norm_partition
 from verify.bounds._lipschitz import controller_lipschitz, projected_model_lipschitz, true_system_lipschitz
 from verify.arithmetic._partition import meets_outside_ball
-from verify.certificate._result import Check, Term
+from verify.certificate._numbers import number, sentence, show
+from verify.certificate._result import Check, Term, Verdict
+from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, IndexColumn, register
 from verify.bounds._condition import candidate_radii, condition
 
 Stage = Callable[[str], None]
+NAME = "theorem2"
+TERMS = {
+    "r": "radius of the excluded ball N_r",
+    "L_f": "Lipschitz constant of the true f on X × U",
+    "L_f_sampled": "largest sampled Jacobian norm of f (below any bound)",
+    "L_f_star": "Lipschitz constant of f* on {‖x‖ ≥ r − δ} × U",
+    "L_f_star_sampled": "largest sampled Jacobian norm of f*",
+    "L_u": "Lipschitz constant of the controller u* on X (inflates δ)",
+    "L_u_sampled": "largest sampled Jacobian norm of u*",
+    "delta": "δ: sup over X of the distance from (x, u*(x)) to the nearest sample",
+    "delta_grid": "largest distance at the grid centres",
+    "e": "max over the data of ‖f(y, v) − f*(y, v)‖ (not an MSE)",
+    "e_p99": "99th percentile of the data error",
+    "M_r": "sup of ‖∇V‖ over X \\ N_r",
+    "M_r_sampled": "largest sampled ‖∇V‖ outside N_r",
+    "lhs": "left-hand side (L_f + L_f*) δ + e",
+    "rhs": "right-hand side α eps_pd r² / M_r",
+    "ratio": "LHS / RHS (the condition needs < 1)",
+    "r_star": "smallest radius for which the condition is proven",
+    "grad_V_norm_min": "min of ‖∇V‖ outside N_r (Theorem 1 needs ≥ √eps_proj)",
+    "lhs_with_sampled_values": "LHS with the sampled values of L_f, L_f*, δ",
+}
 
 
 def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                    settings, deadline: float | None = None, stage: Stage = lambda name: None) -> Check:
-    """Evaluate Theorem 2's condition at ``r`` and find r_star (DESIGN section 6)."""
+    """Evaluate Theorem 2's condition at ``r`` and find r_star (docs/design.md section 6)."""
     start = time.perf_counter()
     n = system.state_dim
     stage("L_f (true system)")
@@ -106,7 +131,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
         "partitions": {"L_f": _partition_info(lf.partition), "L_f_star": _partition_info(lfs.partition),
                        "M_r": _partition_info(gradients)},
     }
-    return Check("theorem2", status, terms, summary, details, time.perf_counter() - start)
+    return Check(NAME, status, terms, summary, details, time.perf_counter() - start)
 
 
 def _status(result, optimistic, floor, budget_spent: bool, r: float) -> tuple[str, str]:
@@ -140,3 +165,72 @@ def _partition_info(partition) -> dict | None:
         return None
     return {"boxes": int(len(partition.lo)), "converged": bool(partition.converged),
             "time_budget_spent": bool(partition.out_of_time)}
+
+
+def _run(context: CheckContext) -> Check:
+    return theorem2_check(context.spec, context.system, context.dataset, context.r, context.settings,
+                          context.deadline, context.stage)
+
+
+def _claims(certificate, check: Check) -> Claims:
+    """A pass in the check's own words; otherwise the factor by which the condition fails and
+    whether any tighter bound could close the gap."""
+    if check.status == Verdict.PASS:
+        return Claims(proven=(sentence(check.summary),))
+    value = lambda name: certificate.value(NAME, name)
+    lhs, rhs, ratio, r, e = value("lhs"), value("rhs"), value("ratio"), value("r"), value("e")
+    lines = []
+    if ratio is not None and lhs is not None and rhs is not None and math.isfinite(ratio) and ratio >= 1:
+        lines.append(f"Theorem 2's condition (L_f + L_f*) δ + e < α eps_pd r² / M_r is not established at "
+                     f"r = {show(r)}: with the computed bounds it fails by a factor of {show(ratio)} "
+                     f"(LHS = {show(lhs)}, RHS = {show(rhs)}). Nothing is proven here about true trajectories "
+                     "reaching N_r.")
+    else:
+        lines.append(sentence(check.summary))
+    if value("r_star") is None:
+        lines.append("No radius checked up to the half-width of X satisfies the condition together with "
+                     "Theorem 1's eps_proj floor precondition (r_star: none).")
+    m_r, m_r_sampled = value("M_r"), value("M_r_sampled")
+    best_rhs = rhs * m_r / m_r_sampled if rhs and m_r and m_r_sampled and m_r_sampled > 0 else rhs
+    if e is not None and rhs and rhs > 0 and best_rhs and e > best_rhs:
+        lines.append(f"The data error e = {show(e)} (exact) alone is {show(e / rhs)} times the right-hand side, "
+                     f"and still {show(e / best_rhs)} times it with M_r at its sampled value: no tighter bound of "
+                     "L_f, L_f*, δ or M_r can close the gap at this r; only a more accurate model can.")
+    optimistic = value("lhs_with_sampled_values")
+    if optimistic is not None and rhs and rhs > 0 and optimistic > rhs:
+        lines.append(f"Even with the sampled (optimistic) values of L_f, L_f* and δ the left-hand side would be "
+                     f"{show(optimistic)}, {show(optimistic / rhs)} times the right-hand side.")
+    return Claims(not_proven=tuple(lines))
+
+
+def _view(certificate) -> dict:
+    """The condition with the certificate's numbers, and the table of every radius tried."""
+    config = certificate.model.get("config") or {}
+    values = {name: show(certificate.value(NAME, name))
+              for name in ("L_f", "L_f_star", "delta", "e", "M_r", "lhs", "rhs", "ratio", "r_star", "r")}
+    radii = []
+    for row in certificate.checks[NAME].details.get("radii") or []:
+        lhs, rhs = number(row.get("lhs")), number(row.get("rhs"))
+        radii.append({"r": show(row.get("r")), "lhs": show(row.get("lhs")), "rhs": show(row.get("rhs")),
+                      "ratio": show(lhs / rhs) if lhs is not None and rhs else "n/a", "holds": bool(row.get("holds")),
+                      "M_r": show(row.get("M_r")), "L_f_star": show(row.get("L_f_star"))})
+    return {"t2": values, "radii": radii, "holds": certificate.checks[NAME].status == Verdict.PASS,
+            "alpha": show(config.get("alpha")), "eps_pd": show(config.get("eps_pd"))}
+
+
+def _figure(inputs):
+    from verify.report._figures import condition_figure  # matplotlib only where a report is drawn
+
+    return condition_figure(inputs.certificate, NAME)
+
+
+DEFINITION = register(CheckDefinition(
+    name=NAME, title="Theorem 2 (data-driven, as in the paper)", run=_run, terms=TERMS, claims=_claims,
+    figure=Figure("theorem2", "Left- and right-hand side of the condition at every radius tried (log scales). "
+                  "The condition holds where the red line is below the green one.",
+                  "No radius data in the certificate.", _figure, planar=False),
+    template="checks/theorem2.html.j2", view=_view, needs_data=True, print_terms=True,
+    index_columns=(IndexColumn("L_f", "L_f", "L_f", "L_f: Lipschitz constant of the true f on X × U."),
+                   IndexColumn("e", "e", "e", "e: largest model error over the data."),
+                   IndexColumn("delta", "δ", "delta", "δ: data density."),
+                   IndexColumn("ratio", "LHS / RHS", "ratio", "LHS / RHS: Theorem 2's condition needs < 1."))))

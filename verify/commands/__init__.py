@@ -1,1 +1,1 @@
-"""placeholder"""
+"""The command-line shells over :mod:`verify`: ``coils-verify`` and ``python -m verify.report``."""

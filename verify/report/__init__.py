@@ -1,1 +1,17 @@
-"""placeholder"""
+"""The self-contained HTML report of a certificate, its inline SVG figures and the report index."""
+from verify.report._figures import (
+    FigureInputs as FigureInputs,
+    build_figures as build_figures,
+    refinement_figure as refinement_figure,
+    svg_text as svg_text,
+)
+from verify.report._html import (
+    INDEX_MARK as INDEX_MARK,
+    REPORT_MARK as REPORT_MARK,
+    check_output_path as check_output_path,
+    render_html as render_html,
+    render_index as render_index,
+    render_report as render_report,
+    report_from_model_file as report_from_model_file,
+    write_report as write_report,
+)

@@ -1,4 +1,4 @@
-"""Inline SVG figures of the HTML report (verify/report.py).
+"""Inline SVG figures of the HTML report (:mod:`verify.report._html`).
 
 The certificate holds the numbers; the pictures need a little more: V on a grid, the simulated
 basin and a few trajectories of the true closed loop. :func:`build_figures` computes those from
@@ -18,7 +18,7 @@ import copy
 import io
 import math
 import re
-from typing import Any, Mapping
+from typing import Any
 
 import matplotlib
 import numpy as np
@@ -34,7 +34,8 @@ from coils.closed_loop import EXCLUDED_FRACTION
 from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
-from verify.certificate._certificate import AREA_TERMS
+from verify import checks as registry
+from verify.certificate import Certificate, number
 from verify.checks._grid import BASIN_GRID, BASIN_SECONDS, simulated_basin
 
 PASS, FAIL, AMBER = "#1a7f37", "#cf222e", "#e08a00"
@@ -77,25 +78,9 @@ def _figure(width: float, height: float) -> Figure:
 
 
 # --- certificate access -----------------------------------------------------------------------
-def _number(value: Any) -> float | None:
-    if isinstance(value, bool) or value is None:
-        return None
-    if isinstance(value, str):
-        try:
-            value = float(value)
-        except ValueError:
-            return None
-    return float(value) if isinstance(value, (int, float)) else None
-
-
-def _term(certificate: Mapping, check: str, name: str) -> float | None:
-    term = certificate.get("checks", {}).get(check, {}).get("terms", {}).get(name)
-    return None if term is None else _number(term.get("value"))
-
-
-def _cells(certificate: Mapping, check: str, key: str) -> np.ndarray:
-    cells = certificate.get("checks", {}).get(check, {}).get("details", {}).get(key) or []
-    array = np.asarray(cells, dtype=float)
+def _cells(certificate: Certificate, check: str, key: str) -> np.ndarray:
+    found = certificate.checks.get(check)
+    array = np.asarray((found.details.get(key) if found is not None else None) or [], dtype=float)
     return array.reshape(-1, 4) if array.size and array.shape[-1] == 4 else np.zeros((0, 4))
 
 
@@ -172,20 +157,64 @@ def _region(ax, plane: _Plane, level: float | None, colour: str = SET_FILL) -> b
     return True
 
 
-def phase_portrait(certificate: Mapping, system: System, plane: _Plane, basin: tuple | None,
-                   paths: np.ndarray | None, check: str = "grid") -> Figure:
-    """Certified sublevel set, failing and unknown cells, excluded ball, simulated basin and
-    true trajectories over V's level lines (planar X)."""
+class FigureInputs:
+    """What a check's figure is drawn from: the certificate, the system, and (computed on first
+    use, once for every figure of a report) V on a grid of the plane, the simulated basin and a
+    few true trajectories. Simulations are estimates."""
+
+    def __init__(self, certificate: Certificate, model64: CoILSModel, system: System, grid: int, basin_grid: int,
+                 basin_t_final: float, trajectories: int, trajectory_t_final: float) -> None:
+        self.certificate, self.model64, self.system = certificate, model64, system
+        self._options = (grid, basin_grid, basin_t_final, trajectories, trajectory_t_final)
+        self._plane = self._basin = self._paths = None
+        self._simulated = False
+
+    @property
+    def plane(self) -> "_Plane":
+        if self._plane is None:
+            self._plane = _Plane(self.model64, self.system, self._options[0])
+        return self._plane
+
+    def _simulate(self) -> None:
+        if self._simulated or not _simulates(self.system):
+            return
+        self._simulated = True
+        _, basin_grid, basin_t_final, trajectories, trajectory_t_final = self._options
+        radii = [self.certificate.value(d.name, "excluded_radius") for d in registry.region_checks()]
+        radius = next((r for r in radii if r), None) or EXCLUDED_FRACTION * self.system.half_width
+        _, converged = simulated_basin(self.model64, self.system, radius, k=basin_grid, t_final=basin_t_final)
+        xs = np.linspace(self.system.x_lb[0], self.system.x_ub[0], basin_grid)
+        ys = np.linspace(self.system.x_lb[1], self.system.x_ub[1], basin_grid)
+        self._basin = (xs, ys, converged.reshape(basin_grid, basin_grid))
+        if trajectories:
+            self._paths = _trajectories(self.model64, self.system, trajectories, trajectory_t_final)
+
+    @property
+    def basin(self) -> tuple | None:
+        self._simulate()
+        return self._basin
+
+    @property
+    def paths(self) -> np.ndarray | None:
+        self._simulate()
+        return self._paths
+
+
+def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
+    """Certified sublevel set of ``check``, its failing and unknown cells, excluded ball,
+    simulated basin and true trajectories over V's level lines (planar X)."""
+    certificate, system, plane, basin, paths = (inputs.certificate, inputs.system, inputs.plane, inputs.basin,
+                                                inputs.paths)
     figure = _figure(6.6, 5.6)
     ax = figure.subplots()
     _v_lines(ax, plane)
-    level = _term(certificate, check, "level")
+    level = certificate.value(check, registry.definition(check).region.level_term)
     handles = [Line2D([], [], color="#8c959f", lw=0.6, label="level lines of V")]
     if _region(ax, plane, level):
         handles.append(Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL,
                              label=f"certified {{V <= {level:.4g}}}"))
-    sampled = _term(certificate, check, "sampled_level")
-    if sampled is not None and sampled > 0 and check == "grid":
+    sampled = certificate.value(check, "sampled_level")
+    if sampled is not None and sampled > 0:
         mask = plane.component(sampled).astype(float)
         if mask.any():
             ax.contour(plane.xs, plane.ys, mask.T, levels=[0.5], colors=[PASS], linewidths=0.9,
@@ -196,17 +225,18 @@ def phase_portrait(certificate: Mapping, system: System, plane: _Plane, basin: t
     unknown = _cells(certificate, check, "unknown_cells")
     _rectangles(ax, failing, FAIL, 0.75)
     _rectangles(ax, unknown, AMBER, 0.6)
-    counts = certificate.get("checks", {}).get(check, {}).get("details", {}).get("cells", {})
+    details = certificate.checks[check].details
+    counts = details.get("cells") or {}
     if len(failing):
         handles.append(Patch(color=FAIL, alpha=0.75, label=_shown("decrease refuted", len(failing), counts.get("fail"))))
     if len(unknown):
         handles.append(Patch(color=AMBER, alpha=0.6, label=_shown("inconclusive", len(unknown), counts.get("unknown"))))
-    wanted = certificate.get("checks", {}).get(check, {}).get("details", {}).get("data_wanted_at") or []
+    wanted = details.get("data_wanted_at") or []
     if wanted:
         points = np.asarray(wanted, dtype=float)[:, :2]
         ax.scatter(points[:, 0], points[:, 1], marker="x", s=10, color="#6639ba", linewidths=0.7, zorder=5)
         handles.append(Line2D([], [], ls="none", marker="x", color="#6639ba", label="data wanted at (x, u*(x))"))
-    radius = _term(certificate, check, "excluded_radius")
+    radius = certificate.value(check, "excluded_radius")
     if radius:
         ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=5))
         handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {radius:.3g}"))
@@ -227,8 +257,6 @@ def phase_portrait(certificate: Mapping, system: System, plane: _Plane, basin: t
                     markersize=3.5, zorder=6)
         handles.append(Line2D([], [], color="black", lw=1.0, marker="o", markersize=3.5,
                               label=f"{paths.shape[1]} true trajectories (simulated)"))
-    title = {"grid": "True closed loop: certified region (grid check)",
-             "local_data": "True closed loop: region certified from data (local-data check)"}.get(check, check)
     _frame(ax, system, title)
     figure.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=7.5, frameon=False)
     return figure
@@ -239,8 +267,8 @@ def _shown(label: str, drawn: int, total: Any) -> str:
     return f"{label}: {total} cell{'' if total == 1 else 's'}" + (f" ({drawn} drawn)" if drawn < total else "")
 
 
-def lyapunov_figure(certificate: Mapping, system: System, plane: _Plane) -> Figure:
-    """Filled contours of V with the certified level(s) of the grid and local-data checks."""
+def lyapunov_figure(certificate: Certificate, system: System, plane: _Plane) -> Figure:
+    """Filled contours of V with the certified level of every region check."""
     figure = _figure(6.2, 5.0)
     ax = figure.subplots()
     top = float(plane.values.max())
@@ -248,8 +276,9 @@ def lyapunov_figure(certificate: Mapping, system: System, plane: _Plane) -> Figu
     filled = ax.contourf(plane.xs, plane.ys, plane.values.T, levels=levels, cmap="Blues", zorder=1)
     ax.contour(plane.xs, plane.ys, plane.values.T, levels=levels, colors="#57606a", linewidths=0.35, zorder=2)
     handles = []
-    for check, style in (("grid", "solid"), ("local_data", "dashed")):
-        level = _term(certificate, check, "level")
+    for found in registry.region_checks():
+        check, style = found.name, found.region.line_style
+        level = certificate.value(check, found.region.level_term)
         if level is not None and math.isfinite(level) and plane.component(level).any():
             ax.contour(plane.xs, plane.ys, plane.component(level).T.astype(float), levels=[0.5], colors=[PASS],
                        linewidths=1.6, linestyles=style, zorder=3)
@@ -261,10 +290,11 @@ def lyapunov_figure(certificate: Mapping, system: System, plane: _Plane) -> Figu
     return figure
 
 
-def theorem2_figure(certificate: Mapping) -> Figure | None:
-    """LHS and RHS of Theorem 2's condition against r (log-log), from the certificate alone."""
-    rows = certificate.get("checks", {}).get("theorem2", {}).get("details", {}).get("radii") or []
-    rows = [(_number(row.get("r")), _number(row.get("lhs")), _number(row.get("rhs"))) for row in rows]
+def condition_figure(certificate: Certificate, check: str) -> Figure | None:
+    """LHS and RHS of Theorem 2's condition against r (log-log), from the ``radii`` that
+    ``check`` records and its terms ``r`` and ``lhs_with_sampled_values``."""
+    rows = certificate.checks[check].details.get("radii") or []
+    rows = [(number(row.get("r")), number(row.get("lhs")), number(row.get("rhs"))) for row in rows]
     rows = [row for row in rows if all(v is not None and math.isfinite(v) and v > 0 for v in row)]
     if not rows:
         return None
@@ -276,8 +306,8 @@ def theorem2_figure(certificate: Mapping) -> Figure | None:
     holds = lhs < rhs
     if holds.any():
         ax.fill_between(r, lhs, rhs, where=holds, color=PASS, alpha=0.15, label="condition holds")
-    checked = _term(certificate, "theorem2", "r")
-    optimistic = _term(certificate, "theorem2", "lhs_with_sampled_values")
+    checked = certificate.value(check, "r")
+    optimistic = certificate.value(check, "lhs_with_sampled_values")
     if checked and optimistic and math.isfinite(optimistic) and optimistic > 0:
         ax.loglog([checked], [optimistic], marker="D", ls="none", color=FAIL, markerfacecolor="white",
                   label=f"LHS with sampled values at r checked: {optimistic:.3g} (estimate)")
@@ -294,7 +324,7 @@ def theorem2_figure(certificate: Mapping) -> Figure | None:
 
 def training_figure(loss_history) -> Figure | None:
     """Training loss per epoch (log scale), from the model file's recorded history."""
-    loss = np.asarray([v for v in (loss_history or []) if _number(v) is not None], dtype=float)
+    loss = np.asarray([v for v in (loss_history or []) if number(v) is not None], dtype=float)
     loss = loss[np.isfinite(loss) & (loss > 0)]
     if loss.size < 2:
         return None
@@ -309,72 +339,63 @@ def training_figure(loss_history) -> Figure | None:
 
 
 # --- entry point ------------------------------------------------------------------------------
-def build_figures(certificate: Mapping, model: CoILSModel, system: System | None = None, *,
+def build_figures(certificate: Certificate, model: CoILSModel, system: System | None = None, *,
                   grid: int = 201, basin_grid: int = BASIN_GRID, basin_t_final: float = BASIN_SECONDS,
                   trajectories: int = 5, trajectory_t_final: float = 20.0,
                   loss_history=None) -> dict[str, str]:
     """Every figure of the report that applies, as inline SVG strings keyed by name.
 
-    ``phase_portrait`` (grid check), ``local_data``, ``lyapunov``, ``theorem2`` and ``training``
-    (if ``loss_history`` is given: the model file's per-epoch losses). Planar
-    figures are drawn for two-state systems only; simulations need a system with dynamics. The
-    simulated basin uses :func:`verify.checks._grid.simulated_basin` (the grid check's own
-    definition; ``basin_grid`` and ``basin_t_final`` as there).
+    The figure of each check in the certificate that has one (:class:`~verify.checks.Figure`),
+    ``lyapunov`` (two-state systems) and ``training`` (if ``loss_history`` is given: the model
+    file's per-epoch losses). Planar figures are drawn for two-state systems only; simulations
+    need a system with dynamics. The simulated basin uses :func:`verify.checks._grid.simulated_basin`
+    (``basin_grid`` and ``basin_t_final`` as there).
     """
     system = model.system if system is None else system
     figures: dict[str, str] = {}
-    t2 = theorem2_figure(certificate)
-    if t2 is not None:
-        figures["theorem2"] = svg_text(t2, "theorem2")
     losses = training_figure(loss_history)
     if losses is not None:
         figures["training"] = svg_text(losses, "training")
-    if system.state_dim != 2:
-        return figures
-    model64 = copy.deepcopy(model).double().eval()
+    planar = system.state_dim == 2
     previous = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny batches, thousands of calls: one thread is much faster
     try:
         with torch.no_grad():
-            plane = _Plane(model64, system, grid)
-            figures["lyapunov"] = svg_text(lyapunov_figure(certificate, system, plane), "lyapunov")
-            checks = certificate.get("checks", {})
-            if not any(name in checks for name in ("grid", "local_data")):
-                return figures
-            basin = paths = None
-            if _simulates(system):
-                radius = _term(certificate, "grid", "excluded_radius") or _term(certificate, "local_data",
-                                                                                 "excluded_radius")
-                radius = radius or EXCLUDED_FRACTION * system.half_width
-                points, converged = simulated_basin(model64, system, radius, k=basin_grid, t_final=basin_t_final)
-                xs = np.linspace(system.x_lb[0], system.x_ub[0], basin_grid)
-                ys = np.linspace(system.x_lb[1], system.x_ub[1], basin_grid)
-                basin = (xs, ys, converged.reshape(basin_grid, basin_grid))
-                if trajectories:
-                    paths = _trajectories(model64, system, trajectories, trajectory_t_final)
-            for name, check in (("phase_portrait", "grid"), ("local_data", "local_data")):
-                if check in checks:
-                    figure = phase_portrait(certificate, system, plane, basin, paths, check)
-                    figures[name] = svg_text(figure, name)
+            inputs = FigureInputs(certificate, copy.deepcopy(model).double().eval(), system, grid, basin_grid,
+                                  basin_t_final, trajectories, trajectory_t_final)
+            if planar:
+                figures["lyapunov"] = svg_text(lyapunov_figure(certificate, system, inputs.plane), "lyapunov")
+            for name in certificate.checks:
+                found = registry.definition(name)
+                if found is None or found.figure is None or (found.figure.planar and not planar):
+                    continue
+                drawn = found.figure.draw(inputs)
+                if drawn is not None:
+                    figures[found.figure.name] = svg_text(drawn, found.figure.name)
     finally:
         torch.set_num_threads(previous)
     return figures
 
 
-def _area_words(certificate: Mapping) -> str:
+def _area_words(certificate: Certificate) -> str:
     parts = []
-    for check, term in AREA_TERMS.items():
-        value = _term(certificate, check, term)
+    for found in registry.region_checks():
+        check = found.name
+        value = certificate.value(check, found.region.area_term)
         if value is not None:
             parts.append(f"{check} {100 * value:.1f}%")
     return ", ".join(parts) + " of X" if parts else "no region checks"
 
 
-def refinement_figure(before: tuple[Mapping, CoILSModel], after: tuple[Mapping, CoILSModel],
+def refinement_figure(before: tuple[Certificate, CoILSModel], after: tuple[Certificate, CoILSModel],
                       grid: int = 161) -> Figure:
-    """Before and after coils-refine, side by side: the grid check's certified sublevel set
-    (green), its refuted (red) and inconclusive (orange) cells and the excluded ball, over V's
-    level lines; the titles give the certified shares of X (grid and local-data checks)."""
+    """Before and after coils-refine, side by side: the certified sublevel set (green) of the
+    first region check of the true system that both certificates hold, its refuted (red) and
+    inconclusive (orange) cells and the excluded ball, over V's level lines; the titles give the
+    certified shares of X of every region check."""
+    shown = next(d for d in registry.region_checks()
+                 if d.requires_formula and d.name in before[0].checks and d.name in after[0].checks)
+    check = shown.name
     figure = _figure(7.4, 3.9)
     axes = figure.subplots(1, 2)
     for ax, (certificate, model), word in zip(axes, (before, after), ("trained", "refined")):
@@ -382,15 +403,15 @@ def refinement_figure(before: tuple[Mapping, CoILSModel], after: tuple[Mapping, 
         with torch.no_grad():
             plane = _Plane(copy.deepcopy(model).double().eval(), system, grid)
         _v_lines(ax, plane)
-        _region(ax, plane, _term(certificate, "grid", "level"))
-        _rectangles(ax, _cells(certificate, "grid", "failing_cells"), FAIL, 0.75)
-        _rectangles(ax, _cells(certificate, "grid", "unknown_cells"), AMBER, 0.6)
-        radius = _term(certificate, "grid", "excluded_radius")
+        _region(ax, plane, certificate.value(check, shown.region.level_term))
+        _rectangles(ax, _cells(certificate, check, "failing_cells"), FAIL, 0.75)
+        _rectangles(ax, _cells(certificate, check, "unknown_cells"), AMBER, 0.6)
+        radius = certificate.value(check, "excluded_radius")
         if radius:
             ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6,
                                 zorder=5))
         _frame(ax, system, f"{word}: {_area_words(certificate)}")
-    handles = [Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL, label="certified {V <= c} (grid)"),
+    handles = [Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL, label=f"certified {{V <= c}} ({check})"),
                Patch(color=FAIL, alpha=0.75, label="decrease refuted"), Patch(color=AMBER, alpha=0.6, label="inconclusive"),
                Patch(facecolor=EXCLUDED, alpha=0.6, label="excluded ball")]
     figure.legend(handles=handles, loc="outside lower center", ncols=4, fontsize=7.5, frameon=False)

@@ -6,22 +6,24 @@ can measure).
 """
 from __future__ import annotations
 
-import os
-
-for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_variable, "1")  # as coils-verify: many small operations, one thread
-
-import argparse  # noqa: E402  (after the thread settings)
+import argparse
+import contextlib
 import sys
 from pathlib import Path
 
-import torch  # noqa: E402
+from tqdm import tqdm
 
 from coils.checkpoint import load_checkpoint
-from coils.errors import InputError, OneLineArgumentParser
-from verify.certificate._certificate import EXIT_CODES, EXIT_USAGE
-from workflows.refine._refine import GUIDING_CHECKS, RefineSettings, refine
-from verify._settings import VerifySettings
+from coils.commandline import OneLineArgumentParser, run_command
+from verify import ExitCode, VerifySettings, Verdict
+from workflows.refine._plan import RefineSettings, default_required, guiding_checks
+from workflows.refine._refine import refine
+
+
+@contextlib.contextmanager
+def _bar(description: str, total: int, unit: str):
+    with tqdm(total=total, desc=description, unit=unit, file=sys.stderr) as bar:
+        yield lambda: bar.update(1)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -36,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="dataset .npz/.csv the model was trained on (default: the recorded one)")
     p.add_argument("-o", "--out", help="directory for the rounds (default: MODEL with suffix .refine); "
                                        "must not exist or be empty")
-    p.add_argument("--require", nargs="+", metavar="CHECK", choices=GUIDING_CHECKS,
+    p.add_argument("--require", nargs="+", metavar="CHECK", choices=guiding_checks(),
                    help="checks that must pass (default: grid and local_data where the system has sound "
                         "bounds of f, else local_data)")
     p.add_argument("--rounds", type=int, default=defaults.rounds, help=f"at most this many rounds (default {defaults.rounds})")
@@ -56,34 +58,31 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    torch.set_num_threads(1)
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exc:
-        return EXIT_USAGE if exc.code else 0
-    try:
-        settings = RefineSettings(rounds=args.rounds, samples_per_round=args.samples, epochs=args.epochs,
-                                  lr=args.lr, budget_seconds=60 * args.budget_minutes, seed=args.seed,
-                                  data_only=args.data_only, reshape_steps=args.reshape_steps)
-        out = Path(args.out) if args.out else Path(args.model).with_suffix(".refine")
-        required = args.require
-        if required is None:
-            sound = load_checkpoint(args.model, args.system).model.system.has_component_form
-            required = list(GUIDING_CHECKS) if sound else ["local_data"]
-        result = refine(args.model, out, system=args.system, data=args.data, certificate_path=args.certificate,
-                        required=required, settings=settings, verify_settings=VerifySettings(),
-                        log=(lambda line: None) if args.quiet else print, show_progress=not args.quiet)
-    except InputError as exc:
-        print(f"coils-refine: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+def _run(args: argparse.Namespace) -> int:
+    settings = RefineSettings(rounds=args.rounds, samples_per_round=args.samples, epochs=args.epochs,
+                              lr=args.lr, budget_seconds=60 * args.budget_minutes, seed=args.seed,
+                              data_only=args.data_only, reshape_steps=args.reshape_steps)
+    out = Path(args.out) if args.out else Path(args.model).with_suffix(".refine")
+    required = args.require
+    if required is None:
+        required = default_required(load_checkpoint(args.model, args.system).model.system.has_component_form)
+    quiet = args.quiet
+    result = refine(args.model, out, system=args.system, data=args.data, certificate_path=args.certificate,
+                    required=required, settings=settings, verify_settings=VerifySettings(),
+                    log=(lambda line: None) if quiet else print,
+                    progress=(lambda *a: contextlib.nullcontext(lambda: None)) if quiet else _bar,
+                    show_progress=not quiet)
     best = result["rounds"][result["best_round"]]
-    if not args.quiet:
+    if not quiet:
         print(f"best: round {best['round']} ({best['model']}), verdict {best['verdict']}"
               + (f"; rounds in {out}" if len(result["rounds"]) > 1 else "; nothing written"))
     if result["data_needed"]:
-        return EXIT_CODES["inconclusive"]
-    return EXIT_CODES[best["verdict"]]
+        return int(ExitCode.INCONCLUSIVE)
+    return int(ExitCode.of(Verdict(best["verdict"])))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(_parser(), _run, argv, threads_one=True)
 
 
 if __name__ == "__main__":

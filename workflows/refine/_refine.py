@@ -29,7 +29,7 @@ One round, from the best model so far and all data so far:
    they stay on its closed loop, and the pool is emptied when a fine-tuning round changes the
    controller): half uniform over X and half at log-uniform radii around the excluded ball
    (:func:`states_around_origin`), where V is small and its decrease hardest to keep;
-3. **re-verify** with :func:`verify._certify.run_verification` and the given verification settings
+3. **re-verify** with :func:`verify.certify_file` and the given verification settings
    on the round's model file, whose dataset record points at the round's samples, so
    ``coils-verify`` on any round's model reproduces its certificate. The refinement's own time
    budget is checked between rounds (a round in progress is finished).
@@ -44,151 +44,54 @@ states and controls where data is needed (``round_1/needed_states.csv``) and sto
 """
 from __future__ import annotations
 
-import copy
-import json
-import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
-import torch
-from tqdm import tqdm
 
 from coils.checkpoint import load_checkpoint, save_checkpoint
-from coils.closed_loop import closed_loop_metrics
 from coils.config import TrainConfig
 from coils.data import label, load_dataset, save_dataset
 from coils.errors import InputError
-from coils.reshape import ReshapeConfig, reshape_lyapunov
-from coils.systems import System
-from coils.train import fit, residual_metrics
-from verify.certificate._certificate import AREA_TERMS, file_sha256, json_safe, read_certificate, write_certificate
-from verify._certify import resolve_dataset, run_verification
+from coils.files import file_sha256
+from verify import certify_file
+from verify._certify import resolve_dataset
 from verify._settings import VerifySettings
-
-#: Checks whose failed cells guide the sampling.
-GUIDING_CHECKS = ("grid", "local_data")
-
-
-@dataclass(frozen=True)
-class RefineSettings:
-    """Budgets of :func:`refine` (recorded in ``refine.json``)."""
-
-    rounds: int = 5
-    samples_per_round: int = 20_000
-    epochs: int = 3
-    lr: float = 1e-3
-    control_jitter: float = 0.02
-    budget_seconds: float = 900.0
-    seed: int = 0
-    data_only: bool = False
-    reshape_steps: int = ReshapeConfig().steps
-
-    def __post_init__(self) -> None:
-        if self.rounds < 0 or self.samples_per_round < 2 or self.epochs < 1 or self.reshape_steps < 0:
-            raise InputError("rounds and reshaping steps must be >= 0, samples per round >= 2 and epochs >= 1")
-        if not (self.lr > 0 and self.control_jitter >= 0 and self.budget_seconds > 0):
-            raise InputError("lr and the time budget must be positive, the control jitter >= 0")
+from verify.certificate import Certificate
+from workflows.refine._collect import collect
+from workflows.refine._plan import RefineSettings, guiding_cells, guiding_checks, plan_round
+from workflows.refine._record import describe, round_summary, score, write_needed_states, write_record
+from workflows.refine._update import Progress, no_progress, update
 
 
-def guiding_cells(certificate: dict, required: Sequence[str]) -> np.ndarray:
-    """Boxes ``[*lo, *hi]`` listed as failing or unproven by the failed required guiding checks."""
-    rows = []
-    for name in required:
-        check = certificate["checks"].get(name, {})
-        if name in GUIDING_CHECKS and check.get("status") != "pass":
-            details = check.get("details", {}) or {}
-            rows += list(details.get("failing_cells") or []) + list(details.get("unknown_cells") or [])
-    return np.asarray(rows, dtype=np.float64)
-
-
-def states_in_cells(cells: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``n`` states uniform in the boxes: half chosen by box area, half equally per box."""
-    dim = cells.shape[1] // 2
-    lo, hi = cells[:, :dim], cells[:, dim:]
-    area = np.prod(hi - lo, axis=1)
-    by_area = rng.choice(len(cells), size=n // 2, p=area / area.sum())
-    equal = rng.integers(0, len(cells), size=n - n // 2)
-    box = np.concatenate([by_area, equal])
-    return lo[box] + rng.uniform(size=(n, dim)) * (hi[box] - lo[box])
-
-
-def states_around_origin(system: System, inner_radius: float, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``n`` states at radii log-uniform between ``inner_radius`` and X's largest half-width, in
-    uniformly random directions, clipped to X: as many samples in every ring ``[r, 2r]`` around
-    the excluded ball, where V and its decrease are smallest, as in the outermost one."""
-    directions = rng.normal(size=(n, system.state_dim))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    radii = np.exp(rng.uniform(np.log(inner_radius), np.log(system.half_width), size=(n, 1)))
-    return np.clip(radii * directions, system.x_lb, system.x_ub)
-
-
-@torch.no_grad()
-def closed_loop_controls(model, states: np.ndarray, jitter: float, rng: np.random.Generator) -> np.ndarray:
-    """``u*(x) + N(0, (jitter u_lim)^2)``, clipped to U, at each state."""
-    limit = np.asarray(model.system.u_lim)
-    u = copy.deepcopy(model).double().u_star(torch.as_tensor(states)).numpy()
-    return np.clip(u + rng.normal(size=u.shape) * jitter * limit, -limit, limit)
-
-
-def round_summary(certificate: dict) -> dict:
-    """Status and certified areas of a certificate's guiding checks (what each round prints)."""
-    checks = certificate["checks"]
-    summary = {"verdict": certificate["verdict"]}
-    for name, term in AREA_TERMS.items():
-        if name in checks:
-            summary[name] = {"status": checks[name]["status"], term: checks[name]["terms"][term]["value"]}
-    return summary
-
-
-def _score(certificate: dict, required: Sequence[str]) -> tuple:
-    passed = sum(certificate["checks"][name]["status"] == "pass" for name in required)
-    summary = round_summary(certificate)
-    return (passed, *((summary.get(name) or {}).get(term) or 0.0 for name, term in AREA_TERMS.items()))
-
-
-def _describe(index: int, summary: dict, added: int, total: int, seconds: float) -> str:
-    parts = [f"round {index}: verdict {summary['verdict']}"]
-    for name, term in AREA_TERMS.items():
-        if name in summary:
-            parts.append(f"{name} {summary[name]['status']} {100 * summary[name][term]:.1f}% of X")
-    parts.append(f"+{added} samples ({total} in all), {seconds:.0f} s")
-    return ", ".join(parts)
-
-
-def _check_certificate(certificate_path: str, model_path: str, required: Sequence[str]) -> dict:
-    try:
-        certificate = read_certificate(certificate_path)
-    except ValueError as exc:
-        raise InputError(str(exc)) from None
-    if certificate.get("model", {}).get("sha256") != file_sha256(model_path):
+def _input_certificate(certificate_path: str, model_path: str, required: Sequence[str]) -> Certificate:
+    certificate = Certificate.read(certificate_path)
+    if certificate.model.get("sha256") != file_sha256(model_path):
         raise InputError(f"{certificate_path} is not a certificate of {model_path} (its model hash differs)")
-    missing = [name for name in required if name not in certificate.get("checks", {})]
+    missing = [name for name in required if name not in certificate.checks]
     if missing:
         raise InputError(f"{certificate_path} has no result for the required checks {', '.join(missing)}")
     return certificate
 
 
-def _write_needed_states(path: Path, states: np.ndarray, controls: np.ndarray, system: System) -> None:
-    names = [*system.state_names, *(f"u{i + 1}" for i in range(system.control_dim))]
-    np.savetxt(path, np.hstack([states, controls]), delimiter=",", header=",".join(names), comments="")
-
-
 def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, data: str | None = None,
-           certificate_path: str | None = None, required: Sequence[str] = GUIDING_CHECKS,
+           certificate_path: str | None = None, required: Sequence[str] | None = None,
            settings: RefineSettings = RefineSettings(), verify_settings: VerifySettings = VerifySettings(),
-           log: Callable[[str], None] = print, show_progress: bool = False) -> dict:
+           log: Callable[[str], None] = print, progress: Progress = no_progress,
+           show_progress: bool = False) -> dict:
     """Refine the model of ``model_path`` round by round (module docstring); returns ``refine.json``'s dict.
 
-    ``log`` receives one line per round; ``show_progress`` shows progress bars on stderr.
+    ``required`` defaults to every guiding check. ``log`` receives one line per round;
+    ``progress`` makes the fine-tuning and reshaping progress bars; ``show_progress`` shows
+    verification's.
     """
     start = time.perf_counter()
     out_dir = Path(out_dir)
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise InputError(f"{out_dir} exists and is not an empty directory; refinement never overwrites")
-    required = list(required)
+    required = list(guiding_checks() if required is None else required)
     checkpoint = load_checkpoint(model_path, system)
     system_obj = checkpoint.model.system
     dataset, source = resolve_dataset(checkpoint, data)
@@ -200,27 +103,27 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         added = load_dataset(Path(model_path).resolve().parent / recorded["added"], system_obj)
     else:
         base_record, added = recorded, None
+    verify = lambda path, data=None: certify_file(path, system=system, data=data, settings=verify_settings,
+                                                  checks=required, show_progress=show_progress)
     if certificate_path is not None:
-        certificate = _check_certificate(certificate_path, model_path, required)
+        certificate = _input_certificate(certificate_path, model_path, required)
     else:
-        certificate = run_verification(model_path, system=system, data=data, settings=verify_settings,
-                                       checks=required, show_progress=show_progress)
+        certificate = verify(model_path, data)
     history = [{"round": 0, "model": str(Path(model_path).resolve()), "certificate": certificate_path,
                 "samples_added": 0, "samples_total": len(dataset), "fine_tuned": False,
                 "seconds": time.perf_counter() - start, **round_summary(certificate)}]
-    log(_describe(0, history[0], 0, len(dataset), history[0]["seconds"]))
+    log(describe(0, history[0], 0, len(dataset), history[0]["seconds"]))
     result = {"source_model": history[0]["model"], "required": required, "settings": asdict(settings),
               "verify_settings": asdict(verify_settings), "rounds": history, "best_round": 0,
               "data_needed": None}
-    if settings.rounds == 0 or certificate["verdict"] == "pass":
+    if settings.rounds == 0 or certificate.verdict == "pass":
         return result
     out_dir.mkdir(parents=True, exist_ok=True)
     if certificate_path is None:  # keep the certificate computed for the input model too
         (out_dir / "round_0").mkdir()
-        write_certificate(out_dir / "round_0" / "certificate.json", certificate)
-        history[0]["certificate"] = str((out_dir / "round_0" / "certificate.json").resolve())
+        history[0]["certificate"] = str(certificate.write(out_dir / "round_0" / "certificate.json").resolve())
     rng = np.random.default_rng(settings.seed)
-    best = {"score": _score(certificate, required), "model": checkpoint.model, "certificate": certificate,
+    best = {"score": score(certificate, required), "model": checkpoint.model, "certificate": certificate,
             "path": history[0]["model"], "metrics": dict(checkpoint.metrics)}
     train_config = replace(checkpoint.train_config or TrainConfig(), warm_start_steps=0,
                            epochs=settings.epochs, lr=settings.lr)
@@ -235,25 +138,17 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         round_start = time.perf_counter()
         round_dir = out_dir / f"round_{index}"
         round_dir.mkdir()
-        grid_certified = "grid" in required and best["certificate"]["checks"]["grid"]["status"] == "pass"
-        reshape = (settings.reshape_steps > 0 and not settings.data_only
-                   and (grid_certified or (previous_fine_tuned and "grid" in required)))
-        fine_tune = not grid_certified and not reshape
+        # plan
+        plan = plan_round(best["certificate"], required, previous_fine_tuned, settings)
+        previous_fine_tuned = plan.fine_tune
         cells = guiding_cells(best["certificate"], required)
         if not len(cells):  # a failed check listed no cell: sample all of X
             cells = whole_domain
-        on_loop = settings.samples_per_round // 2 if reshape else 0
-        states = states_in_cells(cells, settings.samples_per_round - on_loop, rng)
-        controls = closed_loop_controls(best["model"], states, settings.control_jitter, rng)
-        if reshape:
-            loop_states = np.concatenate([states_in_cells(whole_domain, on_loop - on_loop // 2, rng),
-                                          states_around_origin(system_obj, excluded_radius, on_loop // 2, rng)])
-            states = np.concatenate([states, loop_states])
-            controls = np.concatenate([controls, closed_loop_controls(best["model"], loop_states, 0.0, rng)])
-        previous_fine_tuned = fine_tune
+        # collect
+        states, controls = collect(plan, cells, best["model"], excluded_radius, settings, rng)
         if settings.data_only:
             path = round_dir / "needed_states.csv"
-            _write_needed_states(path, states, controls, system_obj)
+            write_needed_states(path, states, controls, system_obj)
             log(f"the states where data is needed are in {path}; measure xdot there, add the samples "
                 "to the data and refine again with --data")
             result["data_needed"] = str(path)
@@ -262,49 +157,35 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         added = new if added is None else added.concat(new)
         dataset = dataset.concat(new)
         save_dataset(round_dir / "added.npz", added)
-        model, metrics = copy.deepcopy(best["model"]), dict(best["metrics"])
-        if reshape or fine_tune:
-            train_part, validation = dataset.split(train_config.val_fraction, train_config.seed + index)
-            model.train()
-            if reshape:
-                loop_samples = new.subset(np.arange(len(new) - on_loop, len(new)), "closed loop")
-                closed_loop = loop_samples if closed_loop is None else closed_loop.concat(loop_samples)
-                with tqdm(total=settings.reshape_steps, desc=f"round {index}: reshaping V on {len(closed_loop)} "
-                          "closed-loop samples", unit="step", file=sys.stderr, disable=not show_progress) as bar:
-                    reshape_lyapunov(model, closed_loop, train_part, excluded_radius,
-                                     ReshapeConfig(steps=settings.reshape_steps, seed=settings.seed + index),
-                                     lambda: bar.update(1))
-                compiled = False
-            else:
-                closed_loop = None  # the controller changes: earlier closed-loop samples are off its loop
-                round_config = replace(train_config, seed=train_config.seed + index)
-                with tqdm(total=round_config.epochs, desc=f"round {index}: fine-tuning", unit="epoch",
-                          file=sys.stderr, disable=not show_progress) as bar:
-                    compiled = fit(model, train_part, round_config, lambda epoch, epochs, loss: bar.update(1)).compiled
-            model.eval()
-            metrics = {"validation": residual_metrics(model, validation),
-                       "closed_loop": closed_loop_metrics(model), "compiled": compiled}
+        # update
+        if plan.reshape:
+            loop_samples = new.subset(np.arange(len(new) - plan.on_loop, len(new)), "closed loop")
+            closed_loop = loop_samples if closed_loop is None else closed_loop.concat(loop_samples)
+        elif plan.fine_tune:
+            closed_loop = None  # the controller changes: earlier closed-loop samples are off its loop
+        model, metrics = update(best["model"], plan, dataset, closed_loop, train_config, excluded_radius, settings,
+                                index, progress)
+        metrics = metrics or dict(best["metrics"])
         metrics["refinement"] = {"round": index, "parent": best["path"], "samples_added": len(states),
-                                 "fine_tuned": fine_tune, "reshaped": reshape}
+                                 "fine_tuned": plan.fine_tune, "reshaped": plan.reshape}
         round_model = round_dir / "model.pt"
         save_checkpoint(round_model, model, train_config=train_config, metrics=metrics,
                         dataset={"kind": "refined", "base": base_record, "added": "added.npz",
                                  "digest": dataset.digest, "n": len(dataset)})
-        certificate = run_verification(str(round_model), system=system, settings=verify_settings, checks=required,
-                                       show_progress=show_progress)
-        round_certificate = round_dir / "certificate.json"
-        write_certificate(round_certificate, certificate)
+        # record
+        certificate = verify(str(round_model))
+        round_certificate = certificate.write(round_dir / "certificate.json")
         record = {"round": index, "model": str(round_model.resolve()), "certificate": str(round_certificate.resolve()),
-                  "samples_added": len(states), "samples_total": len(dataset), "fine_tuned": fine_tune,
-                  "reshaped": reshape, "seconds": time.perf_counter() - round_start, **round_summary(certificate)}
+                  "samples_added": len(states), "samples_total": len(dataset), "fine_tuned": plan.fine_tune,
+                  "reshaped": plan.reshape, "seconds": time.perf_counter() - round_start, **round_summary(certificate)}
         history.append(record)
-        log(_describe(index, record, len(states), len(dataset), record["seconds"]))
-        if _score(certificate, required) > best["score"]:
-            best = {"score": _score(certificate, required), "model": model, "certificate": certificate,
+        log(describe(index, record, len(states), len(dataset), record["seconds"]))
+        if score(certificate, required) > best["score"]:
+            best = {"score": score(certificate, required), "model": model, "certificate": certificate,
                     "path": record["model"], "metrics": metrics}
             result["best_round"] = index
-        if certificate["verdict"] == "pass":
+        if certificate.verdict == "pass":
             break
     result["seconds"] = time.perf_counter() - start
-    (out_dir / "refine.json").write_text(json.dumps(json_safe(result), indent=2, allow_nan=False) + "\n")
+    write_record(out_dir / "refine.json", result)
     return result

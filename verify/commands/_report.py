@@ -1,0 +1,31 @@
+"""``python -m verify.report CERT.json MODEL.pt -o report.html``: re-render the report of a certificate."""
+from __future__ import annotations
+
+import argparse
+
+from coils.commandline import OneLineArgumentParser, run_command
+from verify.certificate import Certificate
+from verify.report import check_output_path, report_from_model_file
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = OneLineArgumentParser(prog="python -m verify.report",
+                                   description="Render the HTML report of an existing certificate.")
+    parser.add_argument("certificate", help="certificate.json written by coils-verify")
+    parser.add_argument("model", help="the model file the certificate is about (for the figures)")
+    parser.add_argument("-o", "--output", required=True, help="report path (.html)")
+    parser.add_argument("--system", help="system spec, if it differs from the one recorded in the model file")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing file that is not a report")
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
+    check_output_path(args.output, args.force, reserved=[args.certificate])
+    certificate = Certificate.read(args.certificate)
+    report_from_model_file(args.output, certificate, args.model, args.system, args.force)
+    print(f"report: {args.output}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(_parser(), _run, argv)

@@ -1,0 +1,54 @@
+"""Record the rounds: what each printed and scored, and the files a refinement leaves."""
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from coils.files import write_text_atomic
+from coils.systems import System
+from verify import checks as registry
+from verify.certificate import Certificate, Verdict, json_safe
+
+
+def round_summary(certificate: Certificate) -> dict:
+    """Verdict, and status and certified area of each region check (what each round prints)."""
+    summary = {"verdict": certificate.verdict.value}
+    for found in registry.region_checks():
+        if found.name in certificate.checks:
+            summary[found.name] = {"status": certificate.checks[found.name].status.value,
+                                   found.region.area_term: certificate.value(found.name, found.region.area_term)}
+    return summary
+
+
+def score(certificate: Certificate, required: Sequence[str]) -> tuple:
+    """Required checks passed, then the certified areas in registry order (larger is better)."""
+    passed = sum(certificate.checks[name].status == Verdict.PASS for name in required)
+    return (passed, *(certificate.value(d.name, d.region.area_term) or 0.0 for d in registry.region_checks()))
+
+
+def describe(index: int, summary: dict, added: int, total: int, seconds: float) -> str:
+    """One line of the refinement's log."""
+    parts = [f"round {index}: verdict {summary['verdict']}"]
+    for found in registry.region_checks():
+        if found.name in summary:
+            entry = summary[found.name]
+            parts.append(f"{found.name} {entry['status']} {100 * entry[found.region.area_term]:.1f}% of X")
+    parts.append(f"+{added} samples ({total} in all), {seconds:.0f} s")
+    return ", ".join(parts)
+
+
+def write_needed_states(path: Path, states: np.ndarray, controls: np.ndarray, system: System) -> None:
+    """The states and controls where a user must measure xdot (``--data-only``), as CSV."""
+    names = [*system.state_names, *(f"u{i + 1}" for i in range(system.control_dim))]
+    buffer = io.StringIO()
+    np.savetxt(buffer, np.hstack([states, controls]), delimiter=",", header=",".join(names), comments="")
+    write_text_atomic(path, buffer.getvalue())
+
+
+def write_record(path: Path, result: dict) -> None:
+    """``refine.json``: the settings, every round and the best one."""
+    write_text_atomic(path, json.dumps(json_safe(result), indent=2, allow_nan=False) + "\n")
