@@ -5,6 +5,9 @@ unpickling would run code is rejected instead of executed.
 """
 from __future__ import annotations
 
+import hashlib
+import io
+import os
 import pickle
 import platform
 from dataclasses import asdict, dataclass
@@ -65,6 +68,7 @@ class Checkpoint:
     metrics: Mapping[str, Any]
     versions: Mapping[str, str]
     path: Path
+    sha256: str = ""  # of the bytes the model was read from
 
 
 def is_checkpoint(path: str | Path) -> bool:
@@ -102,10 +106,15 @@ def save_checkpoint(path: str | Path, model: CoILSModel, *, train_config: TrainC
 
 
 def _read(path: Path) -> dict:
+    """The payload of a model file, read from its bytes once; its SHA-256 under ``"sha256"``."""
     if not path.is_file():
         raise InputError(f"model file not found: {path}")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read model file {path}: {exc.strerror or exc}") from None
+    try:
+        payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         if "weights only" in str(exc).lower() or "unsupported global" in str(exc).lower():
             raise InputError(f"{path} is not a plain CoILS model file: it asks to unpickle objects "
@@ -122,11 +131,14 @@ def _read(path: Path) -> dict:
     if payload.get("format_version") != FORMAT_VERSION:
         raise InputError(f"{path} has model format version {payload.get('format_version')}, "
                          f"this toolkit reads version {FORMAT_VERSION}")
-    return payload
+    return {**payload, "sha256": hashlib.sha256(data).hexdigest()}
 
 
 def load_checkpoint(path: str | Path, system: System | str | None = None) -> Checkpoint:
     """Read a model file. ``system`` overrides the recorded system spec (it must match in shape).
+
+    A recorded system of kind ``file`` (a user's Python file) is never imported from the model
+    file's record: importing runs code, so the caller must name the system (``system``).
 
     Raises
     ------
@@ -135,7 +147,12 @@ def load_checkpoint(path: str | Path, system: System | str | None = None) -> Che
     """
     path = Path(path)
     payload = _read(path)
-    model = model_from_payload(payload, get_system(payload["system"] if system is None else system), str(path))
+    recorded = payload["system"]
+    if system is None and isinstance(recorded, Mapping) and recorded.get("kind") == "file":
+        raise InputError(f"{path} was trained on the system of the file {recorded.get('path')} (object "
+                         f"{recorded.get('object')}); loading a model file never runs code: name the system "
+                         "with --system PATH:NAME")
+    model = model_from_payload(payload, get_system(recorded if system is None else system), str(path))
     train_config = payload.get("train_config")
     if train_config is not None:  # files written before TrainConfig.compile existed trained eagerly
         train_config = {"compile": False, **train_config}
@@ -143,7 +160,7 @@ def load_checkpoint(path: str | Path, system: System | str | None = None) -> Che
         model=model,
         train_config=None if train_config is None else config_from_dict(TrainConfig, train_config, strict=False),
         dataset=payload.get("dataset", {}), metrics=payload.get("metrics", {}),
-        versions=payload.get("versions", {}), path=path)
+        versions=payload.get("versions", {}), path=path, sha256=payload["sha256"])
 
 
 def model_from_payload(payload: Mapping[str, Any], system: System, source: str = "the model") -> CoILSModel:
@@ -164,6 +181,49 @@ def model_from_payload(payload: Mapping[str, Any], system: System, source: str =
     model.load_state_dict(state)
     model.eval()
     return model
+
+
+def rebase_dataset_record(record: Mapping[str, Any], source_dir: Path, target_dir: Path,
+                          carried: list[str] | None = None) -> dict[str, Any]:
+    """A model file's dataset record with every relative file path (kinds ``file`` and
+    ``refined``) rewritten from ``source_dir`` to ``target_dir``, so that it names the same files
+    from a model file in ``target_dir``. With ``carried`` (a list), files inside ``source_dir``
+    keep their relative names instead and are appended to it: they move with the model."""
+    def rebase(path: str) -> str:
+        if os.path.isabs(path):
+            return path
+        full = (Path(source_dir) / path).resolve()
+        if carried is not None and full.is_relative_to(Path(source_dir).resolve()):
+            carried.append(path)
+            return path
+        return os.path.relpath(full, Path(target_dir).resolve())
+
+    record = dict(record)
+    if record.get("kind") == "file" and "path" in record:
+        record["path"] = rebase(record["path"])
+    if record.get("kind") == "refined":
+        record["base"] = rebase_dataset_record(record.get("base") or {}, source_dir, target_dir, carried)
+        record["added"] = rebase(record.get("added", ""))
+    return record
+
+
+def copy_checkpoint(source: str | Path, target: str | Path) -> list[Path]:
+    """Copy a model file to ``target`` with the dataset files beside it (those in its folder or
+    below, keeping their relative names); the dataset record names every other file from the
+    new place. Returns the dataset files copied (never over a file that is not a dataset)."""
+    from coils.data import copy_dataset_file
+
+    source, target = Path(source), Path(target)
+    payload = _read(source)
+    del payload["sha256"]  # a property of the file's bytes, not part of its payload
+    check_writable(target)
+    carried: list[str] = []
+    payload["dataset"] = rebase_dataset_record(payload.get("dataset") or {}, source.parent, target.parent, carried)
+    copied = []
+    for name in carried:
+        copied.append(copy_dataset_file(source.parent / name, target.parent / name))
+    write_atomic(target, lambda handle: torch.save(payload, handle))
+    return copied
 
 
 def load_model(path: str | Path, system: System | str | None = None) -> CoILSModel:

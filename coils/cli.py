@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,7 +29,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="vanderpol, pendulum, bicycle, or path/to/file.py:NAME (default vanderpol)")
     p.add_argument("-o", "--output", default="model.pt", help="model file to write (default model.pt)")
     p.add_argument("--data", help="dataset .npz or .csv with x, u, xdot (default: sample the system)")
-    p.add_argument("--save-data", help="also write the dataset used to this .npz file")
+    p.add_argument("--save-data", help="also write the dataset used to this .npz file; the model file then records that file "
+                                       "(relative to the model file) instead of a seed to regenerate it from")
     p.add_argument("--n-samples", type=int, default=defaults.n_samples, help="samples drawn when no --data")
     p.add_argument("--epochs", type=int, default=defaults.epochs, help="0 writes an untrained model")
     p.add_argument("--batch-size", type=int, default=defaults.batch_size)
@@ -42,11 +44,17 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _file_record(path: str | Path, output: Path, data: Dataset) -> dict:
+    """A dataset file as the model file records it: its path relative to the model file's folder
+    (so that the two can move together), digest and size."""
+    return {"kind": "file", "path": os.path.relpath(Path(path).resolve(), output.resolve().parent),
+            "digest": data.digest, "n": len(data)}
+
+
 def _dataset(args: argparse.Namespace, system: System, config: TrainConfig) -> tuple[Dataset, dict]:
     if args.data:
         data = load_dataset(args.data, system)
-        return data, {"kind": "file", "path": str(Path(args.data).resolve()),
-                      "digest": data.digest, "n": len(data)}
+        return data, _file_record(args.data, Path(args.output), data)
     if not system.has_component_form and system.torch_f is None:
         raise InputError(f"system {system.name} has no dynamics to sample; pass --data")
     data = sample_dataset(system, config.n_samples, config.seed)
@@ -63,8 +71,10 @@ def run(args: argparse.Namespace) -> int:
                          n_samples=args.n_samples, seed=args.seed, compile=not args.no_compile)
     model_config = ModelConfig(alpha=args.alpha, variant=args.variant)
     data, data_record = _dataset(args, system, config)
-    if args.save_data:
+    if args.save_data:  # the model then names the saved file: its bytes, unlike a regeneration, are stable
         save_dataset(args.save_data, data)
+        seed = {"sampled_seed": data_record["seed"]} if data_record["kind"] == "sampled" else {}
+        data_record = {**_file_record(args.save_data, output, data), **seed}
     start = time.perf_counter()
     with tqdm(total=config.epochs, desc="training", unit="epoch", disable=args.quiet or None,
               file=sys.stderr) as bar:

@@ -37,7 +37,7 @@ def single_threaded() -> None:
     from threadpoolctl import threadpool_limits
 
     for variable in _THREAD_VARIABLES:
-        os.environ[variable] = "1"
+        os.environ.setdefault(variable, "1")
     torch.set_num_threads(1)
     threadpool_limits(1)
 

@@ -127,6 +127,15 @@ def _is_dataset_archive(path: Path) -> bool:
     return True
 
 
+def copy_dataset_file(source: Path, target: Path) -> Path:
+    """Copy the dataset archive ``source`` to ``target`` byte for byte (see :func:`check_dataset_writable`)."""
+    _read_npz(source)  # a dataset archive, or InputError
+    check_dataset_writable(target)
+    data = source.read_bytes()
+    write_atomic(target, lambda handle: handle.write(data))
+    return target
+
+
 def save_dataset(path: str | Path, dataset: Dataset) -> None:
     """Write ``dataset`` (x, u, xdot and its digest) to an ``.npz`` archive (see
     :func:`check_dataset_writable`)."""

@@ -10,7 +10,6 @@ Exit codes: 0 figures written (their paths are printed, one a line); 2 usage or 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from coils.checkpoint import load_checkpoint

@@ -8,7 +8,7 @@ with the before/after comparison (docs/design.md section 2, "report browsing").
 
 For each system NAME this runs, from the repository root,
 
-    coils-train --system NAME -o reports/NAME/trained/model.pt --seed 0
+    coils-train --system NAME -o reports/NAME/trained/model.pt --seed 0 --save-data reports/NAME/data.npz
     coils-verify reports/NAME/trained/model.pt --json reports/NAME/trained/certificate.json \
         --report reports/NAME/trained/report.html
     coils-refine reports/NAME/trained/model.pt --certificate reports/NAME/trained/certificate.json \
@@ -17,7 +17,9 @@ For each system NAME this runs, from the repository root,
 
 (as ``python -m coils.cli``, ``python -m verify.commands._verify`` and ``python -m workflows.refine._cli``, so an
 uninstalled checkout works too; every seed is 0), where reports/NAME/model.pt and
-added.npz are copied from the best refinement round (every round stays in build/refine/NAME, which is not committed), then
+added.npz are copied from the best refinement round (:func:`coils.checkpoint.copy_checkpoint`; the
+training data is kept as reports/NAME/data.npz, so that verification never regenerates it: a
+regeneration is not bitwise stable across CPUs) (every round stays in build/refine/NAME, which is not committed), then
 renders reports/index.html from the certificates. A verdict of fail or inconclusive is a result,
 not an error; a usage or input error (exit code 2) stops the script.
 """
@@ -35,6 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from coils.checkpoint import copy_checkpoint  # noqa: E402
 from coils.errors import InputError  # noqa: E402
 from coils.files import write_text_atomic  # noqa: E402
 from verify.certificate import Certificate  # noqa: E402
@@ -71,7 +74,9 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
     folder, trained = out / name, out / name / "trained"
     trained.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    train = [sys.executable, "-m", "coils.cli", "--system", name, "-o", str(trained / "model.pt"), "--seed", "0"]
+    (folder / "data.npz").unlink(missing_ok=True)
+    train = [sys.executable, "-m", "coils.cli", "--system", name, "-o", str(trained / "model.pt"), "--seed", "0",
+             "--save-data", str(folder / "data.npz")]
     code = _run(train + (QUICK if quick else []) + (["--quiet"] if quiet else []), trained / "train.log")
     if code != 0:
         raise SystemExit(f"regenerate_reports: coils-train failed for {name} (exit code {code})")
@@ -90,10 +95,8 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
     best = summary["rounds"][summary["best_round"]] if summary else {"round": 0}
     for stale in ("model.pt", "added.npz", "refine.json", "train.log"):
         (folder / stale).unlink(missing_ok=True)
-    source = Path(best["model"]).parent if best["round"] else trained
-    shutil.copy2(source / "model.pt", folder / "model.pt")
-    if best["round"]:
-        shutil.copy2(source / "added.npz", folder / "added.npz")
+    source = (rounds / best["model"]).parent if best["round"] else trained
+    copy_checkpoint(source / "model.pt", folder / "model.pt")  # with added.npz; data.npz named from there
     if summary:
         (folder / "refine.json").write_text(json.dumps(summary, indent=2) + "\n")
     _verify(folder / "model.pt", folder, name, checks, quiet)

@@ -27,12 +27,11 @@ import coils
 from coils.checkpoint import Checkpoint, library_versions, load_checkpoint, model_from_payload, model_payload
 from coils.data import Dataset, load_dataset, sample_dataset, validate
 from coils.errors import InputError
-from coils.files import file_sha256
 from coils.systems import System, get_system
 from verify import checks as registry
 from verify._settings import VerifySettings
 from verify.arithmetic._extract import model_spec
-from verify.certificate import Certificate, Check
+from verify.certificate import Certificate, Check, system_record
 from verify.checks import CheckContext
 
 def _recorded_dataset(record: dict, system, model_dir: Path) -> tuple[Dataset, dict]:
@@ -47,7 +46,7 @@ def _recorded_dataset(record: dict, system, model_dir: Path) -> tuple[Dataset, d
         path = model_dir / record.get("path", "")
         if not path.is_file():
             raise InputError(f"the model's dataset {path} is missing; pass --data")
-        return load_dataset(path, system), {"kind": "file", "path": str(path)}
+        return load_dataset(path, system), {"kind": "file", "path": record.get("path", "")}
     if kind == "refined":  # coils-refine: the original data plus the samples it added
         base, base_source = _recorded_dataset(dict(record.get("base") or {}), system, model_dir)
         added, added_source = _recorded_dataset({"kind": "file", "path": record.get("added", "")}, system, model_dir)
@@ -61,7 +60,7 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
     recorded = dict(checkpoint.dataset)
     if data is not None:
         dataset = load_dataset(data, system)
-        source = {"kind": "file", "path": str(Path(data).resolve())}
+        source = {"kind": "file", "path": str(data)}
     else:
         dataset, source = _recorded_dataset(recorded, system, Path(checkpoint.path).resolve().parent)
     validate(dataset, system)
@@ -120,12 +119,16 @@ def _second_stage(name: str) -> None:
         _stage_queue.put(name)
 
 
-def _second_process(payload: dict, system_spec: Mapping[str, str], dataset: Dataset | None, names: Sequence[str],
-                    r: float, settings: VerifySettings, seconds_left: float) -> dict:
-    """Entry point of the second process: the same model rebuilt from its payload, then ``names``."""
+def _second_process(payload: dict, system_spec: Mapping[str, str], expected_system: Mapping[str, Any],
+                    expected_weights: str, dataset: Dataset | None, names: Sequence[str], r: float,
+                    settings: VerifySettings, seconds_left: float) -> dict:
+    """Entry point of the second process: the same model rebuilt from its payload (its system and
+    weights checked against the first process's), then ``names``."""
     deadline = time.monotonic() + seconds_left
     torch.set_num_threads(1)
     model = model_from_payload(payload, get_system(system_spec))
+    if system_record(model.system) != expected_system or weights_sha256(model) != expected_weights:
+        raise RuntimeError("the second process rebuilt another system or other weights than the first")
     return _run_checks(_context(model, model.system, dataset, r, settings, deadline, _second_stage), names)
 
 
@@ -160,40 +163,67 @@ class _Progress:
         self.bar.close()
 
 
-def _checks_asked(system: System, settings: VerifySettings, checks: Sequence[str] | None,
-                 required: Sequence[str] | None) -> tuple[float, list[str], list[str]]:
+def _checks_asked(system: System, settings: VerifySettings, checks: Sequence[str], required: Sequence[str] | None
+                 ) -> tuple[float, list[str], list[str]]:
+    """The radius r and the checks to run and to require, validated (InputError, one line)."""
+    if not settings.time_budget > 0:
+        raise InputError(f"--time-budget must be positive, got {settings.time_budget:g}")
+    if not 0 < settings.excluded_fraction < 1:
+        raise InputError(f"--excluded-fraction must lie in (0, 1), got {settings.excluded_fraction:g}")
     r = settings.r if settings.r is not None else 0.1 * system.half_width
     if not 0 < r < system.half_width:
         raise InputError(f"--r must lie in (0, {system.half_width:g}) for this domain, got {r:g}")
-    checks = list(checks or registry.names())
+    checks = list(dict.fromkeys(checks))
     unknown = [name for name in checks if registry.definition(name) is None]
     if unknown:
         raise InputError(f"unknown checks: {', '.join(unknown)} (known: {', '.join(registry.names())})")
-    required = list(required or checks)
+    required = list(dict.fromkeys(required or checks))
     missing = set(required) - set(checks)
     if missing:
         raise InputError(f"required checks not run: {', '.join(sorted(missing))}")
     return r, checks, required
 
 
-def needs_data(checks: Sequence[str] | None) -> bool:
-    """Whether any of ``checks`` (None: every registered check) reads the dataset."""
-    return any(registry.definition(name).needs_data for name in (checks or registry.names()))
+def default_checks(with_data: bool) -> list[str]:
+    """Every registered check, less those that read data where there is none."""
+    return [name for name in registry.names() if with_data or not registry.definition(name).needs_data]
 
 
-def _weights_sha256(model: coils.CoILSModel) -> str:
+def needs_data(checks: Sequence[str]) -> bool:
+    """Whether any of ``checks`` reads the dataset."""
+    return any(registry.definition(name).needs_data for name in checks)
+
+
+def weights_sha256(model: coils.CoILSModel) -> str:
+    """SHA-256 of a model's weights (names, dtypes, shapes and bytes, in state-dict order): what a
+    certificate of a model in memory, or of a model file, says it is about."""
     digest = hashlib.sha256()
     for name, tensor in model.state_dict().items():
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        tensor = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)}".encode())
+        digest.update(tensor.numpy().tobytes())
     return digest.hexdigest()
+
+
+#: The checks that a fresh process knows (registered when :mod:`verify.checks` is imported):
+#: only these may run in the second process.
+_IMPORTED_CHECKS = registry.names()
+
+
+def _second_process_allowed(system: System) -> bool:
+    """Whether a fresh process rebuilds exactly this system from its spec (a user's variant of a
+    bundled system keeps the bundled spec, and must stay in this process)."""
+    if dict(system.spec).get("kind") not in ("bundled", "file"):
+        return False
+    try:
+        return system_record(get_system(dict(system.spec))) == system_record(system)
+    except InputError:
+        return False
 
 
 def certify(model: coils.CoILSModel, system: System | str | None = None, data: Dataset | None = None, *,
             settings: VerifySettings = VerifySettings(), checks: Sequence[str] | None = None,
-            required: Sequence[str] | None = None, workers: int = 1, show_progress: bool = False,
-            model_record: Mapping[str, Any] | None = None,
-            dataset_record: Mapping[str, Any] | None = None) -> Certificate:
+            required: Sequence[str] | None = None, workers: int = 1, show_progress: bool = False) -> Certificate:
     """Certify ``model`` (in memory) against the true ``system`` and the dataset ``data``.
 
     Parameters
@@ -202,27 +232,38 @@ def certify(model: coils.CoILSModel, system: System | str | None = None, data: D
     system : System, str or None
         The true system (a bundled name or ``path.py:NAME``); None: the model's own.
     data : coils.Dataset or None
-        Samples of the true system; needed only by checks registered with ``needs_data``.
+        Samples of the true system; read only by checks registered with ``needs_data``.
     settings : VerifySettings
     checks, required : sequences of check names or None
-        Which registered checks run (default: all) and which decide the verdict (default: those run).
+        Which registered checks run (default: every one, less those that need data when
+        ``data`` is None) and which decide the verdict (default: those run).
     workers : int
-        2 runs the checks registered as ``second_process`` in a second process (a model whose
-        system has no reloadable spec always runs in one); the certificate is the same.
+        2 runs the checks registered as ``second_process`` in a second process where a fresh
+        process rebuilds exactly this system; the certificate is the same.
     show_progress : bool
         A progress bar on stderr.
-    model_record, dataset_record : mappings or None
-        What the certificate records of the model and the data (:func:`certify_file` passes the
-        file's path and SHA-256); by default the SHA-256 of the weights and the data's digest.
+
+    Returns
+    -------
+    Certificate
+        Its model record holds the SHA-256 of the weights (``weights_sha256``).
 
     Raises
     ------
     InputError
         Bad settings or check names, a needed dataset missing, or data that do not fit the system.
     """
-    start = time.perf_counter()
-    deadline = time.monotonic() + settings.time_budget
     system = model.system if system is None else get_system(system)
+    checks = list(checks) if checks else default_checks(data is not None)
+    return _certify(model, system, data, settings, checks, required, workers, show_progress,
+                    {"path": None, "sha256": None, "weights_sha256": weights_sha256(model),
+                     "config": _plain_config(model.config)}, None, time.perf_counter())
+
+
+def _certify(model: coils.CoILSModel, system: System, data: Dataset | None, settings: VerifySettings,
+             checks: Sequence[str], required: Sequence[str] | None, workers: int, show_progress: bool,
+             model_record: Mapping[str, Any], dataset_record: Mapping[str, Any] | None, start: float) -> Certificate:
+    deadline = time.monotonic() + settings.time_budget
     r, checks, required = _checks_asked(system, settings, checks, required)
     if needs_data(checks):
         if data is None:
@@ -234,8 +275,10 @@ def certify(model: coils.CoILSModel, system: System | str | None = None, data: D
     if model.system is not system:  # the same weights against another (true) system of the same shape
         model = model_from_payload(model_payload(model), system)
     timings = {"load": time.perf_counter() - start}
-    reloadable = dict(system.spec).get("kind") in ("bundled", "file")
-    first, second = split_checks(checks, workers if reloadable else 1)
+    first, second = split_checks(checks, workers if _second_process_allowed(system) else 1)
+    if any(name not in _IMPORTED_CHECKS for name in second):  # a check registered at run time stays here
+        first, second = list(checks), []
+    payload = model_payload(model)
     context = multiprocessing.get_context("spawn")
     progress = _Progress(len(checks), show_progress, second, context)
     with contextlib.ExitStack() as stack:
@@ -244,8 +287,9 @@ def certify(model: coils.CoILSModel, system: System | str | None = None, data: D
         if second:
             pool = stack.enter_context(ProcessPoolExecutor(1, mp_context=context, initializer=_report_stages_to,
                                                            initargs=(progress.queue,)))
-            future = pool.submit(_second_process, model_payload(model), dict(system.spec), data, second, r,
-                                 settings, deadline - time.monotonic())
+            future = pool.submit(_second_process, payload, dict(system.spec), system_record(system),
+                                 model_record["weights_sha256"], data, second, r, settings,
+                                 deadline - time.monotonic())
         results = _run_checks(_context(model, system, data, r, settings, deadline, progress.stage), first,
                               lambda: progress.bar.update(1))
         if future is not None:
@@ -254,9 +298,6 @@ def certify(model: coils.CoILSModel, system: System | str | None = None, data: D
             progress.bar.update(len(second))
     results: dict[str, Check] = {name: results[name] for name in checks}
     timings["total"] = time.perf_counter() - start
-    if model_record is None:
-        model_record = {"path": None, "sha256": None, "weights_sha256": _weights_sha256(model),
-                        "config": _plain_config(model.config)}
     if dataset_record is None:
         dataset_record = ({"kind": "in memory", "digest": data.digest, "n": len(data)} if data is not None
                           else {"kind": "not used"})
@@ -270,29 +311,32 @@ def certify_file(model_path: str | Path, *, system: str | None = None, data: str
                  settings: VerifySettings = VerifySettings(), checks: Sequence[str] | None = None,
                  required: Sequence[str] | None = None, show_progress: bool = False,
                  workers: int | None = None) -> Certificate:
-    """:func:`certify` for a model file: the dataset it records (or ``data``), and its path,
+    """:func:`certify` for a model file: the dataset it records (or ``data``), and its name,
     SHA-256, configurations and training metrics in the certificate.
 
-    The dataset is read only when a check asked for needs it. With ``workers = 2`` (the default
-    where two cores are available) the checks registered as ``second_process`` run in a second
-    process, started fresh (``spawn``); every check is deterministic and single-threaded, so the
-    certificate is the one a single process writes (timings aside).
+    The model file is read once and hashed from those bytes; every process checks the same
+    weights (their SHA-256 is compared in the second process). The
+    recorded dataset is read only when a check asked for needs it (``data``, when given, is
+    always read and validated). With ``workers = 2`` (the default where two cores are
+    available) the checks registered as ``second_process`` run in a second process, started
+    fresh (``spawn``); every check is deterministic and single-threaded, so the certificate is
+    the one a single process writes (timings aside).
     """
     start = time.perf_counter()
     checkpoint = load_checkpoint(model_path, system)
-    if needs_data(checks):
+    sha256 = checkpoint.sha256  # of the very bytes the model was read from
+    checks = list(checks) if checks else default_checks(True)
+    if needs_data(checks) or data is not None:
         dataset, dataset_record = resolve_dataset(checkpoint, data)
     else:
         dataset, dataset_record = None, {"kind": "not used", "recorded_digest": dict(checkpoint.dataset).get("digest")}
     model = checkpoint.model
-    model_record = {"path": str(Path(model_path).resolve()), "sha256": file_sha256(model_path),
+    model_record = {"path": Path(model_path).name, "sha256": sha256, "weights_sha256": weights_sha256(model),
                     "config": _plain_config(model.config), "train_config": _plain_config(checkpoint.train_config),
                     "training_metrics": {k: v for k, v in checkpoint.metrics.items() if k != "loss_history"},
                     "trained_with": dict(checkpoint.versions)}
-    certificate = certify(model, model.system, dataset, settings=settings, checks=checks, required=required,
-                          workers=workers or default_workers(), show_progress=show_progress,
-                          model_record=model_record, dataset_record=dataset_record)
-    return certificate
+    return _certify(model, model.system, dataset, settings, checks, required, workers or default_workers(),
+                    show_progress, model_record, dataset_record, start)
 
 
 def _plain_config(config) -> dict | None:

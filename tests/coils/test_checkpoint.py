@@ -92,7 +92,11 @@ def test_user_system_spec_round_trip(tmp_path, three_state_system):
 
     model = CoILSModel(three_state_system, ModelConfig(hidden_f=(8,), hidden_u=(8,), hidden_v=(8,)))
     save_checkpoint(tmp_path / "u.pt", model, train_config=None, dataset={}, metrics={})
-    loaded = load_model(tmp_path / "u.pt")  # finds the user's file through the stored spec
+    spec = three_state_system.spec
+    with pytest.raises(InputError, match="never runs code") as refused:  # the record names a file: not imported
+        load_model(tmp_path / "u.pt")
+    assert spec["path"] in str(refused.value) and "\n" not in str(refused.value)
+    loaded = load_model(tmp_path / "u.pt", f"{spec['path']}:{spec['object']}")  # named by the user
     assert loaded.system.name == "linear3" and loaded.state_dim == 3 and loaded.control_dim == 2
     for a, b in zip(_outputs(model, three_state_system), _outputs(loaded, three_state_system)):
         assert torch.equal(a, b)

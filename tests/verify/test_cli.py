@@ -443,7 +443,7 @@ def test_theorem2_alone_does_not_pass_without_the_floor(capsys, tmp_path, write_
     coils.save_checkpoint(model_path, make_ring_model(system, torch.float32), train_config=None,
                           dataset={"kind": "file", "path": str(data_path), "digest": data.digest}, metrics={})
     out_path = tmp_path / "ring.json"
-    code, _, _ = run(capsys, [model_path, "--data", data_path, "--checks", "theorem2", "--r", "0.35",
+    code, _, _ = run(capsys, [model_path, "--system", spec, "--data", data_path, "--checks", "theorem2", "--r", "0.35",
                               "--json", out_path, "--quiet"])
     cert = load(out_path)
     assert code != 0 and cert["verdict"] != "pass", cert["checks"]["theorem2"]["summary"]
@@ -477,9 +477,25 @@ def test_data_only_system_without_a_stated_bound_is_inconclusive(capsys, tmp_pat
     model = coils.CoILSModel(system, coils.ModelConfig(hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8)))
     path = tmp_path / "bb.pt"
     coils.save_checkpoint(path, model, train_config=None, dataset=_sampled_record(system, 500), metrics={})
-    code, _, _ = run(capsys, [path, "--checks", "theorem2", "--json", tmp_path / "c.json", "--quiet"])
+    code, _, _ = run(capsys, [path, "--system", f"{tmp_path / 'bb.py'}:BB", "--checks", "theorem2",
+                              "--json", tmp_path / "c.json", "--quiet"])
     cert = load(tmp_path / "c.json")
     assert code == 3 and cert["checks"]["theorem2"]["terms"]["L_f"]["value"] is None
+
+
+def test_a_model_file_never_imports_the_system_file_it_records(capsys, tmp_path):
+    """Without --system, a model whose recorded system is a Python file exits 2 naming that file,
+    and the file does not run (it would write a marker file)."""
+    marker = tmp_path / "ran.txt"
+    (tmp_path / "bb.py").write_text(_BLACK_BOX_SOURCE)
+    model = coils.CoILSModel(coils.get_system(f"{tmp_path / 'bb.py'}:BB"),
+                             coils.ModelConfig(hidden_f=(8,), hidden_u=(8,), hidden_v=(8,)))
+    path = tmp_path / "bb.pt"
+    coils.save_checkpoint(path, model, train_config=None, dataset={}, metrics={})
+    (tmp_path / "bb.py").write_text(f"open({str(marker)!r}, 'w').write('ran')\n" + _BLACK_BOX_SOURCE)
+    code, _, err = run(capsys, [path, "--checks", "model", "--json", tmp_path / "c.json", "--quiet"])
+    assert code == 2 and not marker.exists() and str(tmp_path / "bb.py") in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_data_outside_x_gives_infinite_delta_and_fails(capsys, vdp_model, tmp_path):
@@ -512,7 +528,7 @@ def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_mode
 
     class RecordingPool(run.ProcessPoolExecutor):
         def submit(self, function, *args, **kwargs):
-            submitted.append((function.__name__, args[3]))
+            submitted.append((function.__name__, args[5]))  # the checks it runs
             return super().submit(function, *args, **kwargs)
 
     monkeypatch.setattr(run, "ProcessPoolExecutor", RecordingPool)

@@ -28,6 +28,7 @@ import pytest
 import torch
 
 import verify.checks._grid as grid_check_module
+import coils
 from coils.simulate import rollout, true_closed_loop
 from grid_fixtures import (EPS_PD, bump_failing_point, bump_system, core_positive_radius, core_system,
                            linear_system, negate_last_layer, random_cubic_system, random_model,
@@ -35,6 +36,7 @@ from grid_fixtures import (EPS_PD, bump_failing_point, bump_system, core_positiv
 from verify.arithmetic._extract import model_spec
 from verify.bounds._cells import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells
 from verify.checks._grid import grid_check, region_mask, sampled_level, true_decrease_samples
+from verify.checks._local_data import local_data_check
 from verify.certificate._result import KINDS
 from verify._settings import VerifySettings
 
@@ -162,7 +164,8 @@ def test_linear_system_certifies_the_inscribed_disc(w):
     assert region.area_lower / 4 >= 0.75 * exact_fraction
     _, inside = region_mask(model, system, region.level, 401)
     assert inside.mean() == pytest.approx(exact_fraction, abs=0.01)
-    assert region.inner_level <= EPS_PD * 0.02**2 * (1 + 1e-9)  # V <= eps_pd r^2 on the ball
+    # an upper bound of V on the whole ball (max eps_pd r^2), from the cells that meet it
+    assert EPS_PD * 0.02**2 <= region.inner_level <= 4 * EPS_PD * 0.02**2
 
 
 # --- 4. certified starts converge in simulation ---------------------------------------------------
@@ -384,3 +387,45 @@ def test_a_spent_cell_budget_is_never_a_pass():
     assert "cell budget" in short.summary and short.details["claim"] is None
     level = short.terms["level"]
     assert level.kind == "lower_bound" and level.value <= full.terms["level"].value
+
+
+@pytest.mark.parametrize("x_lb, x_ub", [((0.5, 0.5), (1.5, 1.5)),      # the origin outside X
+                                        ((0.0, -1.0), (1.0, 1.0)),     # the origin on the boundary of X
+                                        ((-1.0, -0.04), (1.0, 0.04))])  # X thinner than the excluded ball
+def test_no_region_is_certified_unless_the_excluded_ball_is_strictly_inside_x(x_lb, x_ub):
+    """x1' = x1 + 0.01 u, x2' = x2 with an untrained model: every cell is a counterexample or the
+    argument does not apply, and neither region check may pass (a false pass before the fix)."""
+    system = coils.System(name="shifted", formula="x1' = x1 + 0.01 u; x2' = x2", x_lb=x_lb, x_ub=x_ub,
+                          u_lim=(1.0,), rhs=lambda x, u, m, p: [x[0] + 0.01 * u[0], x[1]], params={})
+    torch.manual_seed(0)
+    model = coils.CoILSModel(system, coils.ModelConfig(hidden_f=(8,), hidden_u=(8,), hidden_v=(8,))).double()
+    settings = VerifySettings(excluded_fraction=0.1, grid_max_cells=2000, local_max_cells=500)
+    check = grid_check(model, model_spec(model), system, settings)
+    assert check.status == "fail" and "level" not in check.terms or check.terms["level"].value is None
+    data = coils.sample_dataset(system, 500, 0)
+    local = local_data_check(model, model_spec(model), system, data, settings)
+    assert local.status != "pass"
+
+
+def test_region_counts_the_origins_component_and_bounds_v_on_the_whole_ball():
+    """8 x 8 cells of width 0.5 on [-2, 2]^2, all proven decreasing: V <= 0.1 on the 2 x 2 centre,
+    V up to 3 on the ring around it, V <= 1 on the next ring (a second component of {V <= c}),
+    V >= 2 on the boundary. The area lower bound counts the centre only (the origin's component),
+    and inner_level bounds V on every cell that meets the ball, also those not inside it."""
+    from verify.bounds._cells import GridCells
+
+    edges = np.linspace(-2.0, 2.0, 9)
+    i, j = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    lo = np.stack([edges[i], edges[j]], 1)
+    hi = np.stack([edges[i + 1], edges[j + 1]], 1)
+    ring = np.maximum(np.abs(i - 3.5), np.abs(j - 3.5)) + 0.5  # 1 centre, 2, 3, 4 boundary
+    v_lo = np.select([ring == 1, ring == 2, ring == 3], [0.0, 0.5, 0.5], 2.0)
+    v_hi = np.select([ring == 1, ring == 2, ring == 3], [0.1, 3.0, 1.0], 3.0)
+    cells = GridCells(lo=lo, hi=hi, v_lo=v_lo, v_hi=v_hi, vdot_hi=np.full(64, -1.0),
+                      state=np.full(64, DECREASE), on_boundary=ring == 4, out_of_time=False, cells_evaluated=64)
+    region = certified_region(cells, 0.3)
+    assert region.level == pytest.approx(2.0) and region.level < 2.0
+    assert region.area_lower == pytest.approx(4 * 0.25)  # the centre alone, not the outer ring's 20 cells
+    assert region.inner_level >= 0.1  # the centre cells meet the ball ||x|| <= 0.3 though none lies inside it
+    assert certified_region(cells, 2.5).level == -np.inf  # a ball wider than X: nothing is certified

@@ -64,14 +64,14 @@ def test_every_round_certificate_is_reproduced_by_verifying_its_model(tiny_model
                     verify_settings=FAST, log=lambda line: None)
     assert [r["round"] for r in result["rounds"]] == [0, 1, 2]
     for record in result["rounds"][1:]:
-        reported = json.loads(open(record["certificate"]).read())
-        again = run_verification(record["model"], settings=FAST, checks=["local_data"])
+        reported = json.loads(open(tmp_path / "out" / record["certificate"]).read())  # refine.json names files from OUT
+        again = run_verification(str(tmp_path / "out" / record["model"]), settings=FAST, checks=["local_data"])
         assert _without_timings(json.loads(json.dumps(again))) == _without_timings(reported)
         assert record["verdict"] == again["verdict"]
         share = again["checks"]["local_data"]["terms"]["decrease_area_fraction"]["value"]
         assert record["local_data"]["decrease_area_fraction"] == share
     # the round's model records its data file, which holds the old data plus the new samples
-    final = load_checkpoint(result["rounds"][-1]["model"])
+    final = load_checkpoint(tmp_path / "out" / result["rounds"][-1]["model"])
     added = load_dataset(tmp_path / "out" / "round_2" / final.dataset["added"], final.model.system)
     assert final.dataset["kind"] == "refined" and final.dataset["base"]["kind"] == "sampled"
     assert len(added) == 2 * 600 and final.dataset["n"] == 2000 + 2 * 600 == result["rounds"][-1]["samples_total"]
@@ -88,16 +88,18 @@ def test_a_refined_model_can_be_refined_again(tiny_model, tmp_path):
     model, certificate, _ = tiny_model
     first = refine(str(model), tmp_path / "first", certificate_path=str(certificate), required=["local_data"],
                    settings=ONE_ROUND, verify_settings=FAST, log=lambda line: None)
-    again = refine(first["rounds"][1]["model"], tmp_path / "again", certificate_path=first["rounds"][1]["certificate"],
+    again = refine(str(tmp_path / "first" / first["rounds"][1]["model"]), tmp_path / "again",
+                   certificate_path=str(tmp_path / "first" / first["rounds"][1]["certificate"]),
                    required=["local_data"], settings=replace(ONE_ROUND, seed=1), verify_settings=FAST,
                    log=lambda line: None)
     record = again["rounds"][1]
-    final = load_checkpoint(record["model"])
+    final = load_checkpoint(tmp_path / "again" / record["model"])
     assert final.dataset["base"]["kind"] == "sampled"  # one flat record: the original data and every added sample
     added = load_dataset(tmp_path / "again" / "round_1" / "added.npz", final.model.system)
     assert len(added) == 2 * ONE_ROUND.samples_per_round and record["samples_total"] == 2000 + len(added)
-    reproduced = run_verification(record["model"], settings=FAST, checks=["local_data"])
-    assert reproduced["checks"]["local_data"]["terms"] == json.loads(open(record["certificate"]).read())["checks"]["local_data"]["terms"]
+    reproduced = run_verification(str(tmp_path / "again" / record["model"]), settings=FAST, checks=["local_data"])
+    reported = json.loads(open(tmp_path / "again" / record["certificate"]).read())
+    assert reproduced["checks"]["local_data"]["terms"] == reported["checks"]["local_data"]["terms"]
 
 
 def test_zero_rounds_changes_nothing(tiny_model, tmp_path):
@@ -205,9 +207,10 @@ def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(ti
                     settings=settings, verify_settings=FAST, log=lambda line: None)
     record = result["rounds"][1]
     assert record["reshaped"] is True and record["fine_tuned"] is False
-    again = run_verification(record["model"], settings=FAST, checks=["grid", "local_data"])
-    assert _without_timings(json.loads(json.dumps(again))) == _without_timings(json.loads(open(record["certificate"]).read()))
-    parent, child = load_checkpoint(model).model, load_checkpoint(record["model"]).model
+    again = run_verification(str(tmp_path / "out" / record["model"]), settings=FAST, checks=["grid", "local_data"])
+    reported = json.loads(open(tmp_path / "out" / record["certificate"]).read())
+    assert _without_timings(json.loads(json.dumps(again))) == _without_timings(reported)
+    parent, child = load_checkpoint(model).model, load_checkpoint(tmp_path / "out" / record["model"]).model
     for key, value in parent.state_dict().items():
         assert torch.equal(child.state_dict()[key], value) != key.startswith("g_v."), key
     data = load_dataset(tmp_path / "out" / "round_1" / "added.npz", parent.system)
@@ -263,3 +266,18 @@ def test_a_grid_pass_that_is_not_required_does_not_stop_fine_tuning(tiny_model, 
                     settings=replace(ONE_ROUND, reshape_steps=5), verify_settings=FAST, log=lambda line: None)
     record = result["rounds"][1]
     assert record["fine_tuned"] is True and record["reshaped"] is False
+
+
+def test_the_exit_code_comes_from_checks_refine_ran_itself(tiny_model, tmp_path):
+    """A certificate edited to claim a pass (statuses and verdict consistent, so it reads as a
+    certificate) is only a hint: coils-refine verifies the model again and exits with what it
+    found (3: local_data inconclusive), not 0."""
+    model, certificate, document = tiny_model
+    forged = json.loads(json.dumps(document))
+    forged["checks"]["local_data"]["status"] = "pass"
+    forged["verdict"] = "pass"
+    path = tmp_path / "forged.json"
+    path.write_text(json.dumps(forged))
+    code = refine_cli.main([str(model), "--certificate", str(path), "--require", "local_data", "-o",
+                            str(tmp_path / "out"), "--quiet"])
+    assert code == 3

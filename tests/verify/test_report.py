@@ -148,9 +148,9 @@ def test_plain_words_proven_and_not_proven(page):
     proven = text.split("What is proven")[1].split("What is not proven")[0]
     not_proven = text.split("What is not proven")[1].split("Checks")[0]
     assert "Every true trajectory starting in {V <= 0.2}" in proven
-    assert "exponentially stable by construction" in proven
+    assert "by construction the learned closed loop" in proven and "outside N_r" in proven
     assert "not established at r = 0.13: with the computed bounds it fails by a factor of 1.545e+08" in not_proven
-    assert "e = 1.942 (exact) alone is 2430 times the right-hand side" in not_proven
+    assert "e = 1.942 (an upper bound) alone is 2430 times the right-hand side" in not_proven
     assert "r_star: none" in not_proven
     assert "Assumed:" in not_proven and "L_assumed" in not_proven
     assert "Theorem 2" not in proven

@@ -19,6 +19,7 @@ import pytest
 import torch
 
 import coils
+import verify
 from autograd_reference import value_and_jacobian
 from verify.arithmetic._extract import model_spec
 from verify.bounds._gradient import gradient_floor_partition, gradient_norm_partition
@@ -194,9 +195,13 @@ def test_condition_arithmetic_by_hand():
 
 
 def test_condition_with_an_assumed_term_is_not_a_proof():
+    """Bounds and an assumption: a proof only if the assumption holds (``assumed``), never ``sound``."""
     result = condition(*_terms(delta=0.01, e=0.0, kind="assumption"), alpha=5.0, eps_pd=0.5, r=1.2)
-    assert result.holds and not result.sound
-    assert result.lhs.kind == "estimate" and result.rhs.kind == "estimate"
+    assert result.holds and not result.sound and result.assumed
+    assert "assumptions" in result.lhs.method
+    estimated = condition(*_terms(delta=0.01, e=0.0, kind="estimate"), alpha=5.0, eps_pd=0.5, r=1.2)
+    assert not estimated.sound and not estimated.assumed
+    assert estimated.lhs.kind == "estimate" and estimated.rhs.kind == "estimate"
 
 
 def test_condition_with_a_missing_term():
@@ -310,16 +315,18 @@ def test_control_affine_model_is_inconclusive():
         assert "not applicable" in check.terms[name].method
 
 
-def test_black_box_system_with_a_stated_bound_never_passes(decay, decay_data, closed_form_settings):
-    """The closed form, passing with the component form, only reaches 'inconclusive' when L_f is
-    a stated assumption (torch_f system with lipschitz_bound = 1)."""
+def test_black_box_system_with_a_stated_bound_passes_only_under_assumptions(decay, decay_data, closed_form_settings):
+    """The closed form, passing with the component form, only passes under assumptions when L_f
+    is a stated assumption and the labels cannot be checked (torch_f system with lipschitz_bound
+    = 1): exit 3 unless the user accepts assumptions."""
     _, model, spec = decay
     system = coils.System(name="decay-bb", formula="xdot = -x", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
                           torch_f=lambda x, u: -x, lipschitz_bound=1.0)
     check = theorem2_check(spec, system, decay_data["dense"](), 0.9, closed_form_settings)
     assert check.terms["L_f"].kind == "assumption"
-    assert check.status == "inconclusive" and check.terms["lhs"].value < check.terms["rhs"].value
-    assert check.terms["r_star"].value is None
+    assert check.status == "pass_under_assumptions" and check.terms["lhs"].value < check.terms["rhs"].value
+    assert check.terms["label_mismatch"].kind == "assumption" and check.terms["r_star"].value is None
+    assert verify.ExitCode.of(check.status) == 3 and verify.ExitCode.of(check.status, accept_assumptions=True) == 0
 
 
 # --- the closed-form case ---------------------------------------------------------------------------
@@ -452,3 +459,22 @@ def test_theorem2_does_not_pass_when_the_projection_floor_is_active(ring):
     assert floor.details["checks"]["||gradV||^2 >= eps_proj outside N_r"] == "fail"  # correctly flagged here
     assert check.status != "pass", check.summary
     assert check.terms["r_star"].value is None
+
+
+def test_labels_that_are_not_values_of_f_fail_both_data_checks(decay, decay_data, closed_form_settings):
+    """Labels are checked against the formula of f: exact labels give a mismatch within rounding;
+    labels off by 1e-3 are not samples of this system, and theorem2 and local_data fail."""
+    from coils.data import Dataset
+    from verify.checks._local_data import local_data_check
+
+    system, model, spec = decay
+    exact = decay_data["dense"]()
+    check = theorem2_check(spec, system, exact, 0.9, closed_form_settings)
+    assert check.terms["label_mismatch"].kind == "upper_bound"
+    assert check.terms["label_mismatch"].value <= 1e-9 * (1 + abs(exact.xdot).max())
+    shifted = Dataset(exact.x, exact.u, exact.xdot + 1e-3)
+    wrong = theorem2_check(spec, system, shifted, 0.9, closed_form_settings)
+    assert wrong.status == "fail" and "not samples of this system" in wrong.summary
+    assert wrong.terms["label_mismatch"].value >= 1e-3
+    local = local_data_check(model, spec, system, shifted, closed_form_settings)
+    assert local.status == "fail" and local.terms["label_mismatch"].value >= 1e-3

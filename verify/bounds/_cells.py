@@ -1,4 +1,5 @@
-"""The ``grid`` check: sound decrease of V along the true closed loop and a region of attraction.
+"""The cells of the region checks: sound decrease of V along the true closed loop and a certified
+invariant sublevel set (every trajectory in it reaches the excluded ball: practical stability).
 
 For each cell C of a partition of X, interval jets enclose ``Vdot(x) = gradV(x)^T f(x, u*(x))``
 of the **true** system over the whole cell (mean-value refined, so the enclosure tightens
@@ -25,15 +26,15 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
-from coils.model import CoILSModel
 from coils.systems import System
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import round_down, round_up
 from verify.arithmetic._partition import grid_boxes
-from verify.certificate._result import Check, Term
 
 DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
 
@@ -82,6 +83,18 @@ def _inside_ball(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
     """Boxes whose farthest point from the origin is within ``radius`` (rounded so as to err outward)."""
     far = np.maximum(np.abs(lo), np.abs(hi))
     return np.sqrt((far**2).sum(1)) * (1 + 1e-12) < radius
+
+
+def _meets_ball(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
+    """Boxes with a point within ``radius`` of the origin (rounded so as to err toward meeting)."""
+    near = np.clip(0.0, lo, hi)
+    return np.sqrt((near**2).sum(1)) * (1 - 1e-12) <= radius
+
+
+def ball_inside_box(lo, hi, radius: float) -> bool:
+    """Whether the closed ball ``||x|| <= radius`` lies strictly inside the box ``[lo, hi]``
+    (the region argument needs the ball, and so the origin, in the interior of X)."""
+    return bool(np.all(np.asarray(lo) < -radius) and np.all(np.asarray(hi) > radius))
 
 
 def _split4(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -140,7 +153,8 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     while True:
         limiting = (boundary & (state != EXCLUDED)) | (state == UNKNOWN) | (state == FAIL)
         level = float(v_lo[limiting].min()) if limiting.any() else np.inf
-        inner = float(v_hi[state == EXCLUDED].max()) if (state == EXCLUDED).any() else 0.0
+        in_ball = _meets_ball(lo, hi, excluded_radius)
+        inner = float(v_hi[in_ball].max()) if in_ball.any() else 0.0
         if level >= (1 - rel_tol) * target_level or target_level <= inner:
             break  # close enough to the sampled level, or sampling shows nothing can be certified
         large = np.any(hi - lo > smallest, axis=1)
@@ -179,13 +193,24 @@ class Region:
     """The certified sublevel set and what it rests on."""
 
     level: float            # c: every cell meeting {V <= c} outside B is proven decreasing
-    inner_level: float      # upper bound of V over the excluded ball
-    area_lower: float       # area of cells with V_hi <= c (inside Omega_c's sublevel set)
+    inner_level: float      # upper bound of V over the whole excluded ball B
+    area_lower: float       # area of the cells with V_hi <= c connected to B (inside Omega_c)
     limiting: str           # what bounds c: "boundary of X", "failing cell", "unproven cell"
 
 
 def certified_region(cells: GridCells, excluded_radius: float) -> Region:
-    """Largest certified level c and a sound lower bound of the area of {V <= c}."""
+    """Largest certified level c and a sound lower bound of the area of Omega_c (module docstring).
+
+    c lies strictly below V's lower bound on every boundary cell of X outside B and on every
+    failing or unproven cell; ``inner_level`` bounds V over every cell that meets the closed ball
+    B, so the claim needs ``c > inner_level``. Where B is not strictly inside X (the origin on or
+    outside its boundary, or X thinner than B) no level is certified. The area counts only the
+    cells with V <= c throughout that are connected to B through such cells: the component of
+    the origin.
+    """
+    x_lo, x_hi = cells.lo.min(0), cells.hi.max(0)
+    if not ball_inside_box(x_lo, x_hi, excluded_radius):
+        return Region(-np.inf, np.inf, 0.0, "excluded ball not strictly inside X")
     boundary_level = cells.v_lo[cells.on_boundary & (cells.state != EXCLUDED)]
     c_x = float(boundary_level.min()) if boundary_level.size else np.inf
     fail = cells.v_lo[cells.state == FAIL]
@@ -194,11 +219,29 @@ def certified_region(cells: GridCells, excluded_radius: float) -> Region:
     c_u = float(unknown.min()) if unknown.size else np.inf
     level = float(round_down(min(c_x, c_f, c_u)))
     limiting = ["boundary of X", "failing cell", "unproven cell"][int(np.argmin([c_x, c_f, c_u]))]
-    inner = cells.v_hi[cells.state == EXCLUDED]
-    inner_level = float(round_up(inner.max())) if inner.size else 0.0
+    in_ball = _meets_ball(cells.lo, cells.hi, excluded_radius)
+    inner_level = float(round_up(cells.v_hi[in_ball].max())) if in_ball.any() else 0.0
     area = np.prod(cells.hi - cells.lo, axis=1)
-    inside = cells.v_hi <= level
+    inside = _component(cells.lo, cells.hi, cells.v_hi <= level, in_ball)
     return Region(level, inner_level, float(area[inside].sum()), limiting)
+
+
+def _component(lo: np.ndarray, hi: np.ndarray, selected: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """The selected boxes connected to a selected seed box through selected boxes that touch
+    (share at least a point, compared exactly on the stored bounds)."""
+    index = np.flatnonzero(selected)
+    member = np.zeros(len(lo), dtype=bool)
+    if not index.size:
+        return member
+    a, b = lo[index], hi[index]
+    centre = 0.5 * (a + b)
+    pairs = cKDTree(centre).query_pairs(float((b - a).max()) * (1 + 1e-9), p=np.inf, output_type="ndarray")
+    touching = np.all((a[pairs[:, 0]] <= b[pairs[:, 1]]) & (a[pairs[:, 1]] <= b[pairs[:, 0]]), axis=1)
+    pairs = pairs[touching]
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(index), len(index)))
+    _, labels = connected_components(graph, directed=False)
+    member[index] = np.isin(labels, labels[seeds[index]])
+    return member
 
 
 def listed_cells(cells: GridCells, mask: np.ndarray, largest_first: bool = False) -> list[list[float]]:

@@ -1,7 +1,8 @@
 """The sufficient condition of Theorem 2 (Min, Richards, Azizan 2023).
 
-If ``(L_f + L_f*) delta + e < alpha eps_pd r^2 / M_r`` then every true trajectory from X reaches
-the ball N_r. ``L_f*`` is needed on {||x|| >= r - delta} x U and ``M_r`` on X minus N_r, so both
+If ``(L_f + L_f*) delta + e < alpha eps_pd r^2 / M_r`` then the true Vdot < 0 on X minus the ball
+N_r; a true trajectory reaches N_r if it stays in X (an invariant set inside X, such as the grid
+check's certified sublevel set, is what guarantees that). ``L_f*`` is needed on {||x|| >= r - delta} x U and ``M_r`` on X minus N_r, so both
 shrink as r grows; the condition is checked at the requested r and at log-spaced radii up to
 the half-width of X to find r_star, the smallest tried radius for which it holds.
 
@@ -24,17 +25,21 @@ SOUND_KINDS = ("upper_bound", "exact")
 
 @dataclass(frozen=True)
 class ConditionResult:
-    """LHS, RHS, whether it holds, and whether the terms allow a proof."""
+    """LHS, RHS, whether it holds, and whether the terms allow a proof (``sound``: every term a
+    bound or exact) or a proof under the user's stated assumptions (``assumed``: bounds, exact
+    values and assumptions, at least one assumption)."""
 
     lhs: Term
     rhs: Term
     holds: bool
     sound: bool
     missing: tuple[str, ...] = ()
+    assumed: bool = False
 
     @property
     def ratio(self) -> float:
-        return self.lhs.value / self.rhs.value if self.rhs.value else math.inf
+        """LHS / RHS, rounded up (an upper bound where LHS and RHS are bounds)."""
+        return float(round_up(self.lhs.value / self.rhs.value)) if self.rhs.value else math.inf
 
 
 def condition(L_f: Term, L_f_star: Term, delta: Term, e: Term, M_r: Term,
@@ -46,14 +51,16 @@ def condition(L_f: Term, L_f_star: Term, delta: Term, e: Term, M_r: Term,
         nan = Term(math.inf, "estimate", f"not computable: {', '.join(missing)} unavailable")
         return ConditionResult(nan, Term(0.0, "estimate", nan.method), False, False, tuple(missing))
     sound = all(t.kind in SOUND_KINDS for t in terms)
+    assumed = not sound and all(t.kind in SOUND_KINDS + ("assumption",) for t in terms)
     lhs = float(round_up(round_up(round_up(L_f.value + L_f_star.value) * delta.value) + e.value))
     rhs = float(round_down(round_down(alpha * eps_pd * r * r) / M_r.value)) if M_r.value > 0 else math.inf
-    kind_l = "upper_bound" if sound else "estimate"
-    kind_r = "lower_bound" if sound else "estimate"
+    kind_l = "upper_bound" if sound or assumed else "estimate"
+    kind_r = "lower_bound" if sound or assumed else "estimate"
+    under = " (a bound if the stated assumptions hold)" if assumed else ""
     return ConditionResult(
-        Term(lhs, kind_l, "(L_f + L_f*) delta + e, rounded up"),
+        Term(lhs, kind_l, "(L_f + L_f*) delta + e, rounded up" + under),
         Term(rhs, kind_r, f"alpha eps_pd r^2 / M_r at r = {r:.4g}, rounded down"),
-        holds=lhs < rhs, sound=sound)
+        holds=lhs < rhs, sound=sound, assumed=assumed)
 
 
 def candidate_radii(r: float, half_width: float, count: int) -> np.ndarray:

@@ -109,6 +109,46 @@ def sample_error_bounds(spec: ModelSpec, x: np.ndarray, u: np.ndarray, xdot: np.
     return bounds
 
 
+#: A label's disagreement with f's formula still taken for rounding, relative to 1 + max ||xdot||.
+LABEL_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class LabelCheck:
+    """Whether the data labels are values of the system's f.
+
+    ``term`` is the largest ``||xdot_i - f(x_i, u_i)||`` (an upper bound, f enclosed in interval
+    arithmetic at each sample) where f has a formula, else the named assumption that the labels
+    are exact values of f. ``mismatch`` is added to every sample's error bound, so the data
+    terms stay sound whatever the labels' rounding; ``consistent`` says it is within rounding.
+    """
+
+    term: Term
+    mismatch: float
+    consistent: bool
+    assumed: bool
+
+
+def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: int = ERROR_BOUND_BATCH) -> LabelCheck:
+    """Check the labels against f's formula where there is one (:class:`LabelCheck`)."""
+    if system.rhs is None:
+        return LabelCheck(Term(None, "assumption", "data labels taken as exact values of f: the system has no "
+                                                   "formula to check them against"), 0.0, True, True)
+    worst = 0.0
+    for start in range(0, len(x), batch):
+        part = slice(start, start + batch)
+        points = np.hstack([x[part], u[part]])
+        jx, ju = enc.split_variables(points, points, x.shape[1], order=1, centred=False)
+        gap = Interval(np.asarray(xdot[part], np.float64)) - enc.true_dynamics(system, jx, ju).val
+        worst = max(worst, float(round_up(np.sqrt(gap.square().sum(axis=1).hi)).max(initial=0.0)))
+    scale = float(np.linalg.norm(xdot, axis=1).max(initial=0.0))
+    consistent = worst <= LABEL_TOLERANCE * (1 + scale)
+    return LabelCheck(Term(worst, "upper_bound", f"largest ||xdot - f(x, u)|| over the {len(x)} samples, f enclosed "
+                           f"by interval arithmetic from its formula (within rounding: <= {LABEL_TOLERANCE:g} "
+                           "(1 + max ||xdot||)); added to every sample's error bound"),
+                      worst, consistent, False)
+
+
 @dataclass(frozen=True)
 class DataErrorResult:
     """e (upper bound), the 99th percentile of the samples' bounds (for scale), the worst sample."""

@@ -11,7 +11,7 @@ certificate, timings aside.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from types import MappingProxyType
@@ -58,9 +58,11 @@ def validate(document: Any) -> None:
 
 
 def _frozen(value: Any) -> Any:
-    """Nested mappings as read-only views (lists stay lists: they are JSON arrays)."""
+    """Nested mappings as read-only views and lists as tuples (written back as JSON arrays)."""
     if isinstance(value, Mapping):
         return MappingProxyType({k: _frozen(v) for k, v in value.items()})
+    if isinstance(value, (list, tuple)):
+        return tuple(_frozen(v) for v in value)
     return value
 
 
@@ -84,11 +86,15 @@ class Certificate:
     schema_version: int = SCHEMA_VERSION
 
     def __post_init__(self) -> None:
+        if not self.required or len(set(self.required)) != len(self.required):
+            raise CertificateError("a certificate requires at least one check, each once")
         missing = [name for name in self.required if name not in self.checks]
         if missing:
             raise CertificateError(f"required checks without a result: {', '.join(missing)}")
         object.__setattr__(self, "required", tuple(self.required))
-        object.__setattr__(self, "checks", MappingProxyType(dict(self.checks)))
+        object.__setattr__(self, "checks", MappingProxyType({
+            name: replace(check, terms=MappingProxyType(dict(check.terms)), details=_frozen(check.details))
+            for name, check in self.checks.items()}))
         for name in ("system", "model", "dataset", "settings", "versions", "timings"):
             object.__setattr__(self, name, _frozen(dict(getattr(self, name))))
 
@@ -133,9 +139,9 @@ class Certificate:
     def verdict(self) -> Verdict:
         return combine_status(self.checks[name].status for name in self.required)
 
-    @property
-    def exit_code(self) -> ExitCode:
-        return ExitCode.of(self.verdict)
+    def exit_code(self, accept_assumptions: bool = False) -> ExitCode:
+        """:meth:`ExitCode.of` the verdict."""
+        return ExitCode.of(self.verdict, accept_assumptions)
 
     def term(self, check: str, name: str) -> Term | None:
         """Term ``name`` of ``check``, or None where that check did not run or has no such term."""

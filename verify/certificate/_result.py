@@ -18,6 +18,9 @@ class Verdict(str, enum.Enum):
     """Status of one check, and the verdict of a certificate (the required checks' status)."""
 
     PASS = "pass"
+    #: proven if the stated assumptions hold (a user's Lipschitz bound, data labels taken as exact):
+    #: valid under hypotheses, not valid
+    PASS_UNDER_ASSUMPTIONS = "pass_under_assumptions"
     FAIL = "fail"
     INCONCLUSIVE = "inconclusive"
 
@@ -34,9 +37,13 @@ class ExitCode(enum.IntEnum):
     INCONCLUSIVE = 3
 
     @classmethod
-    def of(cls, verdict: Verdict | str) -> "ExitCode":
-        """The exit code of a verdict: never 0 unless every required check passed."""
-        return {Verdict.PASS: cls.PASS, Verdict.FAIL: cls.FAIL, Verdict.INCONCLUSIVE: cls.INCONCLUSIVE}[Verdict(verdict)]
+    def of(cls, verdict: Verdict | str, accept_assumptions: bool = False) -> "ExitCode":
+        """The exit code of a verdict: never 0 unless every required check passed, or passed
+        under assumptions that the user accepts explicitly (``--accept-assumptions``)."""
+        verdict = Verdict(verdict)
+        if verdict == Verdict.PASS_UNDER_ASSUMPTIONS:
+            return cls.PASS if accept_assumptions else cls.INCONCLUSIVE
+        return {Verdict.PASS: cls.PASS, Verdict.FAIL: cls.FAIL, Verdict.INCONCLUSIVE: cls.INCONCLUSIVE}[verdict]
 
 
 STATUSES = tuple(v.value for v in Verdict)
@@ -87,10 +94,10 @@ class Check:
 
 
 def combine_status(statuses: Iterable[Verdict | str]) -> Verdict:
-    """Verdict of several required checks: any fail -> fail, else any inconclusive -> inconclusive."""
+    """Verdict of several required checks: any fail -> fail, else any inconclusive ->
+    inconclusive, else any pass under assumptions -> pass under assumptions, else pass."""
     statuses = [Verdict(s) for s in statuses]
-    if Verdict.FAIL in statuses:
-        return Verdict.FAIL
-    if Verdict.INCONCLUSIVE in statuses:
-        return Verdict.INCONCLUSIVE
+    for verdict in (Verdict.FAIL, Verdict.INCONCLUSIVE, Verdict.PASS_UNDER_ASSUMPTIONS):
+        if verdict in statuses:
+            return verdict
     return Verdict.PASS

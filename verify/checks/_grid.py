@@ -16,7 +16,7 @@ from verify.arithmetic._extract import ModelSpec
 from verify.bounds._cells import LISTED_CELLS, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
-from verify.checks._regions import region_claims
+from verify.checks._regions import ball_outside_x, excluded_term, region_claims
 
 
 NAME = "grid"
@@ -106,6 +106,10 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     start = time.perf_counter()
     hw = system.half_width
     excluded = settings.excluded_fraction * hw
+    outside = ball_outside_x(system, excluded)
+    if outside is not None:
+        return Check(NAME, "fail", {"excluded_radius": excluded_term(settings, excluded)},
+                     outside, {}, time.perf_counter() - start)
     if system.rhs is None or not spec.continuous_controller:
         why = ("the system has no component form, so f has no sound bounds" if system.rhs is None
                else "the bang-bang controller is discontinuous")
@@ -148,7 +152,7 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
         "level_over_sampled": Term(region.level / target if certified and target > 0 else None, "estimate",
                                    "certified level / sampled level"),
         "inner_level": Term(region.inner_level, "upper_bound", "max of V over the excluded ball"),
-        "excluded_radius": Term(excluded, "exact", f"{settings.excluded_fraction} x half-width of X"),
+        "excluded_radius": excluded_term(settings, excluded),
         "certified_area_fraction": Term(area_fraction, "estimate",
                                         f"share of a {SAMPLING_GRID}^{system.state_dim} grid of X in the component of {{V <= c}} at the origin"),
         "certified_area_fraction_lower": Term(region.area_lower / x_area if certified else 0.0, "lower_bound",

@@ -34,10 +34,10 @@ from verify.bounds._cells import LISTED_CELLS, DECREASE, EXCLUDED, UNKNOWN, cert
 from verify.arithmetic._interval import Interval, round_up
 from verify.bounds._lipschitz import true_system_lipschitz
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
-from verify.bounds._data_terms import sample_error_bounds
+from verify.bounds._data_terms import label_check, sample_error_bounds
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
-from verify.checks._regions import region_claims
+from verify.checks._regions import ball_outside_x, excluded_term, region_claims
 
 
 NAME = "local_data"
@@ -49,6 +49,7 @@ TERMS = {
     "level": "certified level c of {V ≤ c}, from the data",
     "certified_area_fraction_lower": "share of X covered by cells wholly inside the certified set",
     "excluded_radius": "radius of the excluded ball around the origin",
+    "label_mismatch": "largest ‖xdot − f(x, u)‖ over the data: the labels checked against f's formula",
     "samples_used": "samples inside X × U",
     "samples_enclosed": "samples whose error was bounded in interval arithmetic (the cells' nearest)",
 }
@@ -91,8 +92,8 @@ class SampleErrorBounds:
     """Upper bounds of ``||xdot_i - f*(z_i)||`` (:func:`verify.bounds._data_terms.sample_error_bounds`),
     computed on first use: the cells query the nearest samples only, a fraction of the data."""
 
-    def __init__(self, spec: ModelSpec, points: np.ndarray, xdot: np.ndarray) -> None:
-        self._spec, self._points, self._xdot = spec, points, xdot
+    def __init__(self, spec: ModelSpec, points: np.ndarray, xdot: np.ndarray, mismatch: float = 0.0) -> None:
+        self._spec, self._points, self._xdot, self._mismatch = spec, points, xdot, mismatch
         self._bounds = np.zeros(len(points))
         self._known = np.zeros(len(points), dtype=bool)
 
@@ -101,7 +102,8 @@ class SampleErrorBounds:
         if missing.size:
             n = self._spec.state_dim
             z = self._points[missing]
-            self._bounds[missing] = sample_error_bounds(self._spec, z[:, :n], z[:, n:], self._xdot[missing])
+            bounds = sample_error_bounds(self._spec, z[:, :n], z[:, n:], self._xdot[missing])
+            self._bounds[missing] = round_up(bounds + self._mismatch)  # the label's own error, if any
             self._known[missing] = True
         return self._bounds[index]
 
@@ -115,6 +117,10 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     start = time.perf_counter()
     hw = system.half_width
     excluded = settings.excluded_fraction * hw
+    outside = ball_outside_x(system, excluded)
+    if outside is not None:
+        return Check(NAME, "fail", {"excluded_radius": excluded_term(settings, excluded)},
+                     outside, {}, time.perf_counter() - start)
     lf = true_system_lipschitz(system, settings, deadline).bound
     if lf.value is None or not spec.continuous_controller:
         why = "no bound of L_f" if lf.value is None else "the bang-bang controller is discontinuous"
@@ -123,7 +129,8 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     inside = (np.all((data.x >= system.x_lb) & (data.x <= system.x_ub), axis=1)
               & np.all(np.abs(data.u) <= np.asarray(system.u_lim), axis=1))
     points = np.hstack([data.x, data.u])[inside]
-    errors = SampleErrorBounds(spec, points, data.xdot[inside])
+    labels = label_check(system, data.x[inside], data.u[inside], data.xdot[inside])
+    errors = SampleErrorBounds(spec, points, data.xdot[inside], labels.mismatch)
     stage("local_data: cells")
     enclose = local_enclosure(spec, points, errors, lf.value, settings.local_neighbours)
     cells = check_cells(spec, system, excluded, target_level=np.inf, initial=settings.local_initial,
@@ -151,7 +158,8 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
                       f"largest certified sublevel set from data (limited by: {region.limiting})"),
         "certified_area_fraction_lower": Term(region.area_lower / x_area if certified else 0.0, "lower_bound",
                                               "area of cells with V <= c throughout, over the area of X"),
-        "excluded_radius": Term(excluded, "exact", f"{settings.excluded_fraction} x half-width of X"),
+        "excluded_radius": excluded_term(settings, excluded),
+        "label_mismatch": labels.term,
         "samples_used": Term(int(inside.sum()), "exact", "samples inside X x U"),
         "samples_enclosed": Term(errors.computed, "exact",
                                  "samples whose error was bounded by interval arithmetic (the cells' nearest)"),
@@ -162,11 +170,16 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     if certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
         status, summary = "inconclusive", f"cell budget spent before every cell was decided; proven so far: {claim}"
     elif certified:
-        status, summary = "pass", claim
+        assumed = [name for name, term in (("L_f", lf), ("label_mismatch", labels.term)) if term.kind == "assumption"]
+        status, summary = ("pass_under_assumptions", f"if the stated assumptions ({', '.join(assumed)}) hold: {claim}") \
+            if assumed else ("pass", claim)
     else:
         status = "inconclusive" if cells.budget_spent else "fail"
         summary = (f"the data prove decrease on {share:.1f}% of X, but no sublevel set of V around the origin; "
                    f"samples along (x, u*(x)) in the {int(open_cells.sum())} open cells would shrink the gap")
+    if not labels.consistent:
+        status, summary = "fail", (f"the data labels differ from the formula of f by up to {labels.mismatch:.4g}, "
+                                   "beyond rounding: they are not samples of this system")
     details = {
         "cells": {"decrease": int(decrease.sum()), "unknown": int((cells.state == UNKNOWN).sum()),
                   "excluded": int((cells.state == EXCLUDED).sum())},

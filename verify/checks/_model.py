@@ -98,8 +98,9 @@ def _run(context: CheckContext) -> Check:
 def _claims(certificate, check: Check) -> Claims:
     if check.status == Verdict.PASS:
         return Claims(proven=("Theorem 1's preconditions hold for this model (V(0) = 0, V ≥ eps_pd ‖x‖², "
-                              "f̂(0, u*(0)) = 0, |u*| ≤ u_lim, ‖∇V‖² ≥ eps_proj outside N_r): the learned closed "
-                              "loop f*(x, u*(x)) is exponentially stable by construction. This is a statement "
+                              "f̂(0, u*(0)) = 0, |u*| ≤ u_lim, ‖∇V‖² ≥ eps_proj outside N_r): by construction the "
+                              "learned closed loop f*(x, u*(x)) satisfies V̇ ≤ −α V outside N_r (inside N_r, where "
+                              "the eps_proj floor may be active, Theorem 1 promises nothing). This is a statement "
                               "about the learned model, not about the true system.",))
     failed = [k for k, s in (check.details.get("checks") or {}).items() if s != "pass"]
     return Claims(not_proven=("Theorem 1's preconditions are not all established"

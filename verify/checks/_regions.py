@@ -3,8 +3,9 @@ from __future__ import annotations
 
 from typing import Callable
 
+from verify.bounds._cells import ball_inside_box
 from verify.certificate._numbers import sentence
-from verify.certificate._result import Check, Verdict
+from verify.certificate._result import Check, Term, Verdict
 from verify.checks._registry import Claims
 
 
@@ -15,6 +16,9 @@ def region_claims(title: str, basis: str) -> Callable[[object, Check], Claims]:
     def claims(certificate, check: Check) -> Claims:
         if check.status == Verdict.PASS:
             return Claims(proven=(sentence(f"{(check.details.get('claim') or check.summary).rstrip('.')} ({basis})."),))
+        if check.status == Verdict.PASS_UNDER_ASSUMPTIONS:
+            return Claims(proven=(sentence(f"under the stated assumptions (listed as assumed): "
+                                           f"{(check.details.get('claim') or check.summary).rstrip('.')} ({basis})."),))
         cells = check.details.get("cells") or {}
         parts = [f"refuted on {cells['fail']} cells" if "fail" in cells else "",
                  f"left unproven on {cells['unknown']} cells" if "unknown" in cells else ""]
@@ -23,3 +27,18 @@ def region_claims(title: str, basis: str) -> Callable[[object, Check], Claims]:
         return Claims(not_proven=(f"{title}: {check.summary}.{extra}".replace("..", "."),))
 
     return claims
+
+
+def ball_outside_x(system, excluded_radius: float) -> str | None:
+    """Why the region argument cannot apply, or None: it needs the closed excluded ball (and so
+    the origin) strictly inside X."""
+    if ball_inside_box(system.x_lb, system.x_ub, excluded_radius):
+        return None
+    return (f"not applicable: the excluded ball ||x|| <= {excluded_radius:.3g} is not strictly inside X "
+            f"(lower {list(system.x_lb)}, upper {list(system.x_ub)}), so no sublevel set around the origin "
+            "can be certified")
+
+
+def excluded_term(settings, excluded_radius: float) -> Term:
+    """The ``excluded_radius`` term of a region check."""
+    return Term(excluded_radius, "exact", f"{settings.excluded_fraction} x half-width of X")

@@ -7,7 +7,8 @@ from typing import Callable
 
 from coils.data import Dataset
 from coils.systems import System
-from verify.bounds._data_terms import data_density, data_error, sample_error_bounds
+from verify.arithmetic._interval import round_up
+from verify.bounds._data_terms import data_density, data_error, label_check, sample_error_bounds
 from verify.bounds._enclosures import controller_bounds
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._gradient import gradient_floor, gradient_norm_partition
@@ -32,6 +33,7 @@ TERMS = {
     "delta_grid": "largest distance at the grid centres",
     "e": "max over the data of ‖f(y, v) − f*(y, v)‖ (not an MSE)",
     "e_p99": "99th percentile of the data error",
+    "label_mismatch": "largest ‖xdot − f(x, u)‖ over the data: the labels checked against f's formula",
     "M_r": "sup of ‖∇V‖ over X \\ N_r",
     "M_r_sampled": "largest sampled ‖∇V‖ outside N_r",
     "lhs": "left-hand side (L_f + L_f*) δ + e",
@@ -61,7 +63,8 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                                lambda p: controller_bounds(spec, p), lu.bound.value, settings.density_cells)
         delta = density.delta
     stage("e (data error)")
-    err = data_error(sample_error_bounds(spec, data.x, data.u, data.xdot), data.x, data.u)
+    labels = label_check(system, data.x, data.u, data.xdot)
+    err = data_error(round_up(sample_error_bounds(spec, data.x, data.u, data.xdot) + labels.mismatch), data.x, data.u)
     radii = candidate_radii(r, system.half_width, settings.r_candidates)
     stage("M_r (gradient bound)")
     gradients = gradient_norm_partition(spec, system, float(radii[0]), settings, deadline)
@@ -109,7 +112,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
         "L_u": lu.bound, "L_u_sampled": lu.sampled,
         "delta": delta,
         "delta_grid": density.grid_max if density else Term(None, "estimate", "not applicable"),
-        "e": err.e, "e_p99": err.p99,
+        "e": err.e, "e_p99": err.p99, "label_mismatch": labels.term,
         "M_r": m_r, "M_r_sampled": gradient_sampled,
         "lhs": result.lhs, "rhs": result.rhs,
         "ratio": Term(result.ratio, "estimate" if not result.sound else "upper_bound", "lhs / rhs"),
@@ -119,7 +122,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                            density.grid_max if density else delta, err.e, _or(gradient_sampled, m_r),
                            spec.alpha, spec.eps_pd, r)
     spent = any(p is not None and not p.converged for p in (lf.partition, lfs.partition, gradients))
-    status, summary = _status(result, optimistic, floor, spent, r)
+    status, summary = _status(result, optimistic, floor, spent, r, labels)
     terms["grad_V_norm_min"] = floor.lower
     terms["lhs_with_sampled_values"] = Term(optimistic.lhs.value, "estimate",
                                             "LHS with sampled L_f, L_f*, delta: no bound can be below this")
@@ -134,21 +137,31 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     return Check(NAME, status, terms, summary, details, time.perf_counter() - start)
 
 
-def _status(result, optimistic, floor, budget_spent: bool, r: float) -> tuple[str, str]:
-    """pass only on a sound proof with Theorem 1's floor precondition proven; fail when the
-    condition fails even with the sampled (optimistic) values or every bound converged;
-    inconclusive when a term is missing or a spent budget leaves the question open."""
+def _status(result, optimistic, floor, budget_spent: bool, r: float, labels) -> tuple[str, str]:
+    """pass only on a sound proof with Theorem 1's floor precondition proven (pass under
+    assumptions where it rests on a stated L_f or on labels taken as exact); fail when the labels
+    disagree with f's formula, or the condition fails even with the sampled (optimistic) values
+    or every bound converged; inconclusive when a term is missing or a spent budget leaves the
+    question open."""
+    if not labels.consistent:
+        return "fail", (f"the data labels differ from the formula of f by up to {labels.mismatch:.4g}, beyond "
+                        "rounding: they are not samples of this system")
     if result.missing:
         return "inconclusive", f"a term of Theorem 2 is unavailable: {result.lhs.method}"
     if floor.status == "fail":
         return "fail", (f"Theorem 2 does not apply at r = {r:.4g}: ||gradV||^2 < eps_proj somewhere outside N_r, "
                         "so the projection does not guarantee the decrease there")
     gap = f"LHS {result.lhs.value:.4g} vs RHS {result.rhs.value:.4g}, ratio {result.ratio:.3g}"
+    proven = (f"the true Vdot < 0 on X outside the ball ||x|| <= {r:.4g}, so every true trajectory that stays "
+              "in X reaches that ball")
+    if result.holds and (result.sound or result.assumed) and floor.status == "pass" and (
+            labels.assumed or not result.sound):
+        return "pass_under_assumptions", (f"Theorem 2's condition holds at r = {r:.4g} ({gap}) under the stated "
+                                          f"assumptions: if they hold, {proven}")
     if result.holds and result.sound and floor.status == "pass":
-        return "pass", (f"Theorem 2's condition holds at r = {r:.4g} ({gap}): every true trajectory from X "
-                        f"reaches the ball ||x|| <= {r:.4g}")
+        return "pass", f"Theorem 2's condition holds at r = {r:.4g} ({gap}): {proven}"
     if result.holds:
-        why = "estimated or assumed terms" if not result.sound else "an unproven eps_proj floor precondition"
+        why = "estimated terms" if not (result.sound or result.assumed) else "an unproven eps_proj floor precondition"
         return "inconclusive", f"the condition holds at r = {r:.4g} ({gap}) only with {why} (not a proof)"
     if budget_spent and optimistic.holds:
         return "inconclusive", (f"not established at r = {r:.4g} ({gap}); a bound did not converge within its "
@@ -175,7 +188,7 @@ def _run(context: CheckContext) -> Check:
 def _claims(certificate, check: Check) -> Claims:
     """A pass in the check's own words; otherwise the factor by which the condition fails and
     whether any tighter bound could close the gap."""
-    if check.status == Verdict.PASS:
+    if check.status in (Verdict.PASS, Verdict.PASS_UNDER_ASSUMPTIONS):
         return Claims(proven=(sentence(check.summary),))
     value = lambda name: certificate.value(NAME, name)
     lhs, rhs, ratio, r, e = value("lhs"), value("rhs"), value("ratio"), value("r"), value("e")
@@ -193,7 +206,7 @@ def _claims(certificate, check: Check) -> Claims:
     m_r, m_r_sampled = value("M_r"), value("M_r_sampled")
     best_rhs = rhs * m_r / m_r_sampled if rhs and m_r and m_r_sampled and m_r_sampled > 0 else rhs
     if e is not None and rhs and rhs > 0 and best_rhs and e > best_rhs:
-        lines.append(f"The data error e = {show(e)} (exact) alone is {show(e / rhs)} times the right-hand side, "
+        lines.append(f"The data error e = {show(e)} (an upper bound) alone is {show(e / rhs)} times the right-hand side, "
                      f"and still {show(e / best_rhs)} times it with M_r at its sampled value: no tighter bound of "
                      "L_f, L_f*, δ or M_r can close the gap at this r; only a more accurate model can.")
     optimistic = value("lhs_with_sampled_values")

@@ -23,7 +23,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="coils-verify",
         description="Certify what is proven about a trained CoILS model and the true closed loop.",
         epilog="exit codes: 0 every required check passed, 1 a required check failed, "
-               "2 usage or input error, 3 inconclusive (solver failure or budget spent)")
+               "2 usage or input error, 3 inconclusive (solver failure or budget spent, or a pass only under "
+               "assumptions without --accept-assumptions)")
     p.add_argument("model", help="model file written by coils-train")
     p.add_argument("--system", help="vanderpol, pendulum, bicycle or path/to/file.py:NAME "
                                     "(default: the system recorded in the model file)")
@@ -31,7 +32,8 @@ def _parser() -> argparse.ArgumentParser:
                                   "regenerated from its seed for a bundled system)")
     p.add_argument("--r", type=float, help="radius of the excluded ball N_r (default 0.1 x half-width of X)")
     p.add_argument("--excluded-fraction", type=float, default=defaults.excluded_fraction,
-                   help="radius of the ball around the origin excluded by the grid and local_data checks, in "
+                   help="radius of the ball around the origin excluded by the "
+                        f"{' and '.join(d.name for d in registry.region_checks())} checks, in "
                         f"half-widths of X (default {defaults.excluded_fraction:g})")
     p.add_argument("--json", help="certificate path (default: MODEL with suffix .certificate.json)")
     p.add_argument("--report", metavar="PATH", help="also write the HTML report of the certificate to PATH")
@@ -49,6 +51,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="processes for the checks; with 2, "
                         f"{' and '.join(d.name for d in registry.registered() if d.second_process)} run in a second one "
                         "(default: 2 where two CPU cores are available); the certificate is the same")
+    p.add_argument("--accept-assumptions", action="store_true",
+                   help="exit 0 also when a required check passes only under stated assumptions "
+                        "(a Lipschitz bound stated by the user, data labels taken as exact values of f)")
     p.add_argument("--force", action="store_true", help="overwrite output files that are not certificates")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
@@ -72,10 +77,6 @@ def _print_summary(certificate: Certificate, path: Path) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    if not args.time_budget > 0:
-        raise InputError(f"--time-budget must be positive, got {args.time_budget:g}")
-    if not 0 < args.excluded_fraction < 1:
-        raise InputError(f"--excluded-fraction must lie in (0, 1), got {args.excluded_fraction:g}")
     path = _output_path(args)
     if args.report:
         check_output_path(args.report, args.force, reserved=[path])
@@ -91,7 +92,7 @@ def _run(args: argparse.Namespace) -> int:
         _print_summary(certificate, path)
         if args.report:
             print(f"report: {args.report}")
-    return int(certificate.exit_code)
+    return int(certificate.exit_code(args.accept_assumptions))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -393,9 +393,9 @@ def refinement_figure(before: tuple[Certificate, CoILSModel], after: tuple[Certi
     first region check of the true system that both certificates hold, its refuted (red) and
     inconclusive (orange) cells and the excluded ball, over V's level lines; the titles give the
     certified shares of X of every region check."""
-    shown = next(d for d in registry.region_checks()
-                 if d.requires_formula and d.name in before[0].checks and d.name in after[0].checks)
-    check = shown.name
+    shown = next((d for d in registry.region_checks()
+                  if d.requires_formula and d.name in before[0].checks and d.name in after[0].checks), None)
+    check = None if shown is None else shown.name
     figure = _figure(7.4, 3.9)
     axes = figure.subplots(1, 2)
     for ax, (certificate, model), word in zip(axes, (before, after), ("trained", "refined")):
@@ -403,15 +403,16 @@ def refinement_figure(before: tuple[Certificate, CoILSModel], after: tuple[Certi
         with torch.no_grad():
             plane = _Plane(copy.deepcopy(model).double().eval(), system, grid)
         _v_lines(ax, plane)
-        _region(ax, plane, certificate.value(check, shown.region.level_term))
-        _rectangles(ax, _cells(certificate, check, "failing_cells"), FAIL, 0.75)
-        _rectangles(ax, _cells(certificate, check, "unknown_cells"), AMBER, 0.6)
-        radius = certificate.value(check, "excluded_radius")
+        if shown is not None:
+            _region(ax, plane, certificate.value(check, shown.region.level_term))
+            _rectangles(ax, _cells(certificate, check, "failing_cells"), FAIL, 0.75)
+            _rectangles(ax, _cells(certificate, check, "unknown_cells"), AMBER, 0.6)
+        radius = certificate.value(check, "excluded_radius") if shown is not None else None
         if radius:
             ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6,
                                 zorder=5))
         _frame(ax, system, f"{word}: {_area_words(certificate)}")
-    handles = [Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL, label=f"certified {{V <= c}} ({check})"),
+    handles = [Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL, label=f"certified {{V <= c}} ({check or 'none'})"),
                Patch(color=FAIL, alpha=0.75, label="decrease refuted"), Patch(color=AMBER, alpha=0.6, label="inconclusive"),
                Patch(facecolor=EXCLUDED, alpha=0.6, label="excluded ball")]
     figure.legend(handles=handles, loc="outside lower center", ncols=4, fontsize=7.5, frameon=False)

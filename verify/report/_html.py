@@ -34,9 +34,12 @@ INDEX_MARK = '<meta name="generator" content="coils-verify report index">'
 
 KIND_LABELS = {"upper_bound": "upper bound", "lower_bound": "lower bound", "exact": "exact",
                "estimate": "estimate", "assumption": "assumption"}
-STATUS_WORDS = {"pass": "PASS", "fail": "FAIL", "inconclusive": "INCONCLUSIVE"}
+STATUS_WORDS = {"pass": "PASS", "pass_under_assumptions": "PASS UNDER ASSUMPTIONS", "fail": "FAIL",
+                "inconclusive": "INCONCLUSIVE"}
 VERDICT_MEANING = {
     "pass": "every required check passed",
+    "pass_under_assumptions": "every required check passed, some only under stated assumptions (listed below as "
+                              "assumed): proven if those hold, and not otherwise",
     "fail": "a required check failed: the mathematics does not establish it (the numbers below show by how much)",
     "inconclusive": "a required check is inconclusive (a solver failed or a budget was spent): nothing beyond "
                     "the passed checks is established",
@@ -67,10 +70,9 @@ def _claims(certificate: Certificate) -> tuple[list[str], list[str], list[str]]:
             claims = found.claims(certificate, check)
             proven += claims.proven
             not_proven += claims.not_proven
-        elif check.status == "pass":
-            proven.append(f"{name}: {check.summary}.".replace("..", "."))
-        else:
-            not_proven.append(f"{name} ({check.status.value}): {check.summary}.".replace("..", "."))
+        else:  # a check this version does not know: its result is shown, never interpreted as proof
+            not_proven.append(f"{name} ({check.status.value}, a check this version of the toolkit does not know, so "
+                              f"its result is not interpreted): {check.summary}.".replace("..", "."))
         for term_name, term in check.terms.items():
             if term.kind == "assumption":
                 assumed.append(f"{term_name} = {show(term.value)} is stated by the user, not proven "
@@ -110,7 +112,7 @@ def _figures(figures: Mapping[str, str]) -> dict[str, Markup]:
     return checked
 
 
-def _check_view(certificate: Certificate, check: Check) -> dict:
+def _check_view(certificate: Certificate, check: Check, document: Mapping[str, Any]) -> dict:
     found = registry.definition(check.name)
     details = check.details
     figure = found.figure if found is not None else None
@@ -119,7 +121,7 @@ def _check_view(certificate: Certificate, check: Check) -> dict:
         "required": check.name in certificate.required, "summary": check.summary,
         "seconds": show(certificate.timings.get(f"check.{check.name}")), "terms": _terms(check),
         "cells": list((details.get("cells") or {}).items()),
-        "details": json.dumps(certificate.to_json()["checks"][check.name]["details"], indent=1, allow_nan=False),
+        "details": json.dumps(document["checks"][check.name]["details"], indent=1, allow_nan=False),
         "figure": None if figure is None else {"name": figure.name, "caption": figure.caption,
                                                "missing": figure.missing},
         "template": found.template if found is not None else None,
@@ -130,17 +132,18 @@ def _check_view(certificate: Certificate, check: Check) -> dict:
 def report_context(certificate: Certificate, figures: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Everything the report template shows, derived from the certificate alone (plus figures)."""
     verdict = certificate.verdict.value
-    checks = [_check_view(certificate, check) for check in certificate.checks.values()]
+    document = certificate.to_json()
+    checks = [_check_view(certificate, check, document) for check in certificate.checks.values()]
     proven, not_proven, assumed = _claims(certificate)
     system = certificate.system
     names = list(system.get("state_names") or []) or [f"x{i + 1}" for i in range(len(system.get("x_lb", [])))]
     domain = [{"name": n, "lo": show(lo, 6), "hi": show(hi, 6)}
               for n, lo, hi in zip(names, system.get("x_lb", []), system.get("x_ub", []))]
     model = certificate.model
-    document = certificate.to_json()
     return {
         "verdict": verdict, "verdict_word": STATUS_WORDS[verdict], "verdict_meaning": VERDICT_MEANING[verdict],
-        "exit_code": int(certificate.exit_code), "required": list(certificate.required),
+        "exit_code": int(certificate.exit_code()), "exit_code_accepting": int(certificate.exit_code(True)),
+        "required": list(certificate.required),
         "schema_version": certificate.schema_version,
         "proven": proven, "not_proven": not_proven, "assumed": assumed, "checks": checks,
         "system": {"name": str(system.get("name", "?")), "formula": str(system.get("formula", "")),
@@ -185,9 +188,15 @@ def render_html(certificate: Certificate, figures: Mapping[str, str] | None = No
 
 def render_report(certificate: Certificate, model=None, system=None, **figure_options) -> str:
     """The report of ``certificate`` with its figures drawn from ``model`` (None: no figures that
-    need the model). ``figure_options`` go to :func:`verify.report.build_figures`."""
+    need the model), which must be the model the certificate is about (its weights' SHA-256,
+    where the certificate records it). ``figure_options`` go to :func:`verify.report.build_figures`.
+    """
+    from verify._certify import weights_sha256
     from verify.report._figures import build_figures
 
+    recorded = certificate.model.get("weights_sha256")
+    if model is not None and recorded and weights_sha256(model) != recorded:
+        raise InputError("the model is not the one this certificate is about (the SHA-256 of its weights differs)")
     figures = {} if model is None else build_figures(certificate, model, system, **figure_options)
     return render_html(certificate, figures)
 
@@ -267,7 +276,10 @@ def report_from_model_file(path: str | Path, certificate: Certificate, model_pat
     from coils.checkpoint import load_checkpoint
 
     recorded = certificate.model.get("sha256")
-    if recorded and file_sha256(model_path) != recorded:
+    if not recorded:
+        raise InputError("this certificate is about a model in memory, not a model file: render it with "
+                         "verify.render_report(certificate, model)")
+    if file_sha256(model_path) != recorded:
         raise InputError(f"{model_path} is not the model file of this certificate (SHA-256 differs)")
     checkpoint = load_checkpoint(model_path, system)
     figure_options.setdefault("loss_history", checkpoint.metrics.get("loss_history"))

@@ -39,8 +39,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", help="directory for the rounds (default: MODEL with suffix .refine); "
                                        "must not exist or be empty")
     p.add_argument("--require", nargs="+", metavar="CHECK", choices=guiding_checks(),
-                   help="checks that must pass (default: grid and local_data where the system has sound "
-                        "bounds of f, else local_data)")
+                   help=f"checks that must pass (default: {' and '.join(default_required(True))} where the system "
+                        f"has sound bounds of f, else {' and '.join(default_required(False))})")
     p.add_argument("--rounds", type=int, default=defaults.rounds, help=f"at most this many rounds (default {defaults.rounds})")
     p.add_argument("--samples", type=int, default=defaults.samples_per_round,
                    help=f"new samples per round (default {defaults.samples_per_round})")
@@ -74,11 +74,11 @@ def _run(args: argparse.Namespace) -> int:
                     show_progress=not quiet)
     best = result["rounds"][result["best_round"]]
     if not quiet:
-        print(f"best: round {best['round']} ({best['model']}), verdict {best['verdict']}"
+        print(f"best: round {best['round']} ({out / best['model']}), verdict {best['verdict']}"
               + (f"; rounds in {out}" if len(result["rounds"]) > 1 else "; nothing written"))
     if result["data_needed"]:
         return int(ExitCode.INCONCLUSIVE)
-    return int(ExitCode.of(Verdict(best["verdict"])))
+    return int(ExitCode.of(Verdict(result["verdict"])))  # from checks this run computed on the best model
 
 
 def main(argv: list[str] | None = None) -> int:

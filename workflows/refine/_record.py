@@ -11,12 +11,17 @@ import numpy as np
 from coils.files import write_text_atomic
 from coils.systems import System
 from verify import checks as registry
-from verify.certificate import Certificate, Verdict, json_safe
+from verify.certificate import Certificate, Verdict, combine_status, json_safe
 
 
-def round_summary(certificate: Certificate) -> dict:
-    """Verdict, and status and certified area of each region check (what each round prints)."""
-    summary = {"verdict": certificate.verdict.value}
+def verdict_over(certificate: Certificate, required: Sequence[str]) -> Verdict:
+    """The verdict of refinement's own required checks (a certificate's may require others)."""
+    return combine_status(certificate.checks[name].status for name in required)
+
+
+def round_summary(certificate: Certificate, required: Sequence[str]) -> dict:
+    """Verdict over ``required``, and status and certified area of each region check (what each round prints)."""
+    summary = {"verdict": verdict_over(certificate, required).value}
     for found in registry.region_checks():
         if found.name in certificate.checks:
             summary[found.name] = {"status": certificate.checks[found.name].status.value,
@@ -36,7 +41,8 @@ def describe(index: int, summary: dict, added: int, total: int, seconds: float) 
     for found in registry.region_checks():
         if found.name in summary:
             entry = summary[found.name]
-            parts.append(f"{found.name} {entry['status']} {100 * entry[found.region.area_term]:.1f}% of X")
+            area = entry[found.region.area_term]
+            parts.append(f"{found.name} {entry['status']} " + ("n/a" if area is None else f"{100 * area:.1f}% of X"))
     parts.append(f"+{added} samples ({total} in all), {seconds:.0f} s")
     return ", ".join(parts)
 

@@ -37,13 +37,15 @@ One round, from the best model so far and all data so far:
 Every round's model, certificate and samples added so far (``added.npz``; the model file's
 dataset record names it relative to itself, beside the original dataset's record, so a round
 directory can be moved as a whole) are written to ``round_K/`` and never overwritten;
-``refine.json`` lists the rounds and the best one (most required checks passed, then the
+``refine.json`` lists the rounds (every file named relative to the output directory) and the best
+one (most required checks passed, then the
 largest certified areas). Nothing is written with zero rounds. With ``data_only`` (a system
 known only through measurements) the system's f is never called: the first round writes the
 states and controls where data is needed (``round_1/needed_states.csv``) and stops.
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -51,7 +53,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from coils.checkpoint import load_checkpoint, save_checkpoint
+from coils.checkpoint import load_checkpoint, rebase_dataset_record, save_checkpoint
 from coils.config import TrainConfig
 from coils.data import label, load_dataset, save_dataset
 from coils.errors import InputError
@@ -59,10 +61,10 @@ from coils.files import file_sha256
 from verify import certify_file
 from verify._certify import resolve_dataset
 from verify._settings import VerifySettings
-from verify.certificate import Certificate
+from verify.certificate import Certificate, Verdict
 from workflows.refine._collect import collect
 from workflows.refine._plan import RefineSettings, guiding_cells, guiding_checks, plan_round
-from workflows.refine._record import describe, round_summary, score, write_needed_states, write_record
+from workflows.refine._record import describe, round_summary, score, verdict_over, write_needed_states, write_record
 from workflows.refine._update import Progress, no_progress, update
 
 
@@ -76,12 +78,21 @@ def _input_certificate(certificate_path: str, model_path: str, required: Sequenc
     return certificate
 
 
+def _own_verdict(certificate: Certificate, given_path: str | None, verify: Callable[[], Certificate],
+                 required: Sequence[str]) -> str:
+    """The verdict over ``required`` of checks this run computed: a certificate the user gave is
+    only a hint of where to sample, so the model it is about is verified again."""
+    return verdict_over(certificate if given_path is None else verify(), required).value
+
+
 def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, data: str | None = None,
            certificate_path: str | None = None, required: Sequence[str] | None = None,
            settings: RefineSettings = RefineSettings(), verify_settings: VerifySettings = VerifySettings(),
            log: Callable[[str], None] = print, progress: Progress = no_progress,
            show_progress: bool = False) -> dict:
-    """Refine the model of ``model_path`` round by round (module docstring); returns ``refine.json``'s dict.
+    """Refine the model of ``model_path`` round by round (module docstring); returns ``refine.json``'s dict,
+    whose ``verdict`` is that of the best round's model verified in this run (never taken from the
+    certificate given).
 
     ``required`` defaults to every guiding check. ``log`` receives one line per round;
     ``progress`` makes the fine-tuning and reshaping progress bars; ``show_progress`` shows
@@ -94,13 +105,16 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     required = list(guiding_checks() if required is None else required)
     checkpoint = load_checkpoint(model_path, system)
     system_obj = checkpoint.model.system
-    dataset, source = resolve_dataset(checkpoint, data)
+    dataset, _ = resolve_dataset(checkpoint, data)
     recorded = dict(checkpoint.dataset)
+    source_dir = Path(model_path).resolve().parent  # base_record's relative paths start here
     if data is not None:
-        base_record, added = {"kind": "file", "path": source["path"], "digest": dataset.digest, "n": len(dataset)}, None
+        base_record = {"kind": "file", "path": os.path.relpath(Path(data).resolve(), source_dir),
+                       "digest": dataset.digest, "n": len(dataset)}
+        added = None
     elif recorded.get("kind") == "refined":  # a refined model: keep one flat record, original data + all samples added
         base_record = dict(recorded["base"])
-        added = load_dataset(Path(model_path).resolve().parent / recorded["added"], system_obj)
+        added = load_dataset(source_dir / recorded["added"], system_obj)
     else:
         base_record, added = recorded, None
     verify = lambda path, data=None: certify_file(path, system=system, data=data, settings=verify_settings,
@@ -109,19 +123,22 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         certificate = _input_certificate(certificate_path, model_path, required)
     else:
         certificate = verify(model_path, data)
-    history = [{"round": 0, "model": str(Path(model_path).resolve()), "certificate": certificate_path,
+    here = lambda path: os.path.relpath(Path(path).resolve(), out_dir.resolve())  # refine.json names files from OUT
+    history = [{"round": 0, "model": here(model_path), "certificate": certificate_path and here(certificate_path),
                 "samples_added": 0, "samples_total": len(dataset), "fine_tuned": False,
-                "seconds": time.perf_counter() - start, **round_summary(certificate)}]
+                "seconds": time.perf_counter() - start, **round_summary(certificate, required)}]
     log(describe(0, history[0], 0, len(dataset), history[0]["seconds"]))
     result = {"source_model": history[0]["model"], "required": required, "settings": asdict(settings),
               "verify_settings": asdict(verify_settings), "rounds": history, "best_round": 0,
               "data_needed": None}
-    if settings.rounds == 0 or certificate.verdict == "pass":
+    if settings.rounds == 0 or verdict_over(certificate, required) == Verdict.PASS:
+        result["verdict"] = _own_verdict(certificate, certificate_path, lambda: verify(model_path, data), required)
         return result
     out_dir.mkdir(parents=True, exist_ok=True)
     if certificate_path is None:  # keep the certificate computed for the input model too
         (out_dir / "round_0").mkdir()
-        history[0]["certificate"] = str(certificate.write(out_dir / "round_0" / "certificate.json").resolve())
+        history[0]["certificate"] = here(certificate.write(out_dir / "round_0" / "certificate.json"))
+    certificate0 = certificate
     rng = np.random.default_rng(settings.seed)
     best = {"score": score(certificate, required), "model": checkpoint.model, "certificate": certificate,
             "path": history[0]["model"], "metrics": dict(checkpoint.metrics)}
@@ -170,22 +187,29 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
                                  "fine_tuned": plan.fine_tune, "reshaped": plan.reshape}
         round_model = round_dir / "model.pt"
         save_checkpoint(round_model, model, train_config=train_config, metrics=metrics,
-                        dataset={"kind": "refined", "base": base_record, "added": "added.npz",
+                        dataset={"kind": "refined", "base": rebase_dataset_record(base_record, source_dir, round_dir),
+                                 "added": "added.npz",
                                  "digest": dataset.digest, "n": len(dataset)})
         # record
         certificate = verify(str(round_model))
         round_certificate = certificate.write(round_dir / "certificate.json")
-        record = {"round": index, "model": str(round_model.resolve()), "certificate": str(round_certificate.resolve()),
+        record = {"round": index, "model": here(round_model), "certificate": here(round_certificate),
                   "samples_added": len(states), "samples_total": len(dataset), "fine_tuned": plan.fine_tune,
-                  "reshaped": plan.reshape, "seconds": time.perf_counter() - round_start, **round_summary(certificate)}
+                  "reshaped": plan.reshape, "seconds": time.perf_counter() - round_start, **round_summary(certificate, required)}
         history.append(record)
         log(describe(index, record, len(states), len(dataset), record["seconds"]))
         if score(certificate, required) > best["score"]:
             best = {"score": score(certificate, required), "model": model, "certificate": certificate,
                     "path": record["model"], "metrics": metrics}
             result["best_round"] = index
-        if certificate.verdict == "pass":
+        if verdict_over(certificate, required) == Verdict.PASS:
             break
+    if result["data_needed"]:  # only the user can measure there: nothing more is established
+        result["verdict"] = "inconclusive"
+    else:
+        own = best["certificate"] if result["best_round"] else certificate0
+        result["verdict"] = _own_verdict(own, None if result["best_round"] else certificate_path,
+                                         lambda: verify(model_path, data), required)
     result["seconds"] = time.perf_counter() - start
     write_record(out_dir / "refine.json", result)
     return result
