@@ -49,10 +49,12 @@ QUICK_REFINE = ["--rounds", "1", "--samples", "2000", "--epochs", "1"]
 VERDICTS = {0: "pass", 1: "fail", 3: "inconclusive"}
 
 
-def _run(command: list[str], log: Path | None = None) -> int:
-    """Run ``command`` from the repository root; its standard output is echoed and, with ``log``,
-    also written there (progress bars on standard error are only shown)."""
+def _run(command: list, log: Path | None = None) -> int:
+    """Run ``command`` from the repository root, every path in it relative to the root (so that
+    nothing written under reports/ names this machine's folders); its standard output is echoed
+    and, with ``log``, also written there (progress bars on standard error are only shown)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    command = [os.path.relpath(part, ROOT) if isinstance(part, Path) else part for part in command]
     print("$", " ".join(command), flush=True)
     done = subprocess.run(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
     print(done.stdout, end="", flush=True)
@@ -62,8 +64,8 @@ def _run(command: list[str], log: Path | None = None) -> int:
 
 
 def _verify(model: Path, folder: Path, name: str, checks: list[str] | None, quiet: bool) -> None:
-    command = [sys.executable, "-m", "verify.commands._verify", str(model), "--system", name, "--json",
-               str(folder / "certificate.json"), "--report", str(folder / "report.html")]
+    command = [sys.executable, "-m", "verify.commands._verify", model, "--system", name, "--json",
+               folder / "certificate.json", "--report", folder / "report.html"]
     code = _run(command + (["--checks", *checks] if checks else []) + (["--quiet"] if quiet else []))
     if code not in VERDICTS:
         raise SystemExit(f"regenerate_reports: coils-verify failed for {model} (exit code {code})")
@@ -75,8 +77,8 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
     trained.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     (folder / "data.npz").unlink(missing_ok=True)
-    train = [sys.executable, "-m", "coils.cli", "--system", name, "-o", str(trained / "model.pt"), "--seed", "0",
-             "--save-data", str(folder / "data.npz")]
+    train = [sys.executable, "-m", "coils.cli", "--system", name, "-o", trained / "model.pt", "--seed", "0",
+             "--save-data", folder / "data.npz"]
     code = _run(train + (QUICK if quick else []) + (["--quiet"] if quiet else []), trained / "train.log")
     if code != 0:
         raise SystemExit(f"regenerate_reports: coils-train failed for {name} (exit code {code})")
@@ -85,8 +87,8 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
     rounds = scratch / name
     if rounds.exists():
         shutil.rmtree(rounds)
-    refine = [sys.executable, "-m", "workflows.refine._cli", str(trained / "model.pt"), "--certificate",
-              str(trained / "certificate.json"), "-o", str(rounds)]
+    refine = [sys.executable, "-m", "workflows.refine._cli", trained / "model.pt", "--certificate",
+              trained / "certificate.json", "-o", rounds]
     refine += QUICK_REFINE if quick else []
     code = _run(refine, folder / "refine.log")
     if code not in VERDICTS:

@@ -88,11 +88,23 @@ def split_checks(checks: Sequence[str], workers: int) -> tuple[list[str], list[s
 
 
 def _run_checks(context: CheckContext, names: Sequence[str], done: Callable[[], None] = lambda: None) -> dict:
-    """Run the registered checks ``names`` in order; each check's result by name."""
+    """Run the registered checks ``names`` in order; each check's result by name.
+
+    A check that stops on an arithmetic failure (a divisor or a tan argument whose enclosure
+    meets a pole, an enclosure outside a function's domain, or two enclosures of one quantity
+    that do not meet) is inconclusive, with the reason in one line: never a pass, never a
+    traceback.
+    """
     results = {}
     for name in names:
         context.stage(name)
-        results[name] = registry.definition(name).run(context)
+        start = time.perf_counter()
+        try:
+            results[name] = registry.definition(name).run(context)
+        except (ArithmeticError, ValueError, RuntimeError) as exc:
+            reason = " ".join(str(exc).split()) or type(exc).__name__
+            results[name] = Check(name, "inconclusive", {}, f"the check could not be completed ({type(exc).__name__}: "
+                                  f"{reason}); nothing is established by it", {}, time.perf_counter() - start)
         done()
     return results
 

@@ -565,3 +565,30 @@ def test_split_of_the_checks_between_processes(checks, workers, first, second):
     from verify._certify import split_checks
 
     assert split_checks(checks, workers) == (first, second)
+
+
+_POLE_SOURCE = """
+import coils
+
+def rhs(x, u, m, p):
+    return [x[1], u[0] / (x[0] - 0.5)]
+
+POLE = coils.System(name="pole", formula="x1' = x2; x2' = u / (x1 - 0.5)", x_lb=(-1, -1), x_ub=(1, 1),
+                    u_lim=(1.0,), rhs=rhs)
+"""
+
+
+def test_a_pole_of_f_inside_x_is_inconclusive_in_one_line(capsys, tmp_path):
+    """f has a pole at x1 = 0.5 inside X: the interval enclosure of the divisor meets 0, so the grid
+    check cannot bound Vdot there. It ends inconclusive (exit 3) with the reason, no traceback."""
+    (tmp_path / "pole.py").write_text(_POLE_SOURCE)
+    spec = f"{tmp_path / 'pole.py'}:POLE"
+    torch.manual_seed(0)
+    model = coils.CoILSModel(coils.get_system(spec), coils.ModelConfig(hidden_f=(8,), hidden_u=(8,), hidden_v=(8,)))
+    path = tmp_path / "pole.pt"
+    coils.save_checkpoint(path, model, train_config=None, dataset={}, metrics={})
+    code, out, err = run(capsys, [path, "--system", spec, "--checks", "grid", "--json", tmp_path / "c.json"])
+    cert = load(tmp_path / "c.json")
+    assert code == 3 and "Traceback" not in err
+    assert cert["checks"]["grid"]["status"] == "inconclusive"
+    assert "ZeroDivisionError" in cert["checks"]["grid"]["summary"]

@@ -12,7 +12,7 @@ from verify.arithmetic._centered import CenteredJet
 from verify.arithmetic._interval import Interval, Jet, mlp_interval, mlp_jet
 from verify.arithmetic._network import MLPSpec
 
-mpmath = pytest.importorskip("mpmath")
+import mpmath  # noqa: E402  (a declared test dependency: these tests must never skip)
 mpmath.mp.prec = 200
 
 finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)

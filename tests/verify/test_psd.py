@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from verify.arithmetic._psd import certify_positive_definite
 
-mpmath = pytest.importorskip("mpmath")
+import mpmath  # noqa: E402  (a declared test dependency: these tests must never skip)
 
 
 def _random_spd(rng, n, smallest):
