@@ -3,7 +3,7 @@
 The region the grid check certifies is the largest ``{V <= c}`` inside X on which the true V
 decreases (paper Section IV, docs/design.md section 6). Training fits the dynamics and leaves the shape of
 V free: a trained V often decreases along the true closed loop almost everywhere, but its level
-sets are stretched, so the largest one inside X is small (the previously bundled pendulum: 49.5% of X). With
+sets are stretched, so the largest one inside X is small (measured: bench/RESULTS.md). With
 the controller g_u and the nominal model g_f frozen -- so the true closed loop ``f(x, u*(x))``
 does not change -- this fine-tunes g_V on
 
@@ -45,14 +45,10 @@ from coils.train import frozen_parameters, parameters_outside
 class ReshapeConfig:
     """Settings of :func:`reshape_lyapunov` (see the module docstring for the loss).
 
-    *Measured* (one reshaping from a model whose grid check passes, 10,000 closed-loop samples,
-    share of X inside the sampled level, closed-loop residual max / p99 on a 200^2 grid):
-    Van der Pol 55.8% -> 80.3%, residual 0.050 / 0.0133 -> 0.050 / 0.0135; pendulum 48.9% ->
-    85.0%, 1.83 / 0.79 -> 1.83 / 0.78. With ``nominal_margin`` 0.5 and no fit term, Van der Pol
-    reached 90.0% but its residual grew to 0.54 / 0.20 (the projection active on 17% of X
-    instead of 0.3%); ``fit_weight`` 0.3 gave 83.5% and 0.063 / 0.0134. Without ``D_nominal``
-    (the bundled pendulum, 20,000 samples) the grid check certified 63.2% instead of 92.4%: the
-    decrease failed between the samples.
+    ``nominal_margin = 1`` keeps the projection inactive on the nominal closed loop (f* = f_hat,
+    so the fit is kept), and ``D_nominal`` keeps the decrease between the samples. Nothing here
+    is a certificate: the reshaped model is verified like any other (measured:
+    bench/RESULTS.md).
     """
 
     steps: int = 1000

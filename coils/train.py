@@ -11,10 +11,8 @@ the controller, because ``eps_pd ||x||^2`` cannot decrease along the closed loop
 state velocity is orthogonal to x (zdot = 0 for Van der Pol, thetadot = 0 for the pendulum:
 there Vdot = 0 > -alpha V), so the projection forces a residual of at least
 ``alpha V / ||gradV|| = alpha ||x|| / 2`` and u* gets no signal to move the state towards 0.
-*Measured*: a random g_V is dead on about half of X; with plain Adam (the former defaults)
-43-46% of X was still dead after 60 epochs on all three systems, and longer or faster plain
-training killed further regions at random moments (30-60% of X for 2 of 6 Van der Pol seeds).
-Hence:
+A random g_V is dead on a large part of X, and plain training leaves or makes dead regions
+(measured: bench/RESULTS.md). Hence:
 
 1. **warm start** (:func:`warm_start`, ``TrainConfig.warm_start_steps`` Adam steps): ``s(x)``
    is regressed onto the bowl ``v_warm_start_scale * sum_i (x_i / h_i)^2`` (h_i the half-size
@@ -23,22 +21,17 @@ Hence:
 2. **ramp**: g_V's learning rate rises linearly from 0 over the first ``v_warmup_steps`` steps
    of eq. (11) while the other networks start at the full rate. Adam's first steps on a
    parameter are ``lr * sign(gradient)`` whatever the gradient's size, a large coherent change
-   of all of g_V at once (*measured*: a g_V merely frozen and then released lost half of X
-   within 20 steps on the pendulum); during the ramp Adam's moment estimates accumulate;
+   of all of g_V at once (measured: bench/RESULTS.md); during the ramp Adam's moment estimates
+   accumulate;
 3. **liveness term**: the training objective is eq. (11) plus ``v_live_weight * mean
    (relu(m q(x) - s(x)) / (m (q(x) + v_live_core)))^2`` on each batch, with ``q(x) = sum_i
    (x_i / h_i)^2`` and ``m = v_live_margin``. It is zero wherever ``s`` stays above a small
    bowl, and where it does not it pulls ``s`` back up, with a gradient that, unlike sigma's,
    does not vanish for ``s <= 0``. Dividing by ``m (q + v_live_core)`` makes the shortfall
    relative, so that V is kept alive also near the origin, where the absolute shortfall is of
-   order q and was ignored. *Measured* (seed 0, excluded ball 0.05 half-widths): with the
-   absolute form (``v_live_core = 0``) the bicycle model's V was dead (``V = eps_pd ||x||^2``,
-   so Vdot = 0 on the d_e axis) just outside the excluded ball and two refinement rounds could
-   not change that; with the relative form one round made its grid check pass on 58% of X
-   (Van der Pol, certified without refinement either way: 61.4% of X against 65.9%).
-   It adds the lower bound ``V(x) >= sigma(m q(x)) + eps_pd ||x||^2`` as a soft preference; it
-   changes neither the model class nor what Theorem 1 guarantees. The recorded loss history is
-   eq. (11) alone.
+   order q and was ignored (measured: bench/RESULTS.md). It adds the lower bound
+   ``V(x) >= sigma(m q(x)) + eps_pd ||x||^2`` as a soft preference; it changes neither the
+   model class nor what Theorem 1 guarantees. The recorded loss history is eq. (11) alone.
 
 The paper specifies neither initialisation nor schedule, and trains with eq. (11) only; these
 three choices are recorded in the checkpoint with the rest of the TrainConfig, and
@@ -74,18 +67,15 @@ Progress = Callable[[int, int, float], None]  # (epoch, epochs, mean training lo
 #: Intra-op threads used by :func:`fit` and :func:`train` (see module docstring).
 TRAIN_THREADS = 1
 
-#: Shortest run (optimizer steps) whose objective is compiled (:class:`TrainObjective`).
-#: *Measured* (bench/train.py, Van der Pol, batch 250, one thread): compilation takes about
-#: 20 s the first time and 3 s from torch's on-disk cache, and saves about 3 ms per step.
+#: Shortest run (optimizer steps) whose objective is compiled (:class:`TrainObjective`):
+#: compilation costs a fixed time that only longer runs repay (measured: bench/RESULTS.md).
 COMPILE_MIN_STEPS = 2000
 
 #: TorchInductor options of the compiled objective. ``cpp.use_decompose_tanh`` writes tanh as
 #: ``2 / (1 + exp(-2 z)) - 1`` (absolute error about 1e-7 in float32, like tanh's own rounding)
-#: instead of Inductor's vectorised Sleef tanh, which is 4-6 times slower on this hardware.
-#: *Measured* (one thread, float32, 2001 x 100 elements, g_f's hidden layers at batch 1000):
-#: 565 us Sleef, 126 us decomposed, 98 us ATen's eager tanh; the compiled step's two g_f tanh
-#: kernels went from 365 to 97 us each. The verifier never uses these rounded values: it bounds
-#: the exact tanh of the saved weights.
+#: instead of Inductor's vectorised Sleef tanh, which is slower on this hardware (measured:
+#: bench/RESULTS.md). The verifier never uses these rounded values: it bounds the exact tanh
+#: of the saved weights.
 COMPILE_OPTIONS = {"cpp.use_decompose_tanh": True}
 
 
@@ -170,10 +160,9 @@ def contiguous_parameters(groups: list[list[torch.nn.Parameter]]) -> Iterator[li
     gradient, into which backward passes accumulate in place (as DDP's
     ``gradient_as_bucket_view``); zero them with ``zero_grad(set_to_none=False)``. The yielded
     leaves, one per group, share these storages: given to Adam and to the clipping, they make one
-    tensor per group instead of one per parameter, the same arithmetic with less overhead.
-    *Measured* (one thread, 18 parameter tensors of 16,204 values in two groups): clipping and
-    fused Adam 257 us a step on the parameters, 92 us on the two leaves. Afterwards every parameter
-    has storage of its own again and no gradient.
+    tensor per group instead of one per parameter, the same arithmetic with less overhead
+    (measured: bench/RESULTS.md). Afterwards every parameter has storage of its own again and
+    no gradient.
     """
     leaves = []
     for group in groups:

@@ -25,16 +25,14 @@ class VerifySettings:
         Box budget of each branch and bound.
     network_max_boxes : int
         Box budget of each network's domain Lipschitz bound in the ``networks`` check (a count,
-        not seconds, so that the bound is the same on every machine). *Measured*: the bundled
-        Van der Pol networks converge within 13,311 boxes; the pendulum's g_f reaches 48.9
-        with 20,000 boxes and 40.7 with 40,000 (sampled 38.2-38.6), at about 700 boxes/s.
+        not seconds, so that the bound is the same on every machine). The bound is an upper
+        bound whatever the budget; a larger budget only tightens it (measured: bench/RESULTS.md).
     fstar_max_boxes : int
-        Box budget of the L_f* branch and bound (its jets are the most expensive). *Measured*
-        (bundled Van der Pol model, sampled L_f* 3.8): 4096 boxes give 5.2e10 in 14.5 s, 1024
-        boxes 4.8e12 in 5.4 s. The interval quotient of the projection loses its correlation
-        where gradV is small, so no affordable budget makes this bound useful and the verdict
-        of Theorem 2 does not depend on it (it fails with the sampled value already); 1024
-        keeps the whole run within a minute.
+        Box budget of the L_f* branch and bound (its jets are the most expensive). The result is
+        an upper bound of L_f* at any budget. The interval quotient of the projection loses its
+        correlation where gradV is small, so the bound stays loose at any affordable budget and
+        the verdict of Theorem 2 does not depend on it where the condition fails with the
+        sampled value already (measured: bench/RESULTS.md).
     lipsdp_solver : str
         ``auto`` (clarabel for small LMIs, CVXOPT for large), or a cvxpy solver name.
     samples : int
@@ -49,16 +47,15 @@ class VerifySettings:
         ``Vdot = 0`` on the z-axis under any controller); where ``||gradV||^2 < eps_proj``
         Theorem 1 promises nothing (with ``V = eps_pd ||x||^2`` on Van der Pol that is
         ``||x|| < 0.032 = 0.024`` half-widths); and any error in ``u*(0)`` moves the true
-        equilibrium off the origin. *Measured*: with 0.02 no bundled model was certifiable
-        (true Vdot >= 0 at 0.02-0.03 half-widths), with 0.05 the Van der Pol and pendulum
-        models were.
+        equilibrium off the origin. The region checks need the closed ball strictly inside X
+        (else they fail, "not applicable"), and claim nothing inside it (measured:
+        bench/RESULTS.md).
     grid_max_cells : int
         Cell budget of the grid check.
     local_neighbours, local_initial, local_max_cells : int
         Samples used per cell, initial cells per dimension and cell budget of the local-data check.
-        *Measured* (the refined models bundled before V was reshaped): 16,000 cells prove decrease on 87.6% / 78.6% /
-        6.1% of X (Van der Pol / pendulum / bicycle) in 29-31 s, against 65.9% / 65.6% / 1.8%
-        with 8,000 cells in about 15 s.
+        A spent cell budget ends the check inconclusive, never passed; the share of X where
+        decrease is proven is a lower bound at any budget (measured: bench/RESULTS.md).
     time_budget : float
         Seconds for the whole run.
     seed : int

@@ -22,6 +22,7 @@ stays in {V <= max_B V}.
 """
 from __future__ import annotations
 
+import io
 import time
 from dataclasses import dataclass
 
@@ -242,6 +243,22 @@ def _component(lo: np.ndarray, hi: np.ndarray, selected: np.ndarray, seeds: np.n
     _, labels = connected_components(graph, directed=False)
     member[index] = np.isin(labels, labels[seeds[index]])
     return member
+
+
+#: Columns of a proof file after the n lower and n upper corners of each cell.
+PROOF_COLUMNS = ("state", "v_lo", "v_hi", "vdot_hi")
+STATE_NAMES = {DECREASE: "decrease", FAIL: "fail", UNKNOWN: "unknown", EXCLUDED: "excluded"}
+
+
+def proof_file(cells: GridCells) -> bytes:
+    """Every cell as a row ``[*lo, *hi, state, v_lo, v_hi, vdot_hi]`` of a float64 ``.npy`` file
+    (deterministic bytes: no pickle, no timestamp): the proof that an independent checker
+    replays without trusting any of its bounds."""
+    rows = np.hstack([cells.lo, cells.hi, np.stack([cells.state.astype(np.float64), cells.v_lo, cells.v_hi,
+                                                    cells.vdot_hi], axis=1)])
+    buffer = io.BytesIO()
+    np.save(buffer, np.ascontiguousarray(rows, dtype="<f8"), allow_pickle=False)
+    return buffer.getvalue()
 
 
 def listed_cells(cells: GridCells, mask: np.ndarray, largest_first: bool = False) -> list[list[float]]:

@@ -2,6 +2,7 @@
 from verify.certificate._certificate import (
     SCHEMA_VERSION as SCHEMA_VERSION,
     Certificate as Certificate,
+    attachment_path as attachment_path,
     CertificateError as CertificateError,
     guard_certificate_path as guard_certificate_path,
     is_certificate_file as is_certificate_file,

@@ -20,7 +20,7 @@ from typing import Any, Mapping, Sequence
 import jsonschema
 
 from coils.errors import InputError
-from coils.files import guard_output, write_text_atomic
+from coils.files import guard_output, write_atomic, write_text_atomic
 from coils.systems import System
 from verify.certificate._numbers import json_safe, number
 from verify.certificate._result import Check, ExitCode, Term, Verdict, combine_status
@@ -93,7 +93,8 @@ class Certificate:
             raise CertificateError(f"required checks without a result: {', '.join(missing)}")
         object.__setattr__(self, "required", tuple(self.required))
         object.__setattr__(self, "checks", MappingProxyType({
-            name: replace(check, terms=MappingProxyType(dict(check.terms)), details=_frozen(check.details))
+            name: replace(check, terms=MappingProxyType(dict(check.terms)), details=_frozen(check.details),
+                          attachments=MappingProxyType(dict(check.attachments)))
             for name, check in self.checks.items()}))
         for name in ("system", "model", "dataset", "settings", "versions", "timings"):
             object.__setattr__(self, name, _frozen(dict(getattr(self, name))))
@@ -173,10 +174,21 @@ class Certificate:
         return json.dumps(self.to_json(), indent=2, allow_nan=False) + "\n"
 
     def write(self, path: str | Path, force: bool = False, reserved: Sequence[str | Path] = ()) -> Path:
-        """Write atomically to ``path``, never over a file that is not a certificate (unless ``force``)."""
+        """Write atomically to ``path``, never over a file that is not a certificate (unless
+        ``force``), and each check's attachments beside it (:func:`attachment_path`)."""
         path = guard_certificate_path(path, force, reserved)
+        for check in self.checks.values():
+            for suffix, data in check.attachments.items():
+                write_atomic(attachment_path(path, check.name, suffix), lambda handle, data=data: handle.write(data))
         write_text_atomic(path, self.dumps())
         return path
+
+
+def attachment_path(certificate_path: str | Path, check: str, suffix: str) -> Path:
+    """Where a check's attachment lives: beside the certificate, ``NAME.CHECK.SUFFIX`` for the
+    certificate ``NAME.json`` (``certificate.grid.proof.npy`` beside ``certificate.json``)."""
+    path = Path(certificate_path)
+    return path.with_name(f"{path.stem}.{check}.{suffix}")
 
 
 def is_certificate_file(path: Path) -> bool:

@@ -71,7 +71,9 @@ class Term:
 class Check:
     """Outcome of one named check: status, terms, a sentence of what it shows, and details.
 
-    ``seconds`` is reported under the certificate's timings, not in the check itself.
+    ``seconds`` is reported under the certificate's timings, not in the check itself;
+    ``attachments`` are files written beside the certificate (suffix -> bytes, such as a proof
+    that an independent checker replays), each hashed in ``details``, never inside the JSON.
     """
 
     name: str
@@ -80,6 +82,7 @@ class Check:
     summary: str
     details: Mapping[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
+    attachments: Mapping[str, bytes] = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         try:

@@ -2,6 +2,7 @@
 simulated basin of the true closed loop, side by side."""
 from __future__ import annotations
 
+import hashlib
 import time
 
 import numpy as np
@@ -13,13 +14,15 @@ from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
-from verify.bounds._cells import LISTED_CELLS, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
+from verify.bounds._cells import LISTED_CELLS, PROOF_COLUMNS, STATE_NAMES, proof_file, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
-from verify.checks._regions import ball_outside_x, excluded_term, region_claims
+from verify.checks._regions import ball_outside_x, excluded_term, portrait, region_claims
 
 
 NAME = "grid"
+#: The proof file's suffix: ``NAME.grid.proof.npy`` beside the certificate ``NAME.json``.
+PROOF_SUFFIX = "proof.npy"
 #: Points per dimension of the regular grids of the sampled level and the certified area (estimates).
 SAMPLING_GRID = 401
 TITLE = "Grid check of the true closed loop"
@@ -69,12 +72,9 @@ def region_mask(model64: CoILSModel, system: System, level: float, k: int) -> tu
     return points, mask.ravel()
 
 
-#: Initial states per dimension, simulated seconds and RK4 step of the simulated basin.
-#: *Measured* on the three bundled models: 10 s gives the same basin (all of X), the same
-#: certified starts not yet converged (0) and leaving the region (0) as 20 s, in half the time;
-#: on the six bundled models (refined and trained), a step of 0.025 s ends every trajectory of
-#: the 61^2 grid within 2.2e-7 of where the step 0.01 s ends it (same basin), in 3.2-3.8 s
-#: instead of 7.5-9.2 s.
+#: Initial states per dimension, simulated seconds and RK4 step of the simulated basin. The
+#: basin is a simulation, an estimate that never decides a verdict (except a certified start
+#: seen to leave the region, which fails the check as a BUG) (measured: bench/RESULTS.md).
 BASIN_GRID = 61
 BASIN_SECONDS = 10.0
 BASIN_STEP = 0.025
@@ -106,10 +106,9 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     start = time.perf_counter()
     hw = system.half_width
     excluded = settings.excluded_fraction * hw
-    outside = ball_outside_x(system, excluded)
-    if outside is not None:
-        return Check(NAME, "fail", {"excluded_radius": excluded_term(settings, excluded)},
-                     outside, {}, time.perf_counter() - start)
+    refused = ball_outside_x(NAME, system, settings, start)
+    if refused is not None:
+        return refused
     if system.rhs is None or not spec.continuous_controller:
         why = ("the system has no component form, so f has no sound bounds" if system.rhs is None
                else "the bang-bang controller is discontinuous")
@@ -193,7 +192,14 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
         "unknown_cells": listed_cells(cells, cells.state == UNKNOWN),
         "claim": claim if status == "pass" else None,
     }
-    return Check(NAME, status, terms, summary, details, time.perf_counter() - start)
+    proof = proof_file(cells)
+    details["proof"] = {"file": f"CERTIFICATE.{NAME}.{PROOF_SUFFIX} (beside CERTIFICATE.json)",
+                        "sha256": hashlib.sha256(proof).hexdigest(), "cells": len(cells.lo),
+                        "columns": [*(f"lo_{i}" for i in range(system.state_dim)),
+                                    *(f"hi_{i}" for i in range(system.state_dim)), *PROOF_COLUMNS],
+                        "states": {name: float(code) for code, name in STATE_NAMES.items()},
+                        "replay": "coils-check CERTIFICATE.json"}
+    return Check(NAME, status, terms, summary, details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
 
 
 def _spent(cells) -> str:
@@ -205,12 +211,6 @@ def _run(context: CheckContext) -> Check:
                       context.stage)
 
 
-def _figure(inputs):
-    from verify.report._figures import region_portrait  # matplotlib only where a report is drawn
-
-    return region_portrait(inputs, NAME, "True closed loop: certified region (grid check)")
-
-
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS,
     claims=region_claims(TITLE, "grid check, using the true system's formula shown below"),
@@ -219,7 +219,8 @@ DEFINITION = register(CheckDefinition(
                   "it is unproven; grey, the excluded ball; dashed blue, the boundary of the simulated basin (dotted "
                   "area, an estimate); black, true trajectories (simulated, 20 s; dot at the start, square at the "
                   f"end). The certificate lists at most {LISTED_CELLS} cells of each kind, lowest V first.",
-                  "Phase portrait not drawn (it needs a two-state system and the model file).", _figure),
+                  "Phase portrait not drawn (it needs a two-state system and the model file).",
+                  portrait(NAME, "True closed loop: certified region (grid check)")),
     second_process=True, requires_formula=True,
     region=Region(level_term="level", area_term="certified_area_fraction", line_style="solid"),
     index_columns=(

@@ -37,7 +37,7 @@ from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
 from verify.bounds._data_terms import label_check, sample_error_bounds
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
-from verify.checks._regions import ball_outside_x, excluded_term, region_claims
+from verify.checks._regions import ball_outside_x, excluded_term, portrait, region_claims
 
 
 NAME = "local_data"
@@ -117,10 +117,9 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     start = time.perf_counter()
     hw = system.half_width
     excluded = settings.excluded_fraction * hw
-    outside = ball_outside_x(system, excluded)
-    if outside is not None:
-        return Check(NAME, "fail", {"excluded_radius": excluded_term(settings, excluded)},
-                     outside, {}, time.perf_counter() - start)
+    refused = ball_outside_x(NAME, system, settings, start)
+    if refused is not None:
+        return refused
     lf = true_system_lipschitz(system, settings, deadline).bound
     if lf.value is None or not spec.continuous_controller:
         why = "no bound of L_f" if lf.value is None else "the bang-bang controller is discontinuous"
@@ -194,12 +193,6 @@ def _run(context: CheckContext) -> Check:
                             context.deadline, context.stage)
 
 
-def _figure(inputs):
-    from verify.report._figures import region_portrait  # matplotlib only where a report is drawn
-
-    return region_portrait(inputs, NAME, "True closed loop: region certified from data (local-data check)")
-
-
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS,
     claims=region_claims(TITLE, "local-data check, using only the data and the bound on L_f"),
@@ -207,7 +200,8 @@ DEFINITION = register(CheckDefinition(
                   f"sublevel set; orange, cells the data leave open (the certificate lists at most {LISTED_CELLS}, "
                   "largest first); purple crosses, where new samples (x, u*(x)) would help most; dashed blue, the "
                   "simulated basin (an estimate).",
-                  "Local-data figure not drawn (it needs a two-state system and the model file).", _figure),
+                  "Local-data figure not drawn (it needs a two-state system and the model file).",
+                  portrait(NAME, "True closed loop: region certified from data (local-data check)")),
     needs_data=True, second_process=True,
     region=Region(level_term="level", area_term="decrease_area_fraction", line_style="dashed"),
     index_columns=(IndexColumn("local_area", "local_data decrease area", "decrease_area_fraction", percent=True,

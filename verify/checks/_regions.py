@@ -1,6 +1,7 @@
 """What the two region checks (``grid`` and ``local_data``) share: their report claims."""
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 from verify.bounds._cells import ball_inside_box
@@ -29,16 +30,31 @@ def region_claims(title: str, basis: str) -> Callable[[object, Check], Claims]:
     return claims
 
 
-def ball_outside_x(system, excluded_radius: float) -> str | None:
-    """Why the region argument cannot apply, or None: it needs the closed excluded ball (and so
-    the origin) strictly inside X."""
+def ball_outside_x(check: str, system, settings, start: float) -> Check | None:
+    """The failed ``check`` where the region argument cannot apply, else None: it needs the
+    closed excluded ball (and so the origin) strictly inside X."""
+    excluded_radius = settings.excluded_fraction * system.half_width
     if ball_inside_box(system.x_lb, system.x_ub, excluded_radius):
         return None
-    return (f"not applicable: the excluded ball ||x|| <= {excluded_radius:.3g} is not strictly inside X "
-            f"(lower {list(system.x_lb)}, upper {list(system.x_ub)}), so no sublevel set around the origin "
-            "can be certified")
+    return Check(check, "fail", {"excluded_radius": excluded_term(settings, excluded_radius)},
+                 f"not applicable: the excluded ball ||x|| <= {excluded_radius:.3g} is not strictly inside X "
+                 f"(lower {list(system.x_lb)}, upper {list(system.x_ub)}), so no sublevel set around the origin "
+                 "can be certified", {}, time.perf_counter() - start)
 
 
 def excluded_term(settings, excluded_radius: float) -> Term:
     """The ``excluded_radius`` term of a region check."""
     return Term(excluded_radius, "exact", f"{settings.excluded_fraction} x half-width of X")
+
+
+def portrait(check: str, title: str) -> Callable[[object], object]:
+    """The figure of a region check: its certified set, cells and the simulated basin in the
+    phase plane (:func:`verify.report._figures.region_portrait`, imported only where a report is
+    drawn, so that checks never load matplotlib)."""
+
+    def draw(inputs):
+        from verify.report._figures import region_portrait
+
+        return region_portrait(inputs, check, title)
+
+    return draw

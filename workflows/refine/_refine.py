@@ -19,12 +19,10 @@ One round, from the best model so far and all data so far:
    (:func:`coils.reshape.reshape_lyapunov`, ``reshape_steps`` steps; 0 keeps the model and only
    adds data): g_V alone is fine-tuned, controller and nominal model frozen, to enlarge the
    largest sublevel set of V inside X while keeping the decrease on closed-loop samples. A
-   round reshapes once the grid check passes (fine-tuning all networks then breaks the
-   certified decrease again: measured on the bundled pendulum in every one of five rounds), and
-   also right after a fine-tuning round that left it failing, so that while it fails the rounds
-   alternate. The pendulum trained by the current code is the case: five fine-tuning rounds
-   each left a refuted region of about 0.01 x 0.01 just outside the excluded ball (V there below
-   its maximum on the ball), which one reshaping round removed. Half of a reshaping round's
+   round reshapes once the grid check passes (fine-tuning all networks then changes the true
+   closed loop and may break the certified decrease again), and also right after a fine-tuning
+   round that left it failing, so that while it fails the rounds alternate (measured:
+   bench/RESULTS.md). Half of a reshaping round's
    samples are closed-loop samples (``u = u*(x)`` exactly; the controller does not change, so
    they stay on its closed loop, and the pool is emptied when a fine-tuning round changes the
    controller): half uniform over X and half at log-uniform radii around the excluded ball

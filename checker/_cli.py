@@ -1,0 +1,66 @@
+"""``coils-check CERTIFICATE.json``: replay a certificate's grid proof independently of the prover.
+
+Exit codes: 0 the claim is replayed; 1 it is not (the reasons on stdout); 2 usage or input error.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from checker._replay import replay
+from coils.commandline import OneLineArgumentParser, run_command
+from coils.errors import InputError
+from coils.systems import get_system
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = OneLineArgumentParser(prog="coils-check", description="Replay the grid proof written beside a certificate, "
+                              "in an arithmetic of its own, trusting none of the prover's bounds.",
+                              epilog="exit codes: 0 replayed, 1 not replayed, 2 usage or input error")
+    p.add_argument("certificate", help="certificate.json written by coils-verify (its proof file beside it)")
+    p.add_argument("--model", help="the model file (default: the file the certificate names, beside it)")
+    p.add_argument("--system", help="the system, where the certificate's is a Python file (never imported "
+                                    "from the certificate's record)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _system(certificate: dict, named: str | None):
+    spec = (certificate.get("system") or {}).get("spec") or {}
+    if named is not None:
+        return get_system(named)
+    if spec.get("kind") == "bundled":
+        return get_system(str(spec.get("name")))
+    raise InputError("the certificate's system is not a bundled one: name it with --system PATH:NAME")
+
+
+def _run(args: argparse.Namespace) -> int:
+    path = Path(args.certificate)
+    try:
+        certificate = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"cannot read certificate {path}: {exc}") from None
+    if not isinstance(certificate, dict) or not isinstance(certificate.get("model"), dict):
+        raise InputError(f"{path} is not a certificate")
+    model = Path(args.model) if args.model else path.with_name(str(certificate["model"].get("path") or ""))
+    if not model.is_file():
+        raise InputError(f"model file {model} not found; pass --model")
+    with tqdm(desc="coils-check", unit="box", disable=args.quiet or None, file=sys.stderr) as bar:
+        result = replay(path, model, _system(certificate, args.system), lambda boxes: bar.update(boxes - bar.n))
+    if result.accepted:
+        print(f"replayed ({result.cells} cells, {result.boxes} boxes evaluated): {result.claim}")
+        return 0
+    print("not replayed: " + "; ".join(result.failures))
+    return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(_parser(), _run, argv, threads_one=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

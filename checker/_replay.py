@@ -1,0 +1,182 @@
+"""Replay a grid certificate's proof without trusting the prover.
+
+What a passed ``grid`` check claims (docs/design.md section 6): with c its level and B the
+closed excluded ball, every true trajectory starting in the origin's component of {V <= c}
+stays in it and reaches B. That holds if (1) B lies strictly inside X; (2) the cells cover X;
+(3) V < c on every cell that meets B; (4) on every cell not inside B, either V > c or the true
+Vdot < 0; (5) V > c on every cell that touches the boundary of X. The checker takes only the
+cells' boxes from the proof file and the level, the radius and the system from the certificate
+(every hash checked first), and establishes (1)-(5) in its own arithmetic, splitting a box in
+2^n wherever its enclosures are too wide to decide, up to a budget. Nothing the prover computed
+is used as a bound.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from checker._model import Model
+
+#: Boxes the checker may evaluate in all, and how often one cell may be halved per dimension.
+MAX_BOXES = 4_000_000
+MAX_DEPTH = 8
+_BATCH = 20_000
+
+
+class Rejected(Exception):
+    """The proof does not establish the certificate's claim (one line: why)."""
+
+
+@dataclass
+class Replay:
+    """The outcome: the claim replayed, the cells and boxes it took, or the reasons it failed."""
+
+    claim: str = ""
+    cells: int = 0
+    boxes: int = 0
+    failures: list[str] = field(default_factory=list)
+
+    @property
+    def accepted(self) -> bool:
+        return not self.failures
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _system_record(system) -> dict:
+    return {"formula": system.formula, "parameters": dict(system.params), "x_lb": list(system.x_lb),
+            "x_ub": list(system.x_ub), "u_lim": list(system.u_lim)}
+
+
+def load_inputs(certificate_path: Path, model_path: Path, system) -> tuple[dict, np.ndarray, Model]:
+    """The certificate, the proof's cells and the model, every file checked against its hash."""
+    certificate = json.loads(certificate_path.read_text())
+    grid = (certificate.get("checks") or {}).get("grid")
+    if not grid or grid.get("status") != "pass":
+        raise Rejected("the certificate holds no passed grid check: there is no claim to replay")
+    proof = grid["details"].get("proof") or {}
+    proof_path = certificate_path.with_name(f"{certificate_path.stem}.grid.proof.npy")
+    if not proof_path.is_file():
+        raise Rejected(f"the proof file {proof_path.name} is missing")
+    if _sha256(proof_path) != proof.get("sha256"):
+        raise Rejected(f"{proof_path.name} is not the proof the certificate hashes (SHA-256 differs)")
+    if _sha256(model_path) != certificate["model"].get("sha256"):
+        raise Rejected(f"{model_path.name} is not the model file of the certificate (SHA-256 differs)")
+    recorded = {key: certificate["system"].get(key) for key in ("formula", "parameters", "x_lb", "x_ub", "u_lim")}
+    if recorded != _system_record(system):
+        raise Rejected("the system is not the one the certificate is about (formula, parameters, X or u_lim differ)")
+    cells = np.load(io.BytesIO(proof_path.read_bytes()), allow_pickle=False)
+    payload = torch.load(io.BytesIO(model_path.read_bytes()), map_location="cpu", weights_only=True)
+    return certificate, cells, Model.from_payload(payload)
+
+
+def _covers(lo: np.ndarray, hi: np.ndarray, x_lb: np.ndarray, x_ub: np.ndarray) -> str | None:
+    """None if the boxes tile X (inside it, interiors pairwise disjoint, volumes summing exactly
+    to X's: then their union is X), else why not."""
+    if not (np.all(lo >= x_lb) and np.all(hi <= x_ub) and np.all(lo < hi)):
+        return "a cell lies outside X or is empty"
+    for start in range(0, len(lo), 2000):
+        a, b = lo[start:start + 2000, None], hi[start:start + 2000, None]
+        overlap = np.all((a < hi[None]) & (lo[None] < b), axis=2)
+        overlap[np.arange(len(a)), np.arange(start, start + len(a))] = False
+        if overlap.any():
+            return "two cells overlap"
+    volume = sum((np.prod([Fraction(float(h)) - Fraction(float(l)) for l, h in zip(row_lo, row_hi)])
+                  for row_lo, row_hi in zip(lo, hi)), Fraction(0))
+    x_volume = np.prod([Fraction(float(h)) - Fraction(float(l)) for l, h in zip(x_lb, x_ub)])
+    return None if volume == x_volume else "the cells do not cover X (their volumes do not add up to X's)"
+
+
+def _decided(model: Model, system, lo, hi, level, radius, x_lb, x_ub) -> np.ndarray:
+    """Boxes on which (3)-(5) of the module docstring hold, by the checker's enclosures.
+
+    Raises :class:`Rejected` where the enclosures refute the claim: V <= c throughout a box that
+    touches the boundary of X, or Vdot >= 0 throughout a box outside the ball where V <= c.
+    """
+    value, vdot = model.true_decrease(system, lo, hi)
+    near = np.clip(0.0, lo, hi)
+    far = np.maximum(np.abs(lo), np.abs(hi))
+    meets_ball = np.sqrt((near**2).sum(1)) * (1 - 1e-12) <= radius
+    inside_ball = np.sqrt((far**2).sum(1)) * (1 + 1e-12) < radius
+    boundary = np.any((lo <= x_lb) | (hi >= x_ub), axis=1)
+    above = value.lo > level
+    below = value.hi <= level
+    refuted = (boundary & below) | (~meets_ball & below & (vdot.lo >= 0))
+    if refuted.any():
+        k = int(np.argmax(refuted))
+        raise Rejected(f"refuted on the box {lo[k].tolist()} - {hi[k].tolist()}: "
+                       + ("V <= c on the boundary of X" if boundary[k] and below[k] else "Vdot >= 0 where V <= c"))
+    ok = ~meets_ball | (value.hi < level)
+    ok &= inside_ball | above | (vdot.hi < 0)
+    ok &= ~boundary | above
+    return ok
+
+
+def _split(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    mid = 0.5 * (lo + hi)
+    n = lo.shape[1]
+    corners = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T
+    new_lo = np.where(corners[None] == 0, lo[:, None], mid[:, None]).reshape(-1, n)
+    new_hi = np.where(corners[None] == 0, mid[:, None], hi[:, None]).reshape(-1, n)
+    return new_lo, new_hi
+
+
+def replay(certificate_path: str | Path, model_path: str | Path, system, progress=lambda boxes: None) -> Replay:
+    """Replay the grid proof beside ``certificate_path`` (module docstring)."""
+    result = Replay()
+    try:
+        certificate, cells, model = load_inputs(Path(certificate_path), Path(model_path), system)
+    except Rejected as exc:
+        result.failures.append(str(exc))
+        return result
+    terms = certificate["checks"]["grid"]["terms"]
+    level, radius = float(terms["level"]["value"]), float(terms["excluded_radius"]["value"])
+    x_lb, x_ub = np.asarray(system.x_lb, dtype=np.float64), np.asarray(system.x_ub, dtype=np.float64)
+    n = len(x_lb)
+    if not (np.all(x_lb < -radius) and np.all(x_ub > radius)):
+        result.failures.append("the excluded ball is not strictly inside X")
+    lo, hi = np.ascontiguousarray(cells[:, :n]), np.ascontiguousarray(cells[:, n:2 * n])
+    result.cells = len(lo)
+    why = _covers(lo, hi, x_lb, x_ub)
+    if why:
+        result.failures.append(why)
+    if result.failures:
+        return result
+    depth = 0
+    while len(lo):
+        open_lo, open_hi = [], []
+        for start in range(0, len(lo), _BATCH):
+            a, b = lo[start:start + _BATCH], hi[start:start + _BATCH]
+            try:
+                ok = _decided(model, system, a, b, level, radius, x_lb, x_ub)
+            except ArithmeticError:  # an enclosure met a pole or lost its meaning: split and retry
+                ok = np.zeros(len(a), dtype=bool)
+            except Rejected as exc:
+                result.failures.append(str(exc))
+                return result
+            open_lo.append(a[~ok])
+            open_hi.append(b[~ok])
+            result.boxes += len(a)
+            progress(result.boxes)
+        lo, hi = np.concatenate(open_lo), np.concatenate(open_hi)
+        if not len(lo):
+            break
+        depth += 1
+        if depth > MAX_DEPTH or result.boxes + len(lo) * 2**n > MAX_BOXES:
+            centre = 0.5 * (lo[0] + hi[0])
+            result.failures.append(f"{len(lo)} boxes left undecided (budget of {MAX_BOXES} boxes or {MAX_DEPTH} "
+                                   f"halvings spent), the first around {centre.tolist()}")
+            return result
+        lo, hi = _split(lo, hi)
+    result.claim = (f"every true trajectory starting in {{V <= {level:.6g}}} (the component of the origin) stays "
+                    f"in it and reaches the ball ||x|| <= {radius:.6g}")
+    return result

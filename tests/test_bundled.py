@@ -1,0 +1,100 @@
+"""The bundled models and certificates (reports/): consistent with their files, free of machine
+paths, and not falsified by sampling or simulation of the true closed loop.
+
+A passed region check claims that every true trajectory starting in the origin's component of
+{V <= c} stays in it and reaches the excluded ball; Vdot < 0 there outside the ball. Dense
+sampling and simulation cannot prove that, but they must never contradict it.
+"""
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import coils
+from coils.files import file_sha256
+from coils.simulate import rollout, true_closed_loop
+from verify import checks as registry
+from verify.certificate import Certificate
+from verify.checks._grid import region_mask, true_decrease_samples
+
+ROOT = Path(__file__).resolve().parents[1]
+REPORTS = ROOT / "reports"
+SYSTEMS = sorted(path.parent.name for path in REPORTS.glob("*/certificate.json"))
+MACHINE_PATH = re.compile(r"(?<![\w.:/])/(?:tmp|root|home|work|usr|Users|var)/")
+
+
+def _bundled(name: str, where: str = ".") -> tuple[Certificate, coils.CoILSModel]:
+    folder = REPORTS / name / where
+    certificate = Certificate.read(folder / "certificate.json")
+    return certificate, coils.load_model(folder / "model.pt", name)
+
+
+def test_there_are_bundled_systems():
+    assert {"vanderpol", "pendulum", "bicycle"} <= set(SYSTEMS)
+
+
+@pytest.mark.parametrize("name", SYSTEMS)
+@pytest.mark.parametrize("where", [".", "trained"])
+def test_certificate_names_its_model_file_and_data(name, where):
+    folder = REPORTS / name / where
+    certificate = Certificate.read(folder / "certificate.json")
+    assert certificate.model["sha256"] == file_sha256(folder / "model.pt")
+    checkpoint = coils.load_checkpoint(folder / "model.pt", name)
+    assert checkpoint.dataset.get("kind") in ("file", "refined")  # carried as files: never regenerated
+
+
+def test_no_file_under_reports_names_a_folder_of_the_machine_that_wrote_it():
+    offenders = []
+    for path in REPORTS.rglob("*"):
+        if path.suffix in (".json", ".html", ".log", ".txt", ".csv"):
+            for match in MACHINE_PATH.finditer(path.read_text(errors="replace")):
+                offenders.append(f"{path.relative_to(ROOT)}: {match.group(0)}")
+                break
+    assert not offenders, offenders
+
+
+@pytest.mark.parametrize("name", SYSTEMS)
+def test_region_claims_survive_dense_sampling_and_simulation(name):
+    certificate, model = _bundled(name)
+    model64 = model.double()
+    system = model.system
+    tested = 0
+    for found in registry.region_checks():
+        check = certificate.checks.get(found.name)
+        if check is None or check.status != "pass":
+            continue
+        level = certificate.value(found.name, found.region.level_term)
+        radius = certificate.value(found.name, "excluded_radius")
+        points, inside = region_mask(model64, system, level, 151)
+        outside_ball = np.linalg.norm(points, axis=1) > radius
+        _, vdot = true_decrease_samples(model64, system, points[inside & outside_ball])
+        assert (vdot < 0).all(), f"{found.name}: sampled true Vdot >= 0 inside the certified set"
+        starts = points[inside][np.random.default_rng(0).choice(int(inside.sum()), 32, replace=False)]
+        paths = rollout(true_closed_loop(system, model64), starts, 10.0, dt=0.025, bound=system.escape_box())
+        assert not paths.escaped.any()
+        with torch.no_grad():
+            peak = np.max([model64.V(torch.as_tensor(x)).numpy() for x in paths.x], axis=0)
+        assert (peak <= level * (1 + 1e-9)).all(), f"{found.name}: a simulated trajectory leaves {{V <= c}}"
+        tested += 1
+    assert tested or certificate.verdict != "pass"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SYSTEMS)
+def test_bundled_certificate_is_reproduced_by_coils_verify(name, tmp_path):
+    """A fresh coils-verify of the bundled model gives its certificate.json, timings aside."""
+    out = tmp_path / "certificate.json"
+    code = subprocess.run([sys.executable, "-m", "verify.commands._verify", f"reports/{name}/model.pt", "--system",
+                           name, "--json", str(out), "--quiet"], cwd=ROOT, timeout=1800).returncode
+    assert code in (0, 1, 3)
+    again, shipped = json.loads(out.read_text()), json.loads((REPORTS / name / "certificate.json").read_text())
+    for document in (again, shipped):
+        document.pop("timings")
+    assert again == shipped
