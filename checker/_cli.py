@@ -46,8 +46,9 @@ def _run(args: argparse.Namespace) -> int:
         raise InputError(f"cannot read certificate {path}: {exc}") from None
     if not isinstance(certificate, dict) or not isinstance(certificate.get("model"), dict):
         raise InputError(f"{path} is not a certificate")
-    model = Path(args.model) if args.model else path.with_name(str(certificate["model"].get("path") or ""))
-    if not model.is_file():
+    named = Path(str(certificate["model"].get("path") or "")).name
+    model = Path(args.model) if args.model else (path.with_name(named) if named else None)
+    if model is None or not model.is_file():
         raise InputError(f"model file {model} not found; pass --model")
     with tqdm(desc="coils-check", unit="box", disable=args.quiet or None, file=sys.stderr) as bar:
         result = replay(path, model, _system(certificate, args.system), lambda boxes: bar.update(boxes - bar.n))

@@ -7,7 +7,7 @@ The public API::
     certificate.verdict, certificate.term("grid", "level")
     html = verify.render_report(certificate, model)
 
-``coils-verify`` is a thin shell over :func:`certify_file` and :func:`write_report`. The
+``coils-verify`` is a thin shell over :func:`certify_file` and :func:`verify.report.report_from_model_file`. The
 subpackages: :mod:`verify.arithmetic` (intervals, jets, the PSD test, partitions, float64
 copies of the networks), :mod:`verify.bounds` (LipSDP, domain Lipschitz bounds, enclosures,
 data terms, Theorem 2's condition, cells), :mod:`verify.checks` (one module per check and the

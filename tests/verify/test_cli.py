@@ -190,7 +190,7 @@ def test_certificate_schema(vdp_runs):
     vdp_model = vdp_runs[1]
     assert cert["schema_version"] == SCHEMA_VERSION
     assert cert["verdict"] in STATUSES
-    for key in ("system", "model", "dataset", "checks", "settings", "versions", "timings", "required"):
+    for key in ("system", "model", "dataset", "checks", "settings", "timings", "required"):
         assert key in cert, key
     assert cert["system"]["name"] == "vanderpol" and cert["system"]["x_lb"] == [-1.3, -1.3]
     assert "zddot" in cert["system"]["formula"]
@@ -212,7 +212,7 @@ def test_certificate_schema(vdp_runs):
     assert t2["e"]["kind"] == "upper_bound"
     assert t2["M_r_sampled"]["kind"] == "estimate" and t2["L_f_sampled"]["kind"] == "estimate"
     assert cert["settings"]["r"] == pytest.approx(0.13)
-    assert {"python", "torch", "numpy"} <= set(cert["versions"])
+    assert {"python", "torch", "numpy"} <= set(cert["timings"]["versions"])  # run facts, with the seconds
 
 
 def test_same_inputs_give_the_same_certificate(vdp_runs):

@@ -1,4 +1,4 @@
-"""verify/data_terms.py: the density delta (upper bound) and the data error e (upper bound).
+"""verify/bounds/_data_terms.py: the density delta (upper bound) and the data error e (upper bound).
 
 delta = sup_{x in X} dist((x, u*(x)), D) is checked against a dense sample of X (a lower
 estimate of the supremum, so the bound must be above it) and against the case where the data

@@ -1,4 +1,4 @@
-"""Soundness of verify/enclosures.py: every enclosure contains the float64 torch value and the
+"""Soundness of verify/bounds/_enclosures.py: every enclosure contains the float64 torch value and the
 autograd derivative of the same quantity at random points of random boxes.
 
 The torch side is the coils model in float64 (``model.V``, ``model.grad_V``, ``model.u_star``,

@@ -1,4 +1,4 @@
-"""The ``grid`` check (verify/grid.py, verify/grid_check.py): sound decrease of V along the TRUE
+"""The ``grid`` check (verify/bounds/_cells.py, verify/checks/_grid.py): sound decrease of V along the TRUE
 closed loop on an adaptive partition of X, and the certified region of attraction {V <= c}.
 
 The systems and models are closed-form (tests/verify/grid_fixtures.py): user systems in component
@@ -329,7 +329,7 @@ def test_grid_check_without_component_form_is_inconclusive():
 def test_vdot_positive_inside_the_excluded_ball_is_no_counterexample():
     """xdot = -x (1 - 4 sech^2(||x||^2 / 0.015^2)): Vdot > 0 exactly on 0 < ||x|| < 0.0172, inside
     the excluded ball of radius 0.02, and Vdot < 0 on the rest of X: the claim "Vdot < 0 on
-    {V <= c} outside the ball" holds for every c < 0.5. Before the fix (verify/grid.py, evaluate in
+    {V <= c} outside the ball" holds for every c < 0.5. Before the fix (verify/bounds/_cells.py, evaluate in
     check_cells), the cell [0, 0.0156]^2 (centre at ||.|| = 0.011, inside the ball) was FAIL, FAIL
     cells are not refined, and the level was -1.5e-323 ('failing cell')."""
     system = core_system(0.015, 4.0)
@@ -347,7 +347,7 @@ def test_vdot_positive_inside_the_excluded_ball_is_no_counterexample():
 def test_slow_but_certified_convergence_is_not_reported_as_a_bug(coarse_rollouts):
     """xdot = -0.1 x, V = 0.5 ||x||^2: Vdot = -0.1 ||x||^2 < 0 and every start converges
     (||x(t)|| = e^{-0.1 t} ||x0||), but after 20 s only starts with ||x0|| <= 0.1 e^2 = 0.74 are within
-    the basin radius 0.1. Before the fix (verify/grid_check.py), the check reported status fail, 'BUG:
+    the basin radius 0.1. Before the fix (verify/checks/_grid.py), the check reported status fail, 'BUG:
     1252 initial states inside the certified region did not converge in simulation; the certificate
     contradicts the simulation and must not be trusted'. The slow starts are still counted, apart."""
     system = linear_system(0.1)

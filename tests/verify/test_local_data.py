@@ -1,4 +1,4 @@
-"""verify/local_data.py: decrease of V on the true closed loop proven from data (beyond the paper).
+"""verify/checks/_local_data.py: decrease of V on the true closed loop proven from data (beyond the paper).
 
 The closed-form case (conftest): V = 0.5 ||x||^2, f* = -x = the true f outside ||x||^2 < eps_proj,
 so Vdot = -||x||^2. Exact data on a dense grid must prove decrease on most of X and a sublevel

@@ -1,4 +1,4 @@
-"""verify/partition.py: branch and bound of a supremum over a box, and the ball filter.
+"""verify/arithmetic/_partition.py: branch and bound of a supremum over a box, and the ball filter.
 
 The functions here have known maxima and sound box bounds built independently of the code
 under test (interval arithmetic of verify.arithmetic._interval, or a Lipschitz constant), so every claim

@@ -1,4 +1,4 @@
-"""Certificate-guided refinement (verify/refine.py, coils-refine): what it writes, where it samples,
+"""Certificate-guided refinement (workflows/refine, coils-refine): what it writes, where it samples,
 and that every certificate it reports is the one coils-verify gives for that round's model."""
 from __future__ import annotations
 

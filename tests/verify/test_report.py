@@ -1,4 +1,4 @@
-"""The HTML certificate report (verify/report.py, verify/figures_svg.py, ``coils-verify --report``).
+"""The HTML certificate report (verify/report/_html.py, verify/report/_figures.py, ``coils-verify --report``).
 
 A hand-made certificate (verify.Certificate.create on Check/Term objects) checks the
 content: verdict, every term name, value and kind, escaping, plain-word claims, no URL of another

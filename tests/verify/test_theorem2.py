@@ -1,5 +1,5 @@
-"""Theorem 2 (verify/theorem2.py, theorem2_check.py, lipschitz.py, gradient_bound.py,
-model_checks.py).
+"""Theorem 2 (verify/bounds/_condition.py, _lipschitz.py, _gradient.py; verify/checks/_theorem2.py,
+_model.py).
 
 * Every box of every branch-and-bound partition (L_f, L_u, L_f*, M_r, the gradV floor) bounds
   the autograd value at random points of that box.

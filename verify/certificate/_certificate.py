@@ -5,8 +5,10 @@
 fixed order, non-finite numbers as the strings ``"inf"``, ``"-inf"``, ``"nan"``) and
 :meth:`Certificate.from_json` reads one back, validated against ``schema.json`` and checked for
 consistency (every required check present, the verdict the one its required checks give).
-Timings are kept apart under ``timings`` so that the same inputs and settings give the same
-certificate, timings aside.
+What may differ between two runs of the same inputs and settings is kept apart under
+``timings``: the wall-clock seconds, and (``timings.versions``) the library versions the run used;
+the same inputs and settings give the same certificate, timings aside, on any machine and with
+any supported library version.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ from coils.systems import System
 from verify.certificate._numbers import json_safe, number
 from verify.certificate._result import Check, ExitCode, Term, Verdict, combine_status
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 _SCHEMA_FILE = Path(__file__).with_name("schema.json")
 
 
@@ -113,7 +115,8 @@ class Certificate:
     def from_json(cls, document: Any) -> "Certificate":
         """A certificate from its JSON document (raises :class:`CertificateError`, one line)."""
         validate(document)
-        timings = document["timings"]
+        timings = dict(document["timings"])
+        versions = timings.pop("versions")
         checks = {name: Check(name, check["status"],
                               {t: Term(number(term["value"]), term["kind"], term["method"])
                                for t, term in check["terms"].items()},
@@ -121,7 +124,7 @@ class Certificate:
                   for name, check in document["checks"].items()}
         return cls(required=tuple(document["required"]), system=document["system"], model=document["model"],
                    dataset=document["dataset"], checks=checks, settings=document["settings"],
-                   versions=document["versions"], timings=timings)
+                   versions=versions, timings=timings)
 
     @classmethod
     def read(cls, path: str | Path) -> "Certificate":
@@ -166,8 +169,7 @@ class Certificate:
             "dataset": self.dataset,
             "checks": {name: check.to_json() for name, check in self.checks.items()},
             "settings": self.settings,
-            "versions": self.versions,
-            "timings": self.timings,
+            "timings": {**self.timings, "versions": self.versions},
         })
 
     def dumps(self) -> str:
@@ -177,9 +179,11 @@ class Certificate:
         """Write atomically to ``path``, never over a file that is not a certificate (unless
         ``force``), and each check's attachments beside it (:func:`attachment_path`)."""
         path = guard_certificate_path(path, force, reserved)
-        for check in self.checks.values():
-            for suffix, data in check.attachments.items():
-                write_atomic(attachment_path(path, check.name, suffix), lambda handle, data=data: handle.write(data))
+        attachments = {guard_output(attachment_path(path, check.name, suffix), f"{check.name} {suffix} file",
+                                    lambda existing: existing.suffix == Path(suffix).suffix, force=force): data
+                       for check in self.checks.values() for suffix, data in check.attachments.items()}
+        for target, data in attachments.items():
+            write_atomic(target, lambda handle, data=data: handle.write(data))
         write_text_atomic(path, self.dumps())
         return path
 

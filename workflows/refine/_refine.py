@@ -26,7 +26,7 @@ One round, from the best model so far and all data so far:
    samples are closed-loop samples (``u = u*(x)`` exactly; the controller does not change, so
    they stay on its closed loop, and the pool is emptied when a fine-tuning round changes the
    controller): half uniform over X and half at log-uniform radii around the excluded ball
-   (:func:`states_around_origin`), where V is small and its decrease hardest to keep;
+   (:func:`workflows.refine._collect.states_around_origin`), where V is small and its decrease hardest to keep;
 3. **re-verify** with :func:`verify.certify_file` and the given verification settings
    on the round's model file, whose dataset record points at the round's samples, so
    ``coils-verify`` on any round's model reproduces its certificate. The refinement's own time
