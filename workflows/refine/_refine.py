@@ -83,6 +83,20 @@ def _own_verdict(certificate: Certificate, given_path: str | None, verify: Calla
     return verdict_over(certificate if given_path is None else verify(), required).value
 
 
+def _data_sources(checkpoint, source_dir: Path, data: str | None) -> tuple:
+    """The dataset to start from, the record of its original part (relative to ``source_dir``)
+    and the samples earlier refinements added (a refined model keeps one flat record: the
+    original data plus every sample added)."""
+    dataset, _ = resolve_dataset(checkpoint, data)
+    recorded = dict(checkpoint.dataset)
+    if data is not None:
+        return dataset, {"kind": "file", "path": os.path.relpath(Path(data).resolve(), source_dir),
+                         "digest": dataset.digest, "n": len(dataset)}, None
+    if recorded.get("kind") == "refined":
+        return dataset, dict(recorded["base"]), load_dataset(source_dir / recorded["added"], checkpoint.model.system)
+    return dataset, recorded, None
+
+
 def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, data: str | None = None,
            certificate_path: str | None = None, required: Sequence[str] | None = None,
            settings: RefineSettings = RefineSettings(), verify_settings: VerifySettings = VerifySettings(),
@@ -103,18 +117,8 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     required = list(guiding_checks() if required is None else required)
     checkpoint = load_checkpoint(model_path, system)
     system_obj = checkpoint.model.system
-    dataset, _ = resolve_dataset(checkpoint, data)
-    recorded = dict(checkpoint.dataset)
     source_dir = Path(model_path).resolve().parent  # base_record's relative paths start here
-    if data is not None:
-        base_record = {"kind": "file", "path": os.path.relpath(Path(data).resolve(), source_dir),
-                       "digest": dataset.digest, "n": len(dataset)}
-        added = None
-    elif recorded.get("kind") == "refined":  # a refined model: keep one flat record, original data + all samples added
-        base_record = dict(recorded["base"])
-        added = load_dataset(source_dir / recorded["added"], system_obj)
-    else:
-        base_record, added = recorded, None
+    dataset, base_record, added = _data_sources(checkpoint, source_dir, data)
     verify = lambda path, data=None: certify_file(path, system=system, data=data, settings=verify_settings,
                                                   checks=required, show_progress=show_progress)
     if certificate_path is not None:
