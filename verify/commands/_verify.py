@@ -9,7 +9,6 @@ import argparse
 from pathlib import Path
 
 from coils.commandline import OneLineArgumentParser, run_command
-from coils.errors import InputError
 from verify import checks as registry
 from verify._certify import certify_file
 from verify._settings import VerifySettings
