@@ -11,6 +11,8 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
 
+from coils.commandline import EXIT_USAGE
+
 KINDS = ("upper_bound", "lower_bound", "exact", "estimate", "assumption")
 
 
@@ -33,7 +35,7 @@ class ExitCode(enum.IntEnum):
 
     PASS = 0
     FAIL = 1
-    USAGE = 2
+    USAGE = EXIT_USAGE
     INCONCLUSIVE = 3
 
     @classmethod

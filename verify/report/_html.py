@@ -168,6 +168,7 @@ def _environment() -> Environment:
     env = Environment(loader=FileSystemLoader(str(TEMPLATES)), autoescape=True, undefined=StrictUndefined,
                       trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
     env.filters.update(show=show, percent=percent)
+    env.globals.update(STATUS_WORDS=STATUS_WORDS)
     return env
 
 

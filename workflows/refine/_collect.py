@@ -10,6 +10,11 @@ from coils.systems import System
 from workflows.refine._plan import RefineSettings, RoundPlan
 
 
+def whole_domain(system: System) -> np.ndarray:
+    """X as one cell ``[[*lo, *hi]]``."""
+    return np.asarray([[*system.x_lb, *system.x_ub]], dtype=np.float64)
+
+
 def states_in_cells(cells: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` states uniform in the boxes: half chosen by box area, half equally per box."""
     dim = cells.shape[1] // 2
@@ -48,8 +53,7 @@ def collect(plan: RoundPlan, cells: np.ndarray, model, excluded_radius: float, s
     states = states_in_cells(cells, settings.samples_per_round - plan.on_loop, rng)
     controls = closed_loop_controls(model, states, settings.control_jitter, rng)
     if plan.on_loop:
-        whole = np.asarray([[*system.x_lb, *system.x_ub]], dtype=np.float64)
-        loop_states = np.concatenate([states_in_cells(whole, plan.on_loop - plan.on_loop // 2, rng),
+        loop_states = np.concatenate([states_in_cells(whole_domain(system), plan.on_loop - plan.on_loop // 2, rng),
                                       states_around_origin(system, excluded_radius, plan.on_loop // 2, rng)])
         states = np.concatenate([states, loop_states])
         controls = np.concatenate([controls, closed_loop_controls(model, loop_states, 0.0, rng)])

@@ -60,7 +60,7 @@ from verify import certify_file
 from verify._certify import resolve_dataset
 from verify._settings import VerifySettings
 from verify.certificate import Certificate, Verdict
-from workflows.refine._collect import collect
+from workflows.refine._collect import collect, whole_domain
 from workflows.refine._plan import RefineSettings, guiding_cells, guiding_checks, plan_round
 from workflows.refine._record import describe, round_summary, score, verdict_over, write_needed_states, write_record
 from workflows.refine._update import Progress, no_progress, update
@@ -149,7 +149,6 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     closed_loop = None  # samples with u = u*(x) of the current controller, for reshaping V
     previous_fine_tuned = False
     excluded_radius = verify_settings.excluded_fraction * system_obj.half_width
-    whole_domain = np.asarray([[*system_obj.x_lb, *system_obj.x_ub]], dtype=np.float64)
     for index in range(1, settings.rounds + 1):
         if time.perf_counter() - start >= settings.budget_seconds:
             log(f"time budget of {settings.budget_seconds:.0f} s spent before round {index}")
@@ -162,7 +161,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         previous_fine_tuned = plan.fine_tune
         cells = guiding_cells(best["certificate"], required)
         if not len(cells):  # a failed check listed no cell: sample all of X
-            cells = whole_domain
+            cells = whole_domain(system_obj)
         # collect
         states, controls = collect(plan, cells, best["model"], excluded_radius, settings, rng)
         if settings.data_only:
