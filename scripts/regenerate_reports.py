@@ -4,6 +4,7 @@ with the before/after comparison (docs/design.md section 2, "report browsing").
 
     python scripts/regenerate_reports.py            # default settings, seed 0 (about 10 min a system)
     python scripts/regenerate_reports.py --quick    # 2 epochs on 20000 samples, 1 round, for development
+    python scripts/regenerate_reports.py --verify-only  # re-verify the models already there
     python scripts/regenerate_reports.py --index-only
 
 For each system NAME this runs, from the repository root,
@@ -149,14 +150,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checks", nargs="+", help="checks coils-verify runs (default: all that apply)")
     parser.add_argument("--scratch", type=Path, default=ROOT / "build" / "refine",
                         help="where coils-refine keeps every round (default build/refine/, not committed)")
+    parser.add_argument("--verify-only", action="store_true",
+                        help="keep the trained and refined models, only re-verify them (after a change of the checks)")
     parser.add_argument("--index-only", action="store_true", help="only re-render index.html from the certificates")
     parser.add_argument("--force", action="store_true", help="overwrite an index.html that is not a CoILS index")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    if not args.index_only:
-        for name in args.systems:
+    for name in [] if args.index_only else args.systems:
+        if args.verify_only:
+            for folder in (args.out / name / "trained", args.out / name):
+                _verify(folder / "model.pt", folder, name, args.checks, args.quiet)
+        else:
             regenerate_system(name, args.out, args.scratch, args.quick, args.checks, args.quiet)
     try:
         write_index(args.out, list(SYSTEMS), args.force)

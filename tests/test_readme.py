@@ -66,9 +66,8 @@ def test_untrained_model_command(tmp_path):
 @pytest.mark.slow
 def test_quick_start_main_job(tmp_path):
     """Exactly the README's main job: train with the defaults, then verify (minutes)."""
-    codes = []
     for argv in _quick_start_commands():
         done = subprocess.run(_console(argv), cwd=tmp_path, capture_output=True, text=True, timeout=3600, env=ENV)
-        codes.append(done.returncode)
-        assert done.returncode in (0, 1), done.stderr  # 1: a check honestly failed
+        assert done.returncode == 0, done.stdout + done.stderr  # as the README says: exit 0 on Van der Pol
     assert (tmp_path / "model.pt").is_file() and (tmp_path / "model.certificate.json").is_file()
+    assert done.stdout.startswith("claim: ASYMPTOTICALLY STABLE"), done.stdout

@@ -19,6 +19,7 @@ from verify.certificate import (
     Certificate as Certificate,
     CertificateError as CertificateError,
     Check as Check,
+    ClaimLevel as ClaimLevel,
     ExitCode as ExitCode,
     Term as Term,
     Verdict as Verdict,

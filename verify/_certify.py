@@ -189,7 +189,7 @@ def _checks_asked(system: System, settings: VerifySettings, checks: Sequence[str
     unknown = [name for name in checks if registry.definition(name) is None]
     if unknown:
         raise InputError(f"unknown checks: {', '.join(unknown)} (known: {', '.join(registry.names())})")
-    required = list(dict.fromkeys(required or checks))
+    required = list(dict.fromkeys(required or registry.stability_basis(checks, system.has_component_form) or checks))
     missing = set(required) - set(checks)
     if missing:
         raise InputError(f"required checks not run: {', '.join(sorted(missing))}")
@@ -248,7 +248,8 @@ def certify(model: coils.CoILSModel, system: System | str | None = None, data: D
     settings : VerifySettings
     checks, required : sequences of check names or None
         Which registered checks run (default: every one, less those that need data when
-        ``data`` is None) and which decide the verdict (default: those run).
+        ``data`` is None) and which decide the verdict (default: those of them the stability
+        claim rests on, :func:`verify.checks.stability_basis`; where there are none, all run).
     workers : int
         2 runs the checks registered as ``second_process`` in a second process where a fresh
         process rebuilds exactly this system; the certificate is the same.

@@ -146,6 +146,27 @@ def test_exit_0_for_the_closed_form(capsys, closed_form_files, tmp_path):
     assert terms["r_star"]["value"] <= 0.9
 
 
+def test_the_claim_leads_and_ci_thresholds_gate_the_exit_code(capsys, closed_form_files, tmp_path, monkeypatch):
+    """xdot = -x with V = eps_pd ||x||^2: the grid and stability checks prove asymptotic stability,
+    which the first line says; --min-area above the certified share turns the pass into exit 1."""
+    from verify.checks import _grid
+
+    monkeypatch.setattr(_grid, "BASIN_STEP", 0.1)  # the simulated basin is an estimate: coarse is enough
+    spec, model_path, _, _ = closed_form_files
+    argv = [model_path, "--system", spec, "--checks", "grid", "stability", "--json", tmp_path / "c.json",
+            "--workers", "1"]
+    code, out, err = run(capsys, argv + ["--require-claim", "asymptotic"])
+    assert code == 0, out + err
+    assert out.splitlines()[0].startswith("claim: ASYMPTOTICALLY STABLE on ")
+    cert = load(tmp_path / "c.json")
+    assert cert["claim"]["level"] == "asymptotic" and cert["required"] == ["grid", "stability"]
+    lower = cert["claim"]["area_fraction_lower"]
+    code, out, _ = run(capsys, argv + ["--min-area", str(min(1.0, lower + 0.01))])
+    assert code == 1 and "threshold not met: the certified share of X" in out
+    code, _, err = run(capsys, argv + ["--min-area", "1.5"])
+    assert_usage_error(code, err, "--min-area")
+
+
 def test_exit_1_for_the_closed_form_with_sparse_data(capsys, closed_form_files, decay_data, tmp_path):
     spec, model_path, _, _ = closed_form_files
     sparse = tmp_path / "sparse.npz"

@@ -16,7 +16,6 @@ Vdot is known in closed form:
 """
 from __future__ import annotations
 
-import functools
 import json
 import math
 import time
@@ -60,10 +59,10 @@ def far_corner_norm(cells):
 
 @pytest.fixture
 def coarse_rollouts(monkeypatch):
-    """grid_check's simulated basin with RK4 step 0.1 instead of 0.01 (same 61^2 starts, same 20 s
-    horizon): ten times fewer steps. The closed loops here have Lipschitz constants of a few units,
+    """grid_check's simulated basin with RK4 step 0.1 instead of 0.025 (same 61^2 starts, same
+    horizon): four times fewer steps. The closed loops here have Lipschitz constants of a few units,
     well inside RK4's stability region at this step, and decay smoothly."""
-    monkeypatch.setattr(grid_check_module, "rollout", functools.partial(rollout, dt=0.1))
+    monkeypatch.setattr(grid_check_module, "BASIN_STEP", 0.1)
 
 
 # --- 1. a decrease failure much smaller than the grid spacing ------------------------------------

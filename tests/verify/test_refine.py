@@ -23,6 +23,7 @@ from workflows.refine._collect import closed_loop_controls, states_around_origin
 from workflows.refine._plan import guiding_cells
 from verify import certify_file
 from verify._settings import VerifySettings
+from forgery import consistent
 
 #: the local-data check on a coarse partition: about a second per verification
 FAST = VerifySettings(local_max_cells=300, local_initial=8)
@@ -201,7 +202,7 @@ def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(ti
     passed["checks"]["grid"] = {"status": "pass", "summary": "forged", "details": {}, "terms": {
         "certified_area_fraction": {"value": 0.1, "kind": "estimate", "method": "forged"}}}
     forged = tmp_path / "grid_passed.json"
-    forged.write_text(json.dumps(passed))
+    forged.write_text(json.dumps(consistent(passed)))
     settings = replace(ONE_ROUND, reshape_steps=5)
     result = refine(str(model), tmp_path / "out", certificate_path=str(forged), required=["grid", "local_data"],
                     settings=settings, verify_settings=FAST, log=lambda line: None)
@@ -244,7 +245,7 @@ def test_a_fine_tuning_round_that_leaves_the_grid_failing_is_followed_by_a_resha
         "certified_area_fraction": {"value": 0.0, "kind": "estimate", "method": "forged"}},
                                 "details": {"failing_cells": [], "unknown_cells": []}}
     forged = tmp_path / "grid_failed.json"
-    forged.write_text(json.dumps(failed))
+    forged.write_text(json.dumps(consistent(failed)))
     result = refine(str(model), tmp_path / "out", certificate_path=str(forged), required=["grid", "local_data"],
                     settings=replace(ONE_ROUND, rounds=2, reshape_steps=5), verify_settings=FAST,
                     log=lambda line: None)
@@ -261,7 +262,7 @@ def test_a_grid_pass_that_is_not_required_does_not_stop_fine_tuning(tiny_model, 
     passed["checks"]["grid"] = {"status": "pass", "summary": "forged", "details": {}, "terms": {
         "certified_area_fraction": {"value": 0.1, "kind": "estimate", "method": "forged"}}}
     forged = tmp_path / "grid_passed.json"
-    forged.write_text(json.dumps(passed))
+    forged.write_text(json.dumps(consistent(passed)))
     result = refine(str(model), tmp_path / "out", certificate_path=str(forged), required=["local_data"],
                     settings=replace(ONE_ROUND, reshape_steps=5), verify_settings=FAST, log=lambda line: None)
     record = result["rounds"][1]
@@ -275,9 +276,8 @@ def test_the_exit_code_comes_from_checks_refine_ran_itself(tiny_model, tmp_path)
     model, certificate, document = tiny_model
     forged = json.loads(json.dumps(document))
     forged["checks"]["local_data"]["status"] = "pass"
-    forged["verdict"] = "pass"
     path = tmp_path / "forged.json"
-    path.write_text(json.dumps(forged))
+    path.write_text(json.dumps(consistent(forged)))
     code = refine_cli.main([str(model), "--certificate", str(path), "--require", "local_data", "-o",
                             str(tmp_path / "out"), "--quiet"])
     assert code == 3

@@ -269,3 +269,65 @@ def listed_cells(cells: GridCells, mask: np.ndarray, largest_first: bool = False
     key = -np.prod(cells.hi - cells.lo, axis=1)[index] if largest_first else cells.v_lo[index]
     index = index[np.argsort(key, kind="stable")][:LISTED_CELLS]
     return np.hstack([cells.lo[index], cells.hi[index]]).tolist()
+
+
+@dataclass(frozen=True)
+class ShellCells:
+    """The cells covering the shell between two balls, each classified as in the grid check."""
+
+    state_counts: dict
+    cells_evaluated: int
+    out_of_time: bool
+    cell_budget_spent: bool
+
+    @property
+    def proven(self) -> bool:
+        """Vdot < 0 proven on every cell that meets the outer ball and is not inside the inner."""
+        return self.state_counts.get("fail", 0) == 0 and self.state_counts.get("unknown", 0) == 0
+
+
+def shell_cells(spec: ModelSpec, system: System, inner_radius: float, outer_radius: float, *, initial: int = 16,
+                min_size: float = 1e-4, max_cells: int = 50_000, batch: int = 2048,
+                deadline: float | None = None) -> ShellCells:
+    """Prove the true Vdot < 0 on the closed shell ``inner_radius <= ||x|| <= outer_radius``.
+
+    The box ``[-outer, outer]^n`` is split into ``initial^n`` cells; those that meet the outer
+    ball and are not wholly inside the inner one are enclosed (:func:`decrease_enclosure`), and
+    unproven ones split (largest first) until every cell is proven, one is refuted at its
+    centre (outside the inner ball), no unproven cell is larger than ``min_size`` times the
+    box, or a budget is spent.
+    """
+    n = spec.state_dim
+    edge = np.full(n, float(outer_radius))
+    lo, hi = grid_boxes(-edge, edge, initial)
+    smallest = min_size * 2 * outer_radius
+    evaluated, out_of_time, spent = 0, False, False
+    proven_count, failed = 0, 0
+    while True:
+        keep = _meets_ball(lo, hi, outer_radius) & ~_inside_ball(lo, hi, inner_radius)
+        lo, hi = lo[keep], hi[keep]
+        unknown_lo, unknown_hi = [], []
+        for i in range(0, len(lo), batch):
+            a, b = lo[i:i + batch], hi[i:i + batch]
+            _, vdot, centre = decrease_enclosure(spec, system, a, b)
+            middle = 0.5 * (a + b)
+            refuted = (centre.lo[:, 0] >= 0) & (np.sqrt((middle**2).sum(1)) >= inner_radius)
+            decrease = vdot.hi[:, 0] < 0
+            proven_count += int(decrease.sum())
+            failed += int((refuted & ~decrease).sum())
+            open_ = ~decrease & ~refuted
+            unknown_lo.append(a[open_])
+            unknown_hi.append(b[open_])
+        evaluated += len(lo)
+        lo, hi = np.vstack(unknown_lo or [lo[:0]]), np.vstack(unknown_hi or [hi[:0]])
+        if failed or not len(lo) or np.all(hi - lo <= smallest):
+            break
+        if evaluated + (2**n) * len(lo) > max_cells:
+            spent = True
+            break
+        if deadline is not None and time.monotonic() > deadline:
+            out_of_time = True
+            break
+        lo, hi = _split4(lo, hi)
+    counts = {"decrease": proven_count, "fail": failed, "unknown": int(len(lo))}
+    return ShellCells(counts, evaluated, out_of_time, spent)

@@ -3,11 +3,17 @@ from verify.certificate._certificate import (
     SCHEMA_VERSION as SCHEMA_VERSION,
     Certificate as Certificate,
     attachment_path as attachment_path,
+    checks_from_json as checks_from_json,
     CertificateError as CertificateError,
     guard_certificate_path as guard_certificate_path,
     is_certificate_file as is_certificate_file,
     system_record as system_record,
     validate as validate,
+)
+from verify.certificate._claim import (
+    ClaimLevel as ClaimLevel,
+    StabilityClaim as StabilityClaim,
+    stability_claim as stability_claim,
 )
 from verify.certificate._numbers import (
     full as full,

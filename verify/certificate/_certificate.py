@@ -4,7 +4,8 @@
 :class:`Certificate` is frozen; :meth:`Certificate.to_json` gives the JSON document (keys in a
 fixed order, non-finite numbers as the strings ``"inf"``, ``"-inf"``, ``"nan"``) and
 :meth:`Certificate.from_json` reads one back, validated against ``schema.json`` and checked for
-consistency (every required check present, the verdict the one its required checks give).
+consistency (every required check present, the verdict the one its required checks give, the
+stability claim the one its checks give).
 What may differ between two runs of the same inputs and settings is kept apart under
 ``timings``: the wall-clock seconds, and (``timings.versions``) the library versions the run used;
 the same inputs and settings give the same certificate, timings aside, on any machine and with
@@ -24,10 +25,11 @@ import jsonschema
 from coils.errors import InputError
 from coils.files import guard_output, write_atomic, write_text_atomic
 from coils.systems import System
+from verify.certificate._claim import ClaimLevel, StabilityClaim, stability_claim
 from verify.certificate._numbers import json_safe, number
 from verify.certificate._result import Check, ExitCode, Term, Verdict, combine_status
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 _SCHEMA_FILE = Path(__file__).with_name("schema.json")
 
 
@@ -117,14 +119,14 @@ class Certificate:
         validate(document)
         timings = dict(document["timings"])
         versions = timings.pop("versions")
-        checks = {name: Check(name, check["status"],
-                              {t: Term(number(term["value"]), term["kind"], term["method"])
-                               for t, term in check["terms"].items()},
-                              check["summary"], check["details"], timings.get(f"check.{name}", 0.0))
-                  for name, check in document["checks"].items()}
-        return cls(required=tuple(document["required"]), system=document["system"], model=document["model"],
-                   dataset=document["dataset"], checks=checks, settings=document["settings"],
-                   versions=versions, timings=timings)
+        checks = checks_from_json(document)
+        certificate = cls(required=tuple(document["required"]), system=document["system"], model=document["model"],
+                          dataset=document["dataset"], checks=checks, settings=document["settings"],
+                          versions=versions, timings=timings)
+        if certificate.claim.to_json() != document["claim"]:
+            raise CertificateError(f"not a valid certificate: its claim {document['claim'].get('level')!r} is not the "
+                                   f"one its checks give ({certificate.claim.level.value!r})")
+        return certificate
 
     @classmethod
     def read(cls, path: str | Path) -> "Certificate":
@@ -143,9 +145,30 @@ class Certificate:
     def verdict(self) -> Verdict:
         return combine_status(self.checks[name].status for name in self.required)
 
-    def exit_code(self, accept_assumptions: bool = False) -> ExitCode:
-        """:meth:`ExitCode.of` the verdict."""
-        return ExitCode.of(self.verdict, accept_assumptions)
+    @property
+    def claim(self) -> StabilityClaim:
+        """The strongest stability claim the checks prove (:mod:`verify.certificate._claim`)."""
+        return stability_claim(self.checks)
+
+    def gate(self, min_area: float | None = None, require_claim: ClaimLevel | str | None = None) -> list[str]:
+        """Why a passed verdict must still not exit 0 under CI's thresholds (empty: none): the
+        claim below ``require_claim``, or its certified share of X (the lower bound) below
+        ``min_area``."""
+        claim, reasons = self.claim, []
+        if require_claim is not None and not claim.meets(require_claim):
+            reasons.append(f"the claim is {claim.level.headline}{' (under assumptions)' if claim.under_assumptions else ''}"
+                           f", below the required {ClaimLevel(require_claim).headline}")
+        lower = claim.area_fraction_lower or 0.0
+        if min_area is not None and not lower >= min_area:
+            reasons.append(f"the certified share of X is at least {100 * lower:.1f}% (lower bound), below the required "
+                           f"{100 * min_area:.1f}%")
+        return reasons
+
+    def exit_code(self, accept_assumptions: bool = False, min_area: float | None = None,
+                  require_claim: ClaimLevel | str | None = None) -> ExitCode:
+        """:meth:`ExitCode.of` the verdict; a pass that fails :meth:`gate` exits 1."""
+        code = ExitCode.of(self.verdict, accept_assumptions)
+        return ExitCode.FAIL if code == ExitCode.PASS and self.gate(min_area, require_claim) else code
 
     def term(self, check: str, name: str) -> Term | None:
         """Term ``name`` of ``check``, or None where that check did not run or has no such term."""
@@ -163,6 +186,7 @@ class Certificate:
         return json_safe({
             "schema_version": self.schema_version,
             "verdict": self.verdict.value,
+            "claim": self.claim.to_json(),
             "required": list(self.required),
             "system": self.system,
             "model": self.model,
@@ -186,6 +210,15 @@ class Certificate:
             write_atomic(target, lambda handle, data=data: handle.write(data))
         write_text_atomic(path, self.dumps())
         return path
+
+
+def checks_from_json(document: Mapping[str, Any]) -> dict[str, Check]:
+    """The checks of a certificate's JSON document (not validated), their seconds from its timings."""
+    timings = document.get("timings") or {}
+    return {name: Check(name, check["status"], {t: Term(number(term["value"]), term["kind"], term["method"])
+                                                for t, term in check["terms"].items()},
+                        check["summary"], check["details"], timings.get(f"check.{name}", 0.0))
+            for name, check in document["checks"].items()}
 
 
 def attachment_path(certificate_path: str | Path, check: str, suffix: str) -> Path:

@@ -1,13 +1,14 @@
 """The checks, one module each, and the registry they register with (:mod:`verify.checks._registry`).
 
 Importing this package registers the bundled checks in their order: ``model``, ``networks``,
-``theorem2``, ``grid``, ``local_data``.
+``theorem2``, ``grid``, ``stability``, ``local_data``.
 """
 # isort: off  (the order of registration is the order of certificates and reports)
 from verify.checks import _model  # noqa: F401
 from verify.checks import _networks  # noqa: F401
 from verify.checks import _theorem2  # noqa: F401
 from verify.checks import _grid  # noqa: F401
+from verify.checks import _stability  # noqa: F401
 from verify.checks import _local_data  # noqa: F401
 # isort: on
 from verify.checks._registry import (
@@ -21,6 +22,7 @@ from verify.checks._registry import (
     label as label,
     names as names,
     region_checks as region_checks,
+    stability_basis as stability_basis,
     register as register,
     registered as registered,
     unregister as unregister,

@@ -73,6 +73,8 @@ class Region:
     area_term: str
     line_style: str = "solid"
     guides_refinement: bool = True
+    area_lower_term: str = "certified_area_fraction_lower"
+    radius_term: str = "excluded_radius"
 
 
 @dataclass(frozen=True)
@@ -120,6 +122,13 @@ class CheckDefinition:
     index_columns : tuple of IndexColumn
     print_terms : bool
         ``coils-verify`` prints every term of it, not only its status line.
+    claim_basis : bool
+        The stability claim may rest on it, so ``coils-verify`` requires it by default (among
+        the checks that apply: those that use f's formula where it is known, the others where
+        it is not).
+    converges_from : str or None
+        The region check whose "reaches the excluded ball" this check turns into convergence
+        to a proven, locally exponentially stable equilibrium when both pass on the same ball.
     """
 
     name: str
@@ -136,6 +145,8 @@ class CheckDefinition:
     region: Region | None = None
     index_columns: tuple[IndexColumn, ...] = field(default_factory=tuple)
     print_terms: bool = False
+    claim_basis: bool = False
+    converges_from: str | None = None
 
 
 _REGISTRY: dict[str, CheckDefinition] = {}
@@ -171,6 +182,13 @@ def definition(name: str) -> CheckDefinition | None:
 def region_checks() -> tuple[CheckDefinition, ...]:
     """The registered checks that certify a sublevel set of V."""
     return tuple(d for d in _REGISTRY.values() if d.region is not None)
+
+
+def stability_basis(checks, formula_known: bool) -> tuple[str, ...]:
+    """Of ``checks``, those the stability claim rests on: the ``claim_basis`` checks that use
+    f's formula where it is known, the others where it is not."""
+    return tuple(name for name in checks if (found := _REGISTRY.get(name)) is not None and found.claim_basis
+                 and found.requires_formula == formula_known)
 
 
 def label(check: str, term: str) -> str:

@@ -1,6 +1,7 @@
 """``coils-verify``: certify a trained CoILS model; the exit code gates CI (docs/design.md section 7).
 
-Exit codes: 0 every required check passed; 1 a required check failed; 2 usage or input error
+Exit codes: 0 every required check passed (and the claim meets ``--require-claim`` and
+``--min-area``); 1 a required check failed, or a threshold is not met; 2 usage or input error
 (one line on stderr); 3 inconclusive (solver failure, budget spent).
 """
 from __future__ import annotations
@@ -12,7 +13,7 @@ from coils.commandline import OneLineArgumentParser, run_command
 from verify import checks as registry
 from verify._certify import certify_file
 from verify._settings import VerifySettings
-from verify.certificate import Certificate, guard_certificate_path
+from verify.certificate import Certificate, ClaimLevel, guard_certificate_path
 from verify.report import check_output_path, report_from_model_file
 
 
@@ -21,7 +22,8 @@ def _parser() -> argparse.ArgumentParser:
     p = OneLineArgumentParser(
         prog="coils-verify",
         description="Certify what is proven about a trained CoILS model and the true closed loop.",
-        epilog="exit codes: 0 every required check passed, 1 a required check failed, "
+        epilog="exit codes: 0 every required check passed (and the claim meets --require-claim and --min-area), "
+               "1 a required check failed or a threshold is not met, "
                "2 usage or input error, 3 inconclusive (solver failure or budget spent, or a pass only under "
                "assumptions without --accept-assumptions)")
     p.add_argument("model", help="model file written by coils-train")
@@ -38,7 +40,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="PATH", help="also write the HTML report of the certificate to PATH")
     names = registry.names()
     p.add_argument("--require", nargs="+", metavar="CHECK", choices=names,
-                   help=f"checks that gate the exit code (default: every check run); one of {', '.join(names)}")
+                   help="checks that gate the exit code (default: those the stability claim rests on: "
+                        f"{', '.join(registry.stability_basis(names, True))} where f's formula is known, "
+                        f"{', '.join(registry.stability_basis(names, False))} where it is not); one of {', '.join(names)}")
+    p.add_argument("--require-claim", choices=[level.value for level in ClaimLevel if level != ClaimLevel.NONE],
+                   help="exit 1 unless the stability claim is at least this (asymptotic: convergence to a proven, "
+                        "locally exponentially stable equilibrium; practical: an invariant set whose trajectories "
+                        "reach the excluded ball)")
+    p.add_argument("--min-area", type=_fraction, metavar="FRACTION",
+                   help="exit 1 unless the claim's certified share of X (its lower bound) is at least FRACTION")
     p.add_argument("--checks", nargs="+", metavar="CHECK", choices=names,
                    help="checks to run (default: every check that applies)")
     p.add_argument("--lipsdp-solver", default=defaults.lipsdp_solver,
@@ -58,13 +68,23 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {text}")
+    return value
+
+
 def _output_path(args: argparse.Namespace) -> Path:
     path = Path(args.json) if args.json else Path(args.model).with_suffix(".certificate.json")
     return guard_certificate_path(path, args.force)
 
 
-def _print_summary(certificate: Certificate, path: Path) -> None:
+def _print_summary(certificate: Certificate, path: Path, gate: list[str]) -> None:
+    print(f"claim: {certificate.claim.line}")
     print(f"verdict: {certificate.verdict.value.upper()}  (required: {', '.join(certificate.required)})")
+    for reason in gate:
+        print(f"  threshold not met: {reason}")
     for name, check in certificate.checks.items():
         print(f"  {name:<10} {check.status.value:<12} {check.summary}")
     for found in registry.registered():
@@ -87,11 +107,12 @@ def _run(args: argparse.Namespace) -> int:
     certificate.write(path, force=True)  # the path was checked before the run
     if args.report:
         report_from_model_file(args.report, certificate, args.model, args.system, args.force)
+    gate = certificate.gate(args.min_area, args.require_claim)
     if not args.quiet:
-        _print_summary(certificate, path)
+        _print_summary(certificate, path, gate)
         if args.report:
             print(f"report: {args.report}")
-    return int(certificate.exit_code(args.accept_assumptions))
+    return int(certificate.exit_code(args.accept_assumptions, args.min_area, args.require_claim))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -262,6 +262,64 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
     return figure
 
 
+def ellipse_points(p: np.ndarray, rho: float, centre: np.ndarray, count: int = 200) -> np.ndarray:
+    """Points of the boundary ``(x - centre)^T P (x - centre) = rho`` of a planar ellipse."""
+    values, vectors = np.linalg.eigh(np.asarray(p, float))
+    t = np.linspace(0.0, 2 * np.pi, count)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    return (np.asarray(centre, float)[:, None] + vectors @ (np.sqrt(rho / values)[:, None] * circle)).T
+
+
+#: Starts on the excluded ball's circle and seconds simulated in the stability figure.
+STABILITY_STARTS = 8
+STABILITY_SECONDS = 15.0
+
+
+def stability_figure(inputs: FigureInputs, check: str = "stability") -> Figure | None:
+    """Close-up of the origin: the excluded ball, the certified ellipsoid E around the proven
+    equilibrium x_e, and true trajectories from the ball's circle (simulated)."""
+    certificate, system = inputs.certificate, inputs.system
+    result = certificate.checks.get(check)
+    details = result.details if result is not None else {}
+    p, rho = details.get("lyapunov_matrix"), certificate.value(check, "ellipsoid_level")
+    box = details.get("equilibrium_box")
+    if p is None or rho is None or box is None:
+        return None
+    centre = 0.5 * (np.asarray(box["lo"], float) + np.asarray(box["hi"], float))
+    boundary = ellipse_points(np.asarray(p, float), rho, centre)
+    radius = certificate.value(check, "excluded_radius") or 0.0
+    reach = 1.15 * max(float(np.max(np.abs(boundary))), radius)
+    figure = _figure(5.6, 5.4)
+    ax = figure.subplots()
+    ax.fill(boundary[:, 0], boundary[:, 1], color=SET_FILL, alpha=0.35, zorder=1)
+    ax.plot(boundary[:, 0], boundary[:, 1], color=PASS, lw=1.2, zorder=3)
+    handles = [Patch(facecolor=SET_FILL, alpha=0.35, edgecolor=PASS,
+                     label=f"E = {{(x - x_e)^T P (x - x_e) <= {rho:.4g}}} (certified)")]
+    if radius:
+        ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=2))
+        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {radius:.3g}"))
+    if _simulates(system) and radius:
+        angles = np.linspace(0.0, 2 * np.pi, STABILITY_STARTS, endpoint=False)
+        starts = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        paths = rollout(true_closed_loop(system, inputs.model64), starts, STABILITY_SECONDS, dt=0.01).x
+        for j in range(paths.shape[1]):
+            ax.plot(paths[:, j, 0], paths[:, j, 1], color="black", lw=0.8, zorder=4)
+        handles.append(Line2D([], [], color="black", lw=0.8,
+                              label=f"true trajectories from the ball's circle ({STABILITY_SECONDS:g} s, simulated)"))
+    ax.plot([centre[0]], [centre[1]], marker="x", color=FAIL, markersize=8, mew=1.6, zorder=6)
+    handles.append(Line2D([], [], ls="none", marker="x", color=FAIL, label="x_e, the proven equilibrium"))
+    ax.plot([0.0], [0.0], marker="+", color="black", markersize=8, zorder=6)
+    ax.set_xlim(-reach, reach)
+    ax.set_ylim(-reach, reach)
+    ax.set_aspect("equal", adjustable="box")
+    x_label, y_label = _labels(system)
+    ax.set_xlabel(x_label)
+    ax.set_ylabel(y_label)
+    ax.set_title("Near the origin: equilibrium x_e and certified ellipsoid E", fontsize=10)
+    figure.legend(handles=handles, loc="outside lower center", ncols=1, fontsize=7.5, frameon=False)
+    return figure
+
+
 def _shown(label: str, drawn: int, total: Any) -> str:
     total = int(total) if isinstance(total, (int, float)) else drawn
     return f"{label}: {total} cell{'' if total == 1 else 's'}" + (f" ({drawn} drawn)" if drawn < total else "")

@@ -26,7 +26,7 @@ from markupsafe import Markup
 from coils.errors import InputError
 from coils.files import file_sha256, guard_output, has_mark, write_text_atomic
 from verify import checks as registry
-from verify.certificate import Certificate, Check, full, percent, show
+from verify.certificate import Certificate, Check, full, percent, sentence, show
 
 TEMPLATES = Path(__file__).with_name("templates")
 REPORT_MARK = '<meta name="generator" content="coils-verify report">'
@@ -129,6 +129,15 @@ def _check_view(certificate: Certificate, check: Check, document: Mapping[str, A
     }
 
 
+def claim_view(certificate: Certificate) -> dict[str, Any]:
+    """The stability claim as the report's headline and the index's first column show it."""
+    claim = certificate.claim
+    return {"level": claim.level.value, "headline": claim.level.headline, "statement": sentence(claim.statement),
+            "checks": list(claim.checks), "area": percent(claim.area_fraction),
+            "area_lower": percent(claim.area_fraction_lower), "radius": show(claim.radius),
+            "under_assumptions": claim.under_assumptions, "limit": claim.limit}
+
+
 def report_context(certificate: Certificate, figures: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Everything the report template shows, derived from the certificate alone (plus figures)."""
     verdict = certificate.verdict.value
@@ -141,6 +150,7 @@ def report_context(certificate: Certificate, figures: Mapping[str, str] | None =
               for n, lo, hi in zip(names, system.get("x_lb", []), system.get("x_ub", []))]
     model = certificate.model
     return {
+        "claim": claim_view(certificate),
         "verdict": verdict, "verdict_word": STATUS_WORDS[verdict], "verdict_meaning": VERDICT_MEANING[verdict],
         "exit_code": int(certificate.exit_code()), "exit_code_accepting": int(certificate.exit_code(True)),
         "required": list(certificate.required),
@@ -220,7 +230,8 @@ def index_row(name: str, certificate: Certificate, report: str, certificate_file
     cells = {column.key: cell(check, column) for table in ("systems", "refinement") for check, column in _columns(table)}
     cells["residual_max"] = {"value": show(closed_loop.get("residual", {}).get("max")) if closed_loop else "n/a",
                              "kind": KIND_LABELS["estimate"] if closed_loop else ""}
-    return {"name": name, "verdict": certificate.verdict.value, "verdict_word": STATUS_WORDS[certificate.verdict.value],
+    return {"name": name, "claim": claim_view(certificate), "verdict": certificate.verdict.value,
+            "verdict_word": STATUS_WORDS[certificate.verdict.value],
             "statuses": [(n, c.status.value) for n, c in certificate.checks.items()], "report": report,
             "certificate_file": certificate_file, "formula": certificate.system.get("formula", ""), "cells": cells,
             "samples": show(certificate.dataset.get("n")), "sha256": str(certificate.model.get("sha256") or "")[:12]}

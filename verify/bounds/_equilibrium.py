@@ -1,0 +1,368 @@
+"""The true closed loop's equilibrium and its local exponential stability, proven in interval
+arithmetic (the ``stability`` check).
+
+Write ``F(x) = f(x, u*(x))`` for the true closed loop and ``J`` for interval enclosures of its
+Jacobian over boxes (first-order jets of F; where F has kinks, of its Clarke generalised
+Jacobian, for which the mean-value inclusion ``F(y) - F(x) in co J([x, y]) (y - x)`` holds:
+Clarke, *Optimization and Nonsmooth Analysis*, Thm. 2.6.5).
+
+**Existence and uniqueness (Krawczyk).** For a box X with midpoint m and a nonsingular float
+matrix Y, the Krawczyk operator ``K(X) = m - Y F(m) + (I - Y J(X)) (X - m)`` contains the image of X
+under ``g(x) = x - Y F(x)``. If ``K(X)`` lies in the interior of X, g maps X into itself, so F has a
+zero in X (Brouwer), and it is the only one (every matrix of ``J(X)`` is then nonsingular; Krawczyk
+1969, Moore 1977; Neumaier, *Interval Methods for Systems of Equations*, Thm. 5.1.8).
+
+**Local exponential stability (Lyapunov's indirect method, made quantitative).** Take
+``W(x) = (x - x_e)^T P (x - x_e)`` with ``P`` positive definite (from the Lyapunov equation of the
+midpoint Jacobian, ``A^T P + P A = -I``, or, for a rounder E, from a robust SDP solved by cvxpy;
+any P serves, since every inequality below is proven for the P used). If for every box of a cover of the ellipsoid ``E = {W <= rho}`` and every matrix
+``A`` of the box's Jacobian enclosure ``P A + A^T P + 2 beta P`` is negative definite, then on E
+``Wdot = (x - x_e)^T (P A_x + A_x^T P) (x - x_e) <= -2 beta W`` with ``A_x`` in the convex hull of
+those enclosures (mean value along the segment from x_e, which lies in E), the condition being
+convex in A. Hence E is invariant, ``W(x(t)) <= e^{-2 beta t} W(x(0))``: x_e is exponentially
+stable, E lies in its region of attraction, and x_e is the only equilibrium in E. The negative
+definiteness is proven by Rump's test (:mod:`verify.arithmetic._psd`) on each vertex matrix of an
+enclosure (two states: the condition is affine in A, so the vertices decide it), or on its
+midpoint with the radius as a norm-bounded perturbation.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+import scipy.linalg
+
+from verify.arithmetic._interval import Interval, Jet, round_down, round_up
+from verify.arithmetic._partition import grid_boxes
+from verify.arithmetic._psd import certify_positive_definite
+
+#: ``closed_loop(lo, hi) -> Jet`` of F over boxes (B, n): values and Jacobians enclosed.
+ClosedLoop = Callable[[np.ndarray, np.ndarray], Jet]
+
+#: Newton steps from the origin toward the float equilibrium (an estimate, then proven).
+NEWTON_STEPS = 30
+#: Half-width of the Krawczyk box, relative to max(1, ||x_e||_inf) (float accuracy of Newton's
+#: point is about 1e-16; the box leaves room for the rounding of F and J).
+KRAWCZYK_RADIUS = 1e-6
+#: Boxes per dimension of the cover of E's bounding box (the Jacobian is enclosed on each).
+COVER_SPLITS = 8
+#: The decay rate proven on E is this fraction of the rate of the linearisation with the P used.
+RATE_FRACTION = 0.1
+#: Halvings of the ellipsoid's level in the search for the largest certified one.
+LEVEL_STEPS = 24
+#: Interval matrices of at most this many entries are tested on their vertex matrices (n <= 2).
+MAX_VERTEX_ENTRIES = 4
+#: Cover of the robust SDP's box (per dimension), its box in excluded radii, and its decay margin.
+ROBUST_SPLITS = 4
+ROBUST_REACH = 2.0
+ROBUST_MARGIN = 0.05
+#: Relative margin kept below 1 in the bounds of E's extent and of P's largest eigenvalue.
+DEFINITE_MARGIN = 1e-3
+
+
+#: Significant digits kept of a proposal (Newton's point, P): solvers and LAPACK round differently
+#: on other CPUs, and the certificate must not depend on it (any proposal is proven as it is).
+PROPOSAL_DIGITS = {"point": 12, "matrix": 6}
+
+
+def quantized(values: np.ndarray, digits: int) -> np.ndarray:
+    """``values`` rounded to ``digits`` significant digits (a matrix stays exactly symmetric)."""
+    rounded = np.array([float(f"{v:.{digits - 1}e}") for v in np.ravel(values)]).reshape(np.shape(values))
+    return 0.5 * (rounded + rounded.T) if rounded.ndim == 2 else rounded
+
+
+def jacobian_at(closed_loop: ClosedLoop, point: np.ndarray) -> np.ndarray:
+    """Float midpoint of the Jacobian enclosure at a point (an estimate)."""
+    point = np.asarray(point, dtype=np.float64)[None]
+    return closed_loop(point, point).grad.mid[0]
+
+
+def newton_point(closed_loop: ClosedLoop, start: np.ndarray, steps: int = NEWTON_STEPS) -> np.ndarray | None:
+    """Newton's iteration on F from ``start`` in float64 (an estimate of the equilibrium; None
+    where the Jacobian is singular or the iteration does not settle)."""
+    x = np.asarray(start, dtype=np.float64).copy()
+    for _ in range(steps):
+        point = x[None]
+        jet = closed_loop(point, point)
+        try:
+            step = np.linalg.solve(jet.grad.mid[0], jet.val.mid[0])
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(step)):
+            return None
+        x = x - step
+        if np.max(np.abs(step)) <= 1e-15 * max(1.0, float(np.max(np.abs(x)))):
+            break
+    return quantized(x, PROPOSAL_DIGITS["point"]) if np.all(np.isfinite(x)) else None
+
+
+@dataclass(frozen=True)
+class EquilibriumBox:
+    """The outcome of the Krawczyk test on the box ``[lo, hi]``.
+
+    ``proven``: F has exactly one zero in the box. ``contraction`` is max over coordinates of
+    the half-width of K(X) over that of X (below 1 where proven; an exact ratio of bounds).
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    proven: bool
+    contraction: float
+
+    @property
+    def width(self) -> float:
+        """Upper bound of the box's largest side."""
+        return float(np.max(round_up(self.hi - self.lo)))
+
+    @property
+    def norm_upper(self) -> float:
+        """Upper bound of ||x|| over the box (so of ||x_e||)."""
+        far = np.maximum(np.abs(self.lo), np.abs(self.hi))
+        return float(round_up(math.sqrt(float(round_up(np.sum(far * far) * (1 + 4e-16))))))
+
+
+def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> EquilibriumBox:
+    """The Krawczyk test of the box ``centre +- radius`` (module docstring)."""
+    m = np.asarray(centre, dtype=np.float64)
+    lo, hi = round_down(m - radius), round_up(m + radius)
+    n = len(m)
+    jacobian = closed_loop(lo[None], hi[None]).grad[0]  # (n, n): J[i, k] = dF_i / dx_k over X
+    try:
+        y = np.linalg.inv(jacobian.mid)
+    except np.linalg.LinAlgError:
+        return EquilibriumBox(lo, hi, False, math.inf)
+    value = closed_loop(m[None], m[None]).val  # (1, n): F(m) enclosed
+    y_value = value.matmul_point(y)[0]  # Y F(m)
+    y_jacobian = jacobian.moveaxis(0, 1).matmul_point(y).moveaxis(0, 1)  # (J^T Y^T)^T = Y J
+    slope = -y_jacobian + np.eye(n)  # I - Y J(X)
+    offset = Interval(lo, hi) - m  # X - m, rounded outward
+    image = (slope * offset[None, :]).sum(axis=1)
+    k = -y_value + m + image
+    proven = bool(np.all(k.lo > lo) & np.all(k.hi < hi))
+    contraction = float(np.max(np.maximum(m - k.lo, k.hi - m) / np.maximum(hi - m, m - lo)))
+    return EquilibriumBox(lo, hi, proven, contraction)
+
+
+def lyapunov_matrix(jacobian: np.ndarray) -> np.ndarray | None:
+    """P solving ``A^T P + P A = -I`` for the float matrix A (scipy), exactly symmetric; None
+    where scipy finds no solution."""
+    try:
+        with warnings.catch_warnings():  # a singular or unstable A: the P found is refused by the proof
+            warnings.simplefilter("ignore", RuntimeWarning)
+            p = scipy.linalg.solve_continuous_lyapunov(jacobian.T, -np.eye(len(jacobian)))
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    p = 0.5 * (p + p.T)
+    return p if np.all(np.isfinite(p)) else None
+
+
+def _definite(matrix: np.ndarray, diagonal_error: np.ndarray | None = None) -> bool:
+    """Proof that an exactly symmetric float matrix (whose true value differs from it by at most
+    ``diagonal_error`` on the diagonal) is positive definite (Rump 2006)."""
+    error = None if diagonal_error is None else np.diag(diagonal_error)
+    return certify_positive_definite(matrix, error).is_definite
+
+
+def _shifted(p: np.ndarray, index: int | None, amount: float) -> tuple[np.ndarray, np.ndarray]:
+    """``P - amount e_i e_i^T`` (``index`` None: ``amount I - P``) in float and a bound of the
+    rounding on its diagonal."""
+    n = len(p)
+    shift = np.zeros(n)
+    if index is None:
+        shift[:] = amount
+        matrix = shift * np.eye(n) - p
+    else:
+        shift[index] = amount
+        matrix = p - np.diag(shift)
+    matrix = 0.5 * (matrix + matrix.T)
+    error = round_up(np.abs(np.diag(matrix)) * 2.0**-52)
+    error[shift == 0] = 0.0
+    return matrix, error
+
+
+@dataclass(frozen=True)
+class QuadraticLyapunov:
+    """``W(x) = (x - x_e)^T P (x - x_e)`` with P proven positive definite.
+
+    ``extent_unit[i]`` is an upper bound of ``|x_i - x_e,i|`` on ``{W <= 1}`` (so of
+    ``sqrt(rho) extent_unit[i]`` on ``{W <= rho}``); ``lambda_max`` an upper bound of P's largest
+    eigenvalue; ``rate`` the decay rate of the linearisation (an estimate, ``1 / lambda_max(P)``
+    for ``A^T P + P A = -I``).
+    """
+
+    p: np.ndarray
+    extent_unit: np.ndarray
+    lambda_max: float
+
+    @classmethod
+    def prove(cls, p: np.ndarray) -> "QuadraticLyapunov | None":
+        """The bounds above, each proven by a definiteness test (None where one fails)."""
+        if not _definite(p):
+            return None
+        n = len(p)
+        inverse_diag = np.diag(np.linalg.inv(p))
+        extent = np.empty(n)
+        for i in range(n):  # x^T P x >= s x_i^2 when P - s e_i e_i^T is PSD, so |x_i| <= 1 / sqrt(s)
+            s = float(round_down(1.0 / (inverse_diag[i] * (1.0 + DEFINITE_MARGIN))))
+            matrix, error = _shifted(p, i, s)
+            if not (s > 0 and _definite(matrix, error)):
+                return None
+            extent[i] = float(round_up(math.sqrt(float(round_up(1.0 / s)))) * (1 + 4e-16))
+        top = float(round_up(np.linalg.eigvalsh(p).max() * (1.0 + DEFINITE_MARGIN)))
+        matrix, error = _shifted(p, None, top)
+        if not _definite(matrix, error):
+            return None
+        return cls(p, extent, top)
+
+    def ball_radius(self, rho: float, centre_norm: float) -> float:
+        """A radius R (rounded down) with the ball ||x|| <= R inside ``{W <= rho}``: for x in the
+        ball, ``W <= lambda_max (R + ||x_e||)^2``."""
+        radius = float(round_down(round_down(math.sqrt(float(round_down(rho / self.lambda_max)))) - centre_norm))
+        radius *= 1.0 - 1e-12
+        # check the inequality it rests on in outward-rounded arithmetic
+        reach = round_up(radius + centre_norm)
+        return radius if radius > 0 and float(round_up(self.lambda_max * round_up(reach * reach))) <= rho else 0.0
+
+
+def _vertex_matrices(jacobian: Interval) -> Interval:
+    """The interval matrices (B, n, n) as their 2^(n^2) vertex matrices each (thin intervals),
+    where ``n^2 <= MAX_VERTEX_ENTRIES``; else unchanged. The condition tested on them is affine
+    in A, so it holds on an interval matrix exactly when it holds on its vertices."""
+    b, n, _ = jacobian.shape
+    if n * n > MAX_VERTEX_ENTRIES:
+        return jacobian
+    picks = (np.arange(2 ** (n * n))[:, None] >> np.arange(n * n)) & 1  # (V, n^2)
+    picks = picks.reshape(-1, 1, n, n).astype(bool)
+    vertices = np.where(picks, jacobian.hi[None], jacobian.lo[None]).reshape(-1, n, n)
+    return Interval(vertices)
+
+
+def _bounding_cover(lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float, splits: int):
+    half = round_up(math.sqrt(rho) * lyapunov.extent_unit * (1 + 4e-16))
+    return grid_boxes(round_down(box.lo - half), round_up(box.hi + half), splits)
+
+
+def decrease_proven(closed_loop: ClosedLoop, lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float,
+                    beta: float, splits: int = COVER_SPLITS) -> bool:
+    """Whether ``P A + A^T P + 2 beta P`` is proven negative definite for every A in the Jacobian
+    enclosure of every box of a ``splits^n`` cover of ``{W <= rho}``'s bounding box (module
+    docstring): on each vertex matrix of the enclosures (small n), or on the enclosure with its
+    radius as a norm-bounded perturbation (Rump's test with an error bound)."""
+    lo, hi = _bounding_cover(lyapunov, box, rho, splits)
+    try:
+        jacobian = _vertex_matrices(closed_loop(lo, hi).grad)  # (B', n, n)
+    except (ArithmeticError, ValueError):  # an enclosure meets a pole of f: nothing proven there
+        return False
+    p = lyapunov.p
+    # J^T P per matrix: (B', k, i) x P[i, j]; M = -(J^T P + P J) - 2 beta P must be positive definite
+    jt_p = jacobian.moveaxis(1, 2).matmul_point(p.T)
+    negated = -(jt_p + jt_p.moveaxis(1, 2)) - (Interval(p) * (2.0 * beta))[None]
+    for lo_b, hi_b in zip(negated.lo, negated.hi):
+        centre = 0.5 * (0.5 * (lo_b + hi_b) + 0.5 * (lo_b + hi_b).T)
+        if not np.all(np.isfinite(centre)):
+            return False
+        error = np.maximum(round_up(hi_b - centre), round_up(centre - lo_b))
+        if not certify_positive_definite(centre, error).is_definite:
+            return False
+    return True
+
+
+def robust_lyapunov_matrix(closed_loop: ClosedLoop, box: EquilibriumBox, half_width: float,
+                           splits: int = ROBUST_SPLITS) -> np.ndarray | None:
+    """A proposal of P for a rounder E (a solver's output, proven afterwards like any P): the
+    SDP ``min kappa`` s.t. ``I <= P <= kappa I`` and ``P A + A^T P <= -ROBUST_MARGIN P`` for the
+    vertex matrices (small n; else the midpoints) of the Jacobian enclosures on a ``splits^n``
+    cover of ``x_e +- half_width`` (cvxpy with Clarabel; None where it finds no solution)."""
+    import cvxpy as cp
+
+    lo, hi = grid_boxes(round_down(box.lo - half_width), round_up(box.hi + half_width), splits)
+    try:
+        jacobian = closed_loop(lo, hi).grad
+    except (ArithmeticError, ValueError):
+        return None
+    matrices = _vertex_matrices(jacobian).mid if len(box.lo) ** 2 <= MAX_VERTEX_ENTRIES else jacobian.mid
+    n = len(box.lo)
+    p, kappa = cp.Variable((n, n), symmetric=True), cp.Variable()
+    constraints = [p >> np.eye(n), p << kappa * np.eye(n)]
+    constraints += [p @ a + a.T @ p << -ROBUST_MARGIN * p for a in matrices]
+    problem = cp.Problem(cp.Minimize(kappa), constraints)
+    try:
+        problem.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError:
+        return None
+    if problem.status != cp.OPTIMAL or p.value is None:
+        return None
+    found = 0.5 * (p.value + p.value.T)
+    return found if np.all(np.isfinite(found)) else None
+
+
+@dataclass(frozen=True)
+class CertifiedEllipsoid:
+    """``E = {W <= rho}`` on which ``Wdot <= -2 beta W`` is proven (only built when proven);
+    ``ball_radius`` is a radius of a ball around the origin proven inside E; ``method`` says
+    where P came from."""
+
+    lyapunov: QuadraticLyapunov
+    rho: float
+    beta: float
+    ball_radius: float
+    method: str = ""
+
+    @property
+    def extent(self) -> np.ndarray:
+        """Upper bounds of ``|x_i - x_e,i|`` on E."""
+        return np.asarray(round_up(math.sqrt(self.rho) * self.lyapunov.extent_unit * (1 + 4e-16)))
+
+
+def largest_ellipsoid(closed_loop: ClosedLoop, lyapunov: QuadraticLyapunov, box: EquilibriumBox,
+                      x_lb: np.ndarray, x_ub: np.ndarray, steps: int = LEVEL_STEPS) -> CertifiedEllipsoid | None:
+    """The largest level rho found (from the largest E whose bounding box lies in X, quartering,
+    then bisecting in log scale) at which :func:`decrease_proven` holds with
+    ``beta = RATE_FRACTION / (2 lambda_max(P))``."""
+    beta = RATE_FRACTION / (2.0 * lyapunov.lambda_max)
+    room = np.minimum(round_down(box.lo - np.asarray(x_lb, float)), round_down(np.asarray(x_ub, float) - box.hi))
+    if not np.all(room > 0):
+        return None
+    proven, rejected = None, None
+    rho = float(np.min(room / lyapunov.extent_unit)) ** 2 * (1.0 - 1e-6)
+    for _ in range(steps):
+        if decrease_proven(closed_loop, lyapunov, box, rho, beta):
+            proven = rho
+            if rejected is None:
+                break
+        else:
+            rejected = rho
+        rho = math.sqrt(proven * rejected) if proven is not None else rho / 4.0
+        if proven is not None and rejected / proven < 1.05:
+            break
+    if proven is None:
+        return None
+    return CertifiedEllipsoid(lyapunov, proven, beta, lyapunov.ball_radius(proven, box.norm_upper))
+
+
+LYAPUNOV_METHOD = "P from A^T P + P A = -I at the Jacobian's midpoint (scipy)"
+ROBUST_METHOD = (f"P from an SDP over the Jacobian enclosures of x_e +- {ROBUST_REACH:g} x the excluded radius "
+                 "(cvxpy, Clarabel; a proposal, proven like any P)")
+
+
+def stable_ellipsoid(closed_loop: ClosedLoop, box: EquilibriumBox, x_lb: np.ndarray, x_ub: np.ndarray,
+                     wanted_radius: float) -> CertifiedEllipsoid | None:
+    """The certified ellipsoid whose ball around the origin is largest, from P of the Lyapunov
+    equation at the equilibrium, then (where that ball is smaller than ``wanted_radius``) from the
+    robust SDP; None where neither P gives one."""
+    proposals = ((LYAPUNOV_METHOD, lambda: lyapunov_matrix(jacobian_at(closed_loop, 0.5 * (box.lo + box.hi)))),
+                 (ROBUST_METHOD, lambda: robust_lyapunov_matrix(closed_loop, box, ROBUST_REACH * wanted_radius)))
+    best = None
+    for method, propose in proposals:
+        p = propose()
+        p = None if p is None else quantized(p, PROPOSAL_DIGITS["matrix"])
+        lyapunov = QuadraticLyapunov.prove(p) if p is not None else None
+        found = largest_ellipsoid(closed_loop, lyapunov, box, x_lb, x_ub) if lyapunov is not None else None
+        if found is not None and (best is None or found.ball_radius > best.ball_radius):
+            best = replace(found, method=method)
+        if best is not None and best.ball_radius >= wanted_radius:
+            break
+    return best

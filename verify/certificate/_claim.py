@@ -1,0 +1,129 @@
+"""The stability claim: the strongest statement about the true closed loop that the checks prove.
+
+A ladder, from the top:
+
+* ``asymptotic``: a region check certified Omega_c = {V <= c} (every true trajectory starting in
+  it stays in it and reaches the excluded ball), and a check registered as converging from it
+  proved, on the same ball, a unique, locally exponentially stable equilibrium x_e whose
+  invariant ellipsoid the trajectories reach: every true trajectory starting in Omega_c converges
+  to x_e, and Omega_c lies in x_e's region of attraction.
+* ``practical``: Omega_c is invariant and every true trajectory starting in it reaches the ball
+  of radius r; nothing is claimed about convergence inside that ball.
+* ``none``: no region is certified.
+
+The claim is derived from the checks, like the verdict, and written into the certificate; a
+certificate whose recorded claim is not the one its checks give is refused on reading.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+from verify.certificate._numbers import json_safe, percent
+from verify.certificate._result import Check, Verdict
+
+
+class ClaimLevel(str, enum.Enum):
+    """The rungs of the ladder, strongest first."""
+
+    ASYMPTOTIC = "asymptotic"
+    PRACTICAL = "practical"
+    NONE = "none"
+
+    def __str__(self) -> str:
+        return self.value
+
+    @property
+    def rank(self) -> int:
+        return {ClaimLevel.NONE: 0, ClaimLevel.PRACTICAL: 1, ClaimLevel.ASYMPTOTIC: 2}[self]
+
+    @property
+    def headline(self) -> str:
+        return {ClaimLevel.ASYMPTOTIC: "asymptotically stable", ClaimLevel.PRACTICAL: "practically stable",
+                ClaimLevel.NONE: "not certified"}[self]
+
+
+PASSED = (Verdict.PASS, Verdict.PASS_UNDER_ASSUMPTIONS)
+
+
+@dataclass(frozen=True)
+class StabilityClaim:
+    """What is proven about the true closed loop's stability, and on which checks it rests.
+
+    ``area_fraction`` is the share of X in Omega_c (an estimate: grid points of a sublevel set
+    that is itself proven), ``area_fraction_lower`` a lower bound of it; ``radius`` the radius
+    of the ball reached (practical claims); ``limit`` says why the claim is not one rung higher.
+    """
+
+    level: ClaimLevel
+    statement: str
+    checks: tuple[str, ...] = ()
+    area_fraction: float | None = None
+    area_fraction_lower: float | None = None
+    radius: float | None = None
+    under_assumptions: bool = False
+    limit: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return json_safe({"level": self.level.value, "statement": self.statement, "checks": list(self.checks),
+                          "area_fraction": self.area_fraction, "area_fraction_lower": self.area_fraction_lower,
+                          "radius": self.radius, "under_assumptions": self.under_assumptions, "limit": self.limit})
+
+    def meets(self, required: ClaimLevel | str) -> bool:
+        """Whether this claim is at least ``required`` (and not only under assumptions)."""
+        return self.level.rank >= ClaimLevel(required).rank and not self.under_assumptions
+
+    @property
+    def line(self) -> str:
+        """One line for a terminal: the rung, the share of X, what it rests on."""
+        if self.level == ClaimLevel.NONE:
+            return f"NOT CERTIFIED: {self.limit}"
+        assumed = " (under stated assumptions)" if self.under_assumptions else ""
+        return (f"{self.level.headline.upper()}{assumed} on {percent(self.area_fraction)} of X "
+                f"(at least {percent(self.area_fraction_lower)}), by {' + '.join(self.checks)}: {self.statement}")
+
+
+def _value(check: Check, name: str) -> float | None:
+    term = check.terms.get(name)
+    return None if term is None else term.value
+
+
+def stability_claim(checks: Mapping[str, Check]) -> StabilityClaim:
+    """The strongest claim ``checks`` prove (module docstring)."""
+    import verify.checks as registry  # registers the bundled checks (imported here: it imports this package)
+
+    regions = [d for d in registry.region_checks() if d.name in checks]
+    passed = [d for d in regions if checks[d.name].status in PASSED]
+    if not passed:
+        why = "; ".join(f"{d.name}: {checks[d.name].summary}" for d in regions) or "no region check was run"
+        return StabilityClaim(ClaimLevel.NONE, "nothing is proven about the true closed loop's stability", limit=why)
+
+    def strength(d):
+        area = _value(checks[d.name], d.region.area_lower_term)
+        return (checks[d.name].status == Verdict.PASS, area if area is not None else -1.0)
+
+    best = max(passed, key=strength)
+    region = checks[best.name]
+    radius = _value(region, best.region.radius_term)
+    area, lower = _value(region, best.region.area_term), _value(region, best.region.area_lower_term)
+    practical = str(region.details.get("claim") or region.summary).rstrip(".")
+    assumed = region.status == Verdict.PASS_UNDER_ASSUMPTIONS
+    limit = f"no check proves convergence from the {best.name} check's ball"
+    for upgrade in (d for d in registry.registered() if d.converges_from == best.name):
+        found = checks.get(upgrade.name)
+        if found is None:
+            limit = f"the {upgrade.name} check was not run"
+        elif found.status not in PASSED:
+            limit = f"{upgrade.name}: {found.summary}"
+        elif _value(found, best.region.radius_term) != radius:
+            limit = f"the {upgrade.name} check proves convergence from another ball than the {best.name} check's"
+        else:
+            norm = _value(found, "equilibrium_norm")
+            statement = (f"every true trajectory starting in {{V <= {_value(region, best.region.level_term):.4g}}} "
+                         f"(component of the origin) stays in it and converges exponentially to the true closed "
+                         f"loop's equilibrium x_e (||x_e|| <= {norm:.3g}), which is unique nearby and locally "
+                         "exponentially stable: this set lies in its region of attraction")
+            return StabilityClaim(ClaimLevel.ASYMPTOTIC, statement, (best.name, upgrade.name), area, lower, None,
+                                  assumed or found.status == Verdict.PASS_UNDER_ASSUMPTIONS, "")
+    return StabilityClaim(ClaimLevel.PRACTICAL, practical, (best.name,), area, lower, radius, assumed, limit)

@@ -1,0 +1,197 @@
+"""The ``stability`` check: the true closed loop's equilibrium, proven to exist and to be unique
+near the origin, its local exponential stability, and the link to the grid check's ball.
+
+The grid check proves practical stability: every true trajectory starting in its certified set
+Omega_c reaches the excluded ball B. This check proves, for the true closed loop
+``F(x) = f(x, u*(x))`` (:mod:`verify.bounds._equilibrium`):
+
+1. exactly one equilibrium x_e in a small box (Krawczyk), and the learned closed loop's
+   equilibrium at the origin (by construction; its enclosure checked);
+2. an ellipsoid ``E = {(x - x_e)^T P (x - x_e) <= rho}`` that is invariant and on which every
+   trajectory converges to x_e exponentially (a quadratic Lyapunov function of the Jacobian);
+3. a ball ``||x|| <= r'`` inside E; where ``r'`` is smaller than B's radius, the true ``Vdot < 0`` on
+   the shell between the two balls (cells in interval arithmetic), so that trajectories of
+   Omega_c reach the smaller ball too.
+
+With the grid check passed on the same ball, every true trajectory starting in Omega_c then
+converges exponentially to x_e, which is locally exponentially stable: Omega_c lies in its
+region of attraction (the stability claim, :mod:`verify.certificate._claim`).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from coils.model import CoILSModel
+from coils.systems import System
+from verify.arithmetic._extract import ModelSpec
+from verify.arithmetic._interval import Jet
+from verify.bounds import _enclosures as enc
+from verify.bounds._cells import shell_cells
+from verify.bounds._equilibrium import (COVER_SPLITS, KRAWCZYK_RADIUS, RATE_FRACTION, jacobian_at, krawczyk,
+                                        newton_point, stable_ellipsoid)
+from verify.certificate._result import Check, Term
+from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, register
+from verify.checks._regions import ball_outside_x, excluded_term
+
+NAME = "stability"
+TITLE = "Equilibrium and local exponential stability of the true closed loop"
+TERMS = {
+    "equilibrium_norm": "‖x_e‖ of the true closed loop's equilibrium",
+    "equilibrium_box_width": "side of the box proven to hold exactly one equilibrium",
+    "krawczyk_contraction": "half-width of K(X) / half-width of X (below 1: proven)",
+    "learned_equilibrium_residual": "‖f*(0, u*(0))‖∞ of the learned closed loop",
+    "spectral_abscissa": "largest real part of the Jacobian's eigenvalues at x_e",
+    "decay_rate": "rate β: W(x(t)) ≤ e^(−2βt) W(x(0)) on E",
+    "ellipsoid_level": "level ρ of E = {(x − x_e)ᵀ P (x − x_e) ≤ ρ}",
+    "ellipsoid_extent": "largest |x_i − x_e,i| on E",
+    "ellipsoid_ball_radius": "radius of a ball around the origin inside E",
+    "excluded_radius": "radius of the excluded ball of the grid check",
+    "driven_radius": "radius of the ball inside E that trajectories of the grid's set reach",
+}
+
+
+def closed_loop_jets(spec: ModelSpec, system: System):
+    """``closed_loop(lo, hi) -> Jet`` of the true ``F(x) = f(x, u*(x))`` over boxes (first order:
+    values and Jacobians enclosed)."""
+
+    def closed_loop(lo: np.ndarray, hi: np.ndarray) -> Jet:
+        x = Jet.variables(lo, hi, 1)
+        return enc.true_dynamics(system, x, enc.controller(spec, x))
+
+    return closed_loop
+
+
+def learned_residual(spec: ModelSpec) -> float:
+    """Upper bound of ``||f*(0, u*(0))||_inf``: 0 exactly by construction (f_hat's offset, and
+    ``gradV(0) = 0``), enclosed in interval arithmetic as a check."""
+    value = enc.projected(spec, enc.point_jet(np.zeros((1, spec.state_dim)), order=2)).val
+    if not np.all(value.contains(0.0)):
+        return float("inf")  # the construction is broken: the check fails
+    return float(np.max(value.mag()))
+
+
+def _fail(status: str, summary: str, terms: dict, details: dict, start: float) -> Check:
+    return Check(NAME, status, terms, summary, details, time.perf_counter() - start)
+
+
+def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, deadline=None,
+                    stage=lambda name: None) -> Check:
+    start = time.perf_counter()
+    excluded = settings.excluded_fraction * system.half_width
+    refused = ball_outside_x(NAME, system, settings, start)
+    if refused is not None:
+        return refused
+    terms = {"excluded_radius": excluded_term(settings, excluded)}
+    if system.rhs is None or not spec.continuous_controller:
+        why = ("the system has no component form, so f has no sound bounds" if system.rhs is None
+               else "the bang-bang controller is discontinuous")
+        return _fail("inconclusive", f"not sound here: {why}", terms, {}, start)
+    closed_loop = closed_loop_jets(spec, system)
+    residual = learned_residual(spec)
+    terms["learned_equilibrium_residual"] = Term(residual, "upper_bound",
+                                                 "interval enclosure of f*(0, u*(0)), which is 0 by construction")
+    if not np.isfinite(residual):
+        return _fail("fail", "BUG: the enclosure of f*(0, u*(0)) excludes 0, which the construction guarantees",
+                     terms, {}, start)
+
+    stage("stability: equilibrium")
+    guess = newton_point(closed_loop, np.zeros(spec.state_dim))
+    if guess is None:
+        return _fail("fail", "no equilibrium of the true closed loop found near the origin (Newton's iteration "
+                     "from the origin did not settle)", terms, {}, start)
+    radius = KRAWCZYK_RADIUS * max(1.0, float(np.max(np.abs(guess))))
+    box = krawczyk(closed_loop, guess, radius)
+    terms["krawczyk_contraction"] = Term(box.contraction, "upper_bound",
+                                         "Krawczyk operator K(X) = m − Y F(m) + (I − Y J(X))(X − m) in interval "
+                                         "arithmetic, Y the inverse of J's midpoint")
+    details = {"equilibrium_box": {"lo": box.lo.tolist(), "hi": box.hi.tolist()},
+               "equilibrium_estimate": guess.tolist()}
+    if not box.proven:
+        return _fail("fail", f"no equilibrium proven: the Krawczyk operator does not map the box around Newton's "
+                     f"point {np.round(guess, 6).tolist()} into itself (contraction {box.contraction:.3g}, must be < 1)",
+                     terms, details, start)
+    terms["equilibrium_norm"] = Term(box.norm_upper, "upper_bound", "largest ||x|| over the Krawczyk box")
+    terms["equilibrium_box_width"] = Term(box.width, "exact",
+                                          f"box of half-width {KRAWCZYK_RADIUS:g} x max(1, ||x_e||_inf) around Newton's "
+                                          "point, proven to hold exactly one zero of f(x, u*(x)) (Krawczyk)")
+
+    stage("stability: ellipsoid")
+    jacobian = jacobian_at(closed_loop, guess)
+    terms["spectral_abscissa"] = Term(float(np.max(np.linalg.eigvals(jacobian).real)), "estimate",
+                                      "eigenvalues of the float Jacobian at Newton's point")
+    ellipsoid = stable_ellipsoid(closed_loop, box, system.x_lb, system.x_ub, excluded)
+    if ellipsoid is None:
+        return _fail("fail", "x_e is not proven exponentially stable: no positive definite P gives an ellipsoid "
+                     "around it on which (x - x_e)^T P (x - x_e) is proven to decrease (largest real part of the "
+                     f"Jacobian's eigenvalues {terms['spectral_abscissa'].value:.3g})", terms, details, start)
+    details["lyapunov_matrix"] = ellipsoid.lyapunov.p.tolist()
+    method = (f"{ellipsoid.method}; P A + A^T P + 2 beta P proven negative definite (Rump) for every A in the "
+              f"Jacobian enclosures of a {COVER_SPLITS}^n cover of E's bounding box")
+    terms["decay_rate"] = Term(ellipsoid.beta, "lower_bound",
+                               f"{RATE_FRACTION:g} x the linearisation's rate 1 / (2 lambda_max(P)); {method}")
+    terms["ellipsoid_level"] = Term(ellipsoid.rho, "exact", f"largest level found at which {method}")
+    terms["ellipsoid_extent"] = Term(float(np.max(ellipsoid.extent)), "upper_bound",
+                                     "sqrt(rho / s_i), P - s_i e_i e_i^T proven positive definite")
+    terms["ellipsoid_ball_radius"] = Term(ellipsoid.ball_radius, "lower_bound",
+                                          "sqrt(rho / lambda_max(P)) - ||x_e||, lambda_max(P) bounded by a "
+                                          "definiteness proof")
+    details["ellipsoid_extent"] = ellipsoid.extent.tolist()
+    stated = (f"the true closed loop has exactly one equilibrium x_e with ||x_e|| <= {box.norm_upper:.3g} in a box "
+              f"of side {box.width:.2g}, and it is locally exponentially stable: the ellipsoid E = "
+              f"{{(x - x_e)^T P (x - x_e) <= {ellipsoid.rho:.4g}}} (|x_i - x_e,i| <= {np.max(ellipsoid.extent):.3g}) "
+              f"is invariant and W(x(t)) <= e^(-{2 * ellipsoid.beta:.3g} t) W(x(0)) on it")
+    if ellipsoid.ball_radius >= excluded:
+        terms["driven_radius"] = Term(excluded, "exact", "the excluded ball lies inside E")
+        details["claim"] = f"{stated}; E contains the excluded ball ||x|| <= {excluded:.3g}"
+        return Check(NAME, "pass", terms, details["claim"], details, time.perf_counter() - start)
+
+    stage("stability: shell")
+    inner = ellipsoid.ball_radius
+    shell = shell_cells(spec, system, inner, excluded, deadline=deadline)
+    details["shell_cells"] = {**shell.state_counts, "evaluated": shell.cells_evaluated}
+    shortfall = (f"the largest ball proven inside E has radius {inner:.3g} < {excluded:.3g} (the excluded ball)")
+    if shell.proven:
+        terms["driven_radius"] = Term(inner, "exact", "the ball inside E; Vdot < 0 proven on the shell up to the "
+                                      "excluded ball (interval jets of the true closed loop on cells)")
+        details["claim"] = (f"{stated}; it contains the ball ||x|| <= {inner:.3g}, and the true Vdot < 0 on the shell "
+                            f"{inner:.3g} <= ||x|| <= {excluded:.3g}")
+        return Check(NAME, "pass", terms, details["claim"], details, time.perf_counter() - start)
+    if shell.state_counts["fail"]:
+        return _fail("fail", f"{stated}; but {shortfall}, and the decrease of V is refuted on "
+                     f"{shell.state_counts['fail']} cells of the shell between them", terms, details, start)
+    why = ("the time budget was spent" if shell.out_of_time else "the cell budget was spent" if shell.cell_budget_spent
+           else f"it stays unproven on {shell.state_counts['unknown']} of the smallest cells")
+    return _fail("inconclusive" if shell.out_of_time or shell.cell_budget_spent else "fail",
+                 f"{stated}; but {shortfall}, and the decrease of V on the shell between them is not proven: {why}",
+                 terms, details, start)
+
+
+def _claims(certificate, check: Check) -> Claims:
+    if check.status == "pass":
+        return Claims(proven=(f"{TITLE}: {check.summary} (interval Newton and a quadratic Lyapunov function, "
+                              "using the true system's formula).",))
+    return Claims(not_proven=(f"{TITLE}: {check.summary}.",))
+
+
+def _run(context: CheckContext) -> Check:
+    return stability_check(context.model64, context.spec, context.system, context.settings, context.deadline,
+                           context.stage)
+
+
+def _figure(inputs):
+    from verify.report._figures import stability_figure  # only where a report is drawn: no matplotlib in checks
+
+    return stability_figure(inputs, NAME)
+
+
+DEFINITION = register(CheckDefinition(
+    name=NAME, title=TITLE, run=_run, terms=TERMS, claims=_claims, requires_formula=True, claim_basis=True,
+    converges_from="grid", second_process=True,
+    figure=Figure("stability", "Close-up of the origin: green, the ellipsoid E on which the quadratic Lyapunov "
+                  "function is proven to decrease (invariant, inside the region of attraction of x_e); red cross, the "
+                  "true equilibrium x_e proven unique in its box; grey, the grid check's excluded ball, which E must "
+                  "contain; black, true trajectories from the ball's circle (simulated, an estimate).",
+                  "Stability figure not drawn (it needs a two-state system, the model file, and a certified ellipsoid).",
+                  _figure)))
