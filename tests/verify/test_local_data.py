@@ -15,7 +15,8 @@ import coils
 from coils.data import Dataset
 from verify.bounds._data_terms import sample_error_bounds
 from verify.arithmetic._extract import model_spec
-from verify.checks._local_data import SampleErrorBounds, local_data_check, local_enclosure
+from verify.bounds._lipschitz import true_system_lipschitz, xu_box
+from verify.checks._local_data import SampleErrorBounds, local_data_check, local_enclosure, true_lipschitz_on_boxes
 from verify._settings import VerifySettings
 
 #: a wide excluded ball (0.2): there -||x||^2 beats the data's spacing with a 3000-cell budget
@@ -87,3 +88,26 @@ def test_cell_bounds_lie_above_the_true_decrease(make_model):
         u = model.u_star(xt)
         vdot = (model.grad_V(xt) * system.f(xt, u)).sum(-1).numpy().reshape(30, 50)
     assert np.all(vdot.max(1) <= bound.hi[:, 0])
+
+
+def test_local_lipschitz_of_f_bounds_every_jacobian_in_its_box_and_shrinks_near_the_origin():
+    """The bicycle's f (tan, cos, 1 / (1 - d_e)): the per-box bound lies above the Jacobian norm at
+    every sampled point of its box, below the global L_f, and about ten times below it near the
+    origin (where 1 / (1 - d_e)^2 is near 1 instead of 25)."""
+    system = coils.get_system("bicycle")
+    n = system.state_dim
+    bound = true_lipschitz_on_boxes(system)
+    lo, hi = xu_box(system)
+    boxes_lo = np.array([lo, [-0.05, -0.05, -0.05]])
+    boxes_hi = np.array([hi, [0.05, 0.05, 0.05]])
+    bounds = bound(boxes_lo, boxes_hi)
+    global_lf = true_system_lipschitz(system, VerifySettings(max_boxes=800)).bound.value
+    assert bounds[1] < global_lf / 5
+    rng = np.random.default_rng(0)
+    for b in range(2):
+        z = torch.tensor(rng.uniform(boxes_lo[b], boxes_hi[b], (200, n + 1)), requires_grad=True)
+        jac = torch.autograd.functional.jacobian(lambda w: system.f(w[:, :n], w[:, n:]).sum(0), z)  # (n, B, n+1)
+        norms = np.linalg.norm(jac.permute(1, 0, 2).numpy(), ord=2, axis=(1, 2))
+        assert norms.max() <= bounds[b]
+    assert true_lipschitz_on_boxes(coils.System(name="data only", formula="unknown", u_lim=(1.0,),
+                                                torch_f=lambda x, u: -x, x_lb=(-1.0,), x_ub=(1.0,))) is None

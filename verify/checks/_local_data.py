@@ -3,19 +3,22 @@
 Theorem 2's proof is pointwise. For x in a cell C, with z = (x, u*(x)) and a sample
 z_i = (y_i, v_i) with known xdot_i = f(z_i),
 
-    ||f(z) - f*(z)|| <= ||xdot_i - f*(z_i)|| + (L_f + L_f*(H)) ||z - z_i||,
+    ||f(z) - f*(z)|| <= ||xdot_i - f*(z_i)|| + (L_f(H) + L_f*(H)) ||z - z_i||,
 
 where L_f*(H) bounds the Jacobian of f* on a box H containing the segment [z, z_i] (here: the
-hull of the cell's graph box C x u*(C) and the sample). Hence
+hull of the cell's graph box C x u*(C) and the sample), and L_f(H) that of f: the interval
+Jacobian of f's formula on H where there is one (near the origin far below the global bound),
+else the global L_f (stated by the user: an assumption). Hence
 
     Vdot(x) = gradV^T f*(z) + gradV^T (f - f*)(z)
-            <= max_C gradV^T f*(x, u*(x)) + max_C ||gradV|| min_i [e_i + (L_f + L_f*(H_i)) max_z ||z - z_i||],
+            <= max_C gradV^T f*(x, u*(x)) + max_C ||gradV|| min_i [e_i + (L_f(H_i) + L_f*(H_i)) max_z ||z - z_i||],
 
 all terms enclosed rigorously over C (interval jets), the minimum taken over the k samples
 nearest the graph box, each e_i bounded by enclosing f*(z_i) in interval arithmetic. Local
 distances, local Lipschitz bounds and the nearest samples' errors replace the global delta, L
 and e of Theorem 2. The certified region is then built exactly as
-in the ``grid`` check. Only an L_f bound of the true system is needed (no formula of f).
+in the ``grid`` check. Only an L_f bound of the true system is needed (no formula of f); the
+formula, where known, only tightens L_f locally.
 """
 from __future__ import annotations
 
@@ -55,8 +58,25 @@ TERMS = {
 }
 
 
-def local_enclosure(spec: ModelSpec, points: np.ndarray, errors: "SampleErrorBounds", lf: float, k: int):
-    """``(lo, hi) -> (V, upper bound of the true Vdot, None)`` over boxes, from data."""
+def true_lipschitz_on_boxes(system: System):
+    """``(lo, hi) -> L_f`` on each box of (x, u) (B,): the spectral-norm bound of the interval
+    Jacobian of the true f there, from its formula (None where f has none). Near the origin it
+    is far below the global L_f (the bicycle's 1 / (1 - d_e)^2 peaks at the edge of X)."""
+    if system.rhs is None:
+        return None
+    n = system.state_dim
+
+    def bound(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        x, u = enc.split_variables(lo, hi, n, order=1, centred=False)
+        return interval_spectral_norm_bound(enc.true_dynamics(system, x, u).grad)
+
+    return bound
+
+
+def local_enclosure(spec: ModelSpec, points: np.ndarray, errors: "SampleErrorBounds", lf: float, k: int,
+                    local_lf=None):
+    """``(lo, hi) -> (V, upper bound of the true Vdot, None)`` over boxes, from data; ``local_lf``
+    (:func:`true_lipschitz_on_boxes`, or None) bounds L_f on each hull, else the global ``lf``."""
     n = spec.state_dim
     tree = cKDTree(points)
 
@@ -79,9 +99,10 @@ def local_enclosure(spec: ModelSpec, points: np.ndarray, errors: "SampleErrorBou
         hull_hi = np.maximum(box_hi, samples.max(1))
         hx, hu = enc.split_variables(hull_lo, hull_hi, n, order=2)
         lipschitz = interval_spectral_norm_bound(enc.projected(spec, hx, hu).grad)  # L_f* on the hull
+        true_lf = lf if local_lf is None else np.minimum(lf, local_lf(hull_lo, hull_hi))  # L_f there
         far = np.sqrt((np.maximum(np.abs(box_lo[:, None, :] - samples),
                                   np.abs(box_hi[:, None, :] - samples)) ** 2).sum(-1))
-        error_bound = (errors[index] + (lf + lipschitz)[:, None] * far).min(1)
+        error_bound = (errors[index] + round_up(true_lf + lipschitz)[:, None] * far).min(1)
         bound = round_up(model_decrease.val.hi[:, 0] + round_up(grad_norm * round_up(error_bound * (1 + 1e-12))))
         return v2.val, Interval(np.full_like(bound, -np.inf), bound)[:, None], None
 
@@ -131,7 +152,7 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     labels = label_check(system, data.x[inside], data.u[inside], data.xdot[inside])
     errors = SampleErrorBounds(spec, points, data.xdot[inside], labels.mismatch)
     stage("local_data: cells")
-    enclose = local_enclosure(spec, points, errors, lf.value, settings.local_neighbours)
+    enclose = local_enclosure(spec, points, errors, lf.value, settings.local_neighbours, true_lipschitz_on_boxes(system))
     cells = check_cells(spec, system, excluded, target_level=np.inf, initial=settings.local_initial,
                         max_cells=settings.local_max_cells, deadline=deadline, enclosure=enclose,
                         largest_first=True)
