@@ -32,7 +32,7 @@ from verify.bounds._cells import shell_cells
 from verify.bounds._equilibrium import (COVER_SPLITS, KRAWCZYK_RADIUS, RATE_FRACTION, jacobian_at, krawczyk,
                                         newton_point, stable_ellipsoid)
 from verify.certificate._result import Check, Term
-from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, register
+from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, IndexColumn, register
 from verify.checks._regions import ball_outside_x, excluded_term
 
 NAME = "stability"
@@ -194,4 +194,9 @@ DEFINITION = register(CheckDefinition(
                   "true equilibrium x_e proven unique in its box; grey, the grid check's excluded ball, which E must "
                   "contain; black, true trajectories from the ball's circle (simulated, an estimate).",
                   "Stability figure not drawn (it needs a two-state system, the model file, and a certified ellipsoid).",
-                  _figure)))
+                  _figure),
+    index_columns=(
+        IndexColumn("equilibrium", "‖x_e‖", "equilibrium_norm", "‖x_e‖: distance of the true closed loop's proven "
+                    "equilibrium from the origin;"),
+        IndexColumn("ellipsoid_ball", "ball inside E", "ellipsoid_ball_radius", "ball inside E: radius of a ball around "
+                    "the origin inside the certified ellipsoid E (it must contain the excluded ball)."))))
