@@ -63,15 +63,16 @@ ROBUST_MARGIN = 0.05
 DEFINITE_MARGIN = 1e-3
 
 
-#: Significant digits kept of a proposal (Newton's point, P): solvers and LAPACK round differently
-#: on other CPUs, and the certificate must not depend on it (any proposal is proven as it is).
+#: Significant digits kept of a proposal (Newton's point, P, Y, the shifts of the definiteness
+#: tests): solvers and LAPACK round differently on other CPUs, and the certificate must not
+#: depend on it (any proposal is proven as it is).
 PROPOSAL_DIGITS = {"point": 12, "matrix": 6}
 
 
-def quantized(values: np.ndarray, digits: int) -> np.ndarray:
-    """``values`` rounded to ``digits`` significant digits (a matrix stays exactly symmetric)."""
+def quantized(values, digits: int, symmetric: bool = True) -> np.ndarray:
+    """``values`` rounded to ``digits`` significant digits (a symmetric matrix stays exactly so)."""
     rounded = np.array([float(f"{v:.{digits - 1}e}") for v in np.ravel(values)]).reshape(np.shape(values))
-    return 0.5 * (rounded + rounded.T) if rounded.ndim == 2 else rounded
+    return 0.5 * (rounded + rounded.T) if symmetric and rounded.ndim == 2 else rounded
 
 
 def jacobian_at(closed_loop: ClosedLoop, point: np.ndarray) -> np.ndarray:
@@ -121,7 +122,8 @@ class EquilibriumBox:
     def norm_upper(self) -> float:
         """Upper bound of ||x|| over the box (so of ||x_e||)."""
         far = np.maximum(np.abs(self.lo), np.abs(self.hi))
-        return float(round_up(math.sqrt(float(round_up(np.sum(far * far) * (1 + 4e-16))))))
+        squares = round_up(far * far)  # each at least the exact square; fsum is correctly rounded
+        return float(round_up(math.sqrt(float(round_up(math.fsum(squares))))))
 
 
 def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> EquilibriumBox:
@@ -131,7 +133,7 @@ def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> Equi
     n = len(m)
     jacobian = closed_loop(lo[None], hi[None]).grad[0]  # (n, n): J[i, k] = dF_i / dx_k over X
     try:
-        y = np.linalg.inv(jacobian.mid)
+        y = quantized(np.linalg.inv(jacobian.mid), PROPOSAL_DIGITS["matrix"], symmetric=False)
     except np.linalg.LinAlgError:
         return EquilibriumBox(lo, hi, False, math.inf)
     value = closed_loop(m[None], m[None]).val  # (1, n): F(m) enclosed
@@ -189,8 +191,7 @@ class QuadraticLyapunov:
 
     ``extent_unit[i]`` is an upper bound of ``|x_i - x_e,i|`` on ``{W <= 1}`` (so of
     ``sqrt(rho) extent_unit[i]`` on ``{W <= rho}``); ``lambda_max`` an upper bound of P's largest
-    eigenvalue; ``rate`` the decay rate of the linearisation (an estimate, ``1 / lambda_max(P)``
-    for ``A^T P + P A = -I``).
+    eigenvalue.
     """
 
     p: np.ndarray
@@ -203,7 +204,7 @@ class QuadraticLyapunov:
         if not _definite(p):
             return None
         n = len(p)
-        inverse_diag = np.diag(np.linalg.inv(p))
+        inverse_diag = quantized(np.diag(np.linalg.inv(p)), PROPOSAL_DIGITS["matrix"])  # LAPACK: a proposal
         extent = np.empty(n)
         for i in range(n):  # x^T P x >= s x_i^2 when P - s e_i e_i^T is PSD, so |x_i| <= 1 / sqrt(s)
             s = float(round_down(1.0 / (inverse_diag[i] * (1.0 + DEFINITE_MARGIN))))
@@ -211,7 +212,7 @@ class QuadraticLyapunov:
             if not (s > 0 and _definite(matrix, error)):
                 return None
             extent[i] = float(round_up(math.sqrt(float(round_up(1.0 / s)))) * (1 + 4e-16))
-        top = float(round_up(np.linalg.eigvalsh(p).max() * (1.0 + DEFINITE_MARGIN)))
+        top = float(round_up(quantized(np.linalg.eigvalsh(p).max(), PROPOSAL_DIGITS["matrix"]) * (1.0 + DEFINITE_MARGIN)))
         matrix, error = _shifted(p, None, top)
         if not _definite(matrix, error):
             return None
@@ -283,7 +284,7 @@ def robust_lyapunov_matrix(closed_loop: ClosedLoop, box: EquilibriumBox, half_wi
         jacobian = closed_loop(lo, hi).grad
     except (ArithmeticError, ValueError):
         return None
-    matrices = _vertex_matrices(jacobian).mid if len(box.lo) ** 2 <= MAX_VERTEX_ENTRIES else jacobian.mid
+    matrices = _vertex_matrices(jacobian).mid
     n = len(box.lo)
     p, kappa = cp.Variable((n, n), symmetric=True), cp.Variable()
     constraints = [p >> np.eye(n), p << kappa * np.eye(n)]

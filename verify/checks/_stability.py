@@ -29,8 +29,8 @@ from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Jet
 from verify.bounds import _enclosures as enc
 from verify.bounds._cells import shell_cells
-from verify.bounds._equilibrium import (COVER_SPLITS, KRAWCZYK_RADIUS, RATE_FRACTION, jacobian_at, krawczyk,
-                                        newton_point, stable_ellipsoid)
+from verify.bounds._equilibrium import (COVER_SPLITS, KRAWCZYK_RADIUS, PROPOSAL_DIGITS, RATE_FRACTION, jacobian_at,
+                                        krawczyk, newton_point, quantized, stable_ellipsoid)
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, IndexColumn, register
 from verify.checks._regions import ball_outside_x, excluded_term
@@ -103,9 +103,10 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                      "from the origin did not settle)", terms, {}, start)
     radius = KRAWCZYK_RADIUS * max(1.0, float(np.max(np.abs(guess))))
     box = krawczyk(closed_loop, guess, radius)
-    terms["krawczyk_contraction"] = Term(box.contraction, "upper_bound",
-                                         "Krawczyk operator K(X) = m − Y F(m) + (I − Y J(X))(X − m) in interval "
-                                         "arithmetic, Y the inverse of J's midpoint")
+    terms["krawczyk_contraction"] = Term(box.contraction, "exact",
+                                         "half-widths of the Krawczyk operator K(X) = m − Y F(m) + (I − Y J(X))(X − m), "
+                                         "enclosed in interval arithmetic (Y the inverse of J's midpoint), over those "
+                                         "of X; the test compares the enclosure's bounds with X's")
     details = {"equilibrium_box": {"lo": box.lo.tolist(), "hi": box.hi.tolist()},
                "equilibrium_estimate": guess.tolist()}
     if not box.proven:
@@ -119,8 +120,9 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
 
     stage("stability: ellipsoid")
     jacobian = jacobian_at(closed_loop, guess)
-    terms["spectral_abscissa"] = Term(float(np.max(np.linalg.eigvals(jacobian).real)), "estimate",
-                                      "eigenvalues of the float Jacobian at Newton's point")
+    abscissa = float(quantized(np.max(np.linalg.eigvals(jacobian).real), PROPOSAL_DIGITS["matrix"]))
+    terms["spectral_abscissa"] = Term(abscissa, "estimate", "eigenvalues of the float Jacobian at Newton's point "
+                                      f"(LAPACK, {PROPOSAL_DIGITS['matrix']} significant digits)")
     ellipsoid = stable_ellipsoid(closed_loop, box, system.x_lb, system.x_ub, excluded)
     if ellipsoid is None:
         return _fail("fail", "x_e is not proven exponentially stable: no positive definite P gives an ellipsoid "
