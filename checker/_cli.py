@@ -1,6 +1,8 @@
 """``coils-check CERTIFICATE.json``: replay a certificate's grid proof independently of the prover.
 
 Exit codes: 0 the claim is replayed; 1 it is not (the reasons on stdout); 2 usage or input error.
+Only the grid proof is replayed: an asymptotic claim also rests on the stability check, which
+the output says it has not replayed.
 """
 from __future__ import annotations
 
@@ -54,6 +56,9 @@ def _run(args: argparse.Namespace) -> int:
         result = replay(path, model, _system(certificate, args.system), lambda boxes: bar.update(boxes - bar.n))
     if result.accepted:
         print(f"replayed ({result.cells} cells, {result.boxes} boxes evaluated): {result.claim}")
+        if (certificate.get("claim") or {}).get("level") == "asymptotic":
+            print("not replayed: the stability check (the equilibrium and its ellipsoid), on which the certificate's "
+                  "claim 'asymptotically stable' also rests; coils-check replays the grid proof only")
         return 0
     print("not replayed: " + "; ".join(result.failures))
     return 1

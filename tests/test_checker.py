@@ -116,6 +116,22 @@ def test_the_checker_cli_exit_codes(proven, tmp_path, capsys):
     assert "--system" in capsys.readouterr().err
 
 
+def test_the_checker_says_what_it_did_not_replay(proven, tmp_path, capsys, monkeypatch):
+    """An asymptotic claim also rests on the stability check, which coils-check does not replay."""
+    from checker import _cli
+
+    folder = _copy(proven, tmp_path)
+    monkeypatch.setattr(_cli, "_system", lambda certificate, named: proven[1])
+    assert _cli.main([str(folder / "certificate.json"), "--quiet"]) == 0
+    assert "not replayed" not in capsys.readouterr().out  # the claim is practical: nothing else to say
+    document = json.loads((folder / "certificate.json").read_text())
+    document["claim"]["level"] = "asymptotic"
+    (folder / "certificate.json").write_text(json.dumps(document))
+    assert _cli.main([str(folder / "certificate.json"), "--quiet"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("replayed (") and lines[1].startswith("not replayed: the stability check")
+
+
 def test_checker_arithmetic_encloses_exact_values():
     """The checker's own primitives against mpmath at 200 bits (no slack beyond rounding)."""
     import mpmath
