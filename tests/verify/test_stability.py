@@ -148,9 +148,12 @@ def test_the_claim_ladder(stability, level, limit):
 
 def test_no_region_no_claim_and_assumptions_never_meet_a_requirement():
     assert stability_claim({"grid": _check("grid", "fail", **GRID)}).level == ClaimLevel.NONE
-    assumed = stability_claim({"local_data": _check("local_data", "pass_under_assumptions", **GRID)})
+    assumed = stability_claim({"local_data": _check("local_data", "pass_under_assumptions", **GRID,
+                                                    decrease_area_fraction=0.9)})
     assert assumed.level == ClaimLevel.PRACTICAL and assumed.under_assumptions
     assert not assumed.meets("practical")
+    # the claim's area is the certified set's, not the larger area where the data prove decrease
+    assert assumed.area_fraction == assumed.area_fraction_lower == 0.4
 
 
 def test_the_stability_figure_draws_the_certified_ellipsoid_and_nothing_without_one():

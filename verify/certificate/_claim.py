@@ -106,7 +106,8 @@ def stability_claim(checks: Mapping[str, Check]) -> StabilityClaim:
     best = max(passed, key=strength)
     region = checks[best.name]
     radius = _value(region, best.region.radius_term)
-    area, lower = _value(region, best.region.area_term), _value(region, best.region.area_lower_term)
+    area = _value(region, best.region.set_area_term or best.region.area_term)
+    lower = _value(region, best.region.area_lower_term)
     practical = str(region.details.get("claim") or region.summary).rstrip(".")
     assumed = region.status == Verdict.PASS_UNDER_ASSUMPTIONS
     limit = f"no check proves convergence from the {best.name} check's ball"

@@ -67,7 +67,9 @@ class Figure:
 class Region:
     """A check that certifies a sublevel set {V <= c}: which of its terms hold the level and the
     certified share of X, the line style of its level in the figure of V, and whether its failing
-    and open cells (``details.failing_cells``, ``details.unknown_cells``) guide refinement."""
+    and open cells (``details.failing_cells``, ``details.unknown_cells``) guide refinement; for
+    the stability claim, the terms of the set's share of X (``set_area_term``, default
+    ``area_term``) and its lower bound, and of the excluded ball's radius."""
 
     level_term: str
     area_term: str
@@ -75,6 +77,7 @@ class Region:
     guides_refinement: bool = True
     area_lower_term: str = "certified_area_fraction_lower"
     radius_term: str = "excluded_radius"
+    set_area_term: str | None = None  # the certified set's share of X, where area_term is another area
 
 
 @dataclass(frozen=True)
