@@ -15,8 +15,8 @@ import coils
 from coils.data import Dataset
 from verify.bounds._data_terms import sample_error_bounds
 from verify.arithmetic._extract import model_spec
-from verify.bounds._lipschitz import true_system_lipschitz, xu_box
-from verify.checks._local_data import SampleErrorBounds, local_data_check, local_enclosure, true_lipschitz_on_boxes
+from verify.bounds._lipschitz import true_lipschitz_on_boxes, true_system_lipschitz, xu_box
+from verify.checks._local_data import SampleErrorBounds, local_data_check, local_enclosure
 from verify._settings import VerifySettings
 
 #: a wide excluded ball (0.2): there -||x||^2 beats the data's spacing with a 3000-cell budget

@@ -110,6 +110,23 @@ def _split4(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.vstack(los), np.vstack(his)
 
 
+def classify(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: float, batch: int = 2048):
+    """Bounds of V, the upper bound of Vdot and the state of each box (``enclosure`` as in
+    :func:`check_cells`, evaluated ``batch`` boxes at a time): ``decrease`` where Vdot < 0 is
+    proven, ``fail`` where Vdot >= 0 at the centre (outside the ball), ``excluded`` inside the
+    ball, ``unknown`` otherwise."""
+    out = []
+    for i in range(0, len(lo), batch):
+        v, vdot, centre = enclosure(lo[i:i + batch], hi[i:i + batch])
+        refuted = np.zeros(len(v.lo), bool) if centre is None else centre.lo[:, 0] >= 0
+        middle = 0.5 * (lo[i:i + batch] + hi[i:i + batch])  # a counterexample must lie outside the ball
+        refuted &= np.sqrt((middle**2).sum(1)) >= excluded_radius
+        state = np.where(vdot.hi[:, 0] < 0, DECREASE, np.where(refuted, FAIL, UNKNOWN))
+        out.append((v.lo[:, 0], v.hi[:, 0], vdot.hi[:, 0], state))
+    v_lo, v_hi, vdot_hi, state = (np.concatenate(p) for p in zip(*out))
+    return v_lo, v_hi, vdot_hi, np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, state)
+
+
 def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, target_level: float,
                 initial: int = 32, rel_tol: float = 0.01, min_size: float = 1e-4, max_cells: int = 200_000,
                 batch: int = 2048, deadline: float | None = None, progress=None,
@@ -136,18 +153,8 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     enclose = enclosure or (lambda a, b: decrease_enclosure(spec, system, a, b))
 
     def evaluate(a, b):
-        out = []
-        for i in range(0, len(a), batch):
-            v, vdot, centre = enclose(a[i:i + batch], b[i:i + batch])
-            refuted = np.zeros(len(v.lo), bool) if centre is None else centre.lo[:, 0] >= 0
-            middle = 0.5 * (a[i:i + batch] + b[i:i + batch])  # a counterexample must lie outside the ball
-            refuted &= np.sqrt((middle**2).sum(1)) >= excluded_radius
-            state = np.where(vdot.hi[:, 0] < 0, DECREASE, np.where(refuted, FAIL, UNKNOWN))
-            out.append((v.lo[:, 0], v.hi[:, 0], vdot.hi[:, 0], state))
-        v_lo, v_hi, vdot_hi, state = (np.concatenate(p) for p in zip(*out))
-        state = np.where(_inside_ball(a, b, excluded_radius), EXCLUDED, state)
         boundary = np.any((a <= x_lb) | (b >= x_ub), axis=1)
-        return v_lo, v_hi, vdot_hi, state, boundary
+        return (*classify(enclose, a, b, excluded_radius, batch), boundary)
 
     v_lo, v_hi, vdot_hi, state, boundary = evaluate(lo, hi)
     evaluated, out_of_time, cell_budget_spent = len(lo), False, False
@@ -301,25 +308,19 @@ def shell_cells(spec: ModelSpec, system: System, inner_radius: float, outer_radi
     edge = np.full(n, float(outer_radius))
     lo, hi = grid_boxes(-edge, edge, initial)
     smallest = min_size * 2 * outer_radius
+    enclose = lambda a, b: decrease_enclosure(spec, system, a, b)
     evaluated, out_of_time, spent = 0, False, False
     proven_count, failed = 0, 0
     while True:
         keep = _meets_ball(lo, hi, outer_radius) & ~_inside_ball(lo, hi, inner_radius)
         lo, hi = lo[keep], hi[keep]
-        unknown_lo, unknown_hi = [], []
-        for i in range(0, len(lo), batch):
-            a, b = lo[i:i + batch], hi[i:i + batch]
-            _, vdot, centre = decrease_enclosure(spec, system, a, b)
-            middle = 0.5 * (a + b)
-            refuted = (centre.lo[:, 0] >= 0) & (np.sqrt((middle**2).sum(1)) >= inner_radius)
-            decrease = vdot.hi[:, 0] < 0
-            proven_count += int(decrease.sum())
-            failed += int((refuted & ~decrease).sum())
-            open_ = ~decrease & ~refuted
-            unknown_lo.append(a[open_])
-            unknown_hi.append(b[open_])
+        if not len(lo):
+            break
+        state = classify(enclose, lo, hi, inner_radius, batch)[3]  # nothing left inside the inner ball
+        proven_count += int((state == DECREASE).sum())
+        failed += int((state == FAIL).sum())
         evaluated += len(lo)
-        lo, hi = np.vstack(unknown_lo or [lo[:0]]), np.vstack(unknown_hi or [hi[:0]])
+        lo, hi = lo[state == UNKNOWN], hi[state == UNKNOWN]
         if failed or not len(lo) or np.all(hi - lo <= smallest):
             break
         if evaluated + (2**n) * len(lo) > max_cells:

@@ -63,6 +63,17 @@ def xu_box(system: System) -> tuple[np.ndarray, np.ndarray]:
             np.concatenate([system.x_ub, system.u_lim]))
 
 
+def _true_dynamics_of(system: System) -> JacobianFn:
+    """The true f as a function of a jet of z = (x, u)."""
+    n = system.state_dim
+
+    def jacobian(z):
+        x, u = enc.stack(enc.components(z)[:n]), enc.stack(enc.components(z)[n:])
+        return enc.true_dynamics(system, x, u)
+
+    return jacobian
+
+
 def true_system_lipschitz(system: System, settings, deadline=None, progress=None) -> LipschitzResult:
     """L_f on X x U: sound for systems in component form, else the user's assumption or an estimate."""
     if system.rhs is None:
@@ -71,15 +82,20 @@ def true_system_lipschitz(system: System, settings, deadline=None, progress=None
                                    Term(None, "estimate", "not sampled"), None)
         return LipschitzResult(Term(None, "estimate", "no component form and no stated bound: L_f unknown"),
                                Term(None, "estimate", "not sampled"), None)
-    n = system.state_dim
-
-    def jacobian(z):
-        x, u = enc.stack(enc.components(z)[:n]), enc.stack(enc.components(z)[n:])
-        return enc.true_dynamics(system, x, u)
-
     lo, hi = xu_box(system)
-    partition = _jacobian_norm_max(jacobian, lo, hi, order=1, settings=settings, deadline=deadline, progress=progress)
+    partition = _jacobian_norm_max(_true_dynamics_of(system), lo, hi, order=1, settings=settings, deadline=deadline,
+                                   progress=progress)
     return _result(partition, None, "the true f over X x U")
+
+
+def true_lipschitz_on_boxes(system: System):
+    """``(lo, hi) -> L_f`` on each box of (x, u) (B,): the spectral-norm bound of the interval
+    Jacobian of the true f there, from its formula (None where f has none). Near the origin it
+    is far below the global L_f (the bicycle's 1 / (1 - d_e)^2 peaks at the edge of X)."""
+    if system.rhs is None:
+        return None
+    jacobian = _true_dynamics_of(system)
+    return lambda lo, hi: interval_spectral_norm_bound(jacobian(enc.variables(lo, hi, 1, centred=False)).grad)
 
 
 def projected_model_lipschitz(spec: ModelSpec, system: System, inner_radius: float, settings,

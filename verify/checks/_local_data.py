@@ -35,7 +35,7 @@ from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._cells import LISTED_CELLS, DECREASE, EXCLUDED, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.arithmetic._interval import Interval, round_up
-from verify.bounds._lipschitz import true_system_lipschitz
+from verify.bounds._lipschitz import true_lipschitz_on_boxes, true_system_lipschitz
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
 from verify.bounds._data_terms import label_check, sample_error_bounds
 from verify.certificate._result import Check, Term
@@ -56,21 +56,6 @@ TERMS = {
     "samples_used": "samples inside X × U",
     "samples_enclosed": "samples whose error was bounded in interval arithmetic (the cells' nearest)",
 }
-
-
-def true_lipschitz_on_boxes(system: System):
-    """``(lo, hi) -> L_f`` on each box of (x, u) (B,): the spectral-norm bound of the interval
-    Jacobian of the true f there, from its formula (None where f has none). Near the origin it
-    is far below the global L_f (the bicycle's 1 / (1 - d_e)^2 peaks at the edge of X)."""
-    if system.rhs is None:
-        return None
-    n = system.state_dim
-
-    def bound(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        x, u = enc.split_variables(lo, hi, n, order=1, centred=False)
-        return interval_spectral_norm_bound(enc.true_dynamics(system, x, u).grad)
-
-    return bound
 
 
 def local_enclosure(spec: ModelSpec, points: np.ndarray, errors: "SampleErrorBounds", lf: float, k: int,

@@ -127,9 +127,10 @@ def _labels(system: System) -> list[str]:
     return names
 
 
-def _frame(ax, system: System, title: str) -> None:
-    ax.set_xlim(system.x_lb[0], system.x_ub[0])
-    ax.set_ylim(system.x_lb[1], system.x_ub[1])
+def _frame(ax, system: System, title: str, reach: float | None = None) -> None:
+    """X's plane (or, with ``reach``, the square ``[-reach, reach]^2``), labels, title, origin."""
+    ax.set_xlim(*((-reach, reach) if reach else (system.x_lb[0], system.x_ub[0])))
+    ax.set_ylim(*((-reach, reach) if reach else (system.x_lb[1], system.x_ub[1])))
     ax.set_aspect("equal", adjustable="box")
     x_label, y_label = _labels(system)
     ax.set_xlabel(x_label)
@@ -308,14 +309,7 @@ def stability_figure(inputs: FigureInputs, check: str = "stability") -> Figure |
                               label=f"true trajectories from the ball's circle ({STABILITY_SECONDS:g} s, simulated)"))
     ax.plot([centre[0]], [centre[1]], marker="x", color=FAIL, markersize=8, mew=1.6, zorder=6)
     handles.append(Line2D([], [], ls="none", marker="x", color=FAIL, label="x_e, the proven equilibrium"))
-    ax.plot([0.0], [0.0], marker="+", color="black", markersize=8, zorder=6)
-    ax.set_xlim(-reach, reach)
-    ax.set_ylim(-reach, reach)
-    ax.set_aspect("equal", adjustable="box")
-    x_label, y_label = _labels(system)
-    ax.set_xlabel(x_label)
-    ax.set_ylabel(y_label)
-    ax.set_title("Near the origin: equilibrium x_e and certified ellipsoid E", fontsize=10)
+    _frame(ax, system, "Near the origin: equilibrium x_e and certified ellipsoid E", reach)
     figure.legend(handles=handles, loc="outside lower center", ncols=1, fontsize=7.5, frameon=False)
     return figure
 
