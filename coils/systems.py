@@ -59,6 +59,11 @@ class System:
         Decay rate alpha used when training does not override it.
     lipschitz_bound : float, optional
         A user-stated Lipschitz constant of f on X x U; recorded as an *assumption*.
+    local_lipschitz : callable, optional
+        For a system without component form: a user-stated bound of f's Lipschitz constant on
+        boxes of (x, u), ``local_lipschitz(lo, hi) -> (B,)`` for corners ``(B, n + m)``, used by
+        the local-data check (never above ``lipschitz_bound``, which it needs too); an
+        *assumption*, like ``lipschitz_bound``.
     spec : mapping
         How to find this system again (stored in checkpoints).
     state_names : tuple of str
@@ -78,6 +83,7 @@ class System:
     params: Mapping[str, float] = field(default_factory=dict)
     default_alpha: float = 1.0
     lipschitz_bound: float | None = None
+    local_lipschitz: Callable[[Any, Any], Any] | None = None
     spec: Mapping[str, str] = field(default_factory=dict)
     state_names: tuple[str, ...] = ()
     valid_lb: tuple[float, ...] | None = None

@@ -40,9 +40,10 @@ class VerifySettings:
     r_candidates : int
         Radii tried, log-spaced up to the half-width of X, for r_star.
     excluded_fraction : float
-        Radius of the ball around the origin that the grid and local-data checks exclude, in
-        half-widths of X (default 0.05, :data:`coils.closed_loop.EXCLUDED_FRACTION`). Near the
-        origin no CoILS model can be expected to decrease strictly: where ``s = g_V - g_V(0) < d``
+        Radius of the ball around the origin that the grid check excludes (the smallest the
+        local-data check tries), in half-widths of X (default 0.05,
+        :data:`coils.closed_loop.EXCLUDED_FRACTION`). Near the origin no CoILS model can be
+        expected to decrease strictly: where ``s = g_V - g_V(0) < d``
         the smoothed ReLU makes ``V ~ eps_pd ||x||^2`` (for Van der Pol ``||x||^2`` has
         ``Vdot = 0`` on the z-axis under any controller); where ``||gradV||^2 < eps_proj``
         Theorem 1 promises nothing (with ``V = eps_pd ||x||^2`` on Van der Pol that is
@@ -55,7 +56,11 @@ class VerifySettings:
     local_neighbours, local_initial, local_max_cells : int
         Samples used per cell, initial cells per dimension and cell budget of the local-data check.
         A spent cell budget ends the check inconclusive, never passed; the share of X where
-        decrease is proven is a lower bound at any budget (measured: bench/RESULTS.md).
+        decrease is proven is a lower bound at any budget. With 40,000 cells the bundled models
+        certify within 8,000-23,000 cells in 6-20 s (measured: bench/RESULTS.md).
+    local_radius_factors : tuple of float
+        Excluded radii the local-data check tries, smallest first, in units of
+        ``excluded_fraction`` half-widths: it keeps the smallest that certifies a region.
     time_budget : float
         Seconds for the whole run.
     seed : int
@@ -75,6 +80,7 @@ class VerifySettings:
     grid_max_cells: int = 100_000
     local_neighbours: int = 4
     local_initial: int = 32
-    local_max_cells: int = 16_000
+    local_max_cells: int = 40_000
+    local_radius_factors: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
     time_budget: float = 900.0
     seed: int = 0

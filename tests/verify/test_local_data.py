@@ -8,35 +8,89 @@ sampled in it.
 """
 from __future__ import annotations
 
+import copy
+from dataclasses import replace
+
 import numpy as np
+import pytest
 import torch
 
 import coils
 from coils.data import Dataset
-from verify.bounds._data_terms import sample_error_bounds
+from coils.errors import InputError
 from verify.arithmetic._extract import model_spec
 from verify.bounds._lipschitz import true_lipschitz_on_boxes, true_system_lipschitz, xu_box
-from verify.checks._local_data import SampleErrorBounds, local_data_check, local_enclosure
+from verify.bounds._data_decrease import DataDecreaseBound
+from verify.checks._local_data import local_data_check
 from verify._settings import VerifySettings
+from conftest import grid_data
 
 #: a wide excluded ball (0.2): there -||x||^2 beats the data's spacing with a 3000-cell budget
 LOCAL = VerifySettings(local_initial=16, local_max_cells=3000, max_boxes=800, excluded_fraction=0.2)
 
 
-def test_error_bounds_are_computed_on_first_use_and_equal_the_full_computation(make_model):
-    model = make_model("vanderpol", 2)
-    spec = model_spec(model)
-    data = coils.sample_dataset(model.system, 3000, 1)
-    points = np.hstack([data.x, data.u])
-    lazy = SampleErrorBounds(spec, points, data.xdot)
-    index = np.random.default_rng(0).integers(0, len(points), (40, 4))
-    values = lazy[index]
-    assert lazy.computed == len(np.unique(index))
-    full = sample_error_bounds(spec, data.x, data.u, data.xdot)
-    np.testing.assert_allclose(values, full[index], rtol=1e-12)
-    np.testing.assert_array_equal(lazy[index[:5]], values[:5])  # cached, not recomputed
-    assert lazy.computed == len(np.unique(index))
+def repelling_core_rhs(x, u, m, p):
+    """xdot = -x (||x||^2 - 0.09) + 0 u: decay outside ||x|| = 0.3, a repelling core inside it."""
+    shrink = x[0] * x[0] + x[1] * x[1] - 0.09
+    return [-x[0] * shrink + 0 * u[0], -x[1] * shrink]
 
+
+def test_the_model_does_not_enter_the_bound(decay, decay_data):
+    """Another nominal model f_hat (same V, same u*) gives the same bound on every cell: the data
+    and L_f alone decide."""
+    system, model, spec = decay
+    data = decay_data["dense"](40)
+    points = np.hstack([data.x, data.u])
+    other = copy.deepcopy(model)
+    with torch.no_grad():
+        for parameter in other.g_f.parameters():
+            parameter.fill_(0.1)
+        x, u = torch.tensor([[0.5, -0.2]], dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64)
+        assert not torch.allclose(other.f_hat(x, u), model.f_hat(x, u))
+    lo = np.random.default_rng(0).uniform(-1, 0.8, (50, 2))
+    hi = lo + 0.1
+    bounds = [DataDecreaseBound(model_spec(m), system, points, data.xdot, 1.0, 4)(lo, hi) for m in (model, other)]
+    for first, second in zip(bounds[0], bounds[1]):
+        np.testing.assert_array_equal(first.hi, second.hi)
+
+
+def test_the_check_chooses_the_smallest_radius_that_certifies(decay):
+    """True f decays outside ||x|| = 0.3 and repels inside, so no ball of radius below 0.3 can be
+    excluded; the check tries 0.1, 0.2, 0.4, 0.6 and keeps the smallest one that certifies, a
+    radius the shorter list ending at 0.2 cannot certify."""
+    _, model, spec = decay
+    system = coils.System(name="core", formula="xdot = -x (|x|^2 - 0.09)", x_lb=(-1, -1), x_ub=(1, 1),
+                          u_lim=(1.0,), rhs=repelling_core_rhs)
+    data = grid_data(system, 60)
+    settings = replace(LOCAL, excluded_fraction=0.1, local_radius_factors=(1.0, 2.0, 4.0, 6.0), local_max_cells=6000)
+    check = local_data_check(model, spec, system, data, settings)
+    radius = check.terms["excluded_radius"].value
+    assert check.status == "pass" and radius in (0.4, 0.6) and "smallest" in check.terms["excluded_radius"].method
+    smaller = [f for f in settings.local_radius_factors if f * 0.1 < radius]
+    shorter = local_data_check(model, spec, system, data, replace(settings, local_radius_factors=tuple(smaller)))
+    assert shorter.status == "inconclusive" and shorter.terms["level"].value is None
+    assert shorter.details["cells_evaluated"] < settings.local_max_cells  # both radii tried, not cut short
+    assert shorter.terms["excluded_radius"].value == max(smaller) * 0.1
+
+
+def test_cells_far_from_the_data_need_data_and_the_check_says_where(decay, decay_data):
+    """f known only through samples where x_1 > 0 and a stated L_f = 1: on the far side the
+    nearest sample points the other way, so cells there cannot be proven even at their centre;
+    they are counted, and listed lowest V first with u*(x), where to sample."""
+    _, model, spec = decay
+    system = _data_only_decay(lipschitz_bound=1.0)
+    exact = decay_data["dense"](40)
+    right = exact.x[:, 0] > 0
+    check = local_data_check(model, spec, system, Dataset(exact.x[right], exact.u[right], exact.xdot[right]), LOCAL)
+    details = check.details
+    assert check.status == "inconclusive" and details["cells"]["need_data"] > 0
+    wanted = np.asarray(details["data_wanted_at"])
+    cells = np.asarray(details["unknown_cells"])
+    assert len(wanted) == len(cells) and wanted.shape[1] == 3
+    np.testing.assert_allclose(wanted[:, :2], 0.5 * (cells[:, :2] + cells[:, 2:]))
+    np.testing.assert_array_equal(wanted[:, 2], 0.0)  # u*(x) of the closed form
+    nearest = np.sqrt((np.clip(0, cells[:, :2], cells[:, 2:]) ** 2).sum(1))  # V's lower bound: 0.5 nearest^2
+    assert np.all(np.diff(nearest) >= -1e-12)
 
 def test_exact_data_prove_decrease_on_the_closed_form(decay, decay_data):
     system, model, spec = decay
@@ -77,7 +131,7 @@ def test_cell_bounds_lie_above_the_true_decrease(make_model):
     system = model.system
     data = coils.sample_dataset(system, 4000, 2)
     points = np.hstack([data.x, data.u])
-    enclose = local_enclosure(spec, points, SampleErrorBounds(spec, points, data.xdot), 10.0, 4)
+    enclose = DataDecreaseBound(spec, system, points, data.xdot, 10.0, 4)
     rng = np.random.default_rng(1)
     centres = rng.uniform(system.x_lb, system.x_ub, (30, 2))
     lo, hi = centres - 0.02, centres + 0.02
@@ -111,3 +165,29 @@ def test_local_lipschitz_of_f_bounds_every_jacobian_in_its_box_and_shrinks_near_
         assert norms.max() <= bounds[b]
     assert true_lipschitz_on_boxes(coils.System(name="data only", formula="unknown", u_lim=(1.0,),
                                                 torch_f=lambda x, u: -x, x_lb=(-1.0,), x_ub=(1.0,))) is None
+
+
+def _data_only_decay(**stated) -> coils.System:
+    return coils.System(name="decay, data only", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
+                        torch_f=lambda x, u: -x, **stated)
+
+
+def test_a_stated_per_box_lipschitz_bound_is_used_and_named_as_an_assumption(decay, decay_data):
+    """A loose global L_f = 5 proves less than the same with a stated per-box bound of 1 (the
+    true one); both rest on assumptions, and the certificate says which."""
+    _, model, spec = decay
+    data = decay_data["dense"](40)
+    settings = replace(LOCAL, local_max_cells=20_000)
+    loose = local_data_check(model, spec, _data_only_decay(lipschitz_bound=5.0), data, settings)
+    stated = local_data_check(model, spec, _data_only_decay(lipschitz_bound=5.0,
+                                                            local_lipschitz=lambda lo, hi: np.ones(len(lo))), data, settings)
+    assert stated.terms["decrease_area_fraction"].value > loose.terms["decrease_area_fraction"].value
+    assert stated.status == "pass_under_assumptions" and stated.terms["L_f"].kind == "assumption"
+    assert "per box" in stated.details["bound"] and "per box" not in loose.details["bound"]
+
+
+def test_a_per_box_bound_that_is_not_a_bound_is_refused(decay, decay_data):
+    _, model, spec = decay
+    system = _data_only_decay(lipschitz_bound=5.0, local_lipschitz=lambda lo, hi: np.full(len(lo), np.nan))
+    with pytest.raises(InputError, match="local_lipschitz"):
+        local_data_check(model, spec, system, decay_data["dense"](20), LOCAL)

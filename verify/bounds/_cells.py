@@ -130,7 +130,7 @@ def classify(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: float, 
 def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, target_level: float,
                 initial: int = 32, rel_tol: float = 0.01, min_size: float = 1e-4, max_cells: int = 200_000,
                 batch: int = 2048, deadline: float | None = None, progress=None,
-                enclosure=None, largest_first: bool = False) -> GridCells:
+                enclosure=None, start: GridCells | None = None, stop_when_capped: bool = False) -> GridCells:
     """Adaptive partition of X with every cell outside the excluded ball classified.
 
     ``enclosure(lo, hi) -> (V, Vdot, Vdot at centres or None)`` encloses V and an upper bound
@@ -143,12 +143,15 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     can be certified, no limiting cell is larger than ``min_size`` times the width of X, or a
     budget is spent. The estimate only steers the effort; the level is always the bound's.
 
-    With ``largest_first`` the unproven cells are split largest first instead, whatever their V,
-    until none is left or a budget is spent: this maximises the area where decrease is proven
-    (the local-data check's goal) rather than the certified level.
+    ``start`` continues from an earlier partition (of the same enclosure) with a larger
+    ``excluded_radius``: its cells keep their bounds, those now inside the ball are excluded,
+    and its evaluated cells count against ``max_cells``. With ``stop_when_capped`` (for a
+    ``target_level`` of infinity) no cell is split whose V lies above a cap of the level: the
+    lower bound of V on a ``fail`` cell or on an unproven cell too small to split, and the upper
+    bound of V on a boundary cell whose V is known within ``rel_tol`` (such a cell is not split
+    either: it would gain less).
     """
     x_lb, x_ub = np.asarray(system.x_lb, float), np.asarray(system.x_ub, float)
-    lo, hi = grid_boxes(x_lb, x_ub, initial)
     smallest = min_size * (x_ub - x_lb)
     enclose = enclosure or (lambda a, b: decrease_enclosure(spec, system, a, b))
 
@@ -156,8 +159,15 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         boundary = np.any((a <= x_lb) | (b >= x_ub), axis=1)
         return (*classify(enclose, a, b, excluded_radius, batch), boundary)
 
-    v_lo, v_hi, vdot_hi, state, boundary = evaluate(lo, hi)
-    evaluated, out_of_time, cell_budget_spent = len(lo), False, False
+    if start is None:
+        lo, hi = grid_boxes(x_lb, x_ub, initial)
+        v_lo, v_hi, vdot_hi, state, boundary = evaluate(lo, hi)
+        evaluated = len(lo)
+    else:
+        lo, hi, v_lo, v_hi, vdot_hi = start.lo, start.hi, start.v_lo, start.v_hi, start.vdot_hi
+        state = np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, start.state)
+        boundary, evaluated = start.on_boundary, start.cells_evaluated
+    out_of_time, cell_budget_spent = False, False
     while True:
         limiting = (boundary & (state != EXCLUDED)) | (state == UNKNOWN) | (state == FAIL)
         level = float(v_lo[limiting].min()) if limiting.any() else np.inf
@@ -166,12 +176,15 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         if level >= (1 - rel_tol) * target_level or target_level <= inner:
             break  # close enough to the sampled level, or sampling shows nothing can be certified
         large = np.any(hi - lo > smallest, axis=1)
-        if largest_first:
-            candidates = np.flatnonzero((state == UNKNOWN) & large)
-            priority = -np.prod(hi - lo, axis=1)[candidates]
-        else:
-            candidates = np.flatnonzero(limiting & (state != FAIL) & large & (v_lo < target_level))
-            priority = v_lo[candidates]
+        settled = state == FAIL
+        cap = np.inf
+        if stop_when_capped:  # the level can never exceed the V of these cells
+            tight = boundary & (state != EXCLUDED) & (v_hi - v_lo <= rel_tol * np.abs(v_hi))
+            stuck = (state == UNKNOWN) & ~large
+            cap = min(float(v_lo[settled | stuck].min(initial=np.inf)), float(v_hi[tight].min(initial=np.inf)))
+            settled |= tight
+        candidates = np.flatnonzero(limiting & ~settled & large & (v_lo < min(target_level, cap)))
+        priority = v_lo[candidates]
         if not candidates.size:
             break
         if evaluated >= max_cells:
@@ -268,13 +281,11 @@ def proof_file(cells: GridCells) -> bytes:
     return buffer.getvalue()
 
 
-def listed_cells(cells: GridCells, mask: np.ndarray, largest_first: bool = False) -> list[list[float]]:
+def listed_cells(cells: GridCells, mask: np.ndarray) -> list[list[float]]:
     """The cells selected by ``mask`` as ``[*lo, *hi]`` rows, at most :data:`LISTED_CELLS` of
-    them: lowest lower bound of V first (the cells that limit a certified level), or with
-    ``largest_first`` largest area first (the cells that hold most of the unproven area)."""
+    them, lowest lower bound of V first (the cells that limit a certified level)."""
     index = np.flatnonzero(mask)
-    key = -np.prod(cells.hi - cells.lo, axis=1)[index] if largest_first else cells.v_lo[index]
-    index = index[np.argsort(key, kind="stable")][:LISTED_CELLS]
+    index = index[np.argsort(cells.v_lo[index], kind="stable")][:LISTED_CELLS]
     return np.hstack([cells.lo[index], cells.hi[index]]).tolist()
 
 

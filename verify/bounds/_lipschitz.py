@@ -15,6 +15,7 @@ from typing import Callable
 
 import numpy as np
 
+from coils.errors import InputError
 from coils.systems import System
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
@@ -90,12 +91,24 @@ def true_system_lipschitz(system: System, settings, deadline=None, progress=None
 
 def true_lipschitz_on_boxes(system: System):
     """``(lo, hi) -> L_f`` on each box of (x, u) (B,): the spectral-norm bound of the interval
-    Jacobian of the true f there, from its formula (None where f has none). Near the origin it
-    is far below the global L_f (the bicycle's 1 / (1 - d_e)^2 peaks at the edge of X)."""
+    Jacobian of the true f there, from its formula; where f has none, the user's stated
+    ``local_lipschitz`` (an assumption; its values checked to be finite and >= 0), or None.
+    Near the origin it is far below the global L_f (the bicycle's 1 / (1 - d_e)^2 peaks at the
+    edge of X)."""
     if system.rhs is None:
-        return None
+        return None if system.local_lipschitz is None else _checked(system.local_lipschitz)
     jacobian = _true_dynamics_of(system)
     return lambda lo, hi: interval_spectral_norm_bound(jacobian(enc.variables(lo, hi, 1, centred=False)).grad)
+
+
+def _checked(stated):
+    """The user's per-box bound, refused (one clear error) where it is not one finite bound >= 0 per box."""
+    def bound(lo, hi):
+        values = np.asarray(stated(lo, hi), dtype=np.float64).reshape(-1)
+        if values.shape != (len(lo),) or not np.all(np.isfinite(values) & (values >= 0)):
+            raise InputError("the system's local_lipschitz(lo, hi) must return one finite bound >= 0 per box")
+        return values
+    return bound
 
 
 def projected_model_lipschitz(spec: ModelSpec, system: System, inner_radius: float, settings,

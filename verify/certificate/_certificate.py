@@ -248,4 +248,5 @@ def system_record(system: System) -> dict[str, Any]:
             "x_lb": list(system.x_lb), "x_ub": list(system.x_ub), "u_lim": list(system.u_lim),
             "state_names": list(system.state_names), "spec": dict(system.spec),
             "sound_bounds_of_f": system.has_component_form,
-            "stated_lipschitz_bound": system.lipschitz_bound}
+            "stated_lipschitz_bound": system.lipschitz_bound,
+            "stated_local_lipschitz": system.local_lipschitz is not None}

@@ -214,6 +214,14 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
     if _region(ax, plane, level):
         handles.append(Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL,
                              label=f"certified {{V <= {level:.4g}}}"))
+    compare = registry.region_checks() if registry.definition(check).needs_data else ()
+    for other in compare:  # beside the data's set, the sets certified from f's formula
+        other_level = certificate.value(other.name, other.region.level_term) if other.name != check else None
+        if other_level is not None and other.name in certificate.checks and plane.component(other_level).any():
+            ax.contour(plane.xs, plane.ys, plane.component(other_level).astype(float).T, levels=[0.5],
+                       colors=["#1f6feb"], linewidths=1.0, zorder=4)
+            handles.append(Line2D([], [], color="#1f6feb", lw=1.0,
+                                  label=f"set certified by {other.name} (V <= {other_level:.4g})"))
     sampled = certificate.value(check, "sampled_level")
     if sampled is not None and sampled > 0:
         mask = plane.component(sampled).astype(float)
@@ -231,7 +239,8 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
     if len(failing):
         handles.append(Patch(color=FAIL, alpha=0.75, label=_shown("decrease refuted", len(failing), counts.get("fail"))))
     if len(unknown):
-        handles.append(Patch(color=AMBER, alpha=0.6, label=_shown("inconclusive", len(unknown), counts.get("unknown"))))
+        total = counts.get("unknown", 0) + counts.get("need_data", 0)  # the local-data check lists both
+        handles.append(Patch(color=AMBER, alpha=0.6, label=_shown("inconclusive", len(unknown), total)))
     wanted = details.get("data_wanted_at") or []
     if wanted:
         points = np.asarray(wanted, dtype=float)[:, :2]
