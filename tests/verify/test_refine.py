@@ -19,8 +19,8 @@ from workflows.refine import _cli as refine_cli
 from coils.files import file_sha256
 from verify.certificate import Certificate
 from workflows.refine import RefineSettings, refine
-from workflows.refine._collect import closed_loop_controls, states_around_origin, states_in_cells
-from workflows.refine._plan import guiding_cells
+from workflows.refine._collect import closed_loop_controls, grid_in_cells, states_around_origin, states_in_cells
+from workflows.refine._plan import default_required, finished, guiding_cells
 from verify import certify_file
 from verify._settings import VerifySettings
 from forgery import consistent
@@ -183,7 +183,7 @@ def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny
 
     monkeypatch.setattr(coils.System, "f", no_simulator)
     result = refine(str(model), tmp_path / "out", data=str(data_path), certificate_path=str(certificate),
-                    required=["local_data"], settings=replace(ONE_ROUND, data_only=True), verify_settings=FAST,
+                    required=["local_data"], settings=replace(ONE_ROUND, measure=True), verify_settings=FAST,
                     log=lambda line: None)
     rows = np.loadtxt(result["data_needed"], delimiter=",", skiprows=1)
     assert rows.shape == (ONE_ROUND.samples_per_round, 3)
@@ -191,6 +191,63 @@ def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny
     inside = np.all((rows[None, :, :2] >= cells[:, None, :2]) & (rows[None, :, :2] <= cells[:, None, 2:]), -1)
     assert inside.any(0).all()
     assert len(result["rounds"]) == 1 and not (tmp_path / "out" / "round_1" / "model.pt").exists()
+
+
+def test_a_data_only_round_keeps_the_model_and_adds_samples_on_the_closed_loop(tiny_model, tmp_path):
+    """--data-only: the round's model has the parent's weights, its record names the new samples,
+    every new sample has u = u*(x) exactly and a label of the true f; half lie on sub-grids of the
+    cells the local-data check left open, half at log-uniform radii around the excluded ball."""
+    model, certificate, _ = tiny_model
+    settings = replace(ONE_ROUND, data_only=True)
+    result = refine(str(model), tmp_path / "out", certificate_path=str(certificate),
+                    required=default_required(True, data_only=True), settings=settings, verify_settings=FAST,
+                    log=lambda line: None)
+    assert result["required"] == ["local_data"]
+    record = result["rounds"][1]
+    assert not record["fine_tuned"] and not record["reshaped"]
+    parent, child = load_checkpoint(model), load_checkpoint(tmp_path / "out" / record["model"])
+    for key, value in parent.model.state_dict().items():
+        assert torch.equal(child.model.state_dict()[key], value), key
+    data = load_dataset(tmp_path / "out" / "round_1" / "added.npz", parent.model.system)
+    assert child.dataset["n"] == parent.dataset["n"] + len(data) and record["samples_added"] == len(data)
+    with torch.no_grad():
+        model64 = parent.model.double()
+        np.testing.assert_array_equal(data.u, model64.u_star(torch.tensor(data.x)).numpy())
+        np.testing.assert_allclose(data.xdot, parent.model.system.f(torch.tensor(data.x), torch.tensor(data.u)).numpy())
+    cells = guiding_cells(Certificate.read(certificate), ["local_data"])
+    half = settings.samples_per_round // 2
+    in_cells = np.all((data.x[None, :, :] >= cells[:, None, :2]) & (data.x[None, :, :] <= cells[:, None, 2:]), -1)
+    assert in_cells[:, :len(data) - half].any(0).all()
+    radii = np.linalg.norm(data.x[len(data) - half:], axis=1)
+    assert radii.min() >= FAST.excluded_fraction * parent.model.system.half_width
+
+
+def test_grid_in_cells_puts_a_regular_sub_grid_in_every_cell():
+    """s^2 points per cell at the centres of its s x s sub-cells: no point of a cell is farther
+    than its half-diagonal over s from one, and never more points than asked for."""
+    cells = np.array([[0.0, 0.0, 1.0, 1.0], [1.0, 0.0, 1.5, 0.5]])
+    states = grid_in_cells(cells, 20)  # s = 3: 9 per cell
+    assert states.shape == (18, 2)
+    rng = np.random.default_rng(0)
+    for lo, hi in (cells[0, :2], cells[0, 2:]), (cells[1, :2], cells[1, 2:]):
+        points = rng.uniform(lo, hi, (500, 2))
+        nearest = np.min(np.linalg.norm(points[:, None] - states[None], axis=-1), axis=1)
+        assert nearest.max() <= 0.5 * np.linalg.norm(hi - lo) / 3 + 1e-12
+    assert len(grid_in_cells(np.repeat(cells, 10, axis=0), 7)) == 7  # fewer samples than cells: one each
+
+
+def test_data_only_refinement_goes_on_while_data_cap_the_level(tiny_model):
+    """A pass whose level is capped by cells that need data finishes a model refinement but not
+    a data-only one."""
+    _, certificate, _ = tiny_model
+    document = json.loads(open(certificate).read())
+    document["checks"]["local_data"]["status"] = "pass"
+    document["checks"]["local_data"]["details"]["level_capped_by_data"] = True
+    capped = Certificate.from_json(consistent(document))
+    assert finished(capped, ["local_data"], ONE_ROUND)
+    assert not finished(capped, ["local_data"], replace(ONE_ROUND, data_only=True))
+    document["checks"]["local_data"]["details"]["level_capped_by_data"] = False
+    assert finished(Certificate.from_json(consistent(document)), ["local_data"], replace(ONE_ROUND, data_only=True))
 
 
 def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(tiny_model, tmp_path):

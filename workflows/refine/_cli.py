@@ -53,7 +53,11 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"wall-clock budget of the whole refinement (default {defaults.budget_seconds / 60:g})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="seed of the new samples")
     p.add_argument("--data-only", action="store_true",
-                   help="never simulate the system: write the states where data is needed and stop")
+                   help="keep the model; only add samples on the closed loop where the local_data check needs "
+                        "them, round by round, until it passes (default --require: local_data)")
+    p.add_argument("--measure", action="store_true",
+                   help="never call the system's f: write the states and inputs where data is needed to "
+                        "OUT/round_1/needed_states.csv and stop")
     p.add_argument("--quiet", action="store_true", help="no per-round output")
     return p
 
@@ -61,11 +65,12 @@ def _parser() -> argparse.ArgumentParser:
 def _run(args: argparse.Namespace) -> int:
     settings = RefineSettings(rounds=args.rounds, samples_per_round=args.samples, epochs=args.epochs,
                               lr=args.lr, budget_seconds=60 * args.budget_minutes, seed=args.seed,
-                              data_only=args.data_only, reshape_steps=args.reshape_steps)
+                              data_only=args.data_only, measure=args.measure, reshape_steps=args.reshape_steps)
     out = Path(args.out) if args.out else Path(args.model).with_suffix(".refine")
     required = args.require
     if required is None:
-        required = default_required(load_checkpoint(args.model, args.system).model.system.has_component_form)
+        required = default_required(load_checkpoint(args.model, args.system).model.system.has_component_form,
+                                    args.data_only)
     quiet = args.quiet
     result = refine(args.model, out, system=args.system, data=args.data, certificate_path=args.certificate,
                     required=required, settings=settings, verify_settings=VerifySettings(),

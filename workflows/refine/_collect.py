@@ -44,6 +44,32 @@ def closed_loop_controls(model, states: np.ndarray, jitter: float, rng: np.rando
     return np.clip(u + rng.normal(size=u.shape) * jitter * limit, -limit, limit)
 
 
+def grid_in_cells(cells: np.ndarray, n: int) -> np.ndarray:
+    """About ``n`` states (never more) on a regular sub-grid of each box: ``s^d`` points per box at
+    the centres of its ``s^d`` equal sub-boxes, ``s = floor((n / boxes)^(1/d))`` (at least 1, and
+    then only the first ``n`` boxes), so that no point of a box is farther than its half-diagonal
+    over ``s`` from a state."""
+    dim = cells.shape[1] // 2
+    per_side = max(1, int(np.floor((n / len(cells)) ** (1 / dim) + 1e-9)))
+    cells = cells[: n if per_side == 1 else None]
+    lo, hi = cells[:, :dim], cells[:, dim:]
+    offsets = (np.stack(np.meshgrid(*[np.arange(per_side)] * dim, indexing="ij"), -1).reshape(-1, dim) + 0.5) / per_side
+    return (lo[:, None, :] + offsets[None] * (hi - lo)[:, None, :]).reshape(-1, dim)
+
+
+def collect_for_local_data(cells: np.ndarray, model, excluded_radius: float, settings: RefineSettings,
+                           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A data-only round's states and controls, all on the closed loop (``u = u*(x)`` exactly, the
+    graph the local-data bound measures distances to): half on regular sub-grids of the cells the
+    check left open (:func:`grid_in_cells`; its cells near the origin are the smallest, so the
+    density grows toward the origin as the bound needs), half at log-uniform radii around the
+    excluded ball (:func:`states_around_origin`)."""
+    half = settings.samples_per_round // 2
+    states = np.concatenate([grid_in_cells(cells, half),
+                             states_around_origin(model.system, excluded_radius, settings.samples_per_round - half, rng)])
+    return states, closed_loop_controls(model, states, 0.0, rng)
+
+
 def collect(plan: RoundPlan, cells: np.ndarray, model, excluded_radius: float, settings: RefineSettings,
             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """The round's states and controls: in ``cells`` with jittered closed-loop controls, then (for

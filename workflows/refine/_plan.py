@@ -9,7 +9,7 @@ import numpy as np
 from coils.errors import InputError
 from coils.reshape import ReshapeConfig
 from verify import checks as registry
-from verify.certificate import Certificate, Verdict
+from verify.certificate import Certificate, Verdict, combine_status
 
 
 @dataclass(frozen=True)
@@ -24,6 +24,7 @@ class RefineSettings:
     budget_seconds: float = 900.0
     seed: int = 0
     data_only: bool = False
+    measure: bool = False
     reshape_steps: int = ReshapeConfig().steps
 
     def __post_init__(self) -> None:
@@ -38,9 +39,11 @@ def guiding_checks() -> tuple[str, ...]:
     return tuple(d.name for d in registry.region_checks() if d.region.guides_refinement)
 
 
-def default_required(sound_bounds_of_f: bool) -> list[str]:
-    """The guiding checks that apply: those that need f's formula only where it has one."""
-    return [name for name in guiding_checks() if sound_bounds_of_f or not registry.definition(name).requires_formula]
+def default_required(sound_bounds_of_f: bool, data_only: bool = False) -> list[str]:
+    """The guiding checks that apply: those that need f's formula only where it has one; with
+    ``data_only`` (the model is kept) only those that read the data, the others cannot change."""
+    return [name for name in guiding_checks() if (sound_bounds_of_f or not registry.definition(name).requires_formula)
+            and (registry.definition(name).needs_data or not data_only)]
 
 
 def guiding_cells(certificate: Certificate, required: Sequence[str]) -> np.ndarray:
@@ -51,6 +54,15 @@ def guiding_cells(certificate: Certificate, required: Sequence[str]) -> np.ndarr
         if name in guiding_checks() and check is not None and check.status != Verdict.PASS:
             rows += list(check.details.get("failing_cells") or []) + list(check.details.get("unknown_cells") or [])
     return np.asarray(rows, dtype=np.float64)
+
+
+def finished(certificate: Certificate, required: Sequence[str], settings: RefineSettings) -> bool:
+    """Whether refinement stops: every required check passes, and with ``data_only`` none of
+    their levels is capped by cells that need data (more samples would still enlarge the set)."""
+    if combine_status(certificate.checks[name].status for name in required) != Verdict.PASS:
+        return False
+    return not settings.data_only or not any(certificate.checks[name].details.get("level_capped_by_data")
+                                             for name in required)
 
 
 @dataclass(frozen=True)
@@ -67,11 +79,14 @@ def plan_round(best: Certificate, required: Sequence[str], previous_fine_tuned: 
                settings: RefineSettings) -> RoundPlan:
     """Reshape V once the required region checks of the true system pass, and right after a
     fine-tuning round that left one failing (so that while it fails the rounds alternate);
-    otherwise fine-tune. ``data_only`` and ``reshape_steps = 0`` never reshape."""
+    otherwise fine-tune. ``data_only`` does neither (the round only adds data); ``reshape_steps = 0``
+    never reshapes."""
+    if settings.data_only:
+        return RoundPlan(False, False, 0)
     formula_checks = [name for name in required if name in guiding_checks()
                       and registry.definition(name).requires_formula]
     certified = bool(formula_checks) and all(best.checks[name].status == Verdict.PASS for name in formula_checks)
-    reshape = (settings.reshape_steps > 0 and not settings.data_only
+    reshape = (settings.reshape_steps > 0
                and (certified or (previous_fine_tuned and bool(formula_checks))))
     fine_tune = not certified and not reshape
     return RoundPlan(reshape, fine_tune, settings.samples_per_round // 2 if reshape else 0)

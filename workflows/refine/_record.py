@@ -30,9 +30,10 @@ def round_summary(certificate: Certificate, required: Sequence[str]) -> dict:
 
 
 def score(certificate: Certificate, required: Sequence[str]) -> tuple:
-    """Required checks passed, then the certified areas in registry order (larger is better)."""
+    """Required checks passed, then the shares of X of the certified sets in registry order (larger is better)."""
     passed = sum(certificate.checks[name].status == Verdict.PASS for name in required)
-    return (passed, *(certificate.value(d.name, d.region.area_term) or 0.0 for d in registry.region_checks()))
+    return (passed, *(certificate.value(d.name, d.region.set_area_term or d.region.area_term) or 0.0
+                      for d in registry.region_checks()))
 
 
 def describe(index: int, summary: dict, added: int, total: int, seconds: float) -> str:
@@ -48,7 +49,7 @@ def describe(index: int, summary: dict, added: int, total: int, seconds: float) 
 
 
 def write_needed_states(path: Path, states: np.ndarray, controls: np.ndarray, system: System) -> None:
-    """The states and controls where a user must measure xdot (``--data-only``), as CSV."""
+    """The states and controls where a user must measure xdot (``--measure``), as CSV."""
     names = [*system.state_names, *(f"u{i + 1}" for i in range(system.control_dim))]
     buffer = io.StringIO()
     np.savetxt(buffer, np.hstack([states, controls]), delimiter=",", header=",".join(names), comments="")

@@ -37,9 +37,15 @@ dataset record names it relative to itself, beside the original dataset's record
 directory can be moved as a whole) are written to ``round_K/`` and never overwritten;
 ``refine.json`` lists the rounds (every file named relative to the output directory) and the best
 one (most required checks passed, then the
-largest certified areas). Nothing is written with zero rounds. With ``data_only`` (a system
-known only through measurements) the system's f is never called: the first round writes the
-states and controls where data is needed (``round_1/needed_states.csv``) and stops.
+largest certified areas). Nothing is written with zero rounds.
+
+With ``data_only`` the model is kept and the rounds only add data, for the local-data check
+(:func:`workflows.refine._collect.collect_for_local_data`: on the closed loop, in the cells it
+left open and at log-uniform radii around the excluded ball), until it passes with a level no
+longer capped by cells that need data, or a budget is spent; each round's model file is the
+same model with the data so far. With ``measure`` (a
+system known only through measurements) the system's f is never called: the first round writes
+the states and controls where data is needed (``round_1/needed_states.csv``) and stops.
 """
 from __future__ import annotations
 
@@ -59,9 +65,9 @@ from coils.files import file_sha256
 from verify import certify_file
 from verify._certify import resolve_dataset
 from verify._settings import VerifySettings
-from verify.certificate import Certificate, Verdict
-from workflows.refine._collect import collect, whole_domain
-from workflows.refine._plan import RefineSettings, guiding_cells, guiding_checks, plan_round
+from verify.certificate import Certificate
+from workflows.refine._collect import collect, collect_for_local_data, whole_domain
+from workflows.refine._plan import RefineSettings, finished, guiding_cells, guiding_checks, plan_round
 from workflows.refine._record import describe, round_summary, score, verdict_over, write_needed_states, write_record
 from workflows.refine._update import Progress, no_progress, update
 
@@ -133,7 +139,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     result = {"source_model": history[0]["model"], "required": required, "settings": asdict(settings),
               "verify_settings": asdict(verify_settings), "rounds": history, "best_round": 0,
               "data_needed": None}
-    if settings.rounds == 0 or verdict_over(certificate, required) == Verdict.PASS:
+    if settings.rounds == 0 or finished(certificate, required, settings):
         result["verdict"] = _own_verdict(certificate, certificate_path, lambda: verify(model_path, data), required)
         return result
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -163,8 +169,11 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         if not len(cells):  # a failed check listed no cell: sample all of X
             cells = whole_domain(system_obj)
         # collect
-        states, controls = collect(plan, cells, best["model"], excluded_radius, settings, rng)
         if settings.data_only:
+            states, controls = collect_for_local_data(cells, best["model"], excluded_radius, settings, rng)
+        else:
+            states, controls = collect(plan, cells, best["model"], excluded_radius, settings, rng)
+        if settings.measure:
             path = round_dir / "needed_states.csv"
             write_needed_states(path, states, controls, system_obj)
             log(f"the states where data is needed are in {path}; measure xdot there, add the samples "
@@ -203,7 +212,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
             best = {"score": score(certificate, required), "model": model, "certificate": certificate,
                     "path": record["model"], "metrics": metrics}
             result["best_round"] = index
-        if verdict_over(certificate, required) == Verdict.PASS:
+        if finished(certificate, required, settings):
             break
     if result["data_needed"]:  # only the user can measure there: nothing more is established
         result["verdict"] = "inconclusive"
