@@ -5,6 +5,7 @@ with the before/after comparison (docs/design.md section 2, "report browsing").
     python scripts/regenerate_reports.py            # default settings, seed 0 (about 10 min a system)
     python scripts/regenerate_reports.py --quick    # 2 epochs on 20000 samples, 1 round, for development
     python scripts/regenerate_reports.py --verify-only  # re-verify the models already there
+    python scripts/regenerate_reports.py --add-data     # the data-only stage on them, then re-verify
     python scripts/regenerate_reports.py --index-only
 
 For each system NAME this runs, from the repository root,
@@ -14,11 +15,12 @@ For each system NAME this runs, from the repository root,
         --report reports/NAME/trained/report.html
     coils-refine reports/NAME/trained/model.pt --certificate reports/NAME/trained/certificate.json \
         -o build/refine/NAME
+    coils-refine reports/NAME/model.pt --data-only -o build/refine/NAME-data
     coils-verify reports/NAME/model.pt --json reports/NAME/certificate.json --report reports/NAME/report.html
 
 (as ``python -m coils.cli``, ``python -m verify.commands._verify`` and ``python -m workflows.refine._cli``, so an
 uninstalled checkout works too; every seed is 0), where reports/NAME/model.pt and
-added.npz are copied from the best refinement round (:func:`coils.checkpoint.copy_checkpoint`; the
+added.npz are copied from the best refinement round, then from the best data-only round (:func:`coils.checkpoint.copy_checkpoint`; the
 training data is kept as reports/NAME/data.npz, so that verification never regenerates it: a
 regeneration is not bitwise stable across CPUs) (every round stays in build/refine/NAME, which is not committed), then
 renders reports/index.html from the certificates. A verdict of fail or inconclusive is a result,
@@ -102,9 +104,32 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
     copy_checkpoint(source / "model.pt", folder / "model.pt")  # with added.npz; data.npz named from there
     if summary:
         (folder / "refine.json").write_text(json.dumps(summary, indent=2) + "\n")
+    add_data(name, out, scratch)
     _verify(folder / "model.pt", folder, name, checks, quiet)
     print(f"{name}: trained and verified in {refined - start:.0f} s, refined (best round {best['round']}) and "
           f"verified in {time.perf_counter() - refined:.0f} s", flush=True)
+
+
+def add_data(name: str, out: Path, scratch: Path) -> None:
+    """The data-only stage: ``coils-refine --data-only`` on reports/NAME/model.pt (the model is
+    kept; samples on its closed loop are added where the local-data check needs them); the best
+    round's model file (same weights, the data so far) and its samples replace reports/NAME's,
+    and its record is kept as reports/NAME/data_refine.json."""
+    folder, rounds = out / name, scratch / f"{name}-data"
+    if rounds.exists():
+        shutil.rmtree(rounds)
+    command = [sys.executable, "-m", "workflows.refine._cli", folder / "model.pt", "--data-only", "-o", rounds,
+               "--quiet"]
+    code = _run(command, folder / "data_refine.log")
+    if code not in VERDICTS:
+        raise SystemExit(f"regenerate_reports: coils-refine --data-only failed for {name} (exit code {code})")
+    if not (rounds / "refine.json").is_file():
+        return  # local_data passed already, with a level no data cap: nothing to add
+    summary = json.loads((rounds / "refine.json").read_text())
+    best = summary["rounds"][summary["best_round"]]
+    if best["round"]:
+        copy_checkpoint(rounds / best["model"], folder / "model.pt")
+    (folder / "data_refine.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
 def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
@@ -152,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="where coils-refine keeps every round (default build/refine/, not committed)")
     parser.add_argument("--verify-only", action="store_true",
                         help="keep the trained and refined models, only re-verify them (after a change of the checks)")
+    parser.add_argument("--add-data", action="store_true",
+                        help="keep the models, run the data-only stage on the refined ones, then re-verify")
     parser.add_argument("--index-only", action="store_true", help="only re-render index.html from the certificates")
     parser.add_argument("--force", action="store_true", help="overwrite an index.html that is not a CoILS index")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -159,7 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     for name in [] if args.index_only else args.systems:
-        if args.verify_only:
+        if args.verify_only or args.add_data:
+            if args.add_data:
+                add_data(name, args.out, args.scratch)
             for folder in (args.out / name / "trained", args.out / name):
                 _verify(folder / "model.pt", folder, name, args.checks, args.quiet)
         else:
