@@ -191,3 +191,17 @@ def test_a_per_box_bound_that_is_not_a_bound_is_refused(decay, decay_data):
     system = _data_only_decay(lipschitz_bound=5.0, local_lipschitz=lambda lo, hi: np.full(len(lo), np.nan))
     with pytest.raises(InputError, match="local_lipschitz"):
         local_data_check(model, spec, system, decay_data["dense"](20), LOCAL)
+
+
+def test_the_local_data_figure_shows_the_grid_checks_set_beside_the_datas(decay, decay_data):
+    from verify import certify
+    from verify.report._figures import FigureInputs, region_portrait
+
+    system, model, _ = decay
+    certificate = certify(model, system, decay_data["dense"](40), settings=replace(LOCAL, local_max_cells=20_000),
+                          checks=["grid", "local_data"])
+    inputs = FigureInputs(certificate, model, system, 41, 5, 1.0, 1, 1.0)
+    legend = lambda check: [t.get_text() for t in region_portrait(inputs, check, check).legends[0].get_texts()]
+    grid_level = certificate.value("grid", "level")
+    assert grid_level is not None and f"set certified by grid (V <= {grid_level:.4g})" in legend("local_data")
+    assert not any("set certified by" in text for text in legend("grid"))
