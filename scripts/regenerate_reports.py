@@ -118,8 +118,7 @@ def add_data(name: str, out: Path, scratch: Path) -> None:
     folder, rounds = out / name, scratch / f"{name}-data"
     if rounds.exists():
         shutil.rmtree(rounds)
-    command = [sys.executable, "-m", "workflows.refine._cli", folder / "model.pt", "--data-only", "-o", rounds,
-               "--quiet"]
+    command = [sys.executable, "-m", "workflows.refine._cli", folder / "model.pt", "--data-only", "-o", rounds]
     code = _run(command, folder / "data_refine.log")
     if code not in VERDICTS:
         raise SystemExit(f"regenerate_reports: coils-refine --data-only failed for {name} (exit code {code})")
