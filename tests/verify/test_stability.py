@@ -146,6 +146,21 @@ def test_the_claim_ladder(stability, level, limit):
     assert claim.meets("practical") and claim.meets("asymptotic") == (level == ClaimLevel.ASYMPTOTIC)
 
 
+def test_the_strongest_rung_wins_over_a_larger_share_of_x():
+    """A local-data pass on more of X than the grid check, and the grid check upgraded to
+    convergence by the stability check: the claim is the asymptotic one. Without the upgrade the
+    larger certified set wins; a claim under assumptions never beats one without."""
+    stability = _check("stability", "pass", excluded_radius=0.1, equilibrium_norm=0.01)
+    data = _check("local_data", "pass", **{**GRID, "certified_area_fraction_lower": 0.45})
+    checks = {"grid": _check("grid", "pass", **GRID), "stability": stability, "local_data": data}
+    claim = stability_claim(checks)
+    assert claim.level == ClaimLevel.ASYMPTOTIC and claim.checks == ("grid", "stability")
+    without = stability_claim({"grid": checks["grid"], "local_data": data})
+    assert without.level == ClaimLevel.PRACTICAL and without.checks == ("local_data",)
+    assumed = _check("local_data", "pass_under_assumptions", **{**GRID, "certified_area_fraction_lower": 0.45})
+    assert stability_claim({"grid": checks["grid"], "local_data": assumed}).checks == ("grid",)
+
+
 def test_no_region_no_claim_and_assumptions_never_meet_a_requirement():
     assert stability_claim({"grid": _check("grid", "fail", **GRID)}).level == ClaimLevel.NONE
     assumed = stability_claim({"local_data": _check("local_data", "pass_under_assumptions", **GRID,

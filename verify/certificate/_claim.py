@@ -11,7 +11,9 @@ A ladder, from the top:
   of radius r; nothing is claimed about convergence inside that ball.
 * ``none``: no region is certified.
 
-The claim is derived from the checks, like the verdict, and written into the certificate; a
+Of the passed region checks, the claim is the strongest: one that rests on no assumption first,
+then the higher rung, then the larger certified share of X. It is derived from the checks, like
+the verdict, and written into the certificate; a
 certificate whose recorded claim is not the one its checks give is refused on reading.
 """
 from __future__ import annotations
@@ -99,11 +101,16 @@ def stability_claim(checks: Mapping[str, Check]) -> StabilityClaim:
         why = "; ".join(f"{d.name}: {checks[d.name].summary}" for d in regions) or "no region check was run"
         return StabilityClaim(ClaimLevel.NONE, "nothing is proven about the true closed loop's stability", limit=why)
 
-    def strength(d):
-        area = _value(checks[d.name], d.region.area_lower_term)
-        return (checks[d.name].status == Verdict.PASS, area if area is not None else -1.0)
+    def strength(claim: StabilityClaim):  # proven outright first, then the rung, then the share of X
+        lower = claim.area_fraction_lower
+        return (not claim.under_assumptions, claim.level.rank, lower if lower is not None else -1.0)
 
-    best = max(passed, key=strength)
+    return max((_claim_from(d, checks, registry) for d in passed), key=strength)
+
+
+def _claim_from(best, checks: Mapping[str, Check], registry) -> StabilityClaim:
+    """The claim of the passed region check ``best``: asymptotic where a check upgrades its ball
+    to convergence (``converges_from``), else practical."""
     region = checks[best.name]
     radius = _value(region, best.region.radius_term)
     area = _value(region, best.region.set_area_term or best.region.area_term)
