@@ -69,8 +69,8 @@ def test_every_round_certificate_is_reproduced_by_verifying_its_model(tiny_model
         again = run_verification(str(tmp_path / "out" / record["model"]), settings=FAST, checks=["local_data"])
         assert _without_timings(json.loads(json.dumps(again))) == _without_timings(reported)
         assert record["verdict"] == again["verdict"]
-        share = again["checks"]["local_data"]["terms"]["decrease_area_fraction"]["value"]
-        assert record["local_data"]["decrease_area_fraction"] == share
+        share = again["checks"]["local_data"]["terms"]["certified_area_fraction_lower"]["value"]
+        assert record["local_data"]["certified_area_fraction_lower"] == share
     # the round's model records its data file, which holds the old data plus the new samples
     final = load_checkpoint(tmp_path / "out" / result["rounds"][-1]["model"])
     added = load_dataset(tmp_path / "out" / "round_2" / final.dataset["added"], final.model.system)

@@ -20,12 +20,13 @@ def verdict_over(certificate: Certificate, required: Sequence[str]) -> Verdict:
 
 
 def round_summary(certificate: Certificate, required: Sequence[str]) -> dict:
-    """Verdict over ``required``, and status and certified area of each region check (what each round prints)."""
+    """Verdict over ``required``, and status and certified set's share of X of each region check (what each round prints)."""
     summary = {"verdict": verdict_over(certificate, required).value}
     for found in registry.region_checks():
         if found.name in certificate.checks:
+            area = found.region.set_area_term or found.region.area_term
             summary[found.name] = {"status": certificate.checks[found.name].status.value,
-                                   found.region.area_term: certificate.value(found.name, found.region.area_term)}
+                                   area: certificate.value(found.name, area)}
     return summary
 
 
@@ -42,7 +43,7 @@ def describe(index: int, summary: dict, added: int, total: int, seconds: float) 
     for found in registry.region_checks():
         if found.name in summary:
             entry = summary[found.name]
-            area = entry[found.region.area_term]
+            area = entry[found.region.set_area_term or found.region.area_term]
             parts.append(f"{found.name} {entry['status']} " + ("n/a" if area is None else f"{100 * area:.1f}% of X"))
     parts.append(f"+{added} samples ({total} in all), {seconds:.0f} s")
     return ", ".join(parts)
