@@ -9,6 +9,7 @@ sampled in it.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import replace
 
 import numpy as np
@@ -123,25 +124,42 @@ def test_contradicting_data_prove_nothing(decay, decay_data):
     assert check.terms["level"].value is None and check.status != "pass"
 
 
-def test_cell_bounds_lie_above_the_true_decrease(make_model):
-    """On a random model with data from the true Van der Pol system, each cell's bound is at least
-    the true Vdot = gradV^T f(x, u*(x)) at 50 points in it."""
-    model = make_model("vanderpol", 4)
+@pytest.mark.parametrize("name", ["vanderpol", "pendulum", "bicycle"])
+@pytest.mark.parametrize("on_loop", [True, False])
+@pytest.mark.parametrize("formula", [True, False])
+def test_cell_bounds_lie_above_the_true_decrease(make_model, name, on_loop, formula):
+    """On a random model with data from the true system (on its closed loop up to a 1% jitter of
+    u, or with u uniform in U), with f's formula (the closed-loop Jacobian bound) or only a stated
+    L_f, each cell's bound is at least the true Vdot = gradV^T f(x, u*(x)) at 50 points in it, and
+    the bound at the centre (where it is given) at least the true Vdot there; on the closed loop
+    some cells are proven."""
+    model = make_model(name, 4)
     spec = model_spec(model)
     system = model.system
-    data = coils.sample_dataset(system, 4000, 2)
-    points = np.hstack([data.x, data.u])
-    enclose = DataDecreaseBound(spec, system, points, data.xdot, 10.0, 4)
     rng = np.random.default_rng(1)
-    centres = rng.uniform(system.x_lb, system.x_ub, (30, 2))
-    lo, hi = centres - 0.02, centres + 0.02
-    _, bound, _ = enclose(lo, hi)
-    x = lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(30, 50, 2))
-    xt = torch.tensor(x.reshape(-1, 2))
+    x = rng.uniform(system.x_lb, system.x_ub, (4000, 2))
+    limit = np.asarray(system.u_lim)
     with torch.no_grad():
-        u = model.u_star(xt)
-        vdot = (model.grad_V(xt) * system.f(xt, u)).sum(-1).numpy().reshape(30, 50)
+        u = model.u_star(torch.tensor(x)).numpy() if on_loop else rng.uniform(-limit, limit, (4000, 1))
+    u = np.clip(u + (0.01 * limit * rng.normal(size=u.shape) if on_loop else 0.0), -limit, limit)
+    data = coils.data.label(system, x, u, "test")
+    lf = true_system_lipschitz(system, VerifySettings(max_boxes=2000)).bound.value
+    given = system if formula else dataclasses.replace(system, rhs=None, torch_f=system.f, lipschitz_bound=lf)
+    enclose = DataDecreaseBound(spec, given, np.hstack([data.x, data.u]), data.xdot, lf, 4)
+    width = 0.01 * system.half_width
+    centres = rng.uniform(np.asarray(system.x_lb) + width, np.asarray(system.x_ub) - width, (40, 2))
+    lo, hi = centres - width, centres + width
+    _, bound, at_centre = enclose(lo, hi)
+    points = np.concatenate([lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(40, 50, 2)),
+                             centres[:, None, :]], axis=1)
+    xt = torch.tensor(points.reshape(-1, 2))
+    with torch.no_grad():
+        vdot = (model.grad_V(xt) * system.f(xt, model.u_star(xt))).sum(-1).numpy().reshape(40, 51)
     assert np.all(vdot.max(1) <= bound.hi[:, 0])
+    given_centre = np.isfinite(at_centre.lo[:, 0])  # -inf where a sample lies in the cell (no need for data)
+    assert np.all(vdot[given_centre, -1] <= at_centre.lo[given_centre, 0])
+    if on_loop and formula:
+        assert (bound.hi[:, 0] < 0).any()
 
 
 def test_local_lipschitz_of_f_bounds_every_jacobian_in_its_box_and_shrinks_near_the_origin():
