@@ -220,3 +220,17 @@ def test_bisect_splits_the_widest_scaled_side_exactly():
     np.testing.assert_array_equal(child_hi[:2, 0], child_lo[2:, 0])  # children share the cut
     child_lo, child_hi = bisect(a, b, scale=np.array([1.0, 1.0]))
     np.testing.assert_array_equal(child_hi[0], [1.0, 1.5])  # box 0's widest side is now axis 1
+    child_lo, child_hi = bisect(a, b, scale=np.array([1.0, 1.0]), axis=np.array([0, -1]))
+    np.testing.assert_array_equal(child_hi[:2], [[0.5, 3.0], [1.0, 1.0]])  # as named; -1: the widest
+
+
+def test_refine_max_halves_the_side_the_bound_names():
+    """A bound that names axis 1 for every box: only that side is ever halved, the cover stays a
+    tiling and the bound still converges (bump's bound is exact, the peak is found along x1 too)."""
+    def bound(a, b):
+        return bump_bound(a, b), np.ones(len(a), int)
+
+    partition = refine_max(bound, bump, LO, HI, splits=4, rel_tol=1e-3, max_boxes=4000)
+    assert_tiles(partition, LO, HI)
+    assert np.all(partition.hi[:, 0] - partition.lo[:, 0] == pytest.approx((HI[0] - LO[0]) / 4))
+    assert partition.upper_bound() >= 1.0

@@ -4,7 +4,8 @@ For a quantity with a sound per-box upper bound (``bound_fn``) and point values
 (``sample_fn``), the maximum of the box bounds over boxes that cover a region is an upper bound
 of the supremum over the region; the largest sampled value is a lower estimate. Boxes with the
 largest bounds are bisected along their widest (domain-scaled) side until the two meet within
-a relative tolerance or the box budget is spent. The partition is returned so that the same
+a relative tolerance or the box budget is spent; a bound may also name, per box, the side
+to halve (where it knows which variables make it loose). The partition is returned so that the same
 bounds answer queries on sub-regions (e.g. ``X`` minus balls of several radii) at no extra cost:
 ``max`` of the bounds over the boxes that meet a sub-region bounds the supremum over it.
 """
@@ -16,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-BoxFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+BoxFn = Callable[[np.ndarray, np.ndarray], np.ndarray | tuple[np.ndarray, np.ndarray]]
 PointFn = Callable[[np.ndarray], np.ndarray]
 Relevance = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -60,9 +61,12 @@ def grid_boxes(lo: np.ndarray, hi: np.ndarray, splits: int | tuple[int, ...]) ->
     return (np.stack([g.ravel() for g in lows], -1), np.stack([g.ravel() for g in highs], -1))
 
 
-def bisect(lo: np.ndarray, hi: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Split each box in two along its widest side relative to ``scale`` (children share the cut)."""
-    axis = np.argmax((hi - lo) / scale, axis=1)
+def bisect(lo: np.ndarray, hi: np.ndarray, scale: np.ndarray,
+           axis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Split each box in two along ``axis`` (per box; ``-1`` or None: its widest side relative to
+    ``scale``). The children share the cut."""
+    widest = np.argmax((hi - lo) / scale, axis=1)
+    axis = widest if axis is None else np.where(axis < 0, widest, axis)
     rows = np.arange(len(lo))
     cut = 0.5 * (lo[rows, axis] + hi[rows, axis])
     left_hi, right_lo = hi.copy(), lo.copy()
@@ -72,11 +76,15 @@ def bisect(lo: np.ndarray, hi: np.ndarray, scale: np.ndarray) -> tuple[np.ndarra
 
 
 def _evaluate(bound_fn: BoxFn, sample_fn: PointFn, lo: np.ndarray, hi: np.ndarray, chunk: int):
-    upper = np.concatenate([bound_fn(lo[i:i + chunk], hi[i:i + chunk]) for i in range(0, len(lo), chunk)])
+    """Bounds, split sides (-1: the default) and centre samples of boxes, ``chunk`` at a time."""
+    results = [bound_fn(lo[i:i + chunk], hi[i:i + chunk]) for i in range(0, len(lo), chunk)]
+    pairs = [r if isinstance(r, tuple) else (r, np.full(len(r), -1)) for r in results]
+    upper = np.concatenate([p[0] for p in pairs])
+    axes = np.concatenate([p[1] for p in pairs]).astype(int)
     upper = np.where(np.isnan(upper), np.inf, upper)  # a failed bound is no bound
     centres = 0.5 * (lo + hi)
     sampled = np.concatenate([sample_fn(centres[i:i + chunk]) for i in range(0, len(lo), chunk)])
-    return upper, sampled
+    return upper, axes, sampled
 
 
 def refine_max(bound_fn: BoxFn, sample_fn: PointFn, lo, hi, *, splits: int | tuple[int, ...] = 8,
@@ -92,13 +100,15 @@ def refine_max(bound_fn: BoxFn, sample_fn: PointFn, lo, hi, *, splits: int | tup
     the partition (they still cover the domain) but are never refined. With a ``target``, the
     question is only whether the supremum is at most ``target``: refinement stops as soon as the
     bound proves it or a sampled value refutes it, and boxes already below it are not refined.
-    Boxes are halved along ``argmax(width * split_weights)`` (default: width relative to the
-    domain's).
+    Boxes are halved along the side ``bound_fn`` names, if it returns ``(upper, axis)``
+    (``axis[k] = -1``: no preference), else along ``argmax(width * split_weights)`` (default:
+    width relative to the domain's). Which side is halved never affects soundness, only how
+    fast the bound tightens.
     """
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     scale = (hi - lo) if split_weights is None else 1.0 / np.asarray(split_weights, float)
     box_lo, box_hi = grid_boxes(lo, hi, splits)
-    upper, sampled = _evaluate(bound_fn, sample_fn, box_lo, box_hi, chunk)
+    upper, axes, sampled = _evaluate(bound_fn, sample_fn, box_lo, box_hi, chunk)
     evaluated = len(box_lo)
     converged = out_of_time = False
     decided = ""
@@ -131,13 +141,14 @@ def refine_max(bound_fn: BoxFn, sample_fn: PointFn, lo, hi, *, splits: int | tup
             break
         candidates = np.flatnonzero(mask)
         take = candidates[np.argsort(-upper[candidates])[:batch]]
-        child_lo, child_hi = bisect(box_lo[take], box_hi[take], scale)
-        child_upper, child_sampled = _evaluate(bound_fn, sample_fn, child_lo, child_hi, chunk)
+        child_lo, child_hi = bisect(box_lo[take], box_hi[take], scale, axes[take])
+        child_upper, child_axes, child_sampled = _evaluate(bound_fn, sample_fn, child_lo, child_hi, chunk)
         keep = np.ones(len(box_lo), bool)
         keep[take] = False
         box_lo = np.vstack([box_lo[keep], child_lo])
         box_hi = np.vstack([box_hi[keep], child_hi])
         upper = np.concatenate([upper[keep], child_upper])
+        axes = np.concatenate([axes[keep], child_axes])
         sampled = np.concatenate([sampled[keep], child_sampled])
         centre_ok = np.concatenate([centre_ok[keep], centre_in_region(child_lo, child_hi)])
         evaluated += len(child_lo)
