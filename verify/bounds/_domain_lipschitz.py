@@ -182,12 +182,23 @@ def _scale_rows(slope: tuple, jac: tuple, offset: Interval) -> tuple:
 
 
 def taylor_jacobian_norm_bound(spec: MLPSpec, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Upper bounds of ``sup_box ||J(x)||_2`` per box from :func:`taylor_jacobian_model`.
+    """Upper bounds of ``sup_box ||J(x)||_2`` per box from :func:`taylor_jacobian_model`."""
+    return taylor_model_norm_bound(taylor_jacobian_model(spec, lo, hi))
+
+
+def taylor_model_norm_bound(model: tuple[Interval, ...], minus: Interval | None = None) -> np.ndarray:
+    """Upper bounds of ``sup ||J(x) - S||_2`` per box, from a model ``(P, Q, R, D)`` of
+    :func:`taylor_jacobian_model` and ``S`` ranging over the interval matrix ``minus`` [B, m, n]
+    (none: ``S = 0``).
 
     The smaller of the corner bound of the entrywise hull and the second-order form of
-    :func:`_taylor_norm_bound` (affine part maximised over the corners of the box).
+    :func:`_taylor_norm_bound` (affine part maximised over the corners of the box). ``S`` joins
+    the remainder ``R``: the difference of two interval matrices is an interval matrix, so the
+    hull's corners stay exact.
     """
-    pj, qj, rj, offset = taylor_jacobian_model(spec, lo, hi)
+    pj, qj, rj, offset = model
+    if minus is not None:
+        rj = rj - minus
     hull = pj + (qj * offset[:, None, None, :]).sum(axis=-1) + rj
     return np.minimum(interval_spectral_norm_bound(hull), _taylor_norm_bound(pj + rj, qj, offset))
 

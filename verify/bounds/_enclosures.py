@@ -67,7 +67,7 @@ def _sum(jets: Sequence[Jet]) -> AnyJet:
     return total
 
 
-def _kink_slope(lo: np.ndarray, hi: np.ndarray, at: float) -> Interval:
+def kink_slope(lo: np.ndarray, hi: np.ndarray, at: float) -> Interval:
     """Clarke derivative of ``max(z, at)`` over [lo, hi]: 1 above the kink, 0 below, [0, 1] across."""
     return Interval((lo > at).astype(float), (hi > at).astype(float))
 
@@ -82,7 +82,7 @@ def _floor_values(z: Interval, at: float) -> Interval:
 
 
 def _floor(jet: Jet, at: float) -> AnyJet:
-    slope = _kink_slope(jet.val.lo, jet.val.hi, at)
+    slope = kink_slope(jet.val.lo, jet.val.hi, at)
     return Jet(_floor_values(jet.val, at), slope[..., None] * jet.grad)
 
 
@@ -169,10 +169,18 @@ def nominal(spec: ModelSpec, x: AnyJet | Interval, u: AnyJet | Interval) -> AnyJ
     return drift + stack(rows)
 
 
+def projection_scale(spec: ModelSpec, grad_v: list, v, f_closed: list) -> tuple:
+    """``(w, q, s)`` of eq. (9) with the floor of eq. (15): the violation
+    ``w = gradV^T f_hat(x, u*(x)) + alpha V``, ``q = ||gradV||^2`` and the scale
+    ``s = ReLU(w) / max(q, eps_proj)`` of the correction, from scalar components."""
+    violation = _sum([g * f for g, f in zip(grad_v, f_closed)]) + spec.alpha * v
+    q = _sum([g.square() for g in grad_v])
+    return violation, q, relu(violation) / floor(q, spec.eps_proj)
+
+
 def _correct(spec: ModelSpec, grad_v: list, v, f_closed: list, f_u: list):
     """``f* = f_hat(x, u) - gradV ReLU(gradV^T f_hat(x, u*(x)) + alpha V) / max(||gradV||^2, eps_proj)``."""
-    violation = _sum([g * f for g, f in zip(grad_v, f_closed)]) + spec.alpha * v
-    scale = relu(violation) / floor(_sum([g.square() for g in grad_v]), spec.eps_proj)
+    scale = projection_scale(spec, grad_v, v, f_closed)[2]
     return stack([f - g * scale for f, g in zip(f_u, grad_v)])
 
 
