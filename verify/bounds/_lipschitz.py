@@ -1,8 +1,9 @@
 """Lipschitz constants on the domain: of the true f (L_f), of f* (L_f*), of u* (L_u).
 
 Every bound is the maximum, over boxes covering the region, of an upper bound of the spectral
-norm of the Jacobian enclosure on the box (mean-value refined interval jets; for the non-smooth
-ReLU and eps_proj floor of f*, Clarke generalised Jacobians, Clarke 1983 Thm. 2.6.5). Since a
+norm of the Jacobian enclosure on the box (mean-value refined interval jets; for f*, the
+structured enclosure of verify/bounds/_projected.py; for the non-smooth ReLU and eps_proj floor
+of f*, Clarke generalised Jacobians, Clarke 1983 Thm. 2.6.5). Since a
 function whose (generalised) Jacobian norm is at most L on a convex set is L-Lipschitz there,
 these are upper bounds of the joint Lipschitz constants in (x, u) (docs/design.md section 6). The
 sampled maximum of the Jacobian norm at the box centres is reported beside each bound as a
@@ -19,6 +20,7 @@ from coils.systems import System
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
+from verify.bounds._projected import projected_jacobian_bound, projected_jacobian_norm
 from verify.arithmetic._partition import Partition, meets_outside_ball, refine_max
 from verify.certificate._result import Term
 
@@ -47,10 +49,16 @@ def _jacobian_norm_max(jacobian: Callable, lo, hi, *, order: int, relevant=None,
                       max_boxes=max_boxes or settings.max_boxes, deadline=deadline, progress=progress)
 
 
-def _result(partition: Partition, mask, what: str) -> LipschitzResult:
+_JETS_METHOD = "mean-value refined jets"
+_FSTAR_BATCH = 128  # boxes halved per round of the L_f* branch and bound: a few thousand in all
+_FSTAR_METHOD = ("Taylor model or centred jets of g_f's Jacobian minus the Clarke Jacobian enclosure of the "
+                 "projection's correction on the box's x-part")
+
+
+def _result(partition: Partition, mask, what: str, how: str = _JETS_METHOD) -> LipschitzResult:
     status = "converged" if partition.converged else ("time budget spent" if partition.out_of_time else "box budget spent")
     method = (f"max over {len(partition.lo)} boxes of the spectral-norm bound of the interval Jacobian of {what} "
-              f"(mean-value refined jets, branch and bound, {status})")
+              f"({how}, branch and bound, {status})")
     return LipschitzResult(Term(partition.upper_bound(mask), "upper_bound", method),
                            Term(partition.lower_estimate(mask), "estimate",
                                 "largest Jacobian norm sampled at box centres (a lower estimate)"),
@@ -100,22 +108,26 @@ def true_lipschitz_on_boxes(system: System):
 
 def projected_model_lipschitz(spec: ModelSpec, system: System, inner_radius: float, settings,
                               deadline=None, progress=None) -> LipschitzResult:
-    """L_f* on {x in X : ||x|| >= inner_radius} x U (Theorem 2 needs inner_radius = r - delta)."""
+    """L_f* on {x in X : ||x|| >= inner_radius} x U (Theorem 2 needs inner_radius = r - delta).
+
+    Each box's bound is :func:`verify.bounds._projected.projected_jacobian_bound`: g_f's
+    Jacobian over the box minus the enclosure of the correction's Jacobian on the box's x-part;
+    it also names the side to halve. The initial grid does not split U (the correction does not
+    depend on u), and the box budget is ``settings.fstar_max_boxes``.
+    """
     if not spec.continuous_controller:
         return LipschitzResult(Term(None, "estimate", "not applicable: the bang-bang controller is discontinuous"),
                                Term(None, "estimate", "not applicable"), None)
     n = spec.state_dim
-
-    def jacobian(z):
-        parts = enc.components(z)
-        return enc.projected(spec, enc.stack(parts[:n]), enc.stack(parts[n:]))
-
     lo, hi = xu_box(system)
+    x_scale = hi[:n] - lo[:n]
     relevant = lambda a, b: meets_outside_ball(a, b, n, inner_radius)
-    partition = _jacobian_norm_max(jacobian, lo, hi, order=2, relevant=relevant, settings=settings,
-                                   max_boxes=settings.fstar_max_boxes, deadline=deadline, progress=progress)
+    partition = refine_max(lambda a, b: projected_jacobian_bound(spec, a, b, x_scale),
+                           lambda points: projected_jacobian_norm(spec, points), lo, hi,
+                           splits=(8,) * n + (1,) * (len(lo) - n), batch=_FSTAR_BATCH, relevant=relevant,
+                           rel_tol=settings.lipschitz_rel_tol, max_boxes=settings.fstar_max_boxes, deadline=deadline, progress=progress)
     return _result(partition, relevant(partition.lo, partition.hi),
-                   f"f* over {{||x|| >= {inner_radius:.4g}}} x U")
+                   f"f* over {{||x|| >= {inner_radius:.4g}}} x U", _FSTAR_METHOD)
 
 
 def controller_lipschitz(spec: ModelSpec, system: System, settings, deadline=None) -> LipschitzResult:
