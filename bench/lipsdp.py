@@ -21,8 +21,9 @@ One run, for networks of the paper's shapes -- g_f 3-100-100-2 (and with three h
 
 Then, for each model, L_f* (:func:`verify.bounds._lipschitz.projected_model_lipschitz`,
 ``VerifySettings()``) beside its sampled estimates (box centres of its partition, and random
-points), with seconds. The inner radius of Theorem 2 is ``r - delta``; this benchmark uses
-``r = 0.1 x half-width of X`` and ``delta = 0`` as a simple stand-in.
+points), with wall and CPU seconds. The region is Theorem 2's ``{||x|| >= r - delta} x U`` with
+``r`` and ``delta`` from the ``certificate.json`` beside the model; without one,
+``0.1 x half-width of X`` stands in for ``r - delta``.
 
 Random networks: weights and biases N(0, 1/fan_in), seeded; tanh hidden layers for g_f, g_u,
 smoothed ReLU (d = 0.005) for g_V; boxes of Van der Pol (X = [-1.3, 1.3]^2, U = [-5, 5]).
@@ -37,6 +38,7 @@ Usage::
 
     PYTHONPATH=. python bench/lipsdp.py                # full run
     PYTHONPATH=. python bench/lipsdp.py --quick        # fewer networks, smaller budgets
+    PYTHONPATH=. python bench/lipsdp.py --fstar-only   # only the L_f* table
     PYTHONPATH=. python bench/lipsdp.py --models reports/vanderpol/model.pt --clarabel-timeout 60
 """
 from __future__ import annotations
@@ -64,8 +66,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO))  # before bench/, whose verify.py would shadow the package
 
 from verify.bounds._lipsdp import LipSDPResult, lipsdp_bound, spectral_product_bound  # noqa: E402
 from verify.arithmetic._network import MLPSpec  # noqa: E402
@@ -331,46 +332,8 @@ def load_line(when: str) -> str:
             f"-- the machine is shared, timings depend on other jobs")
 
 
-# --- main --------------------------------------------------------------------------------
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="bench/lipsdp.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("--models", nargs="+", help="model files (default: reports/NAME/model.pt that exist)")
-    p.add_argument("--quick", action="store_true", help="fewer networks, smaller budgets")
-    p.add_argument("--clarabel-timeout", type=float, default=120.0, help="seconds per clarabel solve (default 120; 0 skips clarabel)")
-    p.add_argument("--domain-seconds", type=float, help="time budget of each domain bound (default 60, quick 10)")
-    p.add_argument("--samples", type=int, help="random points of the sampled bound (default 20000, quick 5000)")
-    p.add_argument("--fstar-seconds", type=float, help="time budget of each L_f* bound (default 300, quick 60)")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    args.domain_seconds = args.domain_seconds or (10.0 if args.quick else 60.0)
-    args.samples = args.samples or (5000 if args.quick else 20000)
-    args.fstar_seconds = args.fstar_seconds or (60.0 if args.quick else 300.0)
-
-    import torch
-
-    torch.set_num_threads(min(_THREADS, torch.get_num_threads()))
-    import cvxpy
-    import scipy
-
-    run_start = time.perf_counter()
-    print(load_line("start"))
-    print(f"python {sys.version.split()[0]}, numpy {np.__version__}, scipy {scipy.__version__}, cvxpy "
-          f"{cvxpy.__version__}, torch {torch.__version__}; threads: BLAS {os.environ['OPENBLAS_NUM_THREADS']}, "
-          f"torch {torch.get_num_threads()}; mode {'quick' if args.quick else 'full'}; seed {args.seed}")
-    print(f"budgets: domain {args.domain_seconds:g} s (rel_tol 0.02), samples {args.samples}, "
-          f"clarabel timeout {args.clarabel_timeout:g} s (<= {CLARABEL_MAX_ROWS} LMI rows), "
-          f"L_f* {args.fstar_seconds:g} s")
-
-    models = resolve_models(args.models)
-    if args.quick:
-        models = models[:1]
-    networks = random_networks(args.seed, args.quick)
-    loaded = []
-    for label, path in models:
-        nets, spec, system = trained_networks(label, path)
-        networks += nets
-        loaded.append((label, path, spec, system))
-
+def network_table(networks, args) -> None:
+    """One row per network (LipSDP, clarabel, domain bound, spectral product, samples)."""
     print()
     print(HEADER)
     print("-" * len(HEADER))
@@ -402,21 +365,34 @@ def main(argv=None) -> int:
     for line in targets(rows):
         print(line)
 
+
+def inner_radius(path: Path, system) -> tuple[float, str]:
+    """Theorem 2's r - delta from the certificate beside the model, else 0.1 x half-width of X."""
+    certificate = path.parent / "certificate.json"
+    if certificate.exists():
+        import json
+
+        terms = json.loads(certificate.read_text())["checks"]["theorem2"]["terms"]
+        return max(terms["r"]["value"] - terms["delta"]["value"], 0.0), "r - delta of certificate.json"
+    return 0.1 * system.half_width, "0.1 x half-width of X (no certificate.json)"
+
+
+def fstar_table(loaded, args) -> None:
+    """L_f* of each model (VerifySettings()) beside its sampled estimates, wall and CPU seconds."""
     from verify.bounds._lipschitz import projected_model_lipschitz
     from verify._settings import VerifySettings
 
     print()
     print("L_f* of the projected model f* on {||x|| >= r - delta} x U, VerifySettings() "
           f"(fstar_max_boxes {VerifySettings().fstar_max_boxes}), deadline {args.fstar_seconds:g} s;")
-    print("inner radius: r = 0.1 x half-width of X and delta = 0 -- a simple stand-in, not the certified r - delta.")
-    print(f"{'model':<12} {'variant':<8} {'inner':>7} | {'L_f*':>9} {'s':>6} {'boxes':>6} {'status':<18} | "
-          f"{'sampled(centres)':>16} {'sampled(random)':>15} {'s':>5} {'L/sampled':>9}")
+    print(f"{'model':<12} {'variant':<8} {'inner':>7} | {'L_f*':>9} {'s':>6} {'cpu s':>6} {'boxes':>6} "
+          f"{'status':<18} | {'sampled(centres)':>16} {'sampled(random)':>15} {'s':>5} {'L/sampled':>9}  inner radius")
     for label, path, spec, system in loaded:
-        inner = 0.1 * system.half_width - 0.0
-        t = time.perf_counter()
+        inner, source = inner_radius(Path(path), system)
+        t, cpu = time.perf_counter(), time.process_time()
         res = projected_model_lipschitz(spec, system, inner, VerifySettings(),
                                         deadline=time.monotonic() + args.fstar_seconds)
-        secs = time.perf_counter() - t
+        secs, cpu = time.perf_counter() - t, time.process_time() - cpu
         if res.partition is None:
             print(f"{label:<12} {spec.variant:<8} {inner:>7.4g} | {res.bound.method}")
             continue
@@ -427,12 +403,58 @@ def main(argv=None) -> int:
         rand_s = time.perf_counter() - t
         best = max(v for v in (res.sampled.value, rand) if v is not None)
         ratio = res.bound.value / best if res.bound.value is not None else None
-        print(f"{label:<12} {spec.variant:<8} {inner:>7.4g} | {_f(res.bound.value):>9} {secs:>6.1f} "
+        print(f"{label:<12} {spec.variant:<8} {inner:>7.4g} | {_f(res.bound.value):>9} {secs:>6.1f} {cpu:>6.1f} "
               f"{len(part.lo):>6d} {status:<18} | {_f(res.sampled.value):>16} {rand:>15.4g} {rand_s:>5.1f} "
-              f"{_f(ratio, '{:.4g}'):>9}")
+              f"{_f(ratio, '{:.4g}'):>9}  {source}")
     print(f"sampled(centres): largest Jacobian norm at the partition's box centres; sampled(random): at "
           f"{args.samples} random points of the region; L/sampled against the larger.")
     print()
+
+
+# --- main --------------------------------------------------------------------------------
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="bench/lipsdp.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", nargs="+", help="model files (default: reports/NAME/model.pt that exist)")
+    p.add_argument("--quick", action="store_true", help="fewer networks, smaller budgets")
+    p.add_argument("--clarabel-timeout", type=float, default=120.0, help="seconds per clarabel solve (default 120; 0 skips clarabel)")
+    p.add_argument("--domain-seconds", type=float, help="time budget of each domain bound (default 60, quick 10)")
+    p.add_argument("--samples", type=int, help="random points of the sampled bound (default 20000, quick 5000)")
+    p.add_argument("--fstar-seconds", type=float, help="time budget of each L_f* bound (default 300, quick 60)")
+    p.add_argument("--fstar-only", action="store_true", help="only the L_f* table (skip the network bounds)")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    args.domain_seconds = args.domain_seconds or (10.0 if args.quick else 60.0)
+    args.samples = args.samples or (5000 if args.quick else 20000)
+    args.fstar_seconds = args.fstar_seconds or (60.0 if args.quick else 300.0)
+
+    import torch
+
+    torch.set_num_threads(min(_THREADS, torch.get_num_threads()))
+    import cvxpy
+    import scipy
+
+    run_start = time.perf_counter()
+    print(load_line("start"))
+    print(f"python {sys.version.split()[0]}, numpy {np.__version__}, scipy {scipy.__version__}, cvxpy "
+          f"{cvxpy.__version__}, torch {torch.__version__}; threads: BLAS {os.environ['OPENBLAS_NUM_THREADS']}, "
+          f"torch {torch.get_num_threads()}; mode {'quick' if args.quick else 'full'}; seed {args.seed}")
+    print(f"budgets: domain {args.domain_seconds:g} s (rel_tol 0.02), samples {args.samples}, "
+          f"clarabel timeout {args.clarabel_timeout:g} s (<= {CLARABEL_MAX_ROWS} LMI rows), "
+          f"L_f* {args.fstar_seconds:g} s")
+
+    models = resolve_models(args.models)
+    if args.quick:
+        models = models[:1]
+    networks = random_networks(args.seed, args.quick)
+    loaded = []
+    for label, path in models:
+        nets, spec, system = trained_networks(label, path)
+        networks += nets
+        loaded.append((label, path, spec, system))
+
+    if not args.fstar_only:
+        network_table(networks, args)
+    fstar_table(loaded, args)
     print(f"total {time.perf_counter() - run_start:.0f} s")
     print(load_line("end"))
     return 0

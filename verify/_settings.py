@@ -28,11 +28,13 @@ class VerifySettings:
         not seconds, so that the bound is the same on every machine). The bound is an upper
         bound whatever the budget; a larger budget only tightens it (measured: bench/RESULTS.md).
     fstar_max_boxes : int
-        Box budget of the L_f* branch and bound (its jets are the most expensive). The result is
-        an upper bound of L_f* at any budget. The interval quotient of the projection loses its
-        correlation where gradV is small, so the bound stays loose at any affordable budget and
-        the verdict of Theorem 2 does not depend on it where the condition fails with the
-        sampled value already (measured: bench/RESULTS.md).
+        Box budget of the L_f* branch and bound (boxes evaluated, parents included). The result
+        is an upper bound of L_f* at any budget (a larger one usually tightens it). Per box, the
+        Jacobian of g_f and that of the projection's correction (a function of x alone) are
+        enclosed separately (verify/bounds/_projected.py). The bound stays loose where
+        g_V's smoothed-ReLU bands (Hessian of V up to about 1/d times larger) cross boxes on which
+        the sign of the projection's argument is not yet decided; the true Jacobian of f* is
+        itself large where such a band meets the active set (measured: bench/RESULTS.md).
     lipsdp_solver : str
         ``auto`` (clarabel for small LMIs, CVXOPT for large), or a cvxpy solver name.
     samples : int
@@ -67,7 +69,7 @@ class VerifySettings:
     lipschitz_rel_tol: float = 0.02
     max_boxes: int = 400_000
     network_max_boxes: int = 20_000
-    fstar_max_boxes: int = 1_024
+    fstar_max_boxes: int = 8_192
     lipsdp_solver: str = "auto"
     samples: int = 20_000
     r_candidates: int = 12
