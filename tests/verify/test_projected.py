@@ -143,7 +143,8 @@ def test_correction_enclosure_contains_the_autograd_jacobian(model, cases):
     system, torch_model, spec = model
     lo, hi, kind = cases
     n = spec.state_dim
-    enclosure = correction_jacobian(spec, lo[:, :n], hi[:, :n])
+    enclosure, w = correction_jacobian(spec, lo[:, :n], hi[:, :n])
+    assert np.array_equal(np.where(w.hi < 0, 0, np.where(w.lo > 0, 2, 1)), kind)
     if (kind == 0).any():
         assert np.all(enclosure.lo[kind == 0] == 0) and np.all(enclosure.hi[kind == 0] == 0)
     pts = _points(lo, hi, 4, 3)

@@ -38,7 +38,8 @@ from verify.bounds import _enclosures as enc
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound, taylor_jacobian_model, taylor_model_norm_bound
 
 
-def correction_jacobian(spec: ModelSpec, lo: np.ndarray, hi: np.ndarray, centred: bool = True) -> Interval:
+def correction_jacobian(spec: ModelSpec, lo: np.ndarray, hi: np.ndarray,
+                        centred: bool = True) -> tuple[Interval, Interval]:
     """Enclosure [B, n, n] of every (Clarke) Jacobian of ``c(x) = gradV ReLU(w) / Q`` over x-boxes.
 
     Parameters
@@ -52,9 +53,12 @@ def correction_jacobian(spec: ModelSpec, lo: np.ndarray, hi: np.ndarray, centred
 
     Returns
     -------
-    Interval
+    correction : Interval
         ``C[b, i, j]`` encloses ``d c_i / d x_j`` on box ``b``: the intersection of the interval
         chain rule (centred jets) and the expanded form of the module docstring.
+    w : Interval
+        (B,) the enclosure of ``w = gradV^T f_hat(x, u*(x)) + alpha V`` on each box (the
+        projection is inactive where ``w < 0``, active where ``w > 0``).
     """
     n = spec.state_dim
     x2 = enc.variables(lo, hi, 2, centred)
@@ -69,7 +73,7 @@ def correction_jacobian(spec: ModelSpec, lo: np.ndarray, hi: np.ndarray, centred
                          _nonneg(q.val[:, 0]), scale.val[:, 0])
     both = intersect(chain, expanded)
     inactive = (w.val.hi[:, 0] < 0)[:, None, None]  # c = 0 on the whole box: C = 0 exactly
-    return Interval._raw(np.where(inactive, 0.0, both.lo), np.where(inactive, 0.0, both.hi))
+    return Interval._raw(np.where(inactive, 0.0, both.lo), np.where(inactive, 0.0, both.hi)), w.val[:, 0]
 
 
 def _expanded(spec: ModelSpec, g: Interval, h: Interval, f: Interval, jac: Interval, w: Interval,
@@ -144,7 +148,7 @@ def projected_jacobian_bound(spec: ModelSpec, lo: np.ndarray, hi: np.ndarray,
     """
     n = spec.state_dim
     x_boxes, index = np.unique(np.hstack([lo[:, :n], hi[:, :n]]), axis=0, return_inverse=True)
-    correction = correction_jacobian(spec, x_boxes[:, :n], x_boxes[:, n:])[index.reshape(-1)]
+    correction = correction_jacobian(spec, x_boxes[:, :n], x_boxes[:, n:])[0][index.reshape(-1)]
     b, p = lo.shape
     zero = np.zeros((b, n, p - n))
     minus = Interval.concatenate([correction, Interval._raw(zero, zero)], axis=2)
@@ -164,7 +168,7 @@ def projected_jacobian_norm(spec: ModelSpec, points: np.ndarray) -> np.ndarray:
     midpoint of the correction's Jacobian enclosure at the point's x."""
     n = spec.state_dim
     x, index = np.unique(points[:, :n], axis=0, return_inverse=True)
-    correction = correction_jacobian(spec, x, x, centred=False).mid[index.reshape(-1)]
+    correction = correction_jacobian(spec, x, x, centred=False)[0].mid[index.reshape(-1)]
     jac = spec.g_f.jacobian(points)
     jac[:, :, :n] -= correction
     return np.linalg.norm(jac, ord=2, axis=(-2, -1))
