@@ -175,3 +175,15 @@ def test_bound_is_not_above_the_interval_jet_bound(model, cases):
     parts = enc.components(enc.variables(lo, hi, 2))
     previous = interval_spectral_norm_bound(enc.projected(spec, enc.stack(parts[:n]), enc.stack(parts[n:])).grad)
     assert np.all(upper <= previous)
+
+
+def test_an_unconverged_bound_says_where_it_is_attained(model):
+    from verify._settings import VerifySettings
+    from verify.bounds._lipschitz import projected_model_lipschitz
+
+    system, _, spec = model
+    result = projected_model_lipschitz(spec, system, 0.1, VerifySettings(fstar_max_boxes=256))
+    assert not result.partition.converged
+    assert result.bound.value >= result.sampled.value
+    assert "the largest box bound is on x in a box centred at" in result.bound.method
+    assert any(state in result.bound.method for state in ("inactive", "active", "undecided"))

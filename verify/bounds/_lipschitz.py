@@ -125,7 +125,8 @@ def projected_model_lipschitz(spec: ModelSpec, system: System, inner_radius: flo
     partition = refine_max(lambda a, b: projected_jacobian_bound(spec, a, b, x_scale),
                            lambda points: projected_jacobian_norm(spec, points), lo, hi,
                            splits=(8,) * n + (1,) * (len(lo) - n), batch=_FSTAR_BATCH, relevant=relevant,
-                           rel_tol=settings.lipschitz_rel_tol, max_boxes=settings.fstar_max_boxes, deadline=deadline, progress=progress)
+                           rel_tol=settings.lipschitz_rel_tol, max_boxes=settings.fstar_max_boxes, deadline=deadline,
+                           progress=progress)
     mask = relevant(partition.lo, partition.hi)
     result = _result(partition, mask, f"f* over {{||x|| >= {inner_radius:.4g}}} x U", _FSTAR_METHOD)
     if partition.converged or not mask.any():
