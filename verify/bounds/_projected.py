@@ -9,9 +9,9 @@ with ``g = gradV(x)``, ``f = f_hat(x, u*(x))``, ``w = g^T f + alpha V``, ``q = |
 ``J_f* = J_gf(x, u) - [C(x), 0]`` with ``C = Dc``. Its parts are enclosed separately, each on
 what it depends on: ``J_gf`` over the (x, u) box by the first-order Taylor model of the network's
 Jacobian (:func:`verify.bounds._domain_lipschitz.taylor_jacobian_model`) and by centred jets,
-``C`` over the box's x-part by interval enclosures (order-2 jets of V, so H = Dg is enclosed). The difference of
-the two interval matrices is again an interval matrix, whose spectral norm is bounded at its
-corners.
+``C`` over the box's x-part by interval enclosures (order-2 jets of V, so H = Dg is enclosed).
+The difference of the two interval matrices is again an interval matrix, whose spectral norm
+is bounded at its corners.
 
 ``C`` by the chain rule, with Clarke slopes ``lambda`` of ReLU at ``w`` and ``mu`` of the floor
 at ``q`` (1 above the kink, 0 below, [0, 1] across; Clarke 1983, Thm. 2.6.5 and 2.6.6), is
