@@ -1,8 +1,9 @@
 """Lipschitz constants on the domain: of the true f (L_f), of f* (L_f*), of u* (L_u).
 
 Every bound is the maximum, over boxes covering the region, of an upper bound of the spectral
-norm of the Jacobian enclosure on the box (mean-value refined interval jets; for the non-smooth
-ReLU and eps_proj floor of f*, Clarke generalised Jacobians, Clarke 1983 Thm. 2.6.5). Since a
+norm of the Jacobian enclosure on the box (mean-value refined interval jets; for f*, the
+structured enclosure of verify/bounds/_projected.py; for the non-smooth ReLU and eps_proj floor
+of f*, Clarke generalised Jacobians, Clarke 1983 Thm. 2.6.5). Since a
 function whose (generalised) Jacobian norm is at most L on a convex set is L-Lipschitz there,
 these are upper bounds of the joint Lipschitz constants in (x, u) (docs/design.md section 6). The
 sampled maximum of the Jacobian norm at the box centres is reported beside each bound as a
@@ -20,6 +21,7 @@ from coils.systems import System
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
+from verify.bounds._projected import correction_jacobian, projected_jacobian_bound, projected_jacobian_norm
 from verify.arithmetic._partition import Partition, meets_outside_ball, refine_max
 from verify.certificate._result import Term
 
@@ -48,10 +50,16 @@ def _jacobian_norm_max(jacobian: Callable, lo, hi, *, order: int, relevant=None,
                       max_boxes=max_boxes or settings.max_boxes, deadline=deadline, progress=progress)
 
 
-def _result(partition: Partition, mask, what: str) -> LipschitzResult:
+_JETS_METHOD = "mean-value refined jets"
+_FSTAR_BATCH = 128  # boxes halved per round of the L_f* branch and bound: a few thousand in all
+_FSTAR_METHOD = ("Taylor model or centred jets of g_f's Jacobian minus the Clarke Jacobian enclosure of the "
+                 "projection's correction on the box's x-part")
+
+
+def _result(partition: Partition, mask, what: str, how: str = _JETS_METHOD) -> LipschitzResult:
     status = "converged" if partition.converged else ("time budget spent" if partition.out_of_time else "box budget spent")
     method = (f"max over {len(partition.lo)} boxes of the spectral-norm bound of the interval Jacobian of {what} "
-              f"(mean-value refined jets, branch and bound, {status})")
+              f"({how}, branch and bound, {status})")
     return LipschitzResult(Term(partition.upper_bound(mask), "upper_bound", method),
                            Term(partition.lower_estimate(mask), "estimate",
                                 "largest Jacobian norm sampled at box centres (a lower estimate)"),
@@ -113,22 +121,45 @@ def _checked(stated):
 
 def projected_model_lipschitz(spec: ModelSpec, system: System, inner_radius: float, settings,
                               deadline=None, progress=None) -> LipschitzResult:
-    """L_f* on {x in X : ||x|| >= inner_radius} x U (Theorem 2 needs inner_radius = r - delta)."""
+    """L_f* on {x in X : ||x|| >= inner_radius} x U (Theorem 2 needs inner_radius = r - delta).
+
+    Each box's bound is :func:`verify.bounds._projected.projected_jacobian_bound`: g_f's
+    Jacobian over the box minus the enclosure of the correction's Jacobian on the box's x-part;
+    it also names the side to halve. The initial grid does not split U (the correction does not
+    depend on u), and the box budget is ``settings.fstar_max_boxes``.
+    """
     if not spec.continuous_controller:
         return LipschitzResult(Term(None, "estimate", "not applicable: the bang-bang controller is discontinuous"),
                                Term(None, "estimate", "not applicable"), None)
     n = spec.state_dim
-
-    def jacobian(z):
-        parts = enc.components(z)
-        return enc.projected(spec, enc.stack(parts[:n]), enc.stack(parts[n:]))
-
     lo, hi = xu_box(system)
+    x_scale = hi[:n] - lo[:n]
     relevant = lambda a, b: meets_outside_ball(a, b, n, inner_radius)
-    partition = _jacobian_norm_max(jacobian, lo, hi, order=2, relevant=relevant, settings=settings,
-                                   max_boxes=settings.fstar_max_boxes, deadline=deadline, progress=progress)
-    return _result(partition, relevant(partition.lo, partition.hi),
-                   f"f* over {{||x|| >= {inner_radius:.4g}}} x U")
+    partition = refine_max(lambda a, b: projected_jacobian_bound(spec, a, b, x_scale),
+                           lambda points: projected_jacobian_norm(spec, points), lo, hi,
+                           splits=(8,) * n + (1,) * (len(lo) - n), batch=_FSTAR_BATCH, relevant=relevant,
+                           rel_tol=settings.lipschitz_rel_tol, max_boxes=settings.fstar_max_boxes, deadline=deadline,
+                           progress=progress)
+    mask = relevant(partition.lo, partition.hi)
+    result = _result(partition, mask, f"f* over {{||x|| >= {inner_radius:.4g}}} x U", _FSTAR_METHOD)
+    if partition.converged or not mask.any():
+        return result
+    return LipschitzResult(Term(result.bound.value, result.bound.kind,
+                                result.bound.method + "; " + _worst_box(spec, partition, mask)),
+                           result.sampled, partition)
+
+
+def _worst_box(spec: ModelSpec, partition: Partition, mask: np.ndarray) -> str:
+    """Where an unconverged L_f* bound is attained, and whether the projection is decided there."""
+    n = spec.state_dim
+    k = np.flatnonzero(mask)[np.argmax(partition.upper[mask])]
+    w = correction_jacobian(spec, partition.lo[k:k + 1, :n], partition.hi[k:k + 1, :n])[1]
+    state = ("inactive (f* = f_hat)" if w.hi[0] < 0 else "active" if w.lo[0] > 0 else
+             "undecided (the enclosure of gradV^T f_hat + alpha V contains 0: both sides' Jacobians are hulled)")
+    centre = ", ".join(f"{v:.4g}" for v in 0.5 * (partition.lo[k, :n] + partition.hi[k, :n]))
+    width = ", ".join(f"{v:.2g}" for v in partition.hi[k, :n] - partition.lo[k, :n])
+    return (f"the largest box bound is on x in a box centred at ({centre}) of sides ({width}), where the "
+            f"projection is {state}")
 
 
 def controller_lipschitz(spec: ModelSpec, system: System, settings, deadline=None) -> LipschitzResult:
