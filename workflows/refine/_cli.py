@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 from pathlib import Path
 
@@ -79,7 +80,7 @@ def _run(args: argparse.Namespace) -> int:
                     show_progress=not quiet)
     best = result["rounds"][result["best_round"]]
     if not quiet:
-        print(f"best: round {best['round']} ({out / best['model']}), verdict {best['verdict']}"
+        print(f"best: round {best['round']} ({os.path.normpath(out / best['model'])}), verdict {best['verdict']}"
               + (f"; rounds in {out}" if len(result["rounds"]) > 1 else "; nothing written"))
     if result["data_needed"]:
         return int(ExitCode.INCONCLUSIVE)
