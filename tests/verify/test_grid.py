@@ -37,6 +37,7 @@ from verify.bounds._cells import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_re
 from verify.checks._grid import grid_check, region_mask, sampled_level, true_decrease_samples
 from verify.checks._local_data import local_data_check
 from verify.certificate._result import KINDS
+from verify._sampling import estimate_points
 from verify._settings import VerifySettings
 
 #: a small cell budget for grid_check (its initial grid is 32 x 32 = 1024 cells)
@@ -296,8 +297,8 @@ def test_grid_check_terms_and_claim(coarse_rollouts):
 def test_grid_check_reports_a_bug_when_a_certified_start_diverges(monkeypatch):
     """If simulation shows a certified start leaving the certified region, the certificate
     contradicts itself: status fail, a "BUG" summary, no claim."""
-    def nothing_converges(model64, system, radius, k=61, t_final=20.0, return_peak_v=False):
-        points, _ = grid_check_module.regular_grid(system, k)
+    def nothing_converges(model64, system, radius, k=61, t_final=20.0, return_peak_v=False, seed=0):
+        points = estimate_points(system, k, seed).points
         return points, np.zeros(len(points), bool), np.full(len(points), np.inf)
 
     monkeypatch.setattr(grid_check_module, "simulated_basin", nothing_converges)

@@ -8,8 +8,10 @@ import time
 import numpy as np
 import torch
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
-from coils.closed_loop import regular_grid
 from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
@@ -18,12 +20,15 @@ from verify.bounds._cells import LISTED_CELLS, PROOF_COLUMNS, STATE_NAMES, proof
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
 from verify.checks._regions import ball_outside_x, excluded_term, portrait, region_claims
+from verify._sampling import EstimatePoints, estimate_points
 
 
 NAME = "grid"
 #: The proof file's suffix: ``NAME.grid.proof.npy`` beside the certificate ``NAME.json``.
 PROOF_SUFFIX = "proof.npy"
-#: Points per dimension of the regular grids of the sampled level and the certified area (estimates).
+#: Points per dimension of the regular grids of the sampled level and the certified area (estimates;
+#: from three state dimensions on, as many quasi-random points as the planar grid has:
+#: :func:`verify._sampling.estimate_points`).
 SAMPLING_GRID = 401
 TITLE = "Grid check of the true closed loop"
 TERMS = {
@@ -50,26 +55,77 @@ def true_decrease_samples(model64: CoILSModel, system: System, points: np.ndarra
     return value.numpy(), vdot.numpy()
 
 
-def sampled_level(model64: CoILSModel, system: System, excluded_radius: float, k: int = SAMPLING_GRID) -> float:
+def sampled_level(model64: CoILSModel, system: System, excluded_radius: float, k: int = SAMPLING_GRID,
+                  seed: int = 0) -> float:
     """Largest c that dense sampling cannot refute: min of V over sampled boundary points of X and
-    over sampled points outside the excluded ball where the true Vdot >= 0 (an estimate)."""
-    points, _ = regular_grid(system, k)
-    value, vdot = true_decrease_samples(model64, system, points)
+    over sampled points outside the excluded ball where the true Vdot >= 0 (an estimate).
+
+    The points are :func:`verify._sampling.estimate_points` ``(system, k, seed)``; a grid's
+    boundary points are its own, quasi-random points are also projected onto the nearest face of X."""
+    samples = estimate_points(system, k, seed)
+    points = samples.points
     lo, hi = np.asarray(system.x_lb), np.asarray(system.x_ub)
-    on_boundary = np.any(np.isclose(points, lo) | np.isclose(points, hi), axis=1)
+    value, vdot = true_decrease_samples(model64, system, points)
+    if samples.quasi_random:
+        boundary_value, _ = true_decrease_samples(model64, system, _onto_boundary(points, lo, hi))
+    else:
+        boundary_value = value[np.any(np.isclose(points, lo) | np.isclose(points, hi), axis=1)]
     bad = (vdot >= 0) & (np.linalg.norm(points, axis=1) > excluded_radius)
-    return float(min(value[on_boundary].min(), value[bad].min() if bad.any() else np.inf))
+    return float(min(boundary_value.min(), value[bad].min() if bad.any() else np.inf))
 
 
-def region_mask(model64: CoILSModel, system: System, level: float, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Grid points (k^n) in the component of {V <= level} that contains the origin (an estimate)."""
-    points, axes = regular_grid(system, k)
-    value, _ = true_decrease_samples(model64, system, points)
-    below = (value <= level).reshape([k] * system.state_dim)
+def _onto_boundary(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Each point moved onto the face of the box [lo, hi] nearest to it (relative to the box's widths)."""
+    gap_lo, gap_hi = (points - lo) / (hi - lo), (hi - points) / (hi - lo)
+    rows = np.arange(len(points))
+    axis = np.argmin(np.minimum(gap_lo, gap_hi), axis=1)
+    moved = points.copy()
+    moved[rows, axis] = np.where(gap_lo[rows, axis] <= gap_hi[rows, axis], lo[axis], hi[axis])
+    return moved
+
+
+def region_mask(model64: CoILSModel, system: System, level: float, k: int,
+                seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Points of :func:`verify._sampling.estimate_points` ``(system, k, seed)`` in the component of
+    {V <= level} that contains the origin (an estimate).
+
+    On a grid, components are those of the grid's neighbours (:func:`scipy.ndimage.label`); on
+    quasi-random points, those of the graph linking each point below the level to its ``2n``
+    nearest such points within twice the mean spacing (X scaled to the unit cube), and the origin's
+    component is that of the point nearest to the origin."""
+    samples = estimate_points(system, k, seed)
+    value, _ = true_decrease_samples(model64, system, samples.points)
+    below = value <= level
+    if samples.quasi_random:
+        return samples.points, _origin_component(samples, system, below)
+    axes = samples.axes
+    below = below.reshape([k] * system.state_dim)
     labels, _ = ndimage.label(below)
     origin = tuple(int(np.argmin(np.abs(a))) for a in axes)
     mask = (labels == labels[origin]) & below if below[origin] else np.zeros_like(below)
-    return points, mask.ravel()
+    return samples.points, mask.ravel()
+
+
+def _origin_component(samples: EstimatePoints, system: System, below: np.ndarray) -> np.ndarray:
+    """Which quasi-random points below the level are linked to the one nearest the origin (see
+    :func:`region_mask`)."""
+    lo, hi = np.asarray(system.x_lb), np.asarray(system.x_ub)
+    unit = (samples.points - lo) / (hi - lo)
+    mask = np.zeros(len(unit), bool)
+    nearest = int(np.argmin(np.linalg.norm(samples.points, axis=1)))
+    if not below[nearest]:
+        return mask
+    n = system.state_dim
+    index = np.flatnonzero(below)
+    spacing = len(unit) ** (-1.0 / n)
+    distance, neighbour = cKDTree(unit[index]).query(unit[index], k=min(2 * n + 1, len(index)),
+                                                     distance_upper_bound=2.0 * spacing)
+    linked = np.isfinite(distance)
+    rows = np.broadcast_to(np.arange(len(index))[:, None], neighbour.shape)[linked]
+    graph = coo_matrix((np.ones(len(rows)), (rows, neighbour[linked])), shape=(len(index), len(index)))
+    _, labels = connected_components(graph, directed=False)
+    mask[index] = labels == labels[int(np.searchsorted(index, nearest))]
+    return mask
 
 
 #: Initial states per dimension, simulated seconds and RK4 step of the simulated basin. The
@@ -85,12 +141,13 @@ PEAK_V_SPACING = 0.1
 
 
 def simulated_basin(model64: CoILSModel, system: System, radius: float, k: int = BASIN_GRID,
-                    t_final: float = BASIN_SECONDS, return_peak_v: bool = False):
-    """Initial states on a k^n grid of X and whether the true closed loop from each ends within
-    ``radius`` of the origin after ``t_final`` (simulation: an estimate of the basin); with
-    ``return_peak_v`` also the largest V along each trajectory, read every
+                    t_final: float = BASIN_SECONDS, return_peak_v: bool = False, seed: int = 0):
+    """Initial states in X (:func:`verify._sampling.estimate_points` ``(system, k, seed)``: a k^n
+    grid, or quasi-random points from three dimensions on) and whether the true closed loop from
+    each ends within ``radius`` of the origin after ``t_final`` (simulation: an estimate of the
+    basin); with ``return_peak_v`` also the largest V along each trajectory, read every
     :data:`PEAK_V_SPACING` seconds (inf where it escaped)."""
-    points, _ = regular_grid(system, k)
+    points = estimate_points(system, k, seed).points
     result = rollout(true_closed_loop(system, model64), points, t_final, dt=BASIN_STEP, bound=system.escape_box())
     converged = (np.linalg.norm(result.final, axis=1) <= radius) & ~result.escaped
     if not return_peak_v:
@@ -113,33 +170,38 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
         why = ("the system has no component form, so f has no sound bounds" if system.rhs is None
                else "the bang-bang controller is discontinuous")
         stage("grid (estimate only)")
-        level = sampled_level(model64, system, excluded)
+        level = sampled_level(model64, system, excluded, seed=settings.seed)
         return Check(NAME, "inconclusive", {
             "level": Term(None, "estimate", f"not certified: {why}"),
             "sampled_level": Term(level, "estimate", "dense sampling of the true Vdot (not a proof)")},
             f"grid check not sound here: {why}; only a sampled estimate is reported", {}, time.perf_counter() - start)
     stage("grid: sampled level")
-    target = sampled_level(model64, system, excluded)
+    target = sampled_level(model64, system, excluded, seed=settings.seed)
     stage("grid: cells")
     cells = check_cells(spec, system, excluded, target_level=target, max_cells=settings.grid_max_cells,
                         deadline=deadline)
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
-    points, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID)
+    _, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID, settings.seed)
     x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
     area_fraction = float(inside.mean()) if certified else 0.0
     basin_radius = BASIN_RADIUS_FRACTION * hw  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
     basin_fraction, diverged, slow = None, None, None
     if not cells.out_of_time:  # a spent time budget makes the check inconclusive: no 10 s simulation more
         stage("grid: simulated basin")
-        _, converged, peak_v = simulated_basin(model64, system, basin_radius, return_peak_v=True)
+        _, converged, peak_v = simulated_basin(model64, system, basin_radius, return_peak_v=True, seed=settings.seed)
         basin_fraction = float(converged.mean())
-        _, start_inside = region_mask(model64, system, region.level if certified else -np.inf, BASIN_GRID)
+        _, start_inside = region_mask(model64, system, region.level if certified else -np.inf, BASIN_GRID,
+                                      settings.seed)
         # a certified start contradicts the certificate if its trajectory escapes or leaves {V <= c}
         # (V must not increase along it); slow convergence within the simulated time does not
         tolerance = 1e-6 * max(abs(region.level), 1e-12)
         diverged = int((start_inside & (peak_v > region.level + tolerance)).sum()) if certified else 0
         slow = int((start_inside & ~converged).sum())
+    sampling = estimate_points(system, SAMPLING_GRID, settings.seed)  # only for the terms' methods
+    basin = estimate_points(system, BASIN_GRID, settings.seed)
+    basin_starts = (f"{basin.size} of X as initial states" if basin.quasi_random
+                    else f"a {BASIN_GRID}^n grid of initial states")
     not_simulated = " (not simulated: the time budget was spent)" if basin_fraction is None else ""
     counts = {name: int((cells.state == code).sum())
               for name, code in (("decrease", DECREASE), ("fail", FAIL), ("unknown", UNKNOWN), ("excluded", EXCLUDED))}
@@ -147,17 +209,17 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
         "level": Term(region.level if certified else None, "lower_bound" if certified else "estimate",
                       f"largest c with {{V <= c}} inside X and Vdot < 0 proven on every cell meeting it outside the "
                       f"excluded ball (limited by: {region.limiting}); interval jets of the true closed loop"),
-        "sampled_level": Term(target, "estimate", f"largest c that dense sampling ({SAMPLING_GRID}^{system.state_dim}) of the true Vdot cannot refute"),
+        "sampled_level": Term(target, "estimate", f"largest c that dense sampling ({sampling.size}) of the true Vdot cannot refute"),
         "level_over_sampled": Term(region.level / target if certified and target > 0 else None, "estimate",
                                    "certified level / sampled level"),
         "inner_level": Term(region.inner_level, "upper_bound", "max of V over the excluded ball"),
         "excluded_radius": excluded_term(settings, excluded),
         "certified_area_fraction": Term(area_fraction, "estimate",
-                                        f"share of a {SAMPLING_GRID}^{system.state_dim} grid of X in the component of {{V <= c}} at the origin"),
+                                        f"share of {_points_of_x(sampling)} in the component of {{V <= c}} at the origin"),
         "certified_area_fraction_lower": Term(region.area_lower / x_area if certified else 0.0, "lower_bound",
                                               "area of cells with V <= c throughout, over the area of X"),
         "simulated_basin_fraction": Term(basin_fraction, "estimate",
-                                         f"share of a {BASIN_GRID}^n grid of initial states from which the true closed loop "
+                                         f"share of {basin_starts} from which the true closed loop "
                                          f"ends within {BASIN_RADIUS_FRACTION:g} x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s "
                                          f"(RK4, step {BASIN_STEP:g} s)"
                                          + not_simulated),
@@ -200,6 +262,11 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                         "states": {name: float(code) for code, name in STATE_NAMES.items()},
                         "replay": "coils-check CERTIFICATE.json"}
     return Check(NAME, status, terms, summary, details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
+
+
+def _points_of_x(samples: EstimatePoints) -> str:
+    """The sampled points of X in a term's method: "a 401^2 grid of X" or "N scrambled Sobol points of X"."""
+    return f"{samples.size} of X" if samples.quasi_random else f"a {samples.size} grid of X"
 
 
 def _spent(cells) -> str:
