@@ -18,7 +18,8 @@ class VerifySettings:
     r : float or None
         Radius of the excluded ball N_r of Theorem 2; None means 0.1 x half-width of X.
     density_cells : int
-        Grid cells per state dimension for the delta bound.
+        Grid cells per state dimension for the delta bound; from three state dimensions on fewer,
+        at most ``density_cells^2`` cells in all (:func:`verify._sampling.cells_per_dim`).
     lipschitz_rel_tol : float
         Branch and bound stops when (upper - sampled) / sampled is below this.
     max_boxes : int
@@ -56,7 +57,9 @@ class VerifySettings:
     grid_max_cells : int
         Cell budget of the grid check.
     local_neighbours, local_initial, local_max_cells : int
-        Samples used per cell, initial cells per dimension and cell budget of the local-data check.
+        Samples used per cell, initial cells per dimension (from three state dimensions on fewer,
+        at most ``local_initial^2`` cells: :func:`verify._sampling.cells_per_dim`) and cell
+        budget of the local-data check.
         A spent cell budget ends the check inconclusive, never passed; the share of X where
         decrease is proven is a lower bound at any budget. With 40,000 cells the bundled models
         certify within 8,000-23,000 cells in 6-20 s (measured: bench/RESULTS.md).

@@ -17,9 +17,15 @@ from typing import Callable
 
 import numpy as np
 
+from verify._sampling import cells_per_dim
+
 BoxFn = Callable[[np.ndarray, np.ndarray], np.ndarray | tuple[np.ndarray, np.ndarray]]
 PointFn = Callable[[np.ndarray], np.ndarray]
 Relevance = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+#: Most boxes of :func:`refine_max`'s initial grid: where the splits asked for exceed it (from
+#: about four dimensions on), fewer per side are used (:func:`initial_splits`).
+INITIAL_BOXES = 4096
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,17 @@ def _evaluate(bound_fn: BoxFn, sample_fn: PointFn, lo: np.ndarray, hi: np.ndarra
     return upper, axes, sampled
 
 
+def initial_splits(splits: int | tuple[int, ...], dims: int) -> int | tuple[int, ...]:
+    """The splits per side of :func:`refine_max`'s initial grid of a ``dims``-dimensional box:
+    ``splits`` itself where the grid has at most :data:`INITIAL_BOXES` boxes, else each side's
+    split capped by :func:`verify._sampling.cells_per_dim` over the sides that are split."""
+    counts = np.broadcast_to(np.asarray(splits), (dims,))
+    if np.prod(counts, dtype=float) <= INITIAL_BOXES:
+        return splits
+    per_side = cells_per_dim(int(counts.max()), int((counts > 1).sum()), INITIAL_BOXES)
+    return tuple(int(k) for k in np.minimum(counts, per_side))
+
+
 def refine_max(bound_fn: BoxFn, sample_fn: PointFn, lo, hi, *, splits: int | tuple[int, ...] = 8,
                relevant: Relevance | None = None, rel_tol: float = 0.02, max_boxes: int = 200_000,
                batch: int = 512, chunk: int = 4096, deadline: float | None = None,
@@ -103,11 +120,12 @@ def refine_max(bound_fn: BoxFn, sample_fn: PointFn, lo, hi, *, splits: int | tup
     Boxes are halved along the side ``bound_fn`` names, if it returns ``(upper, axis)``
     (``axis[k] = -1``: no preference), else along ``argmax(width * split_weights)`` (default:
     width relative to the domain's). Which side is halved never affects soundness, only how
-    fast the bound tightens.
+    fast the bound tightens. The initial grid has ``splits`` boxes per side, fewer where that
+    would exceed :data:`INITIAL_BOXES` boxes (:func:`initial_splits`): still a cover of the box.
     """
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     scale = (hi - lo) if split_weights is None else 1.0 / np.asarray(split_weights, float)
-    box_lo, box_hi = grid_boxes(lo, hi, splits)
+    box_lo, box_hi = grid_boxes(lo, hi, initial_splits(splits, len(lo)))
     upper, axes, sampled = _evaluate(bound_fn, sample_fn, box_lo, box_hi, chunk)
     evaluated = len(box_lo)
     converged = out_of_time = False

@@ -36,6 +36,7 @@ from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import round_down, round_up
 from verify.arithmetic._partition import grid_boxes
+from verify._sampling import cells_per_dim
 
 DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
 
@@ -135,6 +136,8 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
 
     ``enclosure(lo, hi) -> (V, Vdot, Vdot at centres or None)`` encloses V and an upper bound
     of the decrease over boxes; the default is the true closed loop's (:func:`decrease_enclosure`).
+    The partition starts from ``initial`` cells per dimension, fewer from three dimensions on
+    (at most ``initial^2`` cells: :func:`verify._sampling.cells_per_dim`).
 
     Refinement splits the cells that limit the certified level (boundary cells and unproven
     cells below the sampled level, smallest lower bound of V first; cells with a proven
@@ -160,7 +163,7 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         return (*classify(enclose, a, b, excluded_radius, batch), boundary)
 
     if start is None:
-        lo, hi = grid_boxes(x_lb, x_ub, initial)
+        lo, hi = grid_boxes(x_lb, x_ub, cells_per_dim(initial, len(x_lb)))
         v_lo, v_hi, vdot_hi, state, boundary = evaluate(lo, hi)
         evaluated = len(lo)
     else:
@@ -309,7 +312,8 @@ def shell_cells(spec: ModelSpec, system: System, inner_radius: float, outer_radi
                 deadline: float | None = None) -> ShellCells:
     """Prove the true Vdot < 0 on the closed shell ``inner_radius <= ||x|| <= outer_radius``.
 
-    The box ``[-outer, outer]^n`` is split into ``initial^n`` cells; those that meet the outer
+    The box ``[-outer, outer]^n`` is split into ``initial^n`` cells (at most ``initial^2``:
+    :func:`verify._sampling.cells_per_dim`); those that meet the outer
     ball and are not wholly inside the inner one are enclosed (:func:`decrease_enclosure`), and
     unproven ones split (largest first) until every cell is proven, one is refuted at its
     centre (outside the inner ball), no unproven cell is larger than ``min_size`` times the
@@ -317,7 +321,7 @@ def shell_cells(spec: ModelSpec, system: System, inner_radius: float, outer_radi
     """
     n = spec.state_dim
     edge = np.full(n, float(outer_radius))
-    lo, hi = grid_boxes(-edge, edge, initial)
+    lo, hi = grid_boxes(-edge, edge, cells_per_dim(initial, n))
     smallest = min_size * 2 * outer_radius
     enclose = lambda a, b: decrease_enclosure(spec, system, a, b)
     evaluated, out_of_time, spent = 0, False, False

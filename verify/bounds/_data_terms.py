@@ -20,6 +20,7 @@ from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Interval, round_up
 from verify.certificate._result import Term
+from verify import _sampling
 
 #: relative allowance for the rounding of a float64 Euclidean distance in a few dimensions
 #: (at most (n + 2) unit roundoffs, n <= 10 here; 1e-12 covers it with room to spare)
@@ -56,6 +57,10 @@ def data_density(x_lb, x_ub, u_lim, data_x: np.ndarray, data_u: np.ndarray,
                  ) -> DensityResult:
     """Upper bound of delta on X (Theorem 2), from a grid and a Lipschitz bound of u*.
 
+    The grid has ``cells_per_dim`` cells per dimension where ``cells_per_dim^n <= cells_per_dim^2``
+    (n <= 2), else fewer: at most ``cells_per_dim^2`` cells in all (:func:`verify._sampling.cells_per_dim`;
+    still a cover of X, so the bound stays sound, only coarser).
+
     Parameters
     ----------
     u_star_enclosure : callable
@@ -67,6 +72,7 @@ def data_density(x_lb, x_ub, u_lim, data_x: np.ndarray, data_u: np.ndarray,
     nearest sample, and its Lipschitz constants are bounded on X x U only.
     """
     x_lb, x_ub, u_lim = (np.asarray(a, float) for a in (x_lb, x_ub, u_lim))
+    cells_per_dim = _sampling.cells_per_dim(cells_per_dim, len(x_lb))
     inside = (np.all((data_x >= x_lb) & (data_x <= x_ub), axis=1)
               & np.all(np.abs(data_u) <= u_lim, axis=1))
     if not inside.any():

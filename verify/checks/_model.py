@@ -27,10 +27,12 @@ from verify.arithmetic._interval import Interval
 from verify.arithmetic._partition import grid_boxes
 from verify.certificate._result import Check, Term, Verdict, combine_status
 from verify.checks._registry import CheckContext, CheckDefinition, Claims, register
+from verify._sampling import cells_per_dim
 
 
 NAME = "model"
-#: Boxes per state dimension over which u* is enclosed for |u*| <= u_lim.
+#: Boxes per state dimension over which u* is enclosed for |u*| <= u_lim (fewer from three
+#: dimensions on, at most ``CONTROLLER_BOXES^2`` boxes in all: :func:`verify._sampling.cells_per_dim`).
 CONTROLLER_BOXES = 64
 TERMS = {
     "V_at_origin": "|V(0)|",
@@ -60,7 +62,8 @@ def model_check(model64: CoILSModel, spec: ModelSpec, system: System, r: float, 
     if spec.g_u is None:  # bang-bang: u* takes the values -u_lim, 0, u_lim
         u_ratio = 1.0
     else:
-        u_star = controller(spec, Interval(*grid_boxes(system.x_lb, system.x_ub, CONTROLLER_BOXES)))
+        boxes = cells_per_dim(CONTROLLER_BOXES, n)
+        u_star = controller(spec, Interval(*grid_boxes(system.x_lb, system.x_ub, boxes)))
         u_ratio = float(np.max(u_star.mag() / spec.u_lim))
     floor = gradient_floor(spec, system, r, settings, deadline)
     statuses = {
@@ -75,7 +78,7 @@ def model_check(model64: CoILSModel, spec: ModelSpec, system: System, r: float, 
         "f_hat_at_equilibrium": Term(f0, "exact", "||f_hat(0, u*(0))|| in float64; zero by construction"),
         "V_minus_quadratic_min": Term(margin, "estimate",
                                       f"smallest V(x) - eps_pd ||x||^2 over {settings.samples} samples; >= 0 by construction"),
-        "u_star_over_u_lim": Term(u_ratio, "upper_bound", f"interval enclosure of u* over {CONTROLLER_BOXES}^n boxes covering X"
+        "u_star_over_u_lim": Term(u_ratio, "upper_bound", f"interval enclosure of u* over {boxes}^n boxes covering X"
                                   if spec.g_u is not None else "bang-bang u* = -sign(.) u_lim: exact"),
         "grad_V_norm_min": floor.lower,
         "grad_V_norm_min_sampled": floor.sampled,
