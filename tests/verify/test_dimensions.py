@@ -164,7 +164,7 @@ def jacobian_norms(function, z: torch.Tensor) -> np.ndarray:
 
 
 @pytest.mark.slow
-def test_every_check_runs_on_a_three_state_system_and_every_bound_holds(tmp_path):
+def test_every_check_runs_on_a_three_state_system_and_every_bound_holds():
     torch.manual_seed(0)
     model = coils.CoILSModel(LINEAR3, coils.ModelConfig(hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8))).double()
     data = sample_dataset(LINEAR3, 2000, 0)
