@@ -171,8 +171,8 @@ def _run(context: CheckContext) -> Check:
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS,
     claims=region_claims(TITLE, "local-data check, using only the data and bounds of f's rate of change"),
-    figure=Figure("local_data", "Region certified from the data and the L_f bound alone: green, the certified "
-                  f"sublevel set; orange, cells the data leave open (the certificate lists at most {LISTED_CELLS}, "
+    figure=Figure("local_data", "Region certified from the data and bounds of f's rate of change alone: green, "
+                  f"the certified sublevel set; orange, cells the data leave open (the certificate lists at most {LISTED_CELLS}, "
                   "lowest V first: those that cap the level); purple crosses, where new samples (x, u*(x)) would help most; solid "
                   "blue, the set the grid check certifies from f's formula, where it ran; dashed blue, the simulated basin "
                   "(an estimate).",
