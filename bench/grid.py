@@ -30,10 +30,9 @@ second, certified level c (None when nothing is certified), the certified area f
 (estimate: share of a 401^2 grid of X in the component of {V <= c} at the origin, as
 ``grid_check`` reports it) and its sound lower bound (area of cells with V <= c throughout).
 Then the wall time of the whole ``coils-verify MODEL`` (every check) for one model, with the
-load averages (os.getloadavg) before and after, in one process (``--workers 1``) and in two
-(``--workers 2``: grid and local_data in the second; each process single-threaded, since the
-small batched operations run many times slower with two torch threads on a loaded 2-core
-machine).
+load averages (os.getloadavg) before and after, in one process (``--workers 1``) and on a local
+Dask cluster of two workers (``--workers 2``; each process single-threaded, since the small
+batched operations run many times slower with two torch threads on a loaded 2-core machine).
 
 Usage::
 

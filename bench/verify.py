@@ -1,10 +1,11 @@
-"""Wall time of a full ``coils-verify`` per bundled model: one process (the baseline) against two
-(the default on 2 cores), with each check's seconds, in the same run.
+"""Wall time of a full ``coils-verify`` per bundled model: one process (the baseline, ``--workers 1``)
+against a local Dask cluster of two workers (the default on 2 cores), with each check's seconds,
+in the same run.
 
     PYTHONPATH=. python bench/verify.py [--systems vanderpol pendulum bicycle]
 
-Each run is a fresh ``coils-verify`` process (imports, model loading and the second process's
-start included), on the committed model ``reports/NAME/model.pt``. The load average is printed
+Each run is a fresh ``coils-verify`` process (imports, model loading and the cluster's start
+included), on the committed model ``reports/NAME/model.pt``. The load average is printed
 before and after: measure on a quiet machine before quoting a figure.
 """
 from __future__ import annotations

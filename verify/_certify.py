@@ -2,25 +2,22 @@
 
 :func:`certify` works on a model in memory; :func:`certify_file` on a model file (the dataset
 it records, its SHA-256), and is what ``coils-verify`` runs. Both run every registered check
-that was asked for (:mod:`verify.checks`) in registration order, optionally the long ones in a
-second process, and return a :class:`~verify.certificate.Certificate`.
+that was asked for (:mod:`verify.checks`), on a Dask cluster where there is more than one worker
+(:mod:`verify._cluster`), and return a :class:`~verify.certificate.Certificate` with the checks
+in registration order.
 """
 from __future__ import annotations
 
 import contextlib
 import copy
 import hashlib
-import multiprocessing
 import os
 import sys
-import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-import torch
 from tqdm import tqdm
 
 import coils
@@ -28,6 +25,7 @@ from coils.checkpoint import Checkpoint, library_versions, load_checkpoint, mode
 from coils.data import Dataset, load_dataset, sample_dataset, validate
 from coils.errors import InputError
 from coils.systems import System, get_system
+from verify import _cluster
 from verify import checks as registry
 from verify._settings import VerifySettings
 from verify.arithmetic._extract import model_spec
@@ -72,22 +70,12 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
 
 
 def default_workers() -> int:
-    """Processes for the checks: 2 where this process may use two CPU cores, else 1."""
+    """Workers for the checks: 2 where this process may use two CPU cores, else 1."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return min(2, cores)
 
 
-def split_checks(checks: Sequence[str], workers: int) -> tuple[list[str], list[str]]:
-    """The checks this process runs and those a second one runs (none with one worker): the
-    checks registered as ``second_process``. With only such checks (as coils-refine asks), this
-    process takes the first of them."""
-    second = [name for name in checks if workers >= 2 and registry.definition(name).second_process]
-    if second and len(second) == len(checks):
-        second = second[1:]
-    return [name for name in checks if name not in second], second
-
-
-def _run_checks(context: CheckContext, names: Sequence[str], done: Callable[[], None] = lambda: None) -> dict:
+def run_checks(context: CheckContext, names: Sequence[str], done: Callable[[], None] = lambda: None) -> dict:
     """Run the registered checks ``names`` in order; each check's result by name.
 
     A check that stops on an arithmetic failure (a divisor or a tan argument whose enclosure
@@ -109,69 +97,34 @@ def _run_checks(context: CheckContext, names: Sequence[str], done: Callable[[], 
     return results
 
 
-def _context(model: coils.CoILSModel, system: System, dataset: Dataset | None, r: float, settings: VerifySettings,
+def context_for(model: coils.CoILSModel, system: System, dataset: Dataset | None, r: float, settings: VerifySettings,
              deadline: float, stage: Callable[[str], None]) -> CheckContext:
     model64 = copy.deepcopy(model).double().eval()
     return CheckContext(model64=model64, spec=model_spec(model64), system=system, dataset=dataset, r=r,
                         settings=settings, deadline=deadline, stage=stage)
 
 
-#: In the second process: where its stages are reported (set by :func:`_report_stages_to`).
-_stage_queue = None
-
-
-def _report_stages_to(queue) -> None:
-    """Initializer of the second process: report its stage names to ``queue`` (None: nowhere)."""
-    global _stage_queue
-    _stage_queue = queue
-
-
-def _second_stage(name: str) -> None:
-    if _stage_queue is not None:
-        _stage_queue.put(name)
-
-
-def _second_process(payload: dict, system_spec: Mapping[str, str], expected_system: Mapping[str, Any],
-                    expected_weights: str, dataset: Dataset | None, names: Sequence[str], r: float,
-                    settings: VerifySettings, seconds_left: float) -> dict:
-    """Entry point of the second process: the same model rebuilt from its payload (its system and
-    weights checked against the first process's), then ``names``."""
-    deadline = time.monotonic() + seconds_left
-    torch.set_num_threads(1)
-    model = model_from_payload(payload, get_system(system_spec))
-    if system_record(model.system) != expected_system or weights_sha256(model) != expected_weights:
-        raise RuntimeError("the second process rebuilt another system or other weights than the first")
-    return _run_checks(_context(model, model.system, dataset, r, settings, deadline, _second_stage), names)
-
-
 class _Progress:
-    """The run's progress bar: this process's stage and, read from a queue by a thread, the
-    second process's (the queue exists only when the bar is shown and a second process runs)."""
+    """The run's progress bar: the check this process runs, and those running on the cluster."""
 
-    def __init__(self, total: int, show: bool, second: Sequence[str], context) -> None:
+    def __init__(self, total: int, show: bool, remote: Sequence[str]) -> None:
         self.bar = tqdm(total=total, desc="coils-verify", unit="check", disable=not show, file=sys.stderr)
-        self.first, self.second = "", (f"{', '.join(second)}: starting" if second else "")
-        self.queue = context.Queue() if show and second else None
-        self._listener = threading.Thread(target=self._listen, daemon=True) if self.queue else None
-        if self._listener:
-            self._listener.start()
+        self.local, self.remote = "", list(remote)
 
     def stage(self, name: str) -> None:
-        self.first = name
+        self.local = name
+        self._show()
+
+    def finished(self, name: str) -> None:
+        self.remote.remove(name)
+        self.bar.update(1)
         self._show()
 
     def _show(self) -> None:
-        self.bar.set_postfix_str(self.first + (f" | second process: {self.second}" if self.second else ""))
-
-    def _listen(self) -> None:
-        while (name := self.queue.get()) is not None:
-            self.second = name
-            self._show()
+        running = f"on the cluster: {', '.join(self.remote)}" if self.remote else ""
+        self.bar.set_postfix_str(" | ".join(part for part in (self.local, running) if part))
 
     def close(self) -> None:
-        if self._listener:
-            self.queue.put(None)
-            self._listener.join()
         self.bar.close()
 
 
@@ -217,25 +170,10 @@ def weights_sha256(model: coils.CoILSModel) -> str:
     return digest.hexdigest()
 
 
-#: The checks that a fresh process knows (registered when :mod:`verify.checks` is imported):
-#: only these may run in the second process.
-_IMPORTED_CHECKS = registry.names()
-
-
-def _second_process_allowed(system: System) -> bool:
-    """Whether a fresh process rebuilds exactly this system from its spec (a user's variant of a
-    bundled system keeps the bundled spec, and must stay in this process)."""
-    if dict(system.spec).get("kind") not in ("bundled", "file"):
-        return False
-    try:
-        return system_record(get_system(dict(system.spec))) == system_record(system)
-    except InputError:
-        return False
-
-
 def certify(model: coils.CoILSModel, system: System | str | None = None, data: Dataset | None = None, *,
             settings: VerifySettings = VerifySettings(), checks: Sequence[str] | None = None,
-            required: Sequence[str] | None = None, workers: int = 1, show_progress: bool = False) -> Certificate:
+            required: Sequence[str] | None = None, workers: int = 1, scheduler: str | None = None,
+            show_progress: bool = False) -> Certificate:
     """Certify ``model`` (in memory) against the true ``system`` and the dataset ``data``.
 
     Parameters
@@ -251,8 +189,12 @@ def certify(model: coils.CoILSModel, system: System | str | None = None, data: D
         ``data`` is None) and which decide the verdict (default: those of them the stability
         claim rests on, :func:`verify.checks.stability_basis`; where there are none, all run).
     workers : int
-        2 runs the checks registered as ``second_process`` in a second process where a fresh
-        process rebuilds exactly this system; the certificate is the same.
+        With 2 or more, the checks run as tasks on a LocalCluster of that many single-threaded
+        worker processes (:mod:`verify._cluster`), where a fresh process rebuilds exactly this
+        system; the certificate is the same for any number of workers.
+    scheduler : str or None
+        The address of an existing Dask scheduler to run the checks on instead (its workers need
+        this toolkit installed).
     show_progress : bool
         A progress bar on stderr.
 
@@ -268,14 +210,15 @@ def certify(model: coils.CoILSModel, system: System | str | None = None, data: D
     """
     system = model.system if system is None else get_system(system)
     checks = list(checks) if checks else default_checks(data is not None)
-    return _certify(model, system, data, settings, checks, required, workers, show_progress,
+    return _certify(model, system, data, settings, checks, required, workers, scheduler, show_progress,
                     {"path": None, "sha256": None, "weights_sha256": weights_sha256(model),
                      "config": _plain_config(model.config)}, None, time.perf_counter())
 
 
 def _certify(model: coils.CoILSModel, system: System, data: Dataset | None, settings: VerifySettings,
-             checks: Sequence[str], required: Sequence[str] | None, workers: int, show_progress: bool,
-             model_record: Mapping[str, Any], dataset_record: Mapping[str, Any] | None, start: float) -> Certificate:
+             checks: Sequence[str], required: Sequence[str] | None, workers: int, scheduler: str | None,
+             show_progress: bool, model_record: Mapping[str, Any], dataset_record: Mapping[str, Any] | None,
+             start: float) -> Certificate:
     deadline = time.monotonic() + settings.time_budget
     r, checks, required = _checks_asked(system, settings, checks, required)
     if needs_data(checks):
@@ -288,27 +231,31 @@ def _certify(model: coils.CoILSModel, system: System, data: Dataset | None, sett
     if model.system is not system:  # the same weights against another (true) system of the same shape
         model = model_from_payload(model_payload(model), system)
     timings = {"load": time.perf_counter() - start}
-    first, second = split_checks(checks, workers if _second_process_allowed(system) else 1)
-    if any(name not in _IMPORTED_CHECKS for name in second):  # a check registered at run time stays here
-        first, second = list(checks), []
-    payload = model_payload(model)
-    context = multiprocessing.get_context("spawn")
-    progress = _Progress(len(checks), show_progress, second, context)
+    remote = _cluster.remote_checks(checks, system, workers, scheduler)
+    local = [name for name in checks if name not in remote]
     with contextlib.ExitStack() as stack:
+        futures = {}
+        client = stack.enter_context(_cluster.cluster_client(workers, scheduler)) if remote else None
+        progress = _Progress(len(checks), show_progress, remote)  # after a scheduler answered (else one line)
         stack.callback(progress.close)
-        future = None
-        if second:
-            pool = stack.enter_context(ProcessPoolExecutor(1, mp_context=context, initializer=_report_stages_to,
-                                                           initargs=(progress.queue,)))
-            future = pool.submit(_second_process, payload, dict(system.spec), system_record(system),
-                                 model_record["weights_sha256"], data, second, r, settings,
-                                 deadline - time.monotonic())
-        results = _run_checks(_context(model, system, data, r, settings, deadline, progress.stage), first,
-                              lambda: progress.bar.update(1))
-        if future is not None:
-            progress.stage("waiting")
-            results.update(future.result())
-            progress.bar.update(len(second))
+        if remote:
+            timings["cluster_workers"] = len(client.scheduler_info().get("workers", {}))
+            payload, shared = client.scatter([model_payload(model), data], broadcast=True)
+            for priority, name in enumerate(reversed(remote)):  # the longest first
+                futures[name] = client.submit(
+                    _cluster.run_on_worker, payload, dict(system.spec), system_record(system),
+                    model_record["weights_sha256"], shared, name, r, settings, deadline - time.monotonic(),
+                    priority=priority, pure=False, key=f"coils-verify-{name}-{os.getpid()}-{time.monotonic_ns()}")
+        results = run_checks(context_for(model, system, data, r, settings, deadline, progress.stage), local,
+                             lambda: progress.bar.update(1))
+        progress.stage("")
+        for future in _cluster.as_completed(list(futures.values())):
+            name = next(n for n, f in futures.items() if f is future)
+            try:
+                results[name] = future.result()
+            except _cluster.worker_failures() as exc:
+                results[name] = _cluster.lost(name, exc)
+            progress.finished(name)
     results: dict[str, Check] = {name: results[name] for name in checks}
     timings["total"] = time.perf_counter() - start
     if dataset_record is None:
@@ -323,16 +270,16 @@ def _certify(model: coils.CoILSModel, system: System, data: Dataset | None, sett
 def certify_file(model_path: str | Path, *, system: str | None = None, data: str | None = None,
                  settings: VerifySettings = VerifySettings(), checks: Sequence[str] | None = None,
                  required: Sequence[str] | None = None, show_progress: bool = False,
-                 workers: int | None = None) -> Certificate:
+                 workers: int | None = None, scheduler: str | None = None) -> Certificate:
     """:func:`certify` for a model file: the dataset it records (or ``data``), and its name,
     SHA-256, configurations and training metrics in the certificate.
 
     The model file is read once and hashed from those bytes; every process checks the same
-    weights (their SHA-256 is compared in the second process). The
+    weights (their SHA-256 is compared on every worker). The
     recorded dataset is read only when a check asked for needs it (``data``, when given, is
     always read and validated). With ``workers = 2`` (the default where two cores are
-    available) the checks registered as ``second_process`` run in a second process, started
-    fresh (``spawn``); every check is deterministic and single-threaded, so the certificate is
+    available), or a ``scheduler`` address, the checks run as tasks on a Dask cluster
+    (:func:`certify`); every check is deterministic and single-threaded, so the certificate is
     the one a single process writes (timings aside).
     """
     start = time.perf_counter()
@@ -349,7 +296,7 @@ def certify_file(model_path: str | Path, *, system: str | None = None, data: str
                     "training_metrics": {k: v for k, v in checkpoint.metrics.items() if k != "loss_history"},
                     "trained_with": dict(checkpoint.versions)}
     return _certify(model, model.system, dataset, settings, checks, required, workers or default_workers(),
-                    show_progress, model_record, dataset_record, start)
+                    scheduler, show_progress, model_record, dataset_record, start)
 
 
 def _plain_config(config) -> dict | None:

@@ -8,6 +8,7 @@ command-line option (r, solver, time budget, seed) and sets small box and cell c
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import io
 import json
@@ -406,7 +407,7 @@ def test_bad_radius(capsys, vdp_model, tmp_path, r):
     assert not (tmp_path / "c.json").exists()
 
 
-@pytest.mark.parametrize("workers", ["0", "3", "two"])
+@pytest.mark.parametrize("workers", ["0", "-1", "two", "1.5"])
 def test_bad_workers(capsys, vdp_model, tmp_path, workers):
     code, _, err = run(capsys, [vdp_model, "--workers", workers, "--json", tmp_path / "c.json"])
     assert_usage_error(code, err, "--workers")
@@ -539,53 +540,56 @@ def test_certificate_path_in_a_missing_directory(capsys, vdp_model, tmp_path):
     assert_usage_error(code, err, "no")
 
 
-def test_checks_in_a_second_process_give_the_single_process_certificate(vdp_model, monkeypatch):
-    """workers=2 runs grid and local_data (here: local_data) in a spawned process that loads the
-    files again; the certificate (timings aside, checks in the order asked) is the
-    single-process one."""
+def test_checks_on_a_dask_cluster_give_the_single_process_certificate(vdp_model):
+    """workers=2 runs every check as a task on a local Dask cluster of two worker processes, each
+    rebuilding the model from its payload; the certificate (timings aside, checks in the order
+    asked) is the single-process one, and the progress bar names the checks still running."""
     from verify import _certify as run
 
-    submitted = []
-
-    class RecordingPool(run.ProcessPoolExecutor):
-        def submit(self, function, *args, **kwargs):
-            submitted.append((function.__name__, args[5]))  # the checks it runs
-            return super().submit(function, *args, **kwargs)
-
-    monkeypatch.setattr(run, "ProcessPoolExecutor", RecordingPool)
     settings = FAST(local_max_cells=200, local_initial=8)
     checks = ["model", "local_data", "theorem2"]
-    single, double = (run.certify_file(str(vdp_model), settings=settings, checks=checks, workers=workers)
-                      for workers in (1, 2))
-    assert submitted == [("_second_process", ["local_data"])]
+    single = run.certify_file(str(vdp_model), settings=settings, checks=checks, workers=1)
+    double = run.certify_file(str(vdp_model), settings=settings, checks=checks, workers=2, show_progress=True)
+    assert "cluster_workers" not in single.to_json()["timings"]
+    assert double.to_json()["timings"]["cluster_workers"] == 2
     assert list(double.checks) == checks
     single, double = ({k: v for k, v in c.to_json().items() if k != "timings"} for c in (single, double))
     assert double == single
 
 
-def test_progress_shows_the_second_process_stages(vdp_model, capsys):
-    """With the bar shown, the second process's stages (sent through a queue) appear beside this one's."""
-    from verify import _certify as run
+def test_a_cluster_runs_the_longest_checks_first_and_only_what_a_fresh_process_rebuilds(vdp_model):
+    from verify._cluster import remote_checks
 
-    settings = FAST(local_max_cells=200, local_initial=8)
-    run.certify_file(str(vdp_model), settings=settings, checks=["model", "theorem2", "local_data"],
-                         workers=2, show_progress=True)
-    shown = capsys.readouterr().err
-    assert "second process: local_data: cells" in shown
+    system = coils.get_system("vanderpol")
+    checks = ["model", "networks", "theorem2", "grid", "stability", "local_data"]
+    assert remote_checks(checks, system, 2, None) == ["networks", "theorem2", "grid", "local_data", "stability",
+                                                      "model"]
+    assert remote_checks(checks, system, 1, None) == []
+    assert remote_checks(["grid"], system, 1, "tcp://127.0.0.1:1") == ["grid"]  # a scheduler given: its workers
+    variant = dataclasses.replace(system, params={"mu": 2.0})  # the bundled spec would rebuild another system
+    assert remote_checks(checks, variant, 2, None) == []
 
 
-@pytest.mark.parametrize("checks, workers, first, second", [
-    (["model", "networks", "theorem2", "grid", "local_data"], 2,
-     ["model", "networks", "theorem2"], ["grid", "local_data"]),
-    (["grid", "local_data"], 2, ["grid"], ["local_data"]),  # coils-refine's checks: still split
-    (["local_data"], 2, ["local_data"], []),
-    (["model", "theorem2"], 2, ["model", "theorem2"], []),
-    (["model", "grid", "local_data"], 1, ["model", "grid", "local_data"], []),
-])
-def test_split_of_the_checks_between_processes(checks, workers, first, second):
-    from verify._certify import split_checks
+def test_a_lost_worker_or_cancelled_task_makes_its_check_inconclusive():
+    from concurrent.futures import CancelledError
 
-    assert split_checks(checks, workers) == (first, second)
+    from distributed import KilledWorker
+
+    from verify._cluster import lost, worker_failures
+
+    assert KilledWorker in worker_failures() and CancelledError in worker_failures()
+    check = lost("grid", CancelledError("coils-verify-grid"))
+    assert check.status == "inconclusive" and "lost" in check.summary and not check.terms
+
+
+def test_no_scheduler_at_the_address_is_a_usage_error(capsys, vdp_model, tmp_path, monkeypatch):
+    from verify import _cluster
+
+    monkeypatch.setattr(_cluster, "CONNECT_SECONDS", 1)
+    code, _, err = run(capsys, [vdp_model, "--checks", "model", "--scheduler", "tcp://127.0.0.1:9",
+                                "--json", tmp_path / "c.json"])
+    assert_usage_error(code, err, "no Dask scheduler answers at tcp://127.0.0.1:9")
+    assert not (tmp_path / "c.json").exists()
 
 
 _POLE_SOURCE = """

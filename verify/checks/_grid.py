@@ -288,7 +288,7 @@ DEFINITION = register(CheckDefinition(
                   f"end). The certificate lists at most {LISTED_CELLS} cells of each kind, lowest V first.",
                   "Phase portrait not drawn (it needs a two-state system and the model file).",
                   portrait(NAME, "True closed loop: certified region (grid check)")),
-    second_process=True, requires_formula=True, claim_basis=True,
+    cost=25.0, requires_formula=True, claim_basis=True,
     region=Region(level_term="level", area_term="certified_area_fraction", line_style="solid"),
     index_columns=(
         IndexColumn("level", "grid level c", "level", "Grid level c: the certified sublevel set {V ≤ c} of the true "

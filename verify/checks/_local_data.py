@@ -178,7 +178,7 @@ DEFINITION = register(CheckDefinition(
                   "(an estimate).",
                   "Local-data figure not drawn (it needs a two-state system and the model file).",
                   portrait(NAME, "True closed loop: region certified from data (local-data check)")),
-    needs_data=True, second_process=True, claim_basis=True,
+    needs_data=True, cost=20.0, claim_basis=True,
     region=Region(level_term="level", area_term="decrease_area_fraction", line_style="dashed",
                   set_area_term="certified_area_fraction_lower"),
     index_columns=(IndexColumn("local_area", "local_data certified (from data, lower bound)",

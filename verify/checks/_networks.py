@@ -85,4 +85,4 @@ def _claims(certificate, check: Check) -> Claims:
 
 
 DEFINITION = register(CheckDefinition(name=NAME, title="Network Lipschitz bounds", run=_run, terms=TERMS,
-                                      claims=_claims))
+                                      claims=_claims, cost=50.0))

@@ -4,7 +4,7 @@ A :class:`CheckDefinition` holds everything about one check: its name and title,
 reports (each term's label beside the code that computes its value and method), how it runs
 (``run(context) -> Check``), the claims it contributes to the report, its figure, the index
 columns it fills, and what the orchestration needs to know (does it read the data, may it run
-in the second process, does it certify a region that guides refinement). ``certify``, the
+how long does it usually take, does it certify a region that guides refinement). ``certify``, the
 report, the index, refinement and ``coils-verify`` iterate :func:`registered`; adding a check
 means writing one module that calls :func:`register`.
 """
@@ -117,8 +117,9 @@ class CheckDefinition:
         mapping ``view(certificate)`` as ``view``.
     needs_data : bool
         Whether ``run`` reads the dataset.
-    second_process : bool
-        May run in the second process (one of the long, independent checks).
+    cost : float
+        Its usual seconds on a bundled model (measured: bench/RESULTS.md): on a cluster the
+        checks are submitted longest first, so that the scheduler balances them over the workers.
     requires_formula : bool
         Only sound where f has a component form (the verifier's interval arithmetic bounds f).
     region : Region or None
@@ -143,7 +144,7 @@ class CheckDefinition:
     template: str | None = None
     view: Callable[["Certificate"], Mapping[str, Any]] | None = None
     needs_data: bool = False
-    second_process: bool = False
+    cost: float = 1.0
     requires_formula: bool = False
     region: Region | None = None
     index_columns: tuple[IndexColumn, ...] = field(default_factory=tuple)

@@ -190,7 +190,7 @@ def _figure(inputs):
 
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS, claims=_claims, requires_formula=True, claim_basis=True,
-    converges_from="grid", second_process=True,
+    converges_from="grid", cost=4.0,
     figure=Figure("stability", "Close-up of the origin: green, the ellipsoid E on which the quadratic Lyapunov "
                   "function is proven to decrease (invariant, inside the region of attraction of x_e); red cross, the "
                   "true equilibrium x_e proven unique in its box; grey, the grid check's excluded ball, which E must "

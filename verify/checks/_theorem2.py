@@ -242,7 +242,7 @@ DEFINITION = register(CheckDefinition(
     figure=Figure("theorem2", "Left- and right-hand side of the condition at every radius tried (log scales). "
                   "The condition holds where the red line is below the green one.",
                   "No radius data in the certificate.", _figure, planar=False),
-    template="checks/theorem2.html.j2", view=_view, needs_data=True, print_terms=True,
+    template="checks/theorem2.html.j2", view=_view, needs_data=True, print_terms=True, cost=35.0,
     index_columns=(IndexColumn("L_f", "L_f", "L_f", "L_f: Lipschitz constant of the true f on X × U."),
                    IndexColumn("e", "e", "e", "e: largest model error over the data."),
                    IndexColumn("delta", "δ", "delta", "δ: data density."),

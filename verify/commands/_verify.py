@@ -56,10 +56,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--time-budget", type=float, default=defaults.time_budget,
                    help=f"seconds for the whole run; a spent budget ends checks inconclusive (default {defaults.time_budget:g})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="seed of verification's random samples")
-    p.add_argument("--workers", type=int, choices=(1, 2),
-                   help="processes for the checks; with 2, "
-                        f"{' and '.join(d.name for d in registry.registered() if d.second_process)} run in a second one "
-                        "(default: 2 where two CPU cores are available); the certificate is the same")
+    p.add_argument("--workers", type=_workers, metavar="N",
+                   help="worker processes of a local Dask cluster for the checks (1: none, every check in this "
+                        "process; default: 2 where two CPU cores are available); the certificate is the same")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the checks on the existing Dask cluster of this scheduler (e.g. tcp://host:8786; "
+                        "its workers need this toolkit installed) instead of a local one")
     p.add_argument("--accept-assumptions", action="store_true",
                    help="exit 0 also when a required check passes only under stated assumptions "
                         "(a Lipschitz bound stated by the user, data labels taken as exact values of f)")
@@ -95,6 +97,17 @@ def _print_summary(certificate: Certificate, path: Path, gate: list[str]) -> Non
     print(f"certificate: {path}")
 
 
+def _workers(text: str) -> int:
+    """``--workers``: a whole number >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
+    return value
+
+
 def _run(args: argparse.Namespace) -> int:
     path = _output_path(args)
     if args.report:
@@ -103,7 +116,7 @@ def _run(args: argparse.Namespace) -> int:
                               seed=args.seed, excluded_fraction=args.excluded_fraction)
     certificate = certify_file(args.model, system=args.system, data=args.data, settings=settings,
                                checks=args.checks, required=args.require, show_progress=not args.quiet,
-                               workers=args.workers)
+                               workers=args.workers, scheduler=args.scheduler)
     certificate.write(path, force=True)  # the path was checked before the run
     if args.report:
         report_from_model_file(args.report, certificate, args.model, args.system, args.force)
