@@ -156,14 +156,18 @@ def test_correction_enclosure_contains_the_autograd_jacobian(model, cases):
     assert np.all(np.abs(jac[..., n:]) <= 1e-12)  # the correction does not depend on u
 
 
-def test_inactive_boxes_get_at_most_the_network_bound_of_g_f(model, cases):
-    _, _, spec = model
-    lo, hi, kind = cases
-    inactive = kind == 0
-    if not inactive.any():
-        pytest.skip("no provably inactive box for this model")
-    upper, _ = projected_jacobian_bound(spec, lo[inactive], hi[inactive], np.ones(spec.state_dim))
-    assert np.all(upper <= taylor_jacobian_norm_bound(spec.g_f, lo[inactive], hi[inactive]))
+def test_inactive_boxes_get_at_most_the_network_bound_of_g_f():
+    """On every provably inactive box of both random models (there are some: the kinds test)."""
+    checked = 0
+    for stable in (False, True):
+        system, _, spec = _random_model(stable)
+        lo, hi, kind = _cases(system, spec)
+        inactive = kind == 0
+        if inactive.any():
+            upper, _ = projected_jacobian_bound(spec, lo[inactive], hi[inactive], np.ones(spec.state_dim))
+            assert np.all(upper <= taylor_jacobian_norm_bound(spec.g_f, lo[inactive], hi[inactive]))
+            checked += int(inactive.sum())
+    assert checked > 0
 
 
 def test_bound_is_not_above_the_interval_jet_bound(model, cases):
