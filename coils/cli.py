@@ -26,7 +26,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="coils-train",
         description="Train a CoILS model (nominal model, saturated controller, Lyapunov function).")
     p.add_argument("--system", default="vanderpol",
-                   help="vanderpol, pendulum, bicycle, or path/to/file.py:NAME (default vanderpol)")
+                   help="vanderpol, pendulum, bicycle, cartpole, unicycle, or path/to/file.py:NAME (default vanderpol)")
     p.add_argument("-o", "--output", default="model.pt", help="model file to write (default model.pt)")
     p.add_argument("--data", help="dataset .npz or .csv with x, u, xdot (default: sample the system)")
     p.add_argument("--save-data", help="also write the dataset used to this .npz file; the model file then records that file "

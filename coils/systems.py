@@ -159,6 +159,21 @@ def _bicycle_rhs(x, u, m, p):
             p["v"] * m.tan(u[0]) / p["L"] - p["v"] * m.cos(theta_e) / (1 - d_e)]
 
 
+def _cartpole_rhs(x, u, m, p):
+    _, v, theta, omega = x
+    total = p["m_c"] + p["m_p"]
+    sin, cos = m.sin(theta), m.cos(theta)
+    push = (u[0] + p["m_p"] * p["l"] * omega * omega * sin) / total
+    alpha = (p["g"] * sin - cos * push) / (p["l"] * (4.0 / 3.0 - p["m_p"] * cos * cos / total))
+    return [v, push - p["m_p"] * p["l"] * alpha * cos / total, omega, alpha]
+
+
+def _unicycle_rhs(x, u, m, p):
+    x_e, y_e, theta_e = x
+    turn = p["omega_r"] + u[1]
+    return [turn * y_e - u[0] + p["v_r"] * (m.cos(theta_e) - 1.0), -turn * x_e + p["v_r"] * m.sin(theta_e), -u[1]]
+
+
 BUNDLED: dict[str, System] = {
     "vanderpol": System(
         name="vanderpol",
@@ -182,6 +197,24 @@ BUNDLED: dict[str, System] = {
         rhs=_bicycle_rhs, params={"v": 6.0, "L": 1.0}, default_alpha=1.0,
         spec={"kind": "bundled", "name": "bicycle"}, state_names=("d_e", "theta_e"),
         valid_lb=(-math.inf, -math.inf), valid_ub=(1.0, math.inf),
+    ),
+    "cartpole": System(
+        name="cartpole",
+        formula=("x = [p, v, theta, omega];  push = (u + m_p l omega^2 sin(theta)) / (m_c + m_p);  "
+                 "omega' = (g sin(theta) - cos(theta) push) / (l (4/3 - m_p cos(theta)^2 / (m_c + m_p)));  "
+                 "p' = v;  v' = push - m_p l omega' cos(theta) / (m_c + m_p);  theta' = omega"),
+        x_lb=(-1.0, -1.0, -0.5, -1.0), x_ub=(1.0, 1.0, 0.5, 1.0), u_lim=(10.0,),
+        rhs=_cartpole_rhs, params={"m_c": 1.0, "m_p": 0.1, "l": 0.5, "g": 9.8}, default_alpha=1.0,
+        spec={"kind": "bundled", "name": "cartpole"}, state_names=("p", "v", "theta", "omega"),
+    ),
+    "unicycle": System(
+        name="unicycle",
+        formula=("x = [x_e, y_e, theta_e] (tracking error in the reference frame), v = v_r + u_1, "
+                 "omega = omega_r + u_2;  x_e' = omega y_e - u_1 + v_r (cos(theta_e) - 1);  "
+                 "y_e' = -omega x_e + v_r sin(theta_e);  theta_e' = -u_2"),
+        x_lb=(-1.0, -1.0, -1.0), x_ub=(1.0, 1.0, 1.0), u_lim=(1.0, 2.0),
+        rhs=_unicycle_rhs, params={"v_r": 1.0, "omega_r": 0.0}, default_alpha=1.0,
+        spec={"kind": "bundled", "name": "unicycle"}, state_names=("x_e", "y_e", "theta_e"),
     ),
 }
 

@@ -1,8 +1,10 @@
 """Bundled systems against the equations of docs/design.md section 5, and loading of user systems."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -103,7 +105,7 @@ def test_bundled_domains_are_design_table(name, lb, ub, u_lim):
 
 
 def test_bundled_names():
-    assert set(BUNDLED) == {"vanderpol", "pendulum", "bicycle"}
+    assert set(BUNDLED) == {"vanderpol", "pendulum", "bicycle", "cartpole", "unicycle"}
     for name in BUNDLED:
         assert get_system(name) is BUNDLED[name]
         assert get_system(BUNDLED[name]) is BUNDLED[name]
@@ -215,3 +217,55 @@ def test_invalid_system_definitions_raise():
         System(name="d", formula="", x_lb=(0,), x_ub=(1,), u_lim=(0,), rhs=rhs)  # u_lim 0
     with pytest.raises(InputError):
         System(name="e", formula="", x_lb=(0,), x_ub=(1,), u_lim=(math.inf,), rhs=rhs)
+
+
+# ---------------------------------------------------------------------------------------------
+# The bundled systems with more states, against independent derivations
+
+
+def test_cartpole_is_the_solution_of_its_equations_of_motion():
+    """Barto, Sutton and Anderson's cart-pole (pole of half-length l, inertia 4/3 m_p l^2 about the
+    pivot): (m_c + m_p) a + m_p l cos(theta) alpha - m_p l omega^2 sin(theta) = u and
+    m_p l cos(theta) a + 4/3 m_p l^2 alpha - m_p g l sin(theta) = 0, solved for (a, alpha)."""
+    system = get_system("cartpole")
+    p = system.params
+    rng = np.random.default_rng(0)
+    x = rng.uniform(system.x_lb, system.x_ub, (50, 4))
+    u = rng.uniform(-10, 10, (50, 1))
+    xdot = system.f(torch.tensor(x), torch.tensor(u)).numpy()
+    for (_, v, theta, omega), force, derivative in zip(x, u[:, 0], xdot):
+        mass = np.array([[p["m_c"] + p["m_p"], p["m_p"] * p["l"] * np.cos(theta)],
+                         [p["m_p"] * p["l"] * np.cos(theta), 4 / 3 * p["m_p"] * p["l"] ** 2]])
+        rhs = [force + p["m_p"] * p["l"] * omega**2 * np.sin(theta), p["m_p"] * p["g"] * p["l"] * np.sin(theta)]
+        a, alpha = np.linalg.solve(mass, rhs)
+        assert derivative == pytest.approx([v, a, omega, alpha], rel=1e-9, abs=1e-12)
+    assert system.state_dim == 4 and system.control_dim == 1 and system.has_component_form
+
+
+def test_unicycle_is_the_tracking_error_of_a_robot_following_its_reference():
+    """x_e, y_e: the reference's position in the robot's frame; theta_e = theta_r - theta. The
+    robot moves with v = v_r + u_1, omega = omega_r + u_2; the error's derivative, by central
+    differences of the two motions, is the system's f."""
+    system = get_system("unicycle")
+    v_r, omega_r = 1.0, 0.7
+    system = dataclasses.replace(system, params={"v_r": v_r, "omega_r": omega_r})
+    rng = np.random.default_rng(1)
+
+    def error(robot, reference):
+        (x, y, theta), (x_r, y_r, theta_r) = robot, reference
+        c, s = np.cos(theta), np.sin(theta)
+        return np.array([c * (x_r - x) + s * (y_r - y), -s * (x_r - x) + c * (y_r - y), theta_r - theta])
+
+    def moved(pose, speed, turn, dt):
+        x, y, theta = pose
+        return np.array([x + dt * speed * np.cos(theta), y + dt * speed * np.sin(theta), theta + dt * turn])
+
+    for _ in range(20):
+        robot, reference = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)
+        u = rng.uniform(-1, 1, 2)
+        dt = 1e-6
+        ahead = error(moved(robot, v_r + u[0], omega_r + u[1], dt), moved(reference, v_r, omega_r, dt))
+        behind = error(moved(robot, v_r + u[0], omega_r + u[1], -dt), moved(reference, v_r, omega_r, -dt))
+        xdot = system.f(torch.tensor(error(robot, reference))[None], torch.tensor(u)[None]).numpy()[0]
+        assert xdot == pytest.approx((ahead - behind) / (2 * dt), abs=1e-6)
+    assert system.state_dim == 3 and system.control_dim == 2

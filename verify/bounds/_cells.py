@@ -7,8 +7,9 @@ quadratically as cells shrink), and V over the cell. A cell is
 
 * ``decrease`` when the upper bound of Vdot over C is < 0,
 * ``fail`` when the rigorous enclosure of Vdot at the cell centre is >= 0 (a counterexample),
-* ``unknown`` otherwise; unknown cells are split in four, those with the smallest lower bound of
-  V first (they limit the certified level), until none limits it or the budget is spent.
+* ``unknown`` otherwise; unknown cells are split (in four in the plane; from three dimensions on,
+  in two along their widest side relative to X), those with the smallest lower bound of V first
+  (they limit the certified level), until none limits it or the budget is spent.
 
 Cells inside the excluded ball B (radius ``excluded_radius``) are not checked: near the
 equilibrium Vdot tends to 0 and no finite partition proves strict decrease there.
@@ -35,7 +36,7 @@ from coils.systems import System
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import round_down, round_up
-from verify.arithmetic._partition import grid_boxes
+from verify.arithmetic._partition import bisect, grid_boxes
 from verify._sampling import cells_per_dim
 
 DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
@@ -44,6 +45,12 @@ DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
 #: At most this many cells of each kind are listed in a certificate (the count of each kind is
 #: always given in full). coils-refine samples new data in the listed cells.
 LISTED_CELLS = 2000
+
+#: Cells evaluated per refinement round from three dimensions on: this many chunks of ``batch``
+#: cells, which a cluster evaluates in parallel (:func:`verify._cluster.cell_pool`). The count is
+#: fixed, so that the partition, and so the certificate, does not depend on the number of
+#: workers. In the plane a round is one chunk (four children of ``batch // 4`` cells).
+ROUND_CHUNKS = 8
 
 
 @dataclass(frozen=True)
@@ -99,8 +106,20 @@ def ball_inside_box(lo, hi, radius: float) -> bool:
     return bool(np.all(np.asarray(lo) < -radius) and np.all(np.asarray(hi) > radius))
 
 
+def split_cells(lo: np.ndarray, hi: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The children of refined cells, sharing the cuts exactly: in the plane each cell in four;
+    from three dimensions on, in two along its widest side relative to ``width`` (X's), so that
+    the count of cells grows by one cell per split, not by 2^n."""
+    return _split4(lo, hi) if lo.shape[1] <= 2 else bisect(lo, hi, width)
+
+
+def round_cells(dims: int, batch: int) -> int:
+    """How many cells a refinement round evaluates (:data:`ROUND_CHUNKS`)."""
+    return batch if dims <= 2 else ROUND_CHUNKS * batch
+
+
 def _split4(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Split 2-D boxes into four (higher dimensions: into 2^n), sharing the cuts exactly."""
+    """Split boxes into 2^n (four in the plane), sharing the cuts exactly."""
     mid = 0.5 * (lo + hi)
     n = lo.shape[1]
     los, his = [], []
@@ -128,19 +147,72 @@ def classify(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: float, 
     return v_lo, v_hi, vdot_hi, np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, state)
 
 
+class _Store:
+    """The cells of a refinement in the order they were made, in columns that grow by doubling:
+    a split marks its parent dead and appends the children, so a round costs its own cells, not
+    a copy of the whole partition. The live cells in creation order are the partition a
+    refinement that rebuilt its arrays each round (survivors first, children after) would hold."""
+
+    def __init__(self, **columns: np.ndarray) -> None:
+        self.size = len(next(iter(columns.values())))
+        self._data = {name: np.array(column) for name, column in columns.items()}
+        self._data["alive"] = np.ones(self.size, bool)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._data[name][:self.size]
+
+    def append(self, **columns: np.ndarray) -> None:
+        count = len(next(iter(columns.values())))
+        columns["alive"] = np.ones(count, bool)
+        needed = self.size + count
+        for name, values in columns.items():
+            data = self._data[name]
+            if needed > len(data):
+                grown = np.empty((max(needed, 2 * len(data)), *data.shape[1:]), data.dtype)
+                grown[:self.size] = data[:self.size]
+                self._data[name] = data = grown
+            data[self.size:needed] = values
+        self.size = needed
+
+    def live(self) -> dict[str, np.ndarray]:
+        """Every column, live cells only, in creation order."""
+        alive = self["alive"]
+        return {name: self[name][alive] for name in self._data if name != "alive"}
+
+
+def _lowest(values: np.ndarray, index: np.ndarray, count: int) -> np.ndarray:
+    """The ``count`` entries of ``index`` with the smallest ``values``, in the order (and with the
+    ties) of a stable sort: a partition first, so a round does not sort every candidate."""
+    if len(index) > count:
+        kth = np.partition(values, count - 1)[count - 1]
+        keep = values <= kth
+        index, values = index[keep], values[keep]
+    return index[np.argsort(values, kind="stable")[:count]]
+
+
+def classify_closed_loop(spec: ModelSpec, system: System, lo: np.ndarray, hi: np.ndarray, excluded_radius: float,
+                         batch: int = 2048):
+    """:func:`classify` with the true closed loop's enclosure (:func:`decrease_enclosure`)."""
+    return classify(lambda a, b: decrease_enclosure(spec, system, a, b), lo, hi, excluded_radius, batch)
+
+
 def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, target_level: float,
                 initial: int = 32, rel_tol: float = 0.01, min_size: float = 1e-4, max_cells: int = 200_000,
                 batch: int = 2048, deadline: float | None = None, progress=None,
-                enclosure=None, start: GridCells | None = None, stop_when_capped: bool = False) -> GridCells:
+                enclosure=None, start: GridCells | None = None, stop_when_capped: bool = False,
+                pool=None) -> GridCells:
     """Adaptive partition of X with every cell outside the excluded ball classified.
 
     ``enclosure(lo, hi) -> (V, Vdot, Vdot at centres or None)`` encloses V and an upper bound
-    of the decrease over boxes; the default is the true closed loop's (:func:`decrease_enclosure`).
+    of the decrease over boxes; the default is the true closed loop's (:func:`decrease_enclosure`),
+    which ``pool`` (:func:`verify._cluster.cell_pool`), if given, evaluates on a cluster, chunk by
+    chunk of ``batch`` cells: the same chunks as here, so the same bounds.
     The partition starts from ``initial`` cells per dimension, fewer from three dimensions on
     (at most ``initial^2`` cells: :func:`verify._sampling.cells_per_dim`).
 
-    Refinement splits the cells that limit the certified level (boundary cells and unproven
-    cells below the sampled level, smallest lower bound of V first; cells with a proven
+    Refinement splits (:func:`split_cells`) the cells that limit the certified level (boundary
+    cells and unproven cells below the sampled level, smallest lower bound of V first, at most
+    :func:`round_cells` children a round; cells with a proven
     counterexample at their centre are not refined) until the level is within ``rel_tol`` of
     ``target_level`` (the sampled level, an estimate), the sampled level shows that no region
     can be certified, no limiting cell is larger than ``min_size`` times the width of X, or a
@@ -156,38 +228,49 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     """
     x_lb, x_ub = np.asarray(system.x_lb, float), np.asarray(system.x_ub, float)
     smallest = min_size * (x_ub - x_lb)
-    enclose = enclosure or (lambda a, b: decrease_enclosure(spec, system, a, b))
+    if enclosure is not None:
+        classify_all = lambda a, b: classify(enclosure, a, b, excluded_radius, batch)
+    elif pool is not None:
+        classify_all = lambda a, b: pool.classify(spec, system, a, b, excluded_radius, batch)
+    else:
+        classify_all = lambda a, b: classify_closed_loop(spec, system, a, b, excluded_radius, batch)
 
-    def evaluate(a, b):
-        boundary = np.any((a <= x_lb) | (b >= x_ub), axis=1)
-        return (*classify(enclose, a, b, excluded_radius, batch), boundary)
+    def evaluate(a, b) -> dict[str, np.ndarray]:
+        v_lo, v_hi, vdot_hi, state = classify_all(a, b)
+        return {"lo": a, "hi": b, "v_lo": v_lo, "v_hi": v_hi, "vdot_hi": vdot_hi, "state": state,
+                "boundary": np.any((a <= x_lb) | (b >= x_ub), axis=1), "in_ball": _meets_ball(a, b, excluded_radius),
+                "large": np.any(b - a > smallest, axis=1)}
 
     if start is None:
-        lo, hi = grid_boxes(x_lb, x_ub, cells_per_dim(initial, len(x_lb)))
-        v_lo, v_hi, vdot_hi, state, boundary = evaluate(lo, hi)
-        evaluated = len(lo)
+        cells = _Store(**evaluate(*grid_boxes(x_lb, x_ub, cells_per_dim(initial, len(x_lb)))))
+        evaluated = cells.size
     else:
-        lo, hi, v_lo, v_hi, vdot_hi = start.lo, start.hi, start.v_lo, start.v_hi, start.vdot_hi
+        lo, hi = start.lo, start.hi
         state = np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, start.state)
-        boundary, evaluated = start.on_boundary, start.cells_evaluated
+        cells = _Store(lo=lo, hi=hi, v_lo=start.v_lo, v_hi=start.v_hi, vdot_hi=start.vdot_hi, state=state,
+                       boundary=start.on_boundary, in_ball=_meets_ball(lo, hi, excluded_radius),
+                       large=np.any(hi - lo > smallest, axis=1))
+        evaluated = start.cells_evaluated
+    parents = round_cells(len(x_lb), batch) // (4 if len(x_lb) <= 2 else 2)
     out_of_time, cell_budget_spent = False, False
     while True:
-        limiting = (boundary & (state != EXCLUDED)) | (state == UNKNOWN) | (state == FAIL)
+        alive, state, v_lo, v_hi = cells["alive"], cells["state"], cells["v_lo"], cells["v_hi"]
+        boundary = cells["boundary"]
+        limiting = alive & ((boundary & (state != EXCLUDED)) | (state == UNKNOWN) | (state == FAIL))
         level = float(v_lo[limiting].min()) if limiting.any() else np.inf
-        in_ball = _meets_ball(lo, hi, excluded_radius)
+        in_ball = alive & cells["in_ball"]
         inner = float(v_hi[in_ball].max()) if in_ball.any() else 0.0
         if level >= (1 - rel_tol) * target_level or target_level <= inner:
             break  # close enough to the sampled level, or sampling shows nothing can be certified
-        large = np.any(hi - lo > smallest, axis=1)
+        large = cells["large"]
         settled = state == FAIL
         cap = np.inf
         if stop_when_capped:  # the level can never exceed the V of these cells
-            tight = boundary & (state != EXCLUDED) & (v_hi - v_lo <= rel_tol * np.abs(v_hi))
-            stuck = (state == UNKNOWN) & ~large
-            cap = min(float(v_lo[settled | stuck].min(initial=np.inf)), float(v_hi[tight].min(initial=np.inf)))
+            tight = alive & boundary & (state != EXCLUDED) & (v_hi - v_lo <= rel_tol * np.abs(v_hi))
+            stuck = alive & (state == UNKNOWN) & ~large
+            cap = min(float(v_lo[(alive & settled) | stuck].min(initial=np.inf)), float(v_hi[tight].min(initial=np.inf)))
             settled |= tight
         candidates = np.flatnonzero(limiting & ~settled & large & (v_lo < min(target_level, cap)))
-        priority = v_lo[candidates]
         if not candidates.size:
             break
         if evaluated >= max_cells:
@@ -196,20 +279,16 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         if deadline is not None and time.monotonic() > deadline:
             out_of_time = True
             break
-        take = candidates[np.argsort(priority, kind="stable")[: batch // 4]]
-        child_lo, child_hi = _split4(lo[take], hi[take])
-        c_vlo, c_vhi, c_vdot, c_state, c_boundary = evaluate(child_lo, child_hi)
-        keep = np.ones(len(lo), bool)
-        keep[take] = False
-        lo, hi = np.vstack([lo[keep], child_lo]), np.vstack([hi[keep], child_hi])
-        v_lo, v_hi = np.concatenate([v_lo[keep], c_vlo]), np.concatenate([v_hi[keep], c_vhi])
-        vdot_hi = np.concatenate([vdot_hi[keep], c_vdot])
-        state = np.concatenate([state[keep], c_state])
-        boundary = np.concatenate([boundary[keep], c_boundary])
-        evaluated += len(child_lo)
+        take = _lowest(v_lo[candidates], candidates, parents)
+        children = evaluate(*split_cells(cells["lo"][take], cells["hi"][take], x_ub - x_lb))
+        cells["alive"][take] = False
+        cells.append(**children)
+        evaluated += len(children["lo"])
         if progress is not None:
-            progress(len(child_lo))
-    return GridCells(lo, hi, v_lo, v_hi, vdot_hi, state, boundary, out_of_time, evaluated, cell_budget_spent)
+            progress(len(children["lo"]))
+    final = cells.live()
+    return GridCells(final["lo"], final["hi"], final["v_lo"], final["v_hi"], final["vdot_hi"], final["state"],
+                     final["boundary"], out_of_time, evaluated, cell_budget_spent)
 
 
 @dataclass(frozen=True)
@@ -250,18 +329,50 @@ def certified_region(cells: GridCells, excluded_radius: float) -> Region:
     return Region(level, inner_level, float(area[inside].sum()), limiting)
 
 
+def touching_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Index pairs ``(i, j)``, ``i != j``, of the boxes that share at least a point, compared
+    exactly on the stored bounds.
+
+    Candidates come class by class of boxes of about equal size (a k-d tree of the centres,
+    scaled to the boxes' hull, per class): two boxes that touch have centres within half their
+    summed widths of each other along every axis, so a query of each pair of classes at the
+    largest such distance (with slack for the rounding of the scaled centres) finds every
+    touching pair; the exact test then keeps only those. Unlike one query at the widest box's
+    size, a small box is not compared with every small box within a large box's reach.
+    """
+    if len(lo) < 2:
+        return np.zeros((0, 2), dtype=np.intp)
+    scale = hi.max(0) - lo.min(0)
+    width = (hi - lo) / scale
+    _, label = np.unique(np.round(np.log2(width), 6), axis=0, return_inverse=True)
+    label = label.ravel()
+    members = [np.flatnonzero(label == k) for k in range(label.max() + 1)]
+    reach = np.array([width[m].max(0) for m in members])  # the widest box of each class, per axis
+    centre = 0.5 * (lo + hi) / scale
+    trees = [cKDTree(centre[m]) for m in members]
+    found = []
+    for a, tree_a in enumerate(trees):
+        for b in range(a, len(trees)):
+            radius = 0.5 * float((reach[a] + reach[b]).max()) * (1 + 1e-9)
+            if a == b:
+                pairs = tree_a.query_pairs(radius, p=np.inf, output_type="ndarray")
+                first, second = members[a][pairs[:, 0]], members[a][pairs[:, 1]]
+            else:
+                near = tree_a.sparse_distance_matrix(trees[b], radius, p=np.inf, output_type="ndarray")
+                first, second = members[a][near["i"]], members[b][near["j"]]
+            touch = np.all((lo[first] <= hi[second]) & (lo[second] <= hi[first]), axis=1)
+            found.append(np.stack([first[touch], second[touch]], axis=1))
+    return np.concatenate(found)
+
+
 def _component(lo: np.ndarray, hi: np.ndarray, selected: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     """The selected boxes connected to a selected seed box through selected boxes that touch
-    (share at least a point, compared exactly on the stored bounds)."""
+    (share at least a point, compared exactly on the stored bounds: :func:`touching_pairs`)."""
     index = np.flatnonzero(selected)
     member = np.zeros(len(lo), dtype=bool)
     if not index.size:
         return member
-    a, b = lo[index], hi[index]
-    centre = 0.5 * (a + b)
-    pairs = cKDTree(centre).query_pairs(float((b - a).max()) * (1 + 1e-9), p=np.inf, output_type="ndarray")
-    touching = np.all((a[pairs[:, 0]] <= b[pairs[:, 1]]) & (a[pairs[:, 1]] <= b[pairs[:, 0]]), axis=1)
-    pairs = pairs[touching]
+    pairs = touching_pairs(lo[index], hi[index])
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(index), len(index)))
     _, labels = connected_components(graph, directed=False)
     member[index] = np.isin(labels, labels[seeds[index]])
@@ -315,7 +426,7 @@ def shell_cells(spec: ModelSpec, system: System, inner_radius: float, outer_radi
     The box ``[-outer, outer]^n`` is split into ``initial^n`` cells (at most ``initial^2``:
     :func:`verify._sampling.cells_per_dim`); those that meet the outer
     ball and are not wholly inside the inner one are enclosed (:func:`decrease_enclosure`), and
-    unproven ones split (largest first) until every cell is proven, one is refuted at its
+    unproven ones split (:func:`split_cells`) until every cell is proven, one is refuted at its
     centre (outside the inner ball), no unproven cell is larger than ``min_size`` times the
     box, or a budget is spent.
     """
@@ -338,12 +449,12 @@ def shell_cells(spec: ModelSpec, system: System, inner_radius: float, outer_radi
         lo, hi = lo[state == UNKNOWN], hi[state == UNKNOWN]
         if failed or not len(lo) or np.all(hi - lo <= smallest):
             break
-        if evaluated + (2**n) * len(lo) > max_cells:
+        if evaluated + (2**n if n <= 2 else 2) * len(lo) > max_cells:
             spent = True
             break
         if deadline is not None and time.monotonic() > deadline:
             out_of_time = True
             break
-        lo, hi = _split4(lo, hi)
+        lo, hi = split_cells(lo, hi, 2 * edge)
     counts = {"decrease": proven_count, "fail": failed, "unknown": int(len(lo))}
     return ShellCells(counts, evaluated, out_of_time, spent)

@@ -16,6 +16,7 @@ from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
+from verify._cell_pool import cell_pool
 from verify.bounds._cells import LISTED_CELLS, PROOF_COLUMNS, STATE_NAMES, proof_file, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
@@ -178,8 +179,9 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     stage("grid: sampled level")
     target = sampled_level(model64, system, excluded, seed=settings.seed)
     stage("grid: cells")
-    cells = check_cells(spec, system, excluded, target_level=target, max_cells=settings.grid_max_cells,
-                        deadline=deadline)
+    with cell_pool() as pool:
+        cells = check_cells(spec, system, excluded, target_level=target, max_cells=settings.grid_max_cells,
+                            deadline=deadline, pool=pool)
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
     _, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID, settings.seed)

@@ -35,7 +35,7 @@ def _parser() -> argparse.ArgumentParser:
         epilog="every round's data, model and certificate are kept in OUT/round_K/; OUT/refine.json lists them")
     p.add_argument("model", help="model file written by coils-train (never modified)")
     p.add_argument("--certificate", help="its certificate from coils-verify (default: verify it first)")
-    p.add_argument("--system", help="vanderpol, pendulum, bicycle or path/to/file.py:NAME (default: recorded)")
+    p.add_argument("--system", help="vanderpol, pendulum, bicycle, cartpole, unicycle or path/to/file.py:NAME (default: recorded)")
     p.add_argument("--data", help="dataset .npz/.csv the model was trained on (default: the recorded one)")
     p.add_argument("-o", "--out", help="directory for the rounds (default: MODEL with suffix .refine); "
                                        "must not exist or be empty")

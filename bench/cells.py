@@ -1,0 +1,149 @@
+"""Cells of the grid check per second on one process and on a Dask cluster, and the cost to
+certify against the number of states.
+
+    PYTHONPATH=. python bench/cells.py                      # both parts
+    PYTHONPATH=. python bench/cells.py --part workers --model reports/cartpole/model.pt --system cartpole
+    PYTHONPATH=. python bench/cells.py --part dimensions
+
+1. ``workers``: one refinement of the grid check's cells (``verify.bounds._cells.check_cells``,
+   ``--cells`` cells of the true closed loop) in this process (the baseline), then with its
+   rounds' chunks as tasks on a LocalCluster of 1 and of 2 single-threaded workers
+   (``verify._cell_pool.CellPool``), in the same run. The partitions must be identical (checked);
+   printed: seconds, cells per second, cells per second per worker, speed-up over one worker.
+   Default model: the all-zero model of ``LINEAR4`` below (the bundled cart-pole's when given).
+2. ``dimensions``: for n = 2, 3, 4 the closed form ``LINEAR<n>`` (xdot = A x + e_1 u with
+   A + A^T = -2 I) with the all-zero model (V = eps_pd ||x||^2, u* = 0, so Vdot = -2 eps_pd ||x||^2):
+   the cells and seconds of the grid check's refinement until its level is within 1% of the
+   exact one (eps_pd: the ball inscribed in X), in one process; then what n = 6 would need at
+   the measured growth per dimension.
+
+The load average is printed with every figure: measure on a quiet machine before quoting one.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import coils  # noqa: E402
+
+
+def _linear_rhs(x, u, m, p):
+    n = len(x)
+    out = []
+    for i in range(n):  # A = -I + S, S skew-symmetric with +-0.5 on the off-diagonals
+        value = -x[i]
+        if i + 1 < n:
+            value = value + 0.5 * x[i + 1]
+        if i > 0:
+            value = value - 0.5 * x[i - 1]
+        out.append(value + u[0] if i == 0 else value)
+    return out
+
+
+def _linear(n: int) -> coils.System:
+    return coils.System(name=f"linear{n}", formula="xdot = A x + e_1 u, A + A^T = -2 I", x_lb=(-1.0,) * n,
+                        x_ub=(1.0,) * n, u_lim=(1.0,), rhs=_linear_rhs)
+
+
+LINEAR2, LINEAR3, LINEAR4 = _linear(2), _linear(3), _linear(4)
+
+
+def zero_model(system: coils.System) -> coils.CoILSModel:
+    """The all-zero float64 model: V = eps_pd ||x||^2 and u* = 0 exactly."""
+    model = coils.CoILSModel(system, coils.ModelConfig(alpha=1.0, hidden_f=(8, 8), hidden_u=(8, 8),
+                                                       hidden_v=(8, 8)))
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.zero_()
+    return model.double().eval()
+
+
+def load() -> str:
+    return "load " + " ".join(f"{value:.2f}" for value in os.getloadavg())
+
+
+def refine(model: coils.CoILSModel, cells: int, pool=None):
+    from verify.arithmetic._extract import model_spec
+    from verify.bounds._cells import check_cells
+
+    start = time.perf_counter()
+    result = check_cells(model_spec(model), model.system, 0.05 * model.system.half_width, target_level=np.inf,
+                         max_cells=cells, pool=pool)
+    return result, time.perf_counter() - start
+
+
+def workers_part(model: coils.CoILSModel, cells: int) -> None:
+    from distributed import Client, LocalCluster
+
+    from verify._cell_pool import CellPool
+    from verify._cluster import WORKER_ENVIRONMENT
+
+    import dask
+    print(f"cells of {model.system.name} ({model.system.state_dim} states), budget {cells} cells; {load()}")
+    baseline, seconds = refine(model, cells)
+    print(f"  this process      : {seconds:7.1f} s  {baseline.cells_evaluated / seconds:8.0f} cells/s  ({load()})")
+    one = None
+    for workers in (1, 2):
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_ENVIRONMENT}), \
+                LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None) as cluster, \
+                Client(cluster) as client:
+            result, seconds = refine(model, cells, CellPool(client))
+        same = all(np.array_equal(getattr(result, k), getattr(baseline, k)) for k in ("lo", "hi", "v_lo", "vdot_hi"))
+        if not same:
+            raise SystemExit("the cluster's partition differs from the single process's")
+        rate = result.cells_evaluated / seconds
+        one = one or rate
+        print(f"  {workers} worker{'s' if workers > 1 else ' '}         : {seconds:7.1f} s  {rate:8.0f} cells/s  "
+              f"{rate / workers:8.0f} per worker  speed-up {rate / one:.2f}x over one worker  (same partition; {load()})")
+
+
+def dimensions_part() -> None:
+    rows = []
+    for system in (LINEAR2, LINEAR3, LINEAR4):
+        model = zero_model(system)
+        from verify.arithmetic._extract import model_spec
+        from verify.bounds._cells import certified_region, check_cells
+
+        exact = model.config.eps_pd  # min of V = eps_pd ||x||^2 on the boundary of [-1, 1]^n
+        start = time.perf_counter()
+        cells = check_cells(model_spec(model), system, 0.05, target_level=exact, max_cells=5_000_000)
+        seconds = time.perf_counter() - start
+        level = certified_region(cells, 0.05).level
+        rows.append((system.state_dim, cells.cells_evaluated, seconds))
+        print(f"  n = {system.state_dim}: {cells.cells_evaluated:9d} cells  {seconds:7.1f} s  level {level:.4f} "
+              f"({100 * level / exact:.1f}% of the exact {exact})  ({load()})", flush=True)
+    growth = (rows[-1][1] / rows[0][1]) ** (1 / (rows[-1][0] - rows[0][0]))
+    rate = rows[-1][1] / rows[-1][2]
+    need = rows[-1][1] * growth ** 2
+    print(f"  growth {growth:.1f}x cells per added state; n = 6 would need about {need:.2e} cells, "
+          f"{need / rate / 3600:.1f} h on one worker at n = 4's rate")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--part", choices=("workers", "dimensions", "both"), default="both")
+    parser.add_argument("--model", help="a model file (default: the zero model of LINEAR4)")
+    parser.add_argument("--system", help="its system (bundled name or path.py:NAME)")
+    parser.add_argument("--cells", type=int, default=200_000)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"cores: {os.cpu_count()}; {load()}")
+    if args.part in ("workers", "both"):
+        model = (coils.load_model(args.model, args.system).double().eval() if args.model
+                 else zero_model(coils.get_system(f"{Path(__file__).resolve()}:LINEAR4")))
+        workers_part(model, args.cells)
+    if args.part in ("dimensions", "both"):
+        dimensions_part()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,132 @@
+"""The refinement of the region checks' cells (verify/bounds/_cells.py) from three dimensions on,
+and its chunks as tasks on a Dask cluster (verify/_cell_pool.py).
+
+* A round takes the candidates of lowest V as a stable sort would, without sorting them all.
+* From three dimensions on a cell is halved along its widest side relative to X (in the plane it
+  is quartered, as before), and the children tile their parent exactly.
+* The touching pairs of a partition's cells, found class by class of size, are exactly the
+  pairs that share a point (brute force), in two to four dimensions.
+* Classified chunk by chunk through a pool (here one that runs the worker's task in this
+  process), the partition is bit for bit the one classified in one piece; on a two-worker
+  LocalCluster the certificate of a three-state system is the single-process one.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings as hypothesis_settings, strategies as st
+
+import coils
+from verify import certify
+from verify._cell_pool import classify_task
+from verify._settings import VerifySettings
+from verify.arithmetic._extract import model_spec
+from verify.arithmetic._partition import grid_boxes
+from verify.bounds._cells import _lowest, check_cells, round_cells, split_cells, touching_pairs
+from verify.certificate import system_record
+from grid_fixtures import zero_model
+
+TINY = coils.ModelConfig(hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8))
+
+
+@hypothesis_settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(0, 6), min_size=1, max_size=60), st.integers(1, 70))
+def test_the_lowest_candidates_are_a_stable_sorts_first(values, count):
+    values = np.array(values, float)  # many ties: the order among equal values must be the index order
+    index = np.arange(len(values)) * 3 + 1
+    expected = index[np.argsort(values, kind="stable")[:count]]
+    assert np.array_equal(_lowest(values, index, count), expected)
+
+
+def test_from_three_dimensions_a_cell_is_halved_along_its_widest_side_relative_to_x():
+    width = np.array([2.0, 1.0, 4.0])
+    lo, hi = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]), np.array([[1.0, 0.9, 1.0], [0.4, 0.5, 1.2]])
+    child_lo, child_hi = split_cells(lo, hi, width)
+    assert len(child_lo) == 4  # two children each
+    # relative widths: (0.5, 0.9, 0.25) -> axis 1; (0.2, 0.5, 0.3) -> axis 1
+    assert np.array_equal(child_hi[0], [1.0, 0.45, 1.0]) and np.array_equal(child_lo[2], [0.0, 0.45, 0.0])
+    assert np.array_equal(child_hi[1], [0.4, 0.25, 1.2]) and np.array_equal(child_lo[3], [0.0, 0.25, 0.0])
+    planar_lo, _ = split_cells(lo[:, :2], hi[:, :2], width[:2])
+    assert len(planar_lo) == 8  # the plane keeps its quarters
+
+
+def random_partition(n: int, rounds: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    width = np.full(n, 2.3)
+    lo, hi = grid_boxes(np.full(n, -1.0), np.full(n, 1.3), 3)
+    for _ in range(rounds):
+        take = rng.random(len(lo)) < 0.3
+        child_lo, child_hi = split_cells(lo[take], hi[take], width)
+        lo, hi = np.vstack([lo[~take], child_lo]), np.vstack([hi[~take], child_hi])
+    return lo, hi
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_split_children_tile_x_and_touching_pairs_are_exactly_those_sharing_a_point(n):
+    lo, hi = random_partition(n, 6 if n < 4 else 4, seed=n)
+    assert np.prod(hi - lo, axis=1).sum() == pytest.approx(2.3**n, rel=1e-12)
+    found = {tuple(sorted(pair)) for pair in touching_pairs(lo, hi).tolist()}
+    meets = np.all((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None]), axis=2)
+    expected = {(i, j) for i, j in zip(*np.nonzero(np.triu(meets, 1)))}
+    assert found == expected and len(found) > len(lo)
+
+
+def unicycle_model(seed: int = 3) -> coils.CoILSModel:
+    torch.manual_seed(seed)
+    return coils.CoILSModel(coils.get_system("unicycle"), TINY).double().eval()
+
+
+class InProcessPool:
+    """A pool that runs the cluster's task here, one chunk at a time, and counts the chunks."""
+
+    def __init__(self) -> None:
+        self.chunks = 0
+
+    def classify(self, spec, system, lo, hi, excluded_radius, batch):
+        shared = (spec, dict(system.spec), system_record(system))
+        parts = [classify_task(shared, lo[i:i + batch], hi[i:i + batch], excluded_radius)
+                 for i in range(0, len(lo), batch)]
+        self.chunks += len(parts)
+        return tuple(np.concatenate(column) for column in zip(*parts))
+
+
+def test_cells_classified_chunk_by_chunk_give_the_same_partition():
+    model = unicycle_model()
+    spec, system = model_spec(model), model.system
+    kwargs = dict(target_level=np.inf, max_cells=3 * round_cells(3, 256), batch=256)
+    alone = check_cells(spec, system, 0.05, **kwargs)
+    pool = InProcessPool()
+    pooled = check_cells(spec, system, 0.05, pool=pool, **kwargs)
+    assert pool.chunks >= 3 * 8  # the rounds were cut into chunks
+    for name in ("lo", "hi", "v_lo", "v_hi", "vdot_hi", "state", "on_boundary"):
+        assert np.array_equal(getattr(alone, name), getattr(pooled, name)), name
+    assert alone.cells_evaluated == pooled.cells_evaluated
+
+
+LINEAR3_FILE = """
+import coils
+
+def rhs(x, u, m, p):
+    return [-x[0] + 0.5 * x[1], -0.5 * x[0] - x[1] + 0.3 * x[2] + u[0], -0.3 * x[1] - x[2]]
+
+LINEAR3 = coils.System(name="linear3", formula="xdot = A x + B u, A + A^T = -2 I, B = e_2",
+                       x_lb=(-1, -1, -1), x_ub=(1, 1, 1), u_lim=(1.0,), rhs=rhs)
+"""
+
+
+@pytest.mark.slow
+def test_the_grid_check_of_a_three_state_system_on_two_workers_is_the_single_process_one(tmp_path):
+    """The grid check runs as a task on a two-worker LocalCluster and sends its rounds' chunks
+    (8 of 2048 cells) to both workers; its certificate is the one written in one process. The
+    system (a file, so that the workers rebuild it) with the all-zero model has Vdot = -||x||^2,
+    so the refinement goes on toward the inscribed ball's level."""
+    (tmp_path / "linear3.py").write_text(LINEAR3_FILE)
+    model = zero_model(coils.get_system(f"{tmp_path / 'linear3.py'}:LINEAR3"))
+    settings = VerifySettings(grid_max_cells=3 * round_cells(3, 2048), time_budget=300)
+    single = certify(model, checks=["grid"], settings=settings, workers=1).to_json()
+    double = certify(model, checks=["grid"], settings=settings, workers=2).to_json()
+    assert double["timings"]["cluster_workers"] == 2
+    assert double["checks"]["grid"]["details"]["cells_evaluated"] > 2 * round_cells(3, 2048)
+    single.pop("timings"), double.pop("timings")
+    assert double == single
