@@ -209,7 +209,10 @@ def test_every_check_runs_on_a_three_state_system_and_every_bound_holds():
         assert "scrambled Sobol points (seed 0)" in grid.terms[term].method
     assert sampled_level(model, LINEAR3, value("grid", "excluded_radius"), seed=0) == value("grid", "sampled_level")
 
-    # the report skips the planar figures and draws the others
+    # the report draws the planar figures on the slices x3 = 0 and x1 = 0
     from verify.report import render_report
 
-    assert "<html" in render_report(certificate, model, LINEAR3).lower()
+    page = render_report(certificate, model, LINEAR3)
+    assert "<html" in page.lower()
+    for i, j in ((0, 1), (1, 2)):
+        assert f'aria-label="phase portrait slice {i} {j}"' in page and f'aria-label="lyapunov slice {i} {j}"' in page

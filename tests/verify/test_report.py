@@ -25,6 +25,7 @@ from verify.commands import _verify as cli
 from verify.commands import _report as report_command
 from verify.report import _html as report
 from verify.certificate import SCHEMA_VERSION, Certificate
+from verify.report import _figures as figures_module
 from verify.report._figures import build_figures
 from verify.certificate._result import Check, Term
 from verify._settings import VerifySettings
@@ -229,6 +230,83 @@ def test_real_certificate_renders():
     for name in certificate["checks"]["theorem2"]["terms"]:
         assert f"<code>{name}</code>" in page
     assert "http://" not in page and "https://" not in page
+
+
+# --- three states: the planar figures on 2-D slices -----------------------------------------------
+def _linear3_rhs(x, u, m, p):
+    return [-x[0] + 0.5 * x[1], -0.5 * x[0] - x[1] + u[0], -x[2]]
+
+
+LINEAR3 = coils.System(name="linear3", formula="xdot = A x + B u", x_lb=(-1, -1, -1), x_ub=(1, 1, 1), u_lim=(1.0,),
+                       rhs=_linear3_rhs, state_names=("a", "b", "c"))
+#: Failing cells (rows [*lo, *hi]): the first contains the slice c = 0, the third the slice a = 0, the
+#: second neither.
+FAILING3 = [[-1.0, -1.0, -0.1, -0.8, -0.8, 0.1], [0.5, 0.5, 0.2, 0.7, 0.7, 0.4], [-0.1, 0.2, 0.3, 0.1, 0.4, 0.5]]
+
+
+def three_state_certificate() -> Certificate:
+    """A hand-made certificate of a 3-state system: a grid check with cells and a stability check."""
+    checks = {
+        "grid": Check("grid", "pass", {"level": Term(0.2, "lower_bound", "interval jets"),
+                                       "excluded_radius": Term(0.05, "exact", "0.05 x half-width")},
+                      "every true trajectory starting in {V <= 0.2} stays in it", {
+                          "cells": {"decrease": 10, "fail": 3, "unknown": 1},
+                          "failing_cells": FAILING3, "unknown_cells": [[-0.2, -0.2, -0.2, 0.0, 0.0, 0.0]]}, 1.0),
+        "stability": Check("stability", "pass", {"ellipsoid_level": Term(0.01, "exact", "rho"),
+                                                 "equilibrium_norm": Term(1.8e-6, "upper_bound", "interval Newton"),
+                                                 "excluded_radius": Term(0.05, "exact", "0.05 x half-width")},
+                           "x_e is locally exponentially stable", {
+                               "lyapunov_matrix": [[2.0, 0.3, 0.1], [0.3, 1.0, 0.0], [0.1, 0.0, 1.5]],
+                               "equilibrium_box": {"lo": [-1e-6] * 3, "hi": [1e-6] * 3}}, 1.0),
+    }
+    document = Certificate.create(system=LINEAR3, model={"path": "/m.pt", "sha256": "ab" * 32},
+                                  dataset={"kind": "sampled", "n": 0}, checks=checks, required=["grid"],
+                                  settings={"seed": 0}, versions={}, timings={}).to_json()
+    return Certificate.from_json(json.loads(json.dumps(document)))
+
+
+@pytest.fixture(scope="module")
+def three_state():
+    """The hand-made 3-state certificate, its figures from a tiny model (stability figure's
+    trajectories 1 s long), and its page."""
+    certificate = three_state_certificate()
+    torch.manual_seed(0)
+    model = coils.CoILSModel(LINEAR3, coils.ModelConfig(hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8)))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(figures_module, "STABILITY_SECONDS", 1.0)
+        figures = build_figures(certificate, model, **SMALL_FIGURES)
+    return certificate, figures, report.render_html(certificate, figures)
+
+
+def test_a_three_state_report_draws_each_planar_figure_on_each_slice(three_state):
+    _, figures, page = three_state
+    assert set(figures) == {f"{name}_slice_{i}_{j}" for name in ("lyapunov", "phase_portrait", "stability")
+                            for i, j in ((0, 1), (1, 2))}
+    assert page.count("<svg") == len(figures)
+    text = text_of(page)
+    assert "not drawn" not in text
+    for lead, name in (("Slice c = 0 of X; axes a, b.", "phase_portrait_slice_0_1"),
+                       ("Slice a = 0 of X; axes b, c.", "stability_slice_1_2")):
+        caption = re.search(rf'aria-label="{name.replace("_", " ")}".*?<figcaption>(.*?)</figcaption>', page, re.S)
+        assert caption is not None and caption.group(1).startswith(lead), name
+    assert text.count("over all of X, not over this slice") == len(figures)  # every caption says what a slice omits
+    assert "trajectories start on the slice and leave it: drawn is their projection onto it" in text
+    assert "Filled contours of V on the slice" in text and "Filled contours of V over X" not in text
+
+
+def test_a_slice_draws_the_cells_whose_boxes_contain_it(three_state):
+    _, figures, _ = three_state
+    for name in ("phase_portrait_slice_0_1", "phase_portrait_slice_1_2"):
+        assert "decrease refuted: 3 cells (1 drawn)" in figures[name]  # the legend counts the cells on the slice
+        assert "inconclusive: 1 cell<" in figures[name]  # the unknown cell contains both slices
+    assert "on the slice c = 0 of X" in figures["phase_portrait_slice_0_1"]  # the title names the slice
+    assert "on the slice a = 0 of X" in figures["stability_slice_1_2"]
+
+
+def test_a_three_state_report_without_figures_says_each_is_not_drawn_once():
+    text = text_of(report.render_html(three_state_certificate(), {}))
+    for words in ("Phase portrait not drawn", "Stability figure not drawn", "Contours of V not drawn"):
+        assert text.count(words) == 1, words
 
 
 # --- bad input ------------------------------------------------------------------------------------

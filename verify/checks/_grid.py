@@ -19,7 +19,7 @@ from verify.arithmetic._extract import ModelSpec
 from verify.bounds._cells import LISTED_CELLS, PROOF_COLUMNS, STATE_NAMES, proof_file, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
-from verify.checks._regions import ball_outside_x, excluded_term, portrait, region_claims
+from verify.checks._regions import PORTRAIT_SLICE_NOTE, ball_outside_x, excluded_term, portrait, region_claims
 from verify._sampling import EstimatePoints, estimate_points
 
 
@@ -140,6 +140,15 @@ BASIN_RADIUS_FRACTION = 0.1
 PEAK_V_SPACING = 0.1
 
 
+def simulate_convergence(model64: CoILSModel, system: System, points: np.ndarray, radius: float,
+                         t_final: float = BASIN_SECONDS):
+    """The true closed loop simulated from each of ``points`` (RK4, step :data:`BASIN_STEP`,
+    escaped outside ``system.escape_box()``) and whether it ends within ``radius`` of the origin
+    after ``t_final`` without escaping (an estimate): ``(rollout, converged)``."""
+    result = rollout(true_closed_loop(system, model64), points, t_final, dt=BASIN_STEP, bound=system.escape_box())
+    return result, (np.linalg.norm(result.final, axis=1) <= radius) & ~result.escaped
+
+
 def simulated_basin(model64: CoILSModel, system: System, radius: float, k: int = BASIN_GRID,
                     t_final: float = BASIN_SECONDS, return_peak_v: bool = False, seed: int = 0):
     """Initial states in X (:func:`verify._sampling.estimate_points` ``(system, k, seed)``: a k^n
@@ -148,8 +157,7 @@ def simulated_basin(model64: CoILSModel, system: System, radius: float, k: int =
     basin); with ``return_peak_v`` also the largest V along each trajectory, read every
     :data:`PEAK_V_SPACING` seconds (inf where it escaped)."""
     points = estimate_points(system, k, seed).points
-    result = rollout(true_closed_loop(system, model64), points, t_final, dt=BASIN_STEP, bound=system.escape_box())
-    converged = (np.linalg.norm(result.final, axis=1) <= radius) & ~result.escaped
+    result, converged = simulate_convergence(model64, system, points, radius, t_final)
     if not return_peak_v:
         return points, converged
     every = max(1, round(PEAK_V_SPACING / BASIN_STEP))
@@ -278,16 +286,19 @@ def _run(context: CheckContext) -> Check:
                       context.stage)
 
 
+#: What the figure shows, in its caption.
+_LEGEND = ("green, the certified sublevel set (component of the origin); red, cells where the decrease of V is refuted; "
+           "orange, cells where it is unproven; grey, the excluded ball; dashed blue, the boundary of the simulated basin "
+           "(dotted area, an estimate); black, true trajectories (simulated, 20 s; dot at the start, square at the end). "
+           f"The certificate lists at most {LISTED_CELLS} cells of each kind, lowest V first.")
+
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS,
     claims=region_claims(TITLE, "grid check, using the true system's formula shown below"),
-    figure=Figure("phase_portrait", "Phase plane of the true closed loop f(x, u*(x)): green, the certified sublevel "
-                  "set (component of the origin); red, cells where the decrease of V is refuted; orange, cells where "
-                  "it is unproven; grey, the excluded ball; dashed blue, the boundary of the simulated basin (dotted "
-                  "area, an estimate); black, true trajectories (simulated, 20 s; dot at the start, square at the "
-                  f"end). The certificate lists at most {LISTED_CELLS} cells of each kind, lowest V first.",
-                  "Phase portrait not drawn (it needs a two-state system and the model file).",
-                  portrait(NAME, "True closed loop: certified region (grid check)")),
+    figure=Figure("phase_portrait", f"Phase plane of the true closed loop f(x, u*(x)): {_LEGEND}",
+                  "Phase portrait not drawn (it needs the model file and at least two states).",
+                  portrait(NAME, "True closed loop: certified region (grid check)"),
+                  slice_caption=f"The true closed loop f(x, u*(x)) on the slice: {_LEGEND} {PORTRAIT_SLICE_NOTE}"),
     cost=25.0, requires_formula=True, claim_basis=True,
     region=Region(level_term="level", area_term="certified_area_fraction", line_style="solid"),
     index_columns=(

@@ -36,7 +36,7 @@ from verify.bounds._lipschitz import true_system_lipschitz
 from verify.bounds._data_terms import label_check
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
-from verify.checks._regions import ball_outside_x, portrait, region_claims
+from verify.checks._regions import PORTRAIT_SLICE_NOTE, ball_outside_x, portrait, region_claims
 
 
 NAME = "local_data"
@@ -168,16 +168,19 @@ def _run(context: CheckContext) -> Check:
                             context.deadline, context.stage)
 
 
+#: The figure's caption.
+_CAPTION = ("Region certified from the data and bounds of f's rate of change alone: green, the certified sublevel set; "
+            f"orange, cells the data leave open (the certificate lists at most {LISTED_CELLS}, lowest V first: those that "
+            "cap the level); purple crosses, where new samples (x, u*(x)) would help most; solid blue, the set the grid "
+            "check certifies from f's formula, where it ran; dashed blue, the simulated basin (an estimate).")
+
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS,
     claims=region_claims(TITLE, "local-data check, using only the data and bounds of f's rate of change"),
-    figure=Figure("local_data", "Region certified from the data and bounds of f's rate of change alone: green, "
-                  f"the certified sublevel set; orange, cells the data leave open (the certificate lists at most {LISTED_CELLS}, "
-                  "lowest V first: those that cap the level); purple crosses, where new samples (x, u*(x)) would help most; solid "
-                  "blue, the set the grid check certifies from f's formula, where it ran; dashed blue, the simulated basin "
-                  "(an estimate).",
-                  "Local-data figure not drawn (it needs a two-state system and the model file).",
-                  portrait(NAME, "True closed loop: region certified from data (local-data check)")),
+    figure=Figure("local_data", _CAPTION, "Local-data figure not drawn (it needs the model file and at least two states).",
+                  portrait(NAME, "True closed loop: region certified from data (local-data check)"),
+                  slice_caption=f"{_CAPTION} {PORTRAIT_SLICE_NOTE} The purple crosses are the centres of the cells "
+                                "drawn, projected onto the slice."),
     needs_data=True, cost=20.0, claim_basis=True,
     region=Region(level_term="level", area_term="decrease_area_fraction", line_style="dashed",
                   set_area_term="certified_area_fraction_lower"),

@@ -9,6 +9,11 @@ from verify.certificate._numbers import sentence
 from verify.certificate._result import Check, Term, Verdict
 from verify.checks._registry import Claims
 
+#: What the figure of a region check shows on a 2-D slice of an X of three or more states.
+PORTRAIT_SLICE_NOTE = ("The cells are boxes of X: drawn are those whose box contains the slice, as the rectangle of "
+                       "their extent in its two coordinates. The simulated basin is that of initial states on the slice; "
+                       "the true trajectories start on the slice and leave it: drawn is their projection onto it.")
+
 
 def region_claims(title: str, basis: str) -> Callable[[object, Check], Claims]:
     """Claims of a check that certifies a sublevel set: on a pass, its claim (in the check's own
@@ -48,8 +53,8 @@ def excluded_term(settings, excluded_radius: float) -> Term:
 
 
 def portrait(check: str, title: str) -> Callable[[object], object]:
-    """The figure of a region check: its certified set, cells and the simulated basin in the
-    phase plane (:func:`verify.report._figures.region_portrait`, imported only where a report is
+    """The figure of a region check: its certified set, cells and the simulated basin in a
+    plane of X (:func:`verify.report._figures.region_portrait`, imported only where a report is
     drawn, so that checks never load matplotlib)."""
 
     def draw(inputs):

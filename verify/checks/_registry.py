@@ -52,8 +52,12 @@ class Claims:
 class Figure:
     """A check's figure in the report.
 
-    ``draw(inputs)`` returns a matplotlib figure or None (see :class:`verify.report.FigureInputs`);
-    ``planar`` figures need a two-state system and are drawn from the model.
+    ``draw(inputs)`` returns a matplotlib figure or None (see :class:`verify.report.FigureInputs`).
+    ``planar`` figures are drawn from the model in a plane of X: X itself for two states, with
+    ``caption``; from three states on each default 2-D slice through the origin
+    (:mod:`verify.report._slices`), one figure per slice, with ``slice_caption`` (what the figure
+    shows on a slice; default ``caption``) led by which slice it is and followed by what a slice
+    leaves out (:meth:`verify.report._slices.Slice.caption`).
     """
 
     name: str
@@ -61,6 +65,7 @@ class Figure:
     missing: str
     draw: Callable[[Any], Any]
     planar: bool = True
+    slice_caption: str | None = None
 
 
 @dataclass(frozen=True)

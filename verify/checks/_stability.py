@@ -188,15 +188,20 @@ def _figure(inputs):
     return stability_figure(inputs, NAME)
 
 
+#: What the figure shows, in its caption.
+_LEGEND = ("green, the ellipsoid E on which the quadratic Lyapunov function is proven to decrease (invariant, inside "
+           "the region of attraction of x_e); red cross, the true equilibrium x_e proven unique in its box; grey, the grid "
+           "check's excluded ball, which E must contain; black, true trajectories from the ball's circle (simulated, an "
+           "estimate).")
+
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS, claims=_claims, requires_formula=True, claim_basis=True,
     converges_from="grid", cost=4.0,
-    figure=Figure("stability", "Close-up of the origin: green, the ellipsoid E on which the quadratic Lyapunov "
-                  "function is proven to decrease (invariant, inside the region of attraction of x_e); red cross, the "
-                  "true equilibrium x_e proven unique in its box; grey, the grid check's excluded ball, which E must "
-                  "contain; black, true trajectories from the ball's circle (simulated, an estimate).",
-                  "Stability figure not drawn (it needs a two-state system, the model file, and a certified ellipsoid).",
-                  _figure),
+    figure=Figure("stability", f"Close-up of the origin: {_LEGEND}",
+                  "Stability figure not drawn (it needs the model file, at least two states, and a certified ellipsoid).",
+                  _figure, slice_caption=f"Close-up of the origin on the slice: {_LEGEND} On the slice, E is drawn as "
+                  "its section by the slice and the excluded ball as its disc; x_e and the trajectories, which start on "
+                  "the ball's circle in the slice and leave it, are drawn projected onto the slice."),
     index_columns=(
         IndexColumn("equilibrium", "‖x_e‖", "equilibrium_norm", "‖x_e‖: distance of the true closed loop's proven "
                     "equilibrium from the origin;"),

@@ -3,6 +3,8 @@
 The certificate holds the numbers; the pictures need a little more: V on a grid, the simulated
 basin and a few trajectories of the true closed loop. :func:`build_figures` computes those from
 the model and the system and returns ``{name: svg}`` for :func:`verify.report._html.render_report`.
+The state-space figures are drawn in X's plane for two states, and on each default 2-D slice
+through the origin (:mod:`verify.report._slices`) for three or more.
 
 Every figure is drawn on a :class:`matplotlib.figure.Figure` (no pyplot state) and written with
 the SVG backend: text kept as text (``svg.fonttype = none``), no date, a fixed hash salt (the
@@ -36,7 +38,8 @@ from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify import checks as registry
 from verify.certificate import Certificate, number
-from verify.checks._grid import BASIN_GRID, BASIN_SECONDS, simulated_basin
+from verify.checks._grid import BASIN_GRID, BASIN_SECONDS, simulate_convergence
+from verify.report._slices import Slice, default_slices
 
 PASS, FAIL, AMBER = "#1a7f37", "#cf222e", "#e08a00"
 SET_FILL, BASIN, EXCLUDED = "#2da44e", "#0969da", "#6e7781"
@@ -78,23 +81,34 @@ def _figure(width: float, height: float) -> Figure:
 
 
 # --- certificate access -----------------------------------------------------------------------
-def _cells(certificate: Certificate, check: str, key: str) -> np.ndarray:
+def _cells(certificate: Certificate, check: str, key: str, cut: Slice) -> tuple[np.ndarray, int, np.ndarray]:
+    """The cells ``details[key]`` of ``check`` (rows ``[*lo, *hi]``) whose boxes contain the
+    slice ``cut``, as its rectangles ``(lo_i, lo_j, hi_i, hi_j)``; how many cells the certificate
+    lists; and which of them are drawn (mask)."""
     found = certificate.checks.get(check)
     array = np.asarray((found.details.get(key) if found is not None else None) or [], dtype=float)
-    return array.reshape(-1, 4) if array.size and array.shape[-1] == 4 else np.zeros((0, 4))
+    width = 2 * len(cut.names)
+    boxes = array.reshape(-1, width) if array.size and array.shape[-1] == width else np.zeros((0, width))
+    drawn = cut.meets(boxes)
+    return cut.extent(boxes[drawn]), len(boxes), drawn
 
 
 # --- computations (estimates for display) -----------------------------------------------------
-class _Plane:
-    """V on a k x k grid of a planar X (indexing ``values[i, j] = V(xs[i], ys[j])``)."""
+def _slice_grid(system: System, cut: Slice, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The k x k grid of the slice ``cut`` of X: its axes and its states (k * k, n), first axis slowest."""
+    xs = np.linspace(system.x_lb[cut.i], system.x_ub[cut.i], k)
+    ys = np.linspace(system.x_lb[cut.j], system.x_ub[cut.j], k)
+    mesh = np.meshgrid(xs, ys, indexing="ij")
+    return xs, ys, cut.embed(mesh[0].ravel(), mesh[1].ravel())
 
-    def __init__(self, model64: CoILSModel, system: System, k: int):
-        self.xs = np.linspace(system.x_lb[0], system.x_ub[0], k)
-        self.ys = np.linspace(system.x_lb[1], system.x_ub[1], k)
-        mesh = np.meshgrid(self.xs, self.ys, indexing="ij")
-        points = torch.as_tensor(np.stack([m.ravel() for m in mesh], -1))
+
+class _Plane:
+    """V on a k x k grid of the slice ``cut`` of X (indexing ``values[i, j] = V(xs[i], ys[j])``)."""
+
+    def __init__(self, model64: CoILSModel, system: System, k: int, cut: Slice):
+        self.xs, self.ys, points = _slice_grid(system, cut, k)
         with torch.no_grad():
-            self.values = model64.V(points).numpy().reshape(k, k)
+            self.values = model64.V(torch.as_tensor(points)).numpy().reshape(k, k)
 
     def component(self, level: float) -> np.ndarray:
         """Mask of the component of {V <= level} that contains the origin (as the grid check)."""
@@ -104,11 +118,15 @@ class _Plane:
         return (labels == labels[origin]) & below if below[origin] else np.zeros_like(below)
 
 
-def _trajectories(model64: CoILSModel, system: System, n: int, t_final: float, seed: int = 0) -> np.ndarray:
-    """States (T + 1, n, 2) of ``n`` true closed-loop trajectories from seeded uniform starts in X."""
-    x0 = np.random.default_rng(seed).uniform(system.x_lb, system.x_ub, (n, system.state_dim))
-    result = rollout(true_closed_loop(system, model64), x0, t_final, bound=system.escape_box())
-    return result.x
+def _trajectories(model64: CoILSModel, system: System, cut: Slice, n: int, t_final: float,
+                  seed: int = 0) -> np.ndarray:
+    """States (T + 1, n, 2) of ``n`` true closed-loop trajectories from seeded uniform starts on
+    the slice ``cut`` of X, projected onto the slice (they leave it from three states on)."""
+    axes = [cut.i, cut.j]
+    start = np.random.default_rng(seed).uniform(np.asarray(system.x_lb)[axes], np.asarray(system.x_ub)[axes], (n, 2))
+    result = rollout(true_closed_loop(system, model64), cut.embed(start[:, 0], start[:, 1]), t_final,
+                     bound=system.escape_box())
+    return cut.project(result.x)
 
 
 def _simulates(system: System) -> bool:
@@ -122,20 +140,16 @@ def _rectangles(ax, cells: np.ndarray, colour: str, alpha: float) -> None:
                                linewidth=0.3, alpha=alpha, zorder=3))
 
 
-def _labels(system: System) -> list[str]:
-    names = list(system.state_names) if len(system.state_names) == 2 else ["x1", "x2"]
-    return names
-
-
-def _frame(ax, system: System, title: str, reach: float | None = None) -> None:
-    """X's plane (or, with ``reach``, the square ``[-reach, reach]^2``), labels, title, origin."""
-    ax.set_xlim(*((-reach, reach) if reach else (system.x_lb[0], system.x_ub[0])))
-    ax.set_ylim(*((-reach, reach) if reach else (system.x_lb[1], system.x_ub[1])))
+def _frame(ax, system: System, cut: Slice, title: str, reach: float | None = None) -> None:
+    """The slice ``cut`` of X (or, with ``reach``, the square ``[-reach, reach]^2`` of it), its
+    axes' names, the title (with the slice's fixed coordinates), the origin."""
+    ax.set_xlim(*((-reach, reach) if reach else (system.x_lb[cut.i], system.x_ub[cut.i])))
+    ax.set_ylim(*((-reach, reach) if reach else (system.x_lb[cut.j], system.x_ub[cut.j])))
     ax.set_aspect("equal", adjustable="box")
-    x_label, y_label = _labels(system)
+    x_label, y_label = cut.axes
     ax.set_xlabel(x_label)
     ax.set_ylabel(y_label)
-    ax.set_title(title, fontsize=10)
+    ax.set_title(cut.title(title), fontsize=10)
     ax.plot([0.0], [0.0], marker="+", color="black", markersize=8, zorder=6)
 
 
@@ -159,13 +173,15 @@ def _region(ax, plane: _Plane, level: float | None, colour: str = SET_FILL) -> b
 
 
 class FigureInputs:
-    """What a check's figure is drawn from: the certificate, the system, and (computed on first
-    use, once for every figure of a report) V on a grid of the plane, the simulated basin and a
-    few true trajectories. Simulations are estimates."""
+    """What a check's figure is drawn from: the certificate, the system, the slice of X it is
+    drawn on (``cut``; default the first default slice, X's plane for two states) and (computed
+    on first use, once for every figure of that slice) V on a grid of the slice, the simulated
+    basin and a few true trajectories. Simulations are estimates."""
 
     def __init__(self, certificate: Certificate, model64: CoILSModel, system: System, grid: int, basin_grid: int,
-                 basin_t_final: float, trajectories: int, trajectory_t_final: float) -> None:
+                 basin_t_final: float, trajectories: int, trajectory_t_final: float, cut: Slice | None = None) -> None:
         self.certificate, self.model64, self.system = certificate, model64, system
+        self.slice = cut if cut is not None else next(iter(default_slices(system.state_names, system.state_dim)), None)
         self._options = (grid, basin_grid, basin_t_final, trajectories, trajectory_t_final)
         self._plane = self._basin = self._paths = None
         self._simulated = False
@@ -173,7 +189,7 @@ class FigureInputs:
     @property
     def plane(self) -> "_Plane":
         if self._plane is None:
-            self._plane = _Plane(self.model64, self.system, self._options[0])
+            self._plane = _Plane(self.model64, self.system, self._options[0], self.slice)
         return self._plane
 
     def _simulate(self) -> None:
@@ -183,12 +199,11 @@ class FigureInputs:
         _, basin_grid, basin_t_final, trajectories, trajectory_t_final = self._options
         radii = [self.certificate.value(d.name, "excluded_radius") for d in registry.region_checks()]
         radius = next((r for r in radii if r), None) or EXCLUDED_FRACTION * self.system.half_width
-        _, converged = simulated_basin(self.model64, self.system, radius, k=basin_grid, t_final=basin_t_final)
-        xs = np.linspace(self.system.x_lb[0], self.system.x_ub[0], basin_grid)
-        ys = np.linspace(self.system.x_lb[1], self.system.x_ub[1], basin_grid)
+        xs, ys, starts = _slice_grid(self.system, self.slice, basin_grid)
+        _, converged = simulate_convergence(self.model64, self.system, starts, radius, basin_t_final)
         self._basin = (xs, ys, converged.reshape(basin_grid, basin_grid))
         if trajectories:
-            self._paths = _trajectories(self.model64, self.system, trajectories, trajectory_t_final)
+            self._paths = _trajectories(self.model64, self.system, self.slice, trajectories, trajectory_t_final)
 
     @property
     def basin(self) -> tuple | None:
@@ -203,7 +218,8 @@ class FigureInputs:
 
 def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
     """Certified sublevel set of ``check``, its failing and unknown cells, excluded ball,
-    simulated basin and true trajectories over V's level lines (planar X)."""
+    simulated basin and true trajectories over V's level lines, on the slice of ``inputs``
+    (the cells whose boxes contain it; trajectories from it, projected onto it)."""
     certificate, system, plane, basin, paths = (inputs.certificate, inputs.system, inputs.plane, inputs.basin,
                                                 inputs.paths)
     figure = _figure(6.6, 5.6)
@@ -230,20 +246,21 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
                        linestyles="dotted", zorder=4)
             handles.append(Line2D([], [], color=PASS, lw=0.9, ls="dotted",
                                   label=f"sampled level {sampled:.4g} (estimate)"))
-    failing = _cells(certificate, check, "failing_cells")
-    unknown = _cells(certificate, check, "unknown_cells")
+    failing, failing_listed, _ = _cells(certificate, check, "failing_cells", inputs.slice)
+    unknown, unknown_listed, unknown_drawn = _cells(certificate, check, "unknown_cells", inputs.slice)
     _rectangles(ax, failing, FAIL, 0.75)
     _rectangles(ax, unknown, AMBER, 0.6)
     details = certificate.checks[check].details
     counts = details.get("cells") or {}
-    if len(failing):
-        handles.append(Patch(color=FAIL, alpha=0.75, label=_shown("decrease refuted", len(failing), counts.get("fail"))))
-    if len(unknown):
+    if failing_listed:
+        label = _shown("decrease refuted", len(failing), counts.get("fail", failing_listed))
+        handles.append(Patch(color=FAIL, alpha=0.75, label=label))
+    if unknown_listed:
         total = counts.get("unknown", 0) + counts.get("need_data", 0)  # the local-data check lists both
         handles.append(Patch(color=AMBER, alpha=0.6, label=_shown("inconclusive", len(unknown), total)))
     wanted = details.get("data_wanted_at") or []
-    if wanted:
-        points = np.asarray(wanted, dtype=float)[:, :2]
+    if wanted:  # the centres of the listed unknown cells, in their order: those of the cells drawn
+        points = inputs.slice.project(np.asarray(wanted, dtype=float)[:, :system.state_dim][unknown_drawn])
         ax.scatter(points[:, 0], points[:, 1], marker="x", s=10, color="#6639ba", linewidths=0.7, zorder=5)
         handles.append(Line2D([], [], ls="none", marker="x", color="#6639ba", label="data wanted at (x, u*(x))"))
     radius = certificate.value(check, "excluded_radius")
@@ -267,9 +284,20 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
                     markersize=3.5, zorder=6)
         handles.append(Line2D([], [], color="black", lw=1.0, marker="o", markersize=3.5,
                               label=f"{paths.shape[1]} true trajectories (simulated)"))
-    _frame(ax, system, title)
+    _frame(ax, system, inputs.slice, title)
     figure.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=7.5, frameon=False)
     return figure
+
+
+def ellipse_section(p: np.ndarray, rho: float, centre: np.ndarray, cut: Slice) -> tuple[np.ndarray, float, np.ndarray]:
+    """The section of the ellipsoid ``(x - centre)^T P (x - centre) <= rho`` by the slice ``cut``:
+    ``(A, level, y0)`` with the section ``(y - y0)^T A (y - y0) <= level`` in the slice's two
+    coordinates y (empty if ``level <= 0``; for two states the ellipsoid itself)."""
+    s, f = [cut.i, cut.j], list(cut.fixed)
+    p_ss, p_sf, p_ff = p[np.ix_(s, s)], p[np.ix_(s, f)], p[np.ix_(f, f)]
+    c_s, c_f = centre[s], centre[f]
+    shift = np.linalg.solve(p_ss, p_sf @ c_f)
+    return p_ss, float(rho - c_f @ (p_ff @ c_f - p_sf.T @ shift)), c_s + shift
 
 
 def ellipse_points(p: np.ndarray, rho: float, centre: np.ndarray, count: int = 200) -> np.ndarray:
@@ -286,17 +314,22 @@ STABILITY_SECONDS = 15.0
 
 
 def stability_figure(inputs: FigureInputs, check: str = "stability") -> Figure | None:
-    """Close-up of the origin: the excluded ball, the certified ellipsoid E around the proven
-    equilibrium x_e, and true trajectories from the ball's circle (simulated)."""
-    certificate, system = inputs.certificate, inputs.system
+    """Close-up of the origin on the slice of ``inputs``: the excluded ball, the certified
+    ellipsoid E around the proven equilibrium x_e (its section by the slice), and true
+    trajectories from the ball's circle (simulated; x_e and the trajectories projected onto the
+    slice). None without a certified ellipsoid that meets the slice."""
+    certificate, system, cut = inputs.certificate, inputs.system, inputs.slice
     result = certificate.checks.get(check)
     details = result.details if result is not None else {}
     p, rho = details.get("lyapunov_matrix"), certificate.value(check, "ellipsoid_level")
     box = details.get("equilibrium_box")
     if p is None or rho is None or box is None:
         return None
-    centre = 0.5 * (np.asarray(box["lo"], float) + np.asarray(box["hi"], float))
-    boundary = ellipse_points(np.asarray(p, float), rho, centre)
+    equilibrium = 0.5 * (np.asarray(box["lo"], float) + np.asarray(box["hi"], float))
+    matrix, level, centre = ellipse_section(np.asarray(p, float), rho, equilibrium, cut)
+    if level <= 0:
+        return None
+    boundary = ellipse_points(matrix, level, centre)
     radius = certificate.value(check, "excluded_radius") or 0.0
     reach = 1.15 * max(float(np.max(np.abs(boundary))), radius)
     figure = _figure(5.6, 5.4)
@@ -310,15 +343,16 @@ def stability_figure(inputs: FigureInputs, check: str = "stability") -> Figure |
         handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {radius:.3g}"))
     if _simulates(system) and radius:
         angles = np.linspace(0.0, 2 * np.pi, STABILITY_STARTS, endpoint=False)
-        starts = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-        paths = rollout(true_closed_loop(system, inputs.model64), starts, STABILITY_SECONDS, dt=0.01).x
+        starts = cut.embed(radius * np.cos(angles), radius * np.sin(angles))
+        paths = cut.project(rollout(true_closed_loop(system, inputs.model64), starts, STABILITY_SECONDS, dt=0.01).x)
         for j in range(paths.shape[1]):
             ax.plot(paths[:, j, 0], paths[:, j, 1], color="black", lw=0.8, zorder=4)
         handles.append(Line2D([], [], color="black", lw=0.8,
                               label=f"true trajectories from the ball's circle ({STABILITY_SECONDS:g} s, simulated)"))
-    ax.plot([centre[0]], [centre[1]], marker="x", color=FAIL, markersize=8, mew=1.6, zorder=6)
+    shown = cut.project(equilibrium)
+    ax.plot([shown[0]], [shown[1]], marker="x", color=FAIL, markersize=8, mew=1.6, zorder=6)
     handles.append(Line2D([], [], ls="none", marker="x", color=FAIL, label="x_e, the proven equilibrium"))
-    _frame(ax, system, "Near the origin: equilibrium x_e and certified ellipsoid E", reach)
+    _frame(ax, system, cut, "Near the origin: equilibrium x_e and certified ellipsoid E", reach)
     figure.legend(handles=handles, loc="outside lower center", ncols=1, fontsize=7.5, frameon=False)
     return figure
 
@@ -328,8 +362,9 @@ def _shown(label: str, drawn: int, total: Any) -> str:
     return f"{label}: {total} cell{'' if total == 1 else 's'}" + (f" ({drawn} drawn)" if drawn < total else "")
 
 
-def lyapunov_figure(certificate: Certificate, system: System, plane: _Plane) -> Figure:
-    """Filled contours of V with the certified level of every region check."""
+def lyapunov_figure(certificate: Certificate, system: System, cut: Slice, plane: _Plane) -> Figure:
+    """Filled contours of V on the slice ``cut`` (V on it: ``plane``) with the certified level
+    of every region check."""
     figure = _figure(6.2, 5.0)
     ax = figure.subplots()
     top = float(plane.values.max())
@@ -345,7 +380,7 @@ def lyapunov_figure(certificate: Certificate, system: System, plane: _Plane) -> 
                        linewidths=1.6, linestyles=style, zorder=3)
             handles.append(Line2D([], [], color=PASS, lw=1.6, ls=style, label=f"certified level c = {level:.4g} ({check})"))
     figure.colorbar(filled, ax=ax, label="V(x)", format="%.3g")
-    _frame(ax, system, "Learned Lyapunov function V")
+    _frame(ax, system, cut, "Learned Lyapunov function V")
     if handles:
         ax.legend(handles=handles, loc="upper right", fontsize=7.5, framealpha=0.85)
     return figure
@@ -407,32 +442,41 @@ def build_figures(certificate: Certificate, model: CoILSModel, system: System | 
     """Every figure of the report that applies, as inline SVG strings keyed by name.
 
     The figure of each check in the certificate that has one (:class:`~verify.checks.Figure`),
-    ``lyapunov`` (two-state systems) and ``training`` (if ``loss_history`` is given: the model
-    file's per-epoch losses). Planar figures are drawn for two-state systems only; simulations
-    need a system with dynamics. The simulated basin uses :func:`verify.checks._grid.simulated_basin`
-    (``basin_grid`` and ``basin_t_final`` as there).
+    ``lyapunov`` and ``training`` (if ``loss_history`` is given: the model file's per-epoch
+    losses). Planar figures (``lyapunov`` and the checks' ``planar`` ones) are drawn on every
+    default slice of X (:func:`verify.report._slices.default_slices`), keyed by
+    :meth:`~verify.report._slices.Slice.key`: for two states X's plane under the figure's own
+    name, from three states on one figure per slice. Simulations need a system with dynamics.
+    The simulated basin is simulated as in :func:`verify.checks._grid.simulated_basin`
+    (``basin_t_final`` as there) from a ``basin_grid`` x ``basin_grid`` grid of the slice.
     """
     system = model.system if system is None else system
     figures: dict[str, str] = {}
     losses = training_figure(loss_history)
     if losses is not None:
         figures["training"] = svg_text(losses, "training")
-    planar = system.state_dim == 2
     previous = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny batches, thousands of calls: one thread is much faster
     try:
         with torch.no_grad():
-            inputs = FigureInputs(certificate, copy.deepcopy(model).double().eval(), system, grid, basin_grid,
-                                  basin_t_final, trajectories, trajectory_t_final)
-            if planar:
-                figures["lyapunov"] = svg_text(lyapunov_figure(certificate, system, inputs.plane), "lyapunov")
+            model64 = copy.deepcopy(model).double().eval()
+            options = (grid, basin_grid, basin_t_final, trajectories, trajectory_t_final)
+            per_slice = [FigureInputs(certificate, model64, system, *options, cut=cut)
+                         for cut in default_slices(system.state_names, system.state_dim)]
+            for inputs in per_slice:
+                key = inputs.slice.key("lyapunov")
+                figures[key] = svg_text(lyapunov_figure(certificate, system, inputs.slice, inputs.plane), key)
             for name in certificate.checks:
                 found = registry.definition(name)
-                if found is None or found.figure is None or (found.figure.planar and not planar):
+                if found is None or found.figure is None:
                     continue
-                drawn = found.figure.draw(inputs)
-                if drawn is not None:
-                    figures[found.figure.name] = svg_text(drawn, found.figure.name)
+                figure_name = found.figure.name
+                targets = ([(inputs.slice.key(figure_name), inputs) for inputs in per_slice] if found.figure.planar
+                           else [(figure_name, FigureInputs(certificate, model64, system, *options))])
+                for key, inputs in targets:
+                    drawn = found.figure.draw(inputs)
+                    if drawn is not None:
+                        figures[key] = svg_text(drawn, key)
     finally:
         torch.set_num_threads(previous)
     return figures
@@ -453,7 +497,8 @@ def refinement_figure(before: tuple[Certificate, CoILSModel], after: tuple[Certi
     """Before and after coils-refine, side by side: the certified sublevel set (green) of the
     first region check of the true system that both certificates hold, its refuted (red) and
     inconclusive (orange) cells and the excluded ball, over V's level lines; the titles give the
-    certified shares of X of every region check."""
+    certified shares of X of every region check. Drawn on the first default slice of X (X's
+    plane for two states)."""
     shown = next((d for d in registry.region_checks()
                   if d.requires_formula and d.name in before[0].checks and d.name in after[0].checks), None)
     check = None if shown is None else shown.name
@@ -461,18 +506,19 @@ def refinement_figure(before: tuple[Certificate, CoILSModel], after: tuple[Certi
     axes = figure.subplots(1, 2)
     for ax, (certificate, model), word in zip(axes, (before, after), ("trained", "refined")):
         system = model.system
+        cut = default_slices(system.state_names, system.state_dim)[0]
         with torch.no_grad():
-            plane = _Plane(copy.deepcopy(model).double().eval(), system, grid)
+            plane = _Plane(copy.deepcopy(model).double().eval(), system, grid, cut)
         _v_lines(ax, plane)
         if shown is not None:
             _region(ax, plane, certificate.value(check, shown.region.level_term))
-            _rectangles(ax, _cells(certificate, check, "failing_cells"), FAIL, 0.75)
-            _rectangles(ax, _cells(certificate, check, "unknown_cells"), AMBER, 0.6)
+            _rectangles(ax, _cells(certificate, check, "failing_cells", cut)[0], FAIL, 0.75)
+            _rectangles(ax, _cells(certificate, check, "unknown_cells", cut)[0], AMBER, 0.6)
         radius = certificate.value(check, "excluded_radius") if shown is not None else None
         if radius:
             ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6,
                                 zorder=5))
-        _frame(ax, system, f"{word}: {_area_words(certificate)}")
+        _frame(ax, system, cut, f"{word}: {_area_words(certificate)}")
     handles = [Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL, label=f"certified {{V <= c}} ({check or 'none'})"),
                Patch(color=FAIL, alpha=0.75, label="decrease refuted"), Patch(color=AMBER, alpha=0.6, label="inconclusive"),
                Patch(facecolor=EXCLUDED, alpha=0.6, label="excluded ball")]

@@ -27,6 +27,7 @@ from coils.errors import InputError
 from coils.files import file_sha256, guard_output, has_mark, write_text_atomic
 from verify import checks as registry
 from verify.certificate import Certificate, Check, full, percent, sentence, show
+from verify.report._slices import Slice, default_slices, state_labels
 
 TEMPLATES = Path(__file__).with_name("templates")
 REPORT_MARK = '<meta name="generator" content="coils-verify report">'
@@ -46,6 +47,12 @@ VERDICT_MEANING = {
 }
 #: terms that accompany the bound above them (sampled values, percentiles): drawn as sub-rows
 COMPANION = re.compile(r".*(_sampled|_p99|_grid|_solver_value|_with_sampled_values|_over_sampled)$")
+#: The words of the figure of V (section "Learned Lyapunov function V"; drawn by
+#: :func:`verify.report._figures.lyapunov_figure`, not by a check).
+LYAPUNOV_FIGURE = registry.Figure("lyapunov", "Filled contours of V over X; green, the certified level set(s).",
+                                  "Contours of V not drawn (they need the model file and at least two states).",
+                                  draw=None, slice_caption="Filled contours of V on the slice; green, the certified "
+                                  "level set(s) where they meet it.")
 
 
 # --- view of a certificate ----------------------------------------------------------------------
@@ -112,18 +119,27 @@ def _figures(figures: Mapping[str, str]) -> dict[str, Markup]:
     return checked
 
 
-def _check_view(certificate: Certificate, check: Check, document: Mapping[str, Any]) -> dict:
+def _figure_view(figure: registry.Figure | None, slices: Sequence[Slice]) -> dict | None:
+    """A figure's panels as the page shows them: a planar figure once per slice of X (its key and
+    caption from :class:`~verify.report._slices.Slice`), any other once; and its "not drawn" words."""
+    if figure is None:
+        return None
+    panels = ([{"name": cut.key(figure.name), "caption": cut.caption(figure.caption, figure.slice_caption)}
+               for cut in slices] if figure.planar else [{"name": figure.name, "caption": figure.caption}])
+    return {"panels": panels, "missing": figure.missing}
+
+
+def _check_view(certificate: Certificate, check: Check, document: Mapping[str, Any],
+                slices: Sequence[Slice]) -> dict:
     found = registry.definition(check.name)
     details = check.details
-    figure = found.figure if found is not None else None
     return {
         "name": check.name, "title": _title(check.name), "status": check.status.value,
         "required": check.name in certificate.required, "summary": check.summary,
         "seconds": show(certificate.timings.get(f"check.{check.name}")), "terms": _terms(check),
         "cells": list((details.get("cells") or {}).items()),
         "details": json.dumps(document["checks"][check.name]["details"], indent=1, allow_nan=False),
-        "figure": None if figure is None else {"name": figure.name, "caption": figure.caption,
-                                               "missing": figure.missing},
+        "figure": _figure_view(found.figure if found is not None else None, slices),
         "template": found.template if found is not None else None,
         "view": found.view(certificate) if found is not None and found.view is not None else {},
     }
@@ -142,10 +158,12 @@ def report_context(certificate: Certificate, figures: Mapping[str, str] | None =
     """Everything the report template shows, derived from the certificate alone (plus figures)."""
     verdict = certificate.verdict.value
     document = certificate.to_json()
-    checks = [_check_view(certificate, check, document) for check in certificate.checks.values()]
-    proven, not_proven, assumed = _claims(certificate)
     system = certificate.system
-    names = list(system.get("state_names") or []) or [f"x{i + 1}" for i in range(len(system.get("x_lb", [])))]
+    n = len(system.get("x_lb", []))
+    names = state_labels(system.get("state_names"), n)
+    slices = default_slices(names, n)
+    checks = [_check_view(certificate, check, document, slices) for check in certificate.checks.values()]
+    proven, not_proven, assumed = _claims(certificate)
     domain = [{"name": n, "lo": show(lo, 6), "hi": show(hi, 6)}
               for n, lo, hi in zip(names, system.get("x_lb", []), system.get("x_ub", []))]
     model = certificate.model
@@ -169,7 +187,7 @@ def report_context(certificate: Certificate, figures: Mapping[str, str] | None =
         "dataset": _flat(document["dataset"]),
         "settings": _flat(document["settings"]), "timings": _flat(dict(certificate.timings)),
         "versions": _flat(dict(certificate.versions)),
-        "figures": _figures(figures or {}),
+        "figures": _figures(figures or {}), "lyapunov": _figure_view(LYAPUNOV_FIGURE, slices),
         "certificate_json": json.dumps(document, indent=2, allow_nan=False),
         "REPORT_MARK": Markup(REPORT_MARK),
     }
@@ -186,9 +204,10 @@ def _environment() -> Environment:
 def render_html(certificate: Certificate, figures: Mapping[str, str] | None = None) -> str:
     """The report of ``certificate`` as one self-contained HTML page (pure: no files, no model).
 
-    ``figures`` maps figure names (each check's :class:`~verify.checks.Figure`, and ``lyapunov``
-    and ``training``) to inline SVG (see :func:`verify.report.build_figures`); missing ones are
-    noted on the page.
+    ``figures`` maps figure keys (each check's :class:`~verify.checks.Figure`, and ``lyapunov``
+    and ``training``; a planar figure of an X of three or more states once per slice,
+    :meth:`verify.report._slices.Slice.key`) to inline SVG (see :func:`verify.report.build_figures`);
+    missing ones are noted on the page.
 
     Raises
     ------
