@@ -1,4 +1,20 @@
-"""Dynamical systems ``xdot = f(x, u)``: the paper's three benchmarks and user systems.
+"""Dynamical systems ``xdot = f(x, u)``: the paper's three benchmarks, two with more states, and
+user systems.
+
+Bundled (``BUNDLED``):
+
+* ``vanderpol``, ``pendulum``, ``bicycle``: the paper's (Min, Richards and Azizan 2023, Table I).
+* ``cartpole``: the cart-pole of Barto, Sutton and Anderson, "Neuronlike adaptive elements that
+  can solve difficult learning control problems", IEEE SMC 13(5), 1983, with its parameters
+  (cart 1 kg, pole 0.1 kg of half-length 0.5 m, g = 9.8 m/s^2, force up to 10 N: the same as
+  OpenAI Gym's CartPole), frictionless, upright at theta = 0. X (position +-1 m, speeds +-1 m/s
+  and +-1 rad/s, angle +-0.5 rad) is where a force of 10 N still catches the pole; u_lim is
+  the benchmark's force.
+* ``unicycle``: tracking of a reference moving at v_r = 1 m/s along a line (omega_r = 0) by a
+  unicycle, in the error coordinates of Kanayama, Kimura, Miyazaki and Noguchi, "A stable
+  tracking control method for an autonomous mobile robot", ICRA 1990; the inputs are the
+  deviations of the robot's speed (+-1 m/s) and turn rate (+-2 rad/s) from the reference's, so
+  that f(0, 0) = 0. X = [-1, 1]^3 (metres and radians).
 
 A system writes its right-hand side once, in *component form*: ``rhs(x, u, m, p)`` receives the
 lists of state and control components, a namespace ``m`` of elementary functions

@@ -46,7 +46,7 @@ from coils.files import write_text_atomic  # noqa: E402
 from verify.certificate import Certificate  # noqa: E402
 from verify.report import INDEX_MARK, check_output_path, render_index  # noqa: E402
 
-SYSTEMS = ("vanderpol", "pendulum", "bicycle")
+SYSTEMS = ("vanderpol", "pendulum", "bicycle", "unicycle", "cartpole")
 QUICK = ["--epochs", "2", "--n-samples", "20000"]
 QUICK_REFINE = ["--rounds", "1", "--samples", "2000", "--epochs", "1"]
 VERDICTS = {0: "pass", 1: "fail", 3: "inconclusive"}

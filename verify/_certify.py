@@ -109,19 +109,25 @@ class _Progress:
 
     def __init__(self, total: int, show: bool, remote: Sequence[str]) -> None:
         self.bar = tqdm(total=total, desc="coils-verify", unit="check", disable=not show, file=sys.stderr)
-        self.local, self.remote = "", list(remote)
+        self.local, self.remote = "", {name: name for name in remote}
 
     def stage(self, name: str) -> None:
         self.local = name
         self._show()
 
+    def remote_stage(self, check: str, stage: str) -> None:
+        """The stage a check on the cluster reported (on the client's event thread)."""
+        if check in self.remote:
+            self.remote[check] = stage or check
+            self._show()
+
     def finished(self, name: str) -> None:
-        self.remote.remove(name)
+        self.remote.pop(name)
         self.bar.update(1)
         self._show()
 
     def _show(self) -> None:
-        running = f"on the cluster: {', '.join(self.remote)}" if self.remote else ""
+        running = f"on the cluster: {', '.join(self.remote.values())}" if self.remote else ""
         self.bar.set_postfix_str(" | ".join(part for part in (self.local, running) if part))
 
     def close(self) -> None:
@@ -241,11 +247,13 @@ def _certify(model: coils.CoILSModel, system: System, data: Dataset | None, sett
         if remote:
             timings["cluster_workers"] = len(client.scheduler_info().get("workers", {}))
             payload, shared = client.scatter([model_payload(model), data], broadcast=True)
+            topic = f"coils-verify-{os.getpid()}-{time.monotonic_ns()}"
+            _cluster.follow_stages(client, topic, progress.remote_stage)
             for priority, name in enumerate(reversed(remote)):  # the longest first
                 futures[name] = client.submit(
                     _cluster.run_on_worker, payload, dict(system.spec), system_record(system),
                     model_record["weights_sha256"], shared, name, r, settings, deadline - time.monotonic(),
-                    priority=priority, pure=False, key=f"coils-verify-{name}-{os.getpid()}-{time.monotonic_ns()}")
+                    topic, priority=priority, pure=False, key=f"{topic}-{name}")
         results = run_checks(context_for(model, system, data, r, settings, deadline, progress.stage), local,
                              lambda: progress.bar.update(1))
         progress.stage("")

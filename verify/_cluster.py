@@ -14,7 +14,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 from coils.checkpoint import model_from_payload
 from coils.commandline import single_threaded
@@ -83,9 +83,12 @@ def cluster_client(workers: int, scheduler: str | None) -> Iterator[Any]:
 
 def run_on_worker(payload: dict, system_spec: Mapping[str, str], expected_system: Mapping[str, Any],
                   expected_weights: str, dataset: Dataset | None, name: str, r: float,
-                  settings: VerifySettings, seconds_left: float) -> Check:
+                  settings: VerifySettings, seconds_left: float, topic: str) -> Check:
     """A task: the same model rebuilt from its payload (its system and weights checked against
-    the caller's), then the check ``name``."""
+    the caller's), then the check ``name``, whose stages are sent to the caller as events of
+    ``topic`` (:func:`follow_stages`)."""
+    from distributed import get_worker
+
     from verify._certify import context_for, run_checks, weights_sha256  # imports this module
 
     deadline = time.monotonic() + seconds_left
@@ -93,8 +96,16 @@ def run_on_worker(payload: dict, system_spec: Mapping[str, str], expected_system
     model = model_from_payload(payload, get_system(system_spec))
     if system_record(model.system) != expected_system or weights_sha256(model) != expected_weights:
         raise RuntimeError("a worker rebuilt another system or other weights than the caller's")
-    context = context_for(model, model.system, dataset, r, settings, deadline, lambda stage: None)
+    worker = get_worker()
+    context = context_for(model, model.system, dataset, r, settings, deadline,
+                          lambda stage: worker.log_event(topic, {"check": name, "stage": stage}))
     return run_checks(context, [name])[name]
+
+
+def follow_stages(client: Any, topic: str, show: Callable[[str, str], None]) -> None:
+    """Call ``show(check, stage)`` for every stage a check on the cluster reports (Dask's
+    structured events: ``Worker.log_event``, ``Client.subscribe_topic``)."""
+    client.subscribe_topic(topic, lambda event: show(event[1]["check"], event[1]["stage"]))
 
 
 def as_completed(futures: list) -> Iterator[Any]:

@@ -5,6 +5,10 @@ from dataclasses import dataclass
 
 from coils.closed_loop import EXCLUDED_FRACTION
 
+#: The most cells :meth:`VerifySettings.grid_cells` gives the grid check for any number of
+#: states (3,000,000 cells of four states take about 400 MB).
+GRID_CELLS_MOST = 3_000_000
+
 
 @dataclass(frozen=True)
 class VerifySettings:
@@ -55,7 +59,8 @@ class VerifySettings:
         (else they fail, "not applicable"), and claim nothing inside it (measured:
         bench/RESULTS.md).
     grid_max_cells : int
-        Cell budget of the grid check.
+        Cell budget of the grid check for two states; ten times as many for each further state,
+        at most :data:`GRID_CELLS_MOST` (:meth:`grid_cells`).
     local_neighbours, local_initial, local_max_cells : int
         Samples used per cell, initial cells per dimension (from three state dimensions on fewer,
         at most ``local_initial^2`` cells: :func:`verify._sampling.cells_per_dim`) and cell
@@ -89,3 +94,10 @@ class VerifySettings:
     local_radius_factors: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
     time_budget: float = 900.0
     seed: int = 0
+
+    def grid_cells(self, dims: int) -> int:
+        """The grid check's cell budget for ``dims`` states: ``grid_max_cells`` for one or two,
+        ten times as many for each further state (the cells a region needs grow about that fast:
+        bench/cells.py), at most :data:`GRID_CELLS_MOST` or ``grid_max_cells`` if larger."""
+        scaled = self.grid_max_cells * 10 ** max(dims - 2, 0)
+        return max(min(scaled, GRID_CELLS_MOST), self.grid_max_cells)

@@ -45,7 +45,7 @@ LINEAR3 = coils.System(name="linear3", formula="xdot = A x + B u, A + A^T = -2 I
 
 #: small budgets: the whole certificate of a tiny model in about ten seconds
 SETTINGS = VerifySettings(density_cells=32, max_boxes=2000, fstar_max_boxes=512, samples=500, r_candidates=4,
-                          grid_max_cells=5000, local_max_cells=5000, network_max_boxes=2000, time_budget=300)
+                          grid_max_cells=500, local_max_cells=5000, network_max_boxes=2000, time_budget=300)
 
 
 @pytest.fixture(autouse=True)
@@ -140,7 +140,7 @@ def test_grid_cells_of_a_three_state_model_bound_the_sampled_true_decrease():
 @pytest.mark.slow
 def test_the_grid_check_of_the_closed_form_three_state_case():
     model = zero_model(LINEAR3)
-    check = grid_check(model, model_spec(model), LINEAR3, replace(SETTINGS, grid_max_cells=30_000))
+    check = grid_check(model, model_spec(model), LINEAR3, replace(SETTINGS, grid_max_cells=3_000))
     level = check.terms["level"].value
     assert check.status in ("pass", "inconclusive")  # inconclusive: the cell budget is spent near c = eps_pd
     assert check.terms["level"].kind == "lower_bound" and 0.45 < level <= EPS_PD
@@ -216,3 +216,10 @@ def test_every_check_runs_on_a_three_state_system_and_every_bound_holds():
     assert "<html" in page.lower()
     for i, j in ((0, 1), (1, 2)):
         assert f'aria-label="phase portrait slice {i} {j}"' in page and f'aria-label="lyapunov slice {i} {j}"' in page
+
+
+def test_the_grid_cell_budget_grows_tenfold_per_state_beyond_the_plane():
+    settings = VerifySettings()
+    assert [settings.grid_cells(n) for n in (1, 2, 3, 4, 5)] == [100_000, 100_000, 1_000_000, 3_000_000, 3_000_000]
+    assert VerifySettings(grid_max_cells=500).grid_cells(3) == 5_000
+    assert VerifySettings(grid_max_cells=5_000_000).grid_cells(4) == 5_000_000  # never below what was asked

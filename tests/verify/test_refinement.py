@@ -116,16 +116,18 @@ LINEAR3 = coils.System(name="linear3", formula="xdot = A x + B u, A + A^T = -2 I
 
 
 @pytest.mark.slow
-def test_the_grid_check_of_a_three_state_system_on_two_workers_is_the_single_process_one(tmp_path):
+def test_the_grid_check_of_a_three_state_system_on_two_workers_is_the_single_process_one(tmp_path, capsys):
     """The grid check runs as a task on a two-worker LocalCluster and sends its rounds' chunks
-    (8 of 2048 cells) to both workers; its certificate is the one written in one process. The
+    (8 of 2048 cells) to both workers; its certificate is the one written in one process, and
+    the progress bar here shows the stage the worker reports. The
     system (a file, so that the workers rebuild it) with the all-zero model has Vdot = -||x||^2,
     so the refinement goes on toward the inscribed ball's level."""
     (tmp_path / "linear3.py").write_text(LINEAR3_FILE)
     model = zero_model(coils.get_system(f"{tmp_path / 'linear3.py'}:LINEAR3"))
-    settings = VerifySettings(grid_max_cells=3 * round_cells(3, 2048), time_budget=300)
+    settings = VerifySettings(grid_max_cells=5_000, time_budget=300)  # 50,000 cells for three states
     single = certify(model, checks=["grid"], settings=settings, workers=1).to_json()
-    double = certify(model, checks=["grid"], settings=settings, workers=2).to_json()
+    double = certify(model, checks=["grid"], settings=settings, workers=2, show_progress=True).to_json()
+    assert "on the cluster: grid: cells (budget 50000)" in capsys.readouterr().err  # the worker's stage, shown here
     assert double["timings"]["cluster_workers"] == 2
     assert double["checks"]["grid"]["details"]["cells_evaluated"] > 2 * round_cells(3, 2048)
     single.pop("timings"), double.pop("timings")

@@ -186,10 +186,11 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
             f"grid check not sound here: {why}; only a sampled estimate is reported", {}, time.perf_counter() - start)
     stage("grid: sampled level")
     target = sampled_level(model64, system, excluded, seed=settings.seed)
-    stage("grid: cells")
+    budget = settings.grid_cells(system.state_dim)
+    stage(f"grid: cells (budget {budget})")
     with cell_pool() as pool:
-        cells = check_cells(spec, system, excluded, target_level=target, max_cells=settings.grid_max_cells,
-                            deadline=deadline, pool=pool)
+        cells = check_cells(spec, system, excluded, target_level=target, max_cells=budget, deadline=deadline,
+                            pool=pool, progress=cells_progress(stage, budget))
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
     _, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID, settings.seed)
@@ -272,6 +273,20 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                         "states": {name: float(code) for code, name in STATE_NAMES.items()},
                         "replay": "coils-check CERTIFICATE.json"}
     return Check(NAME, status, terms, summary, details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
+
+
+def cells_progress(stage, budget: int, every: float = 1.0):
+    """A progress callback of :func:`check_cells` that reports the cells evaluated as a stage,
+    at most once every ``every`` seconds."""
+    count, shown = 0, time.monotonic()
+
+    def progress(cells: int) -> None:
+        nonlocal count, shown
+        count += cells
+        if time.monotonic() - shown >= every:
+            shown = time.monotonic()
+            stage(f"grid: {count} of at most {budget} cells")
+    return progress
 
 
 def _points_of_x(samples: EstimatePoints) -> str:
