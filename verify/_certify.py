@@ -225,7 +225,7 @@ def _certify(model: coils.CoILSModel, system: System, data: Dataset | None, sett
              checks: Sequence[str], required: Sequence[str] | None, workers: int, scheduler: str | None,
              show_progress: bool, model_record: Mapping[str, Any], dataset_record: Mapping[str, Any] | None,
              start: float) -> Certificate:
-    deadline = time.monotonic() + settings.time_budget
+    deadline = time.monotonic() + settings.seconds(system.state_dim)
     r, checks, required = _checks_asked(system, settings, checks, required)
     if needs_data(checks):
         if data is None:

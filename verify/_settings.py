@@ -72,7 +72,8 @@ class VerifySettings:
         Excluded radii the local-data check tries, smallest first, in units of
         ``excluded_fraction`` half-widths: it keeps the smallest that certifies a region.
     time_budget : float
-        Seconds for the whole run.
+        Seconds for the whole run of a two-state system; twice as many for each further state
+        (:meth:`seconds`).
     seed : int
         Seed of every random sample drawn by verification.
     """
@@ -101,3 +102,8 @@ class VerifySettings:
         bench/cells.py), at most :data:`GRID_CELLS_MOST` or ``grid_max_cells`` if larger."""
         scaled = self.grid_max_cells * 10 ** max(dims - 2, 0)
         return max(min(scaled, GRID_CELLS_MOST), self.grid_max_cells)
+
+    def seconds(self, dims: int) -> float:
+        """The run's time budget for ``dims`` states: ``time_budget`` for one or two, twice as
+        much for each further state (15 minutes, 30 for three states, an hour for four)."""
+        return self.time_budget * 2.0 ** max(dims - 2, 0)

@@ -223,3 +223,7 @@ def test_the_grid_cell_budget_grows_tenfold_per_state_beyond_the_plane():
     assert [settings.grid_cells(n) for n in (1, 2, 3, 4, 5)] == [100_000, 100_000, 1_000_000, 3_000_000, 3_000_000]
     assert VerifySettings(grid_max_cells=500).grid_cells(3) == 5_000
     assert VerifySettings(grid_max_cells=5_000_000).grid_cells(4) == 5_000_000  # never below what was asked
+
+
+def test_the_time_budget_doubles_per_state_beyond_the_plane():
+    assert [VerifySettings(time_budget=900).seconds(n) for n in (2, 3, 4)] == [900, 1800, 3600]

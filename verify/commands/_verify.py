@@ -54,7 +54,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lipsdp-solver", default=defaults.lipsdp_solver,
                    help="cvxpy solver for LipSDP: auto (clarabel for small LMIs, CVXOPT for large) or a name")
     p.add_argument("--time-budget", type=float, default=defaults.time_budget,
-                   help=f"seconds for the whole run; a spent budget ends checks inconclusive (default {defaults.time_budget:g})")
+                   help=f"seconds for the whole run of a two-state system, doubled for each further state; a spent budget ends "
+                        f"checks inconclusive (default {defaults.time_budget:g})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="seed of verification's random samples")
     p.add_argument("--workers", type=_workers, metavar="N",
                    help="worker processes of a local Dask cluster for the checks (1: none, every check in this "
