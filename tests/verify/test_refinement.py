@@ -132,3 +132,26 @@ def test_the_grid_check_of_a_three_state_system_on_two_workers_is_the_single_pro
     assert double["checks"]["grid"]["details"]["cells_evaluated"] > 2 * round_cells(3, 2048)
     single.pop("timings"), double.pop("timings")
     assert double == single
+
+
+class LosingPool:
+    """A pool whose cluster lost the worker of a chunk."""
+
+    def classify(self, spec, system, lo, hi, excluded_radius, batch):
+        from distributed import KilledWorker
+
+        raise KilledWorker("classify_task-0", "tcp://127.0.0.1:1", 3)
+
+
+def test_a_lost_chunk_ends_the_refinement_with_the_clusters_error_never_a_partition():
+    """The error reaches the check's task, whose caller makes the check inconclusive
+    (verify._cluster.lost): the refinement never returns cells it did not classify."""
+    from distributed import KilledWorker
+
+    from verify._cluster import lost, worker_failures
+
+    model = unicycle_model()
+    with pytest.raises(worker_failures()) as raised:
+        check_cells(model_spec(model), model.system, 0.05, target_level=np.inf, pool=LosingPool())
+    assert isinstance(raised.value, KilledWorker)
+    assert lost("grid", raised.value).status == "inconclusive"

@@ -47,7 +47,7 @@ DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
 LISTED_CELLS = 2000
 
 #: Cells evaluated per refinement round from three dimensions on: this many chunks of ``batch``
-#: cells, which a cluster evaluates in parallel (:func:`verify._cluster.cell_pool`). The count is
+#: cells, which a cluster evaluates in parallel (:func:`verify._cell_pool.cell_pool`). The count is
 #: fixed, so that the partition, and so the certificate, does not depend on the number of
 #: workers. In the plane a round is one chunk (four children of ``batch // 4`` cells).
 ROUND_CHUNKS = 8
@@ -205,7 +205,7 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
 
     ``enclosure(lo, hi) -> (V, Vdot, Vdot at centres or None)`` encloses V and an upper bound
     of the decrease over boxes; the default is the true closed loop's (:func:`decrease_enclosure`),
-    which ``pool`` (:func:`verify._cluster.cell_pool`), if given, evaluates on a cluster, chunk by
+    which ``pool`` (:func:`verify._cell_pool.cell_pool`), if given, evaluates on a cluster, chunk by
     chunk of ``batch`` cells: the same chunks as here, so the same bounds.
     The partition starts from ``initial`` cells per dimension, fewer from three dimensions on
     (at most ``initial^2`` cells: :func:`verify._sampling.cells_per_dim`).
