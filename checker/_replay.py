@@ -16,12 +16,12 @@ import hashlib
 import io
 import json
 from dataclasses import dataclass, field
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from checker import _tiling
 from checker._model import Model
 
 #: Boxes the checker may evaluate in all, and how often one cell may be halved per dimension.
@@ -81,19 +81,16 @@ def load_inputs(certificate_path: Path, model_path: Path, system) -> tuple[dict,
 
 def _covers(lo: np.ndarray, hi: np.ndarray, x_lb: np.ndarray, x_ub: np.ndarray) -> str | None:
     """None if the boxes tile X (inside it, interiors pairwise disjoint, volumes summing exactly
-    to X's: then their union is X), else why not."""
+    to X's: then their union is X), else why not. The last two are decided, exactly, on the
+    boxes after :func:`checker._tiling.merged` (which tile X exactly when the proof's do)."""
     if not (np.all(lo >= x_lb) and np.all(hi <= x_ub) and np.all(lo < hi)):
         return "a cell lies outside X or is empty"
-    for start in range(0, len(lo), 2000):
-        a, b = lo[start:start + 2000, None], hi[start:start + 2000, None]
-        overlap = np.all((a < hi[None]) & (lo[None] < b), axis=2)
-        overlap[np.arange(len(a)), np.arange(start, start + len(a))] = False
-        if overlap.any():
-            return "two cells overlap"
-    volume = sum((np.prod([Fraction(float(h)) - Fraction(float(l)) for l, h in zip(row_lo, row_hi)])
-                  for row_lo, row_hi in zip(lo, hi)), Fraction(0))
-    x_volume = np.prod([Fraction(float(h)) - Fraction(float(l)) for l, h in zip(x_lb, x_ub)])
-    return None if volume == x_volume else "the cells do not cover X (their volumes do not add up to X's)"
+    lo, hi = _tiling.merged(lo, hi)
+    if _tiling.overlap(lo, hi):
+        return "two cells overlap"
+    if _tiling.volume(lo, hi) != _tiling.volume(x_lb[None], x_ub[None]):
+        return "the cells do not cover X (their volumes do not add up to X's)"
+    return None
 
 
 def _decided(model: Model, system, lo, hi, level, radius, x_lb, x_ub) -> np.ndarray:

@@ -1,5 +1,7 @@
 """coils-check replays a grid proof on its own, and catches every tampering: the proof edited,
-a cell removed, the level raised, the model or the system swapped."""
+a cell removed, the level raised, the model or the system swapped. Its tiling test is exact on
+partitions of thousands of cells in 3 and 4 dimensions (a cell one ulp off is caught), and it
+replays 4-dimensional proofs in an arithmetic that encloses the cart-pole's V and Vdot."""
 from __future__ import annotations
 
 import hashlib
@@ -7,15 +9,19 @@ import io
 import json
 import shutil
 import sys
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import coils
 import verify
-from checker import replay
+from checker import _tiling, replay
 from checker._arith import I, matmul, sin, tanh
+from checker._model import Model
+from checker._replay import _covers
 
 sys.path.insert(0, str(Path(__file__).with_name("verify")))
 from grid_fixtures import saddle_system, stabilising_model  # noqa: E402
@@ -152,3 +158,285 @@ def test_checker_arithmetic_encloses_exact_values():
     lowest = [[sum(mpmath.mpf(float(c)) * mpmath.mpf(float(w)) for c, w in zip(row, weight[m])) + mpmath.mpf(float(bias[m]))
                for m, row in enumerate(rows)] for rows in corners]  # each output's exact minimum over the box
     assert all(mpmath.mpf(float(out.lo[b, m])) <= lowest[b][m] for b in range(20) for m in range(7))
+
+
+# --- the tiling test (checker._tiling) ----------------------------------------------------------
+
+OVERLAP, SHORT = "two cells overlap", "the cells do not cover X (their volumes do not add up to X's)"
+
+
+def _bisected(n: int, cells: int, seed: int, initial: int = 3, every_side: bool = False):
+    """A partition of a box X (sides of different widths) into about ``cells`` cells: a regular
+    grid of ``initial`` cells per side, refined by bisecting cells along their widest side
+    relative to X (or, ``every_side``, along every side at once, as verify does), mostly near
+    a sphere (so cells of many sizes meet); rows shuffled."""
+    rng = np.random.default_rng(seed)
+    x_lb, x_ub = -1.0 - 0.3 * np.arange(n), 0.7 + 0.2 * np.arange(n)
+    edges = [np.linspace(a, b, initial + 1) for a, b in zip(x_lb, x_ub)]
+    lo = np.stack([g.ravel() for g in np.meshgrid(*[e[:-1] for e in edges], indexing="ij")], 1)
+    hi = np.stack([g.ravel() for g in np.meshgrid(*[e[1:] for e in edges], indexing="ij")], 1)
+    while len(lo) < cells:
+        near = np.exp(-8 * np.abs(np.linalg.norm(0.5 * (lo + hi), axis=1) - 0.6))
+        take = rng.choice(len(lo), size=max(1, len(lo) // 8), replace=False, p=near / near.sum())
+        for axis in (range(n) if every_side else [np.argmax((hi[take] - lo[take]) / (x_ub - x_lb), axis=1)]):
+            rows = np.arange(len(take))
+            cut = 0.5 * (lo[take, axis] + hi[take, axis])
+            upper_lo, upper_hi = lo[take], hi[take]
+            upper_lo[rows, axis] = cut
+            hi[take, axis] = cut
+            lo, hi = np.vstack([lo, upper_lo]), np.vstack([hi, upper_hi])
+            take = np.concatenate([take, np.arange(len(lo) - len(rows), len(lo))])
+    order = rng.permutation(len(lo))
+    return lo[order], hi[order], x_lb, x_ub
+
+
+def _reference_covers(lo, hi, x_lb, x_ub) -> str | None:
+    """The tiling test by brute force: every pair of cells, and every volume in fractions."""
+    if not (np.all(lo >= x_lb) and np.all(hi <= x_ub) and np.all(lo < hi)):
+        return "a cell lies outside X or is empty"
+    meet = np.all((lo[:, None] < hi[None]) & (lo[None] < hi[:, None]), axis=2)
+    if (meet & ~np.eye(len(lo), dtype=bool)).any():
+        return OVERLAP
+
+    def measure(a, b):
+        return np.prod([Fraction(float(h)) - Fraction(float(l)) for l, h in zip(a, b)])
+
+    return None if sum(map(measure, lo, hi)) == measure(x_lb, x_ub) else SHORT
+
+
+def _interior_face(lo, hi, x_ub, rng) -> tuple[int, int]:
+    """A cell and a dimension in which its upper face lies inside X (a neighbour beyond it)."""
+    k, d = np.argwhere(hi < x_ub)[rng.integers(np.sum(hi < x_ub))]
+    return int(k), int(d)
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_partitions_by_bisection_tile_X(n):
+    """A few thousand cells of many sizes, in 3 and 4 dimensions: accepted, and also by the k-d
+    tree test alone (the cells unmerged); the merge leaves few boxes to it."""
+    lo, hi, x_lb, x_ub = _bisected(n, 3000, seed=n)
+    assert len(np.unique(np.prod(hi - lo, axis=1).round(12))) >= 10
+    assert _covers(lo, hi, x_lb, x_ub) is None
+    assert len(_tiling.merged(lo, hi)[0]) < len(lo) / 10
+    assert not _tiling.overlap(lo, hi)
+    assert _tiling.volume(lo, hi) == _tiling.volume(x_lb[None], x_ub[None])
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_cells_split_in_2_to_the_n_merge_back_to_X(n):
+    """verify's refinement (every side halved at once) of a grid of 4 cells per side."""
+    lo, hi, x_lb, x_ub = _bisected(n, 3000, seed=n, initial=4, every_side=True)
+    merged_lo, merged_hi = _tiling.merged(lo, hi)
+    assert len(lo) > 1000 and np.array_equal(merged_lo, [x_lb]) and np.array_equal(merged_hi, [x_ub])
+
+
+@pytest.mark.parametrize("n", [3, 4])
+@pytest.mark.parametrize("side", ["hi", "lo"])
+def test_a_cell_nudged_one_ulp_into_its_neighbour_overlaps(n, side):
+    lo, hi, x_lb, x_ub = _bisected(n, 3000, seed=10 + n)
+    rng = np.random.default_rng(n)
+    for _ in range(5):
+        nudged_lo, nudged_hi = lo.copy(), hi.copy()
+        if side == "hi":
+            k, d = _interior_face(lo, hi, x_ub, rng)
+            nudged_hi[k, d] = np.nextafter(hi[k, d], np.inf)
+        else:
+            k, d = _interior_face(-hi, -lo, -x_lb, rng)
+            nudged_lo[k, d] = np.nextafter(lo[k, d], -np.inf)
+        assert _covers(nudged_lo, nudged_hi, x_lb, x_ub) == OVERLAP
+        assert _tiling.overlap(nudged_lo, nudged_hi)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_the_candidate_search_misses_no_one_ulp_overlap(n):
+    """A regular grid of equal cells, and the same with its middle cell halved (the k-d tree's
+    radius is tight there): the middle cell or a half grown one ulp into a neighbour, on either
+    side in each dimension, is found."""
+    edges = np.linspace(-1.3, 1.1, 6)
+    lo = np.stack([g.ravel() for g in np.meshgrid(*[edges[:-1]] * n, indexing="ij")], 1)
+    hi = np.stack([g.ravel() for g in np.meshgrid(*[edges[1:]] * n, indexing="ij")], 1)
+    middle = len(lo) // 2
+    halved_lo, halved_hi = np.vstack([lo, lo[middle]]), np.vstack([hi, hi[middle]])
+    halved_hi[middle, 0] = halved_lo[-1, 0] = 0.5 * (lo[middle, 0] + hi[middle, 0])
+    for grid_lo, grid_hi, cells in ((lo, hi, [middle]), (halved_lo, halved_hi, [middle, -1])):
+        assert not _tiling.overlap(grid_lo, grid_hi)
+        for cell in cells:
+            for d in range(n):
+                grown_lo, grown_hi = grid_lo.copy(), grid_hi.copy()
+                grown_lo[cell, d] = np.nextafter(grid_lo[cell, d], -np.inf)
+                grown_hi[cell, d] = np.nextafter(grid_hi[cell, d], np.inf)
+                assert _tiling.overlap(grown_lo, grid_hi) and _tiling.overlap(grid_lo, grown_hi), (cell, d)
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_a_removed_duplicated_or_one_ulp_short_cell_is_caught(n):
+    lo, hi, x_lb, x_ub = _bisected(n, 3000, seed=20 + n)
+    rng = np.random.default_rng(n)
+    for k in rng.choice(len(lo), 3, replace=False):
+        assert _covers(np.delete(lo, k, 0), np.delete(hi, k, 0), x_lb, x_ub) == SHORT
+        assert _covers(np.insert(lo, 0, lo[k], 0), np.insert(hi, 0, hi[k], 0), x_lb, x_ub) == OVERLAP
+        cell, d = _interior_face(lo, hi, x_ub, rng)
+        short = hi.copy()
+        short[cell, d] = np.nextafter(hi[cell, d], -np.inf)
+        assert _covers(lo, short, x_lb, x_ub) == SHORT
+
+
+def test_the_proof_of_the_fixture_tiles_X(proven):
+    """The 2-D proof of cells of different sizes that verify wrote."""
+    folder, system = proven
+    cells = np.load(folder / "certificate.grid.proof.npy")
+    lo, hi = cells[:, :2], cells[:, 2:4]
+    assert len(np.unique(hi - lo, axis=0)) > 1
+    assert _covers(lo, hi, np.array(system.x_lb), np.array(system.x_ub)) is None
+
+
+def test_a_tiling_no_merge_reduces_is_tested_exactly():
+    """The pinwheel (five boxes, no two of which form a box) tiles its square: accepted by the
+    exact tests that follow the merge; pushed one ulp into its centre, one box overlaps."""
+    lo = np.array([[0, 0], [2, 0], [1, 2], [0, 1], [1, 1]], dtype=float) * 0.1
+    hi = np.array([[2, 1], [3, 2], [3, 3], [1, 3], [2, 2]], dtype=float) * 0.1
+    x_lb, x_ub = np.zeros(2), np.full(2, 0.30000000000000004)  # 3 * 0.1, as the corners are rounded
+    assert len(_tiling.merged(lo, hi)[0]) == 5
+    assert _covers(lo, hi, x_lb, x_ub) is None
+    hi[0, 1] = np.nextafter(hi[0, 1], np.inf)
+    assert _covers(lo, hi, x_lb, x_ub) == OVERLAP
+
+
+def test_the_tiling_test_agrees_with_brute_force():
+    """Small partitions, some edited as a forger would (a bound moved by an ulp or more, a cell
+    dropped, duplicated or split off-centre): the same verdict as every pair and every volume
+    in fractions."""
+    rng = np.random.default_rng(0)
+    verdicts = set()
+    for trial in range(90):
+        n = 2 + trial % 3
+        lo, hi, x_lb, x_ub = _bisected(n, int(rng.integers(20, 100)), seed=trial, initial=int(rng.integers(1, 4)))
+        edit = trial % 6
+        k, d = int(rng.integers(len(lo))), int(rng.integers(n))
+        if edit == 1:
+            bound = lo if rng.random() < 0.5 else hi
+            bound[k, d] = np.nextafter(bound[k, d], np.inf if rng.random() < 0.5 else -np.inf)
+        elif edit == 2:
+            hi[k, d] += rng.uniform(-0.5, 0.5) * (hi[k, d] - lo[k, d])
+        elif edit == 3:
+            lo, hi = np.delete(lo, k, 0), np.delete(hi, k, 0)
+        elif edit == 4:
+            lo, hi = np.vstack([lo, lo[k]]), np.vstack([hi, hi[k]])
+        elif edit == 5:  # a valid tiling the merge cannot retrace: one cell cut at a third
+            cut = lo[k, d] + (hi[k, d] - lo[k, d]) / 3
+            upper_lo = lo[k].copy()
+            upper_lo[d] = cut
+            lo, hi = np.vstack([lo, upper_lo]), np.vstack([hi, hi[k]])
+            hi[k, d] = cut
+        verdict = _reference_covers(lo, hi, x_lb, x_ub)
+        assert _covers(lo, hi, x_lb, x_ub) == verdict, (trial, edit)
+        verdicts.add(verdict)
+    assert {None, OVERLAP, SHORT} <= verdicts
+
+
+def test_the_volume_is_exact_for_any_floats():
+    """Boxes with bounds of every magnitude, subnormal to huge, and widths that do not round
+    exactly: the integer sum equals the sum in fractions."""
+    rng = np.random.default_rng(1)
+    n = 3
+    lo = rng.normal(size=(400, n)) * 10.0 ** rng.integers(-320, 300, (400, n))
+    hi = lo + np.abs(rng.normal(size=(400, n))) * 10.0 ** rng.integers(-320, 10, (400, n)) + 5e-324
+    lo[:100], hi[:100] = np.round(lo[:100], 3), np.round(lo[:100], 3) + 0.125  # repeated widths
+    exact = sum(np.prod([Fraction(float(h)) - Fraction(float(l)) for l, h in zip(a, b)]) for a, b in zip(lo, hi))
+    assert _tiling.volume(lo, hi) == exact * 2 ** (1074 * n)
+
+
+# --- four dimensions: the checker's arithmetic on sin, cos, products and quotients --------------
+
+def _cart_pole() -> coils.System:
+    """The cart-pole (Barto, Sutton and Anderson 1983), x = [position, velocity, angle, rate]."""
+    def rhs(x, u, m, p):
+        total, arm = p["cart"] + p["pole"], p["pole"] * p["l"]
+        sin, cos = m.sin(x[2]), m.cos(x[2])
+        push = (u[0] + arm * x[3] * x[3] * sin) / total
+        turn = (p["g"] * sin - cos * push) / (p["l"] * (4.0 / 3.0 - p["pole"] * cos * cos / total))
+        return [x[1], push - arm * turn * cos / total, x[3], turn]
+
+    return coils.System(name="cart_pole", formula="cart-pole (Barto et al. 1983)", x_lb=(-1.0, -1.0, -0.5, -1.0),
+                        x_ub=(1.0, 1.0, 0.5, 1.0), u_lim=(10.0,), rhs=rhs,
+                        params={"cart": 1.0, "pole": 0.1, "l": 0.5, "g": 9.8})
+
+
+def _wobbly() -> coils.System:
+    """A stable 4-state system with sin, cos, products and quotients: with u* small and
+    V = eps_pd ||x||^2, Vdot < 0 away from the origin."""
+    def rhs(x, u, m, p):
+        return [-x[0] + p["a"] * x[1] * m.cos(x[2]),
+                -x[1] + p["b"] * m.sin(x[3]) / (2.0 + m.cos(x[0])) + 0.1 * u[0],
+                -x[2] + p["b"] * x[0] * x[3] / (3.0 - m.sin(x[1])),
+                -x[3] - p["a"] * x[0] + 0.1 * u[0] * m.cos(x[3])]
+
+    return coils.System(name="wobbly", formula="x0' = -x0 + a x1 cos x2; x1' = -x1 + b sin x3 / (2 + cos x0) + u/10; "
+                        "x2' = -x2 + b x0 x3 / (3 - sin x1); x3' = -x3 - a x0 + u cos(x3) / 10",
+                        x_lb=(-1.0,) * 4, x_ub=(1.0,) * 4, u_lim=(1.0,), rhs=rhs, params={"a": 0.3, "b": 0.2})
+
+
+def test_the_checker_encloses_v_and_vdot_of_a_four_state_system(tmp_path):
+    """V and the true Vdot of a random model on the cart-pole, over random boxes: the checker's
+    enclosures contain the values at points inside (evaluated by coils in float64)."""
+    system = _cart_pole()
+    torch.manual_seed(0)
+    model = coils.CoILSModel(system, coils.ModelConfig(hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8))).double()
+    coils.save_checkpoint(tmp_path / "model.pt", model, train_config=None, dataset={}, metrics={})
+    ours = Model.from_payload(torch.load(tmp_path / "model.pt", map_location="cpu", weights_only=True))
+    rng = np.random.default_rng(0)
+    x_lb, x_ub = np.array(system.x_lb), np.array(system.x_ub)
+    lo = rng.uniform(x_lb, x_ub, (100, 4))
+    hi = np.minimum(lo + rng.uniform(0, 0.2, (100, 4)) * (x_ub - x_lb), x_ub)
+    value, vdot = ours.true_decrease(system, lo, hi)
+    points = torch.tensor(lo[:, None] + rng.uniform(0, 1, (100, 8, 4)) * (hi - lo)[:, None]).reshape(-1, 4)
+    v, grad = model.lyapunov(points)
+    rate = (grad * system.f(points, model.u_star(points))).sum(-1)
+    for enclosure, exact in ((value, v), (vdot, rate)):
+        exact = exact.detach().numpy().reshape(100, 8)
+        slack = 1e-12 * (1 + np.abs(exact))  # the points' own float64 rounding
+        assert np.all(enclosure.lo[:, None] <= exact + slack) and np.all(exact - slack <= enclosure.hi[:, None])
+        assert np.all(enclosure.hi - enclosure.lo < 1e3 * (1 + np.ptp(exact, axis=1)))  # and not vacuous
+
+
+def _hand_made_certificate(folder: Path, system: coils.System, lo: np.ndarray, hi: np.ndarray,
+                           level: float, radius: float) -> Path:
+    """A certificate claiming the grid check on the cells [lo, hi] at ``level`` (a zero V-net:
+    V = eps_pd ||x||^2, and a small random controller), written by hand: the checker trusts
+    none of it but the claim."""
+    model = coils.CoILSModel(system, coils.ModelConfig(hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8))).double()
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.zero_()
+        for layer in model.g_u.linears:
+            layer.weight.copy_(0.1 * torch.randn(layer.weight.shape, generator=generator, dtype=torch.float64))
+    coils.save_checkpoint(folder / "model.pt", model, train_config=None, dataset={}, metrics={})
+    buffer = io.BytesIO()
+    np.save(buffer, np.hstack([lo, hi, np.zeros((len(lo), 4))]), allow_pickle=False)
+    (folder / "certificate.grid.proof.npy").write_bytes(buffer.getvalue())
+
+    def sha256(name: str) -> str:
+        return hashlib.sha256((folder / name).read_bytes()).hexdigest()
+
+    grid = {"status": "pass", "details": {"proof": {"sha256": sha256("certificate.grid.proof.npy")}},
+            "terms": {"level": {"value": level}, "excluded_radius": {"value": radius}}}
+    document = {"model": {"sha256": sha256("model.pt")}, "checks": {"grid": grid},
+                "system": {"formula": system.formula, "parameters": dict(system.params), "x_lb": list(system.x_lb),
+                           "x_ub": list(system.x_ub), "u_lim": list(system.u_lim)}}
+    (folder / "certificate.json").write_text(json.dumps(document))
+    return folder / "certificate.json"
+
+
+def test_a_four_dimensional_proof_is_replayed(tmp_path):
+    """256 cells of [-1, 1]^4, split in 16 where the checker cannot decide: the claim at a level
+    below min V on the boundary of X (0.5) is replayed; above it, it is refuted."""
+    system = _wobbly()
+    edges = np.linspace(-1.0, 1.0, 5)
+    lo = np.stack([g.ravel() for g in np.meshgrid(*[edges[:-1]] * 4, indexing="ij")], 1)
+    hi = np.stack([g.ravel() for g in np.meshgrid(*[edges[1:]] * 4, indexing="ij")], 1)
+    result = replay(_hand_made_certificate(tmp_path, system, lo, hi, 0.3, 0.3), tmp_path / "model.pt", system)
+    assert result.accepted, result.failures
+    assert result.cells == 256 and result.boxes > 256 and (result.boxes - 256) % 16 == 0
+    refuted = replay(_hand_made_certificate(tmp_path, system, lo, hi, 0.6, 0.3), tmp_path / "model.pt", system)
+    assert not refuted.accepted and "V <= c on the boundary of X" in refuted.failures[0]
