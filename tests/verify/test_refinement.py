@@ -140,7 +140,7 @@ class LosingPool:
     def classify(self, spec, system, lo, hi, excluded_radius, batch):
         from distributed import KilledWorker
 
-        raise KilledWorker("classify_task-0", "tcp://127.0.0.1:1", 3)
+        raise KilledWorker("the worker of classify_task-0 died")
 
 
 def test_a_lost_chunk_ends_the_refinement_with_the_clusters_error_never_a_partition():
