@@ -138,9 +138,11 @@ class LosingPool:
     """A pool whose cluster lost the worker of a chunk."""
 
     def classify(self, spec, system, lo, hi, excluded_radius, batch):
+        from types import SimpleNamespace
+
         from distributed import KilledWorker
 
-        raise KilledWorker("the worker of classify_task-0 died")
+        raise KilledWorker("classify_task-0", SimpleNamespace(address="tcp://127.0.0.1:1"), 3)
 
 
 def test_a_lost_chunk_ends_the_refinement_with_the_clusters_error_never_a_partition():
