@@ -91,19 +91,6 @@ class InProcessPool:
         return tuple(np.concatenate(column) for column in zip(*parts))
 
 
-def test_cells_classified_chunk_by_chunk_give_the_same_partition():
-    model = unicycle_model()
-    spec, system = model_spec(model), model.system
-    kwargs = dict(target_level=np.inf, max_cells=3 * round_cells(3, 256), batch=256)
-    alone = check_cells(spec, system, 0.05, **kwargs)
-    pool = InProcessPool()
-    pooled = check_cells(spec, system, 0.05, pool=pool, **kwargs)
-    assert pool.chunks >= 3 * 8  # the rounds were cut into chunks
-    for name in ("lo", "hi", "v_lo", "v_hi", "vdot_hi", "state", "on_boundary"):
-        assert np.array_equal(getattr(alone, name), getattr(pooled, name)), name
-    assert alone.cells_evaluated == pooled.cells_evaluated
-
-
 LINEAR3_FILE = """
 import coils
 
@@ -115,6 +102,27 @@ LINEAR3 = coils.System(name="linear3", formula="xdot = A x + B u, A + A^T = -2 I
 """
 
 
+def linear3_system(folder) -> coils.System:
+    """LINEAR3 from a file, so that a fresh process (a worker) rebuilds it from its spec."""
+    (folder / "linear3.py").write_text(LINEAR3_FILE)
+    return coils.get_system(f"{folder / 'linear3.py'}:LINEAR3")
+
+
+def test_cells_classified_chunk_by_chunk_give_the_same_partition(tmp_path):
+    """With the all-zero model, Vdot = -||x||^2 on LINEAR3: the refinement goes on toward the
+    inscribed ball's level (0.5), round after round."""
+    model = zero_model(linear3_system(tmp_path))
+    spec, system = model_spec(model), model.system
+    kwargs = dict(target_level=0.5, max_cells=3 * round_cells(3, 256), batch=256)
+    alone = check_cells(spec, system, 0.05, **kwargs)
+    pool = InProcessPool()
+    pooled = check_cells(spec, system, 0.05, pool=pool, **kwargs)
+    assert pool.chunks >= 3 * 8  # the rounds were cut into chunks
+    for name in ("lo", "hi", "v_lo", "v_hi", "vdot_hi", "state", "on_boundary"):
+        assert np.array_equal(getattr(alone, name), getattr(pooled, name)), name
+    assert alone.cells_evaluated == pooled.cells_evaluated
+
+
 @pytest.mark.slow
 def test_the_grid_check_of_a_three_state_system_on_two_workers_is_the_single_process_one(tmp_path, capsys):
     """The grid check runs as a task on a two-worker LocalCluster and sends its rounds' chunks
@@ -122,8 +130,7 @@ def test_the_grid_check_of_a_three_state_system_on_two_workers_is_the_single_pro
     the progress bar here shows the stage the worker reports. The
     system (a file, so that the workers rebuild it) with the all-zero model has Vdot = -||x||^2,
     so the refinement goes on toward the inscribed ball's level."""
-    (tmp_path / "linear3.py").write_text(LINEAR3_FILE)
-    model = zero_model(coils.get_system(f"{tmp_path / 'linear3.py'}:LINEAR3"))
+    model = zero_model(linear3_system(tmp_path))
     settings = VerifySettings(grid_max_cells=5_000, time_budget=300)  # 50,000 cells for three states
     single = certify(model, checks=["grid"], settings=settings, workers=1).to_json()
     double = certify(model, checks=["grid"], settings=settings, workers=2, show_progress=True).to_json()
@@ -157,3 +164,16 @@ def test_a_lost_chunk_ends_the_refinement_with_the_clusters_error_never_a_partit
         check_cells(model_spec(model), model.system, 0.05, target_level=np.inf, pool=LosingPool())
     assert isinstance(raised.value, KilledWorker)
     assert lost("grid", raised.value).status == "inconclusive"
+
+
+def test_coarse_cells_around_the_excluded_ball_are_refined_before_the_check_gives_up(tmp_path):
+    """From two cells per side the cells at the origin are X's octants: V on them reaches 1.5,
+    above the sampled level 0.5, though V on the ball is 0.00125. They are split (they are wider
+    than the ball) until the ball's cells show V below the level, and the region certifies."""
+    from verify.bounds._cells import certified_region
+
+    model = zero_model(linear3_system(tmp_path))
+    cells = check_cells(model_spec(model), model.system, 0.05, target_level=0.5, initial=2, rel_tol=0.2,
+                        max_cells=50_000)
+    region = certified_region(cells, 0.05)
+    assert region.inner_level < 0.01 < 0.4 <= region.level <= 0.5

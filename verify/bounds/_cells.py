@@ -211,20 +211,24 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     (at most ``initial^2`` cells: :func:`verify._sampling.cells_per_dim`).
 
     Refinement splits (:func:`split_cells`) the cells that limit the certified level (boundary
-    cells and unproven cells below the sampled level, smallest lower bound of V first, at most
-    :func:`round_cells` children a round; cells with a proven
-    counterexample at their centre are not refined) until the level is within ``rel_tol`` of
-    ``target_level`` (the sampled level, an estimate), the sampled level shows that no region
-    can be certified, no limiting cell is larger than ``min_size`` times the width of X, or a
-    budget is spent. The estimate only steers the effort; the level is always the bound's.
+    cells and unproven cells below the sampled level and below V on every cell with a proven
+    counterexample at its centre, which is not refined), and the cells meeting the excluded
+    ball B, wider than B, whose upper bound of V reaches the sampled level (the claim needs V on
+    B below the level; such coarse cells, as the first ones are in four dimensions, overestimate
+    it),
+    smallest lower bound of V first, at most :func:`round_cells` children a round, until the
+    level is within ``rel_tol`` of ``target_level`` (the sampled level, an estimate), the sampled
+    level shows that no region can be certified, no limiting cell is larger than ``min_size``
+    times the width of X, or a budget is spent. The estimate only steers the effort; the level
+    is always the bound's.
 
     ``start`` continues from an earlier partition (of the same enclosure) with a larger
     ``excluded_radius``: its cells keep their bounds, those now inside the ball are excluded,
     and its evaluated cells count against ``max_cells``. With ``stop_when_capped`` (for a
-    ``target_level`` of infinity) no cell is split whose V lies above a cap of the level: the
-    lower bound of V on a ``fail`` cell or on an unproven cell too small to split, and the upper
-    bound of V on a boundary cell whose V is known within ``rel_tol`` (such a cell is not split
-    either: it would gain less).
+    ``target_level`` of infinity) no cell is split whose V lies above a further cap of the level:
+    the lower bound of V on an unproven cell too small to split, and the upper bound of V on a
+    boundary cell whose V is known within ``rel_tol`` (such a cell is not split either: it would
+    gain less).
     """
     x_lb, x_ub = np.asarray(system.x_lb, float), np.asarray(system.x_ub, float)
     smallest = min_size * (x_ub - x_lb)
@@ -260,17 +264,20 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         level = float(v_lo[limiting].min()) if limiting.any() else np.inf
         in_ball = alive & cells["in_ball"]
         inner = float(v_hi[in_ball].max()) if in_ball.any() else 0.0
-        if level >= (1 - rel_tol) * target_level or target_level <= inner:
-            break  # close enough to the sampled level, or sampling shows nothing can be certified
         large = cells["large"]
+        ball_limits = in_ball & (v_hi >= target_level)  # cells wider than B overestimate V on it: split them
+        wide = np.flatnonzero(ball_limits)
+        ball_limits[wide] = np.any(cells["hi"][wide] - cells["lo"][wide] > excluded_radius, axis=1)
+        if level >= (1 - rel_tol) * target_level or (target_level <= inner and not ball_limits.any()):
+            break  # close enough to the sampled level, or sampling shows nothing can be certified
         settled = state == FAIL
-        cap = np.inf
-        if stop_when_capped:  # the level can never exceed the V of these cells
+        cap = float(v_lo[alive & settled].min(initial=np.inf))  # the level never exceeds V on a counterexample
+        if stop_when_capped:  # nor the V of these cells
             tight = alive & boundary & (state != EXCLUDED) & (v_hi - v_lo <= rel_tol * np.abs(v_hi))
             stuck = alive & (state == UNKNOWN) & ~large
-            cap = min(float(v_lo[(alive & settled) | stuck].min(initial=np.inf)), float(v_hi[tight].min(initial=np.inf)))
+            cap = min(cap, float(v_lo[stuck].min(initial=np.inf)), float(v_hi[tight].min(initial=np.inf)))
             settled |= tight
-        candidates = np.flatnonzero(limiting & ~settled & large & (v_lo < min(target_level, cap)))
+        candidates = np.flatnonzero((limiting & ~settled & large & (v_lo < min(target_level, cap))) | ball_limits)
         if not candidates.size:
             break
         if evaluated >= max_cells:
