@@ -23,7 +23,8 @@ uninstalled checkout works too; every seed is 0), where reports/NAME/model.pt an
 added.npz are copied from the best refinement round, then from the best data-only round (:func:`coils.checkpoint.copy_checkpoint`; the
 training data is kept as reports/NAME/data.npz, so that verification never regenerates it: a
 regeneration is not bitwise stable across CPUs) (every round stays in build/refine/NAME, which is not committed), then
-renders reports/index.html from the certificates. A verdict of fail or inconclusive is a result,
+renders reports/index.html from the certificates. The systems of ``TRAINED_ONLY`` are only
+trained and verified, in reports/NAME/. A verdict of fail or inconclusive is a result,
 not an error; a usage or input error (exit code 2) stops the script.
 """
 from __future__ import annotations
@@ -47,6 +48,10 @@ from verify.certificate import Certificate  # noqa: E402
 from verify.report import INDEX_MARK, check_output_path, render_index  # noqa: E402
 
 SYSTEMS = ("vanderpol", "pendulum", "bicycle", "unicycle", "cartpole")
+#: Trained and verified only, in reports/NAME/ (no trained/ folder): the trained cart-pole's
+#: closed loop is unstable at the origin (its certificate says so), which refinement rounds of
+#: a four-state grid check (up to an hour each on two cores) would not be expected to repair.
+TRAINED_ONLY = ("cartpole",)
 QUICK = ["--epochs", "2", "--n-samples", "20000"]
 QUICK_REFINE = ["--rounds", "1", "--samples", "2000", "--epochs", "1"]
 VERDICTS = {0: "pass", 1: "fail", 3: "inconclusive"}
@@ -76,7 +81,8 @@ def _verify(model: Path, folder: Path, name: str, checks: list[str] | None, quie
 
 def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: list[str] | None,
                       quiet: bool) -> None:
-    folder, trained = out / name, out / name / "trained"
+    folder = out / name
+    trained = folder if name in TRAINED_ONLY else folder / "trained"
     trained.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     (folder / "data.npz").unlink(missing_ok=True)
@@ -87,6 +93,9 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
         raise SystemExit(f"regenerate_reports: coils-train failed for {name} (exit code {code})")
     _verify(trained / "model.pt", trained, name, checks, quiet)
     refined = time.perf_counter()
+    if name in TRAINED_ONLY:
+        print(f"{name}: trained and verified in {refined - start:.0f} s (not refined)", flush=True)
+        return
     rounds = scratch / name
     if rounds.exists():
         shutil.rmtree(rounds)
@@ -186,9 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     for name in [] if args.index_only else args.systems:
         if args.verify_only or args.add_data:
-            if args.add_data:
+            if args.add_data and name not in TRAINED_ONLY:
                 add_data(name, args.out, args.scratch)
-            for folder in (args.out / name / "trained", args.out / name):
+            for folder in ([] if name in TRAINED_ONLY else [args.out / name / "trained"]) + [args.out / name]:
                 _verify(folder / "model.pt", folder, name, args.checks, args.quiet)
         else:
             regenerate_system(name, args.out, args.scratch, args.quick, args.checks, args.quiet)
