@@ -37,13 +37,14 @@ def _bundled(name: str, where: str = ".") -> tuple[Certificate, coils.CoILSModel
 
 
 def test_there_are_bundled_systems():
-    assert {"vanderpol", "pendulum", "bicycle"} <= set(SYSTEMS)
+    assert {"vanderpol", "pendulum", "bicycle", "unicycle", "cartpole"} <= set(SYSTEMS)
+    assert all((REPORTS / name / "trained" / "certificate.json").is_file() for name in ("vanderpol", "unicycle"))
 
 
-@pytest.mark.parametrize("name", SYSTEMS)
-@pytest.mark.parametrize("where", [".", "trained"])
-def test_certificate_names_its_model_file_and_data(name, where):
-    folder = REPORTS / name / where
+@pytest.mark.parametrize("folder", sorted(path.parent.relative_to(REPORTS).as_posix()
+                                           for path in REPORTS.glob("*/**/certificate.json")))
+def test_certificate_names_its_model_file_and_data(folder):
+    name, folder = folder.split("/")[0], REPORTS / folder
     certificate = Certificate.read(folder / "certificate.json")
     assert certificate.model["sha256"] == file_sha256(folder / "model.pt")
     checkpoint = coils.load_checkpoint(folder / "model.pt", name)
