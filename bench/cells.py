@@ -31,9 +31,14 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "tests" / "verify")]
 
 import coils  # noqa: E402
+from grid_fixtures import zero_model  # noqa: E402  (V = eps_pd ||x||^2 and u* = 0 exactly)
+from verify._cell_pool import CellPool  # noqa: E402
+from verify._cluster import cluster_client  # noqa: E402
+from verify.arithmetic._extract import model_spec  # noqa: E402
+from verify.bounds._cells import certified_region, check_cells  # noqa: E402
 
 
 def _linear_rhs(x, u, m, p):
@@ -57,24 +62,11 @@ def _linear(n: int) -> coils.System:
 LINEAR2, LINEAR3, LINEAR4 = _linear(2), _linear(3), _linear(4)
 
 
-def zero_model(system: coils.System) -> coils.CoILSModel:
-    """The all-zero float64 model: V = eps_pd ||x||^2 and u* = 0 exactly."""
-    model = coils.CoILSModel(system, coils.ModelConfig(alpha=1.0, hidden_f=(8, 8), hidden_u=(8, 8),
-                                                       hidden_v=(8, 8)))
-    with torch.no_grad():
-        for parameter in model.parameters():
-            parameter.zero_()
-    return model.double().eval()
-
-
 def load() -> str:
     return "load " + " ".join(f"{value:.2f}" for value in os.getloadavg())
 
 
 def refine(model: coils.CoILSModel, cells: int, pool=None):
-    from verify.arithmetic._extract import model_spec
-    from verify.bounds._cells import check_cells
-
     start = time.perf_counter()
     result = check_cells(model_spec(model), model.system, 0.05 * model.system.half_width, target_level=np.inf,
                          max_cells=cells, pool=pool)
@@ -82,20 +74,12 @@ def refine(model: coils.CoILSModel, cells: int, pool=None):
 
 
 def workers_part(model: coils.CoILSModel, cells: int) -> None:
-    from distributed import Client, LocalCluster
-
-    from verify._cell_pool import CellPool
-    from verify._cluster import WORKER_ENVIRONMENT
-
-    import dask
     print(f"cells of {model.system.name} ({model.system.state_dim} states), budget {cells} cells; {load()}")
     baseline, seconds = refine(model, cells)
     print(f"  this process      : {seconds:7.1f} s  {baseline.cells_evaluated / seconds:8.0f} cells/s  ({load()})")
     one = None
     for workers in (1, 2):
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_ENVIRONMENT}), \
-                LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None) as cluster, \
-                Client(cluster) as client:
+        with cluster_client(workers, None) as client:  # coils-verify's LocalCluster
             result, seconds = refine(model, cells, CellPool(client))
         same = all(np.array_equal(getattr(result, k), getattr(baseline, k)) for k in ("lo", "hi", "v_lo", "vdot_hi"))
         if not same:
@@ -110,9 +94,6 @@ def dimensions_part() -> None:
     rows = []
     for system in (LINEAR2, LINEAR3, LINEAR4):
         model = zero_model(system)
-        from verify.arithmetic._extract import model_spec
-        from verify.bounds._cells import certified_region, check_cells
-
         exact = model.config.eps_pd  # min of V = eps_pd ||x||^2 on the boundary of [-1, 1]^n
         start = time.perf_counter()
         cells = check_cells(model_spec(model), system, 0.05, target_level=exact, max_cells=5_000_000)

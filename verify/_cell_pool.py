@@ -43,7 +43,7 @@ class CellPool:
 
     def __init__(self, client: Any) -> None:
         self._client = client
-        self._shared: dict[int, tuple[ModelSpec, Any]] = {}
+        self._shared: tuple[ModelSpec, Any] | None = None
 
     def classify(self, spec: ModelSpec, system: System, lo: np.ndarray, hi: np.ndarray, excluded_radius: float,
                  batch: int):
@@ -52,18 +52,14 @@ class CellPool:
         starts = range(0, len(lo), batch)
         if len(starts) <= 1:
             return classify_closed_loop(spec, system, lo, hi, excluded_radius, batch)
-        futures = self._client.map(classify_task, [self._scattered(spec, system)] * len(starts),
+        if self._shared is None or self._shared[0] is not spec:  # the model and system, sent once
+            self._shared = spec, self._client.scatter((spec, dict(system.spec), system_record(system)),
+                                                      broadcast=True, hash=False)
+        futures = self._client.map(classify_task, [self._shared[1]] * len(starts),
                                    [lo[i:i + batch] for i in starts], [hi[i:i + batch] for i in starts],
                                    excluded_radius=excluded_radius, pure=False)
         parts = self._client.gather(futures)
         return tuple(np.concatenate(column) for column in zip(*parts))
-
-    def _scattered(self, spec: ModelSpec, system: System):
-        if id(spec) not in self._shared:  # the spec is kept with its future, so its id stays its own
-            future = self._client.scatter((spec, dict(system.spec), system_record(system)), broadcast=True,
-                                          hash=False)
-            self._shared[id(spec)] = (spec, future)
-        return self._shared[id(spec)][1]
 
 
 @contextlib.contextmanager
