@@ -32,6 +32,11 @@ from verify.certificate import Check, system_record
 #: settings) took 54 s on a worker against 19 s without it (measured, one worker, one check).
 WORKER_ENVIRONMENT = {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1}
 
+#: Without a dashboard the scheduler still serves its health and metrics routes over HTTP, by
+#: default on port 8787, where a second local cluster (two coils-verify at once) made Dask warn
+#: on stderr that the port is in use: a free port instead.
+SCHEDULER_HTTP = {"dashboard_address": ":0"}
+
 #: Seconds to wait for the scheduler given by its address.
 CONNECT_SECONDS = 30
 
@@ -77,7 +82,8 @@ def cluster_client(workers: int, scheduler: str | None) -> Iterator[Any]:
         return
     with dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_ENVIRONMENT}), \
             LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                         silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+                         scheduler_kwargs=SCHEDULER_HTTP, silence_logs=logging.ERROR) as cluster, \
+            Client(cluster) as client:
         yield client
 
 

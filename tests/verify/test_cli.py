@@ -570,6 +570,26 @@ def test_a_cluster_runs_the_longest_checks_first_and_only_what_a_fresh_process_r
     assert remote_checks(checks, variant, 2, None) == []
 
 
+def test_a_local_cluster_beside_another_says_nothing_of_a_port_in_use():
+    """Two coils-verify at once: the second cluster's scheduler serves its HTTP routes on a free
+    port instead of warning that 8787 is taken."""
+    import socket
+    import warnings
+
+    from verify._cluster import cluster_client
+
+    with contextlib.ExitStack() as stack:
+        held = stack.enter_context(socket.socket())
+        with contextlib.suppress(OSError):  # already held by another cluster: as good
+            held.bind(("127.0.0.1", 8787))
+            held.listen()
+        caught = stack.enter_context(warnings.catch_warnings(record=True))
+        warnings.simplefilter("always")
+        with cluster_client(1, None) as client:
+            assert client.submit(sum, [1, 2]).result() == 3
+    assert not [w for w in caught if "already in use" in str(w.message)], [str(w.message) for w in caught]
+
+
 def test_a_lost_worker_or_cancelled_task_makes_its_check_inconclusive():
     from concurrent.futures import CancelledError
 
