@@ -8,8 +8,12 @@ certify against the number of states.
 1. ``workers``: one refinement of the grid check's cells (``verify.bounds._cells.check_cells``,
    ``--cells`` cells of the true closed loop) in this process (the baseline), then with its
    rounds' chunks as tasks on a LocalCluster of 1 and of 2 single-threaded workers
-   (``verify._cell_pool.CellPool``), in the same run. The partitions must be identical (checked);
-   printed: seconds, cells per second, cells per second per worker, speed-up over one worker.
+   (``verify._cell_pool.CellPool``), in the same run. This process is single-threaded, as
+   coils-verify's are (``coils.commandline.single_threaded``: BLAS threads waiting here for
+   work would take the workers' cores), and each run is preceded by an untimed one on a tenth
+   of the cells, so that every process has imported everything and made its first calls. The
+   partitions must be identical (checked); printed: seconds, cells per second, cells per second
+   per worker, speed-up over one worker.
    Default model: the all-zero model of ``LINEAR4`` below (the bundled cart-pole's when given).
 2. ``dimensions``: for n = 2, 3, 4 the closed form ``LINEAR<n>`` (xdot = A x + e_1 u with
    A + A^T = -2 I) with the all-zero model (V = eps_pd ||x||^2, u* = 0, so Vdot = -2 eps_pd ||x||^2):
@@ -28,12 +32,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests" / "verify")]
 
 import coils  # noqa: E402
+from coils.commandline import single_threaded  # noqa: E402
 from grid_fixtures import zero_model  # noqa: E402  (V = eps_pd ||x||^2 and u* = 0 exactly)
 from verify._cell_pool import CellPool  # noqa: E402
 from verify._cluster import cluster_client  # noqa: E402
@@ -75,11 +79,13 @@ def refine(model: coils.CoILSModel, cells: int, pool=None):
 
 def workers_part(model: coils.CoILSModel, cells: int) -> None:
     print(f"cells of {model.system.name} ({model.system.state_dim} states), budget {cells} cells; {load()}")
+    refine(model, cells // 10)  # warm-up, as on each cluster below
     baseline, seconds = refine(model, cells)
     print(f"  this process      : {seconds:7.1f} s  {baseline.cells_evaluated / seconds:8.0f} cells/s  ({load()})")
     one = None
     for workers in (1, 2):
         with cluster_client(workers, None) as client:  # coils-verify's LocalCluster
+            refine(model, cells // 10, CellPool(client))  # warm-up: imports and first calls on the workers
             result, seconds = refine(model, cells, CellPool(client))
         same = all(np.array_equal(getattr(result, k), getattr(baseline, k)) for k in ("lo", "hi", "v_lo", "vdot_hi"))
         if not same:
@@ -116,7 +122,7 @@ def main() -> None:
     parser.add_argument("--system", help="its system (bundled name or path.py:NAME)")
     parser.add_argument("--cells", type=int, default=200_000)
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    single_threaded()
     print(f"cores: {os.cpu_count()}; {load()}")
     if args.part in ("workers", "both"):
         model = (coils.load_model(args.model, args.system).double().eval() if args.model

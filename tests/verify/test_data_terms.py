@@ -19,6 +19,7 @@ from verify.bounds._enclosures import controller_bounds, projected_at_points
 from verify.arithmetic._extract import model_spec
 from verify.bounds._lipschitz import controller_lipschitz
 from verify._settings import VerifySettings
+from verify.certificate._numbers import canonical
 
 
 def u_star(model, x):
@@ -64,7 +65,7 @@ def test_delta_is_the_inflation_when_the_data_are_the_grid(vdp, cells):
     assert result.inflation == pytest.approx(hand, rel=1e-11)
     assert result.delta.kind == "upper_bound" and result.grid_max.kind == "estimate"
     assert result.grid_max.value <= 1e-12
-    assert hand <= result.delta.value <= hand * (1 + 1e-9)
+    assert hand <= result.delta.value <= canonical(hand * (1 + 1e-9), "upper_bound")  # recorded to 6 digits, up
     assert result.n_data_in_domain == cells**2 and result.cells_per_dim == cells
 
 
@@ -93,8 +94,8 @@ def test_delta_bounds_the_sampled_supremum_of_the_distance(vdp, cells):
     # the reported grid part is the distance at the cell centres, recomputed independently
     centres, _ = cell_centres(np.asarray(system.x_lb), np.asarray(system.x_ub), cells)
     at_centres, _ = tree.query(np.hstack([centres, u_star(model, centres)]))
-    assert result.grid_max.value == pytest.approx(at_centres.max(), rel=1e-12, abs=1e-15)
-    assert result.delta.value == pytest.approx(at_centres.max() + result.inflation, rel=1e-9)
+    assert result.grid_max.value == canonical(float(at_centres.max()), "estimate")
+    assert result.delta.value == canonical(float(at_centres.max() + result.inflation), "upper_bound")
     assert tuple(result.worst_state) in set(map(tuple, centres))
 
 
@@ -128,7 +129,7 @@ def test_delta_of_the_closed_form_grid(decay, decay_data):
     result = density(system, spec, data.x, data.u, 0.0, 128)
     true_delta = np.hypot(3 / 128, 3 / 128)
     assert result.delta.value >= true_delta
-    assert result.delta.value == pytest.approx(true_delta, rel=1e-6)  # the triangle inequality is tight here
+    assert result.delta.value <= canonical(true_delta * (1 + 1e-9), "upper_bound")  # the triangle inequality: tight
     assert result.inflation == pytest.approx(np.hypot(1 / 128, 1 / 128), rel=1e-11)
 
 
@@ -156,7 +157,7 @@ def test_e_is_the_largest_error_not_a_mean(vdp):
     data = coils.sample_dataset(system, 400, 7)
     result = error_of(spec, data)
     norms = np.linalg.norm(data.xdot - f_star64(model, data), axis=1)
-    assert norms.max() <= result.e.value <= norms.max() + 1e-9
+    assert norms.max() <= result.e.value <= canonical(norms.max() + 1e-9, "upper_bound")
     assert result.worst_index == int(np.argmax(norms))
     assert result.e.value > np.sqrt(np.mean(norms**2))  # strictly above the RMS for a spread of errors
     assert result.p99.kind == "estimate" and result.p99.value <= result.e.value
@@ -196,7 +197,7 @@ def test_e_by_hand_on_a_tiny_dataset(decay):
     data = Dataset(x, u, -x + d)
     np.testing.assert_allclose(f_star64(model, data), -x, atol=1e-15)
     result = error_of(model_spec(model), data)
-    assert 0.5 <= result.e.value <= 0.5 + 1e-14
+    assert 0.5 <= result.e.value <= canonical(0.5 + 1e-14, "upper_bound")
     assert result.worst_index == 2
     assert result.worst_sample == pytest.approx((0.3, 0.4, 0.7))
     assert result.p99.value == pytest.approx(0.4 + 0.98 * 0.1, abs=1e-12)

@@ -33,6 +33,7 @@ from grid_fixtures import (EPS_PD, bump_failing_point, bump_system, core_positiv
                            linear_system, negate_last_layer, random_cubic_system, random_model,
                            saddle_system, stabilising_model, zero_model)
 from verify.arithmetic._extract import model_spec
+from verify.certificate._numbers import canonical
 from verify.bounds._cells import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells
 from verify.checks._grid import grid_check, region_mask, sampled_level, true_decrease_samples
 from verify.checks._local_data import local_data_check
@@ -425,7 +426,7 @@ def test_region_counts_the_origins_component_and_bounds_v_on_the_whole_ball():
     cells = GridCells(lo=lo, hi=hi, v_lo=v_lo, v_hi=v_hi, vdot_hi=np.full(64, -1.0),
                       state=np.full(64, DECREASE), on_boundary=ring == 4, out_of_time=False, cells_evaluated=64)
     region = certified_region(cells, 0.3)
-    assert region.level == pytest.approx(2.0) and region.level < 2.0
+    assert region.level == canonical(np.nextafter(2.0, 0.0), "lower_bound") and region.level < 2.0  # rounded down
     assert region.area_lower == pytest.approx(4 * 0.25)  # the centre alone, not the outer ring's 20 cells
     assert region.inner_level >= 0.1  # the centre cells meet the ball ||x|| <= 0.3 though none lies inside it
     assert certified_region(cells, 2.5).level == -np.inf  # a ball wider than X: nothing is certified

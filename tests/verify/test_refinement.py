@@ -6,6 +6,8 @@ and its chunks as tasks on a Dask cluster (verify/_cell_pool.py).
   is quartered, as before), and the children tile their parent exactly.
 * The touching pairs of a partition's cells, found class by class of size, are exactly the
   pairs that share a point (brute force), in two to four dimensions.
+* A set of cells is cut into chunks that depend on its count alone: in the plane ``batch`` at a
+  time, from three dimensions on equal ones, eight while they keep 256 cells each.
 * Classified chunk by chunk through a pool (here one that runs the worker's task in this
   process), the partition is bit for bit the one classified in one piece; on a two-worker
   LocalCluster the certificate of a three-state system is the single-process one.
@@ -23,11 +25,27 @@ from verify._cell_pool import classify_task
 from verify._settings import VerifySettings
 from verify.arithmetic._extract import model_spec
 from verify.arithmetic._partition import grid_boxes
-from verify.bounds._cells import _lowest, check_cells, round_cells, split_cells, touching_pairs
+from verify.bounds._cells import (MIN_CHUNK, ROUND_CHUNKS, _lowest, check_cells, chunks, round_cells, split_cells,
+                                 touching_pairs)
 from verify.certificate import system_record
 from grid_fixtures import zero_model
 
 TINY = coils.ModelConfig(hidden_f=(8, 8), hidden_u=(8, 8), hidden_v=(8, 8))
+
+
+@given(st.integers(0, 40_000), st.sampled_from([256, 2048]), st.integers(2, 6))
+def test_chunks_tile_the_cells_in_order_and_hold_at_most_a_batch(count, batch, dims):
+    parts = chunks(count, batch, dims)
+    assert [i for part in parts for i in range(part.start, part.stop)] == list(range(count))
+    sizes = [part.stop - part.start for part in parts]
+    assert all(0 < size <= batch for size in sizes)
+    if dims == 2:
+        assert sizes[:-1] == [batch] * (len(sizes) - 1)  # the plane's chunks, as before
+    elif count:
+        assert max(sizes) - min(sizes) <= 1  # equal: no worker waits on a short last chunk
+        assert len(parts) == max(-(-count // batch), min(ROUND_CHUNKS, -(-count // MIN_CHUNK)))
+        if count >= ROUND_CHUNKS * MIN_CHUNK:
+            assert len(parts) >= ROUND_CHUNKS
 
 
 @hypothesis_settings(max_examples=200, deadline=None)

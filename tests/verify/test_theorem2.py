@@ -27,6 +27,7 @@ from verify.bounds._lipschitz import controller_lipschitz, projected_model_lipsc
 from verify.checks._model import model_check
 from verify.arithmetic._partition import meets_outside_ball
 from verify.certificate._result import KINDS, STATUSES, Check, Term
+from verify.certificate._numbers import canonical
 from verify._settings import VerifySettings
 from verify.bounds._condition import candidate_radii, condition
 from verify.checks._theorem2 import theorem2_check
@@ -89,7 +90,7 @@ def test_true_system_lipschitz_boxes_bound_the_jacobian(random_model):
 def test_true_system_lipschitz_is_exact_for_a_linear_system(decay):
     system, _, _ = decay
     result = true_system_lipschitz(system, SMALL)
-    assert 1.0 <= result.bound.value <= 1.0 + 1e-9  # ||[-I, 0]||_2 = 1
+    assert 1.0 <= result.bound.value <= canonical(1.0 + 1e-9, "upper_bound")  # ||[-I, 0]||_2 = 1
     assert result.sampled.value == pytest.approx(1.0, abs=1e-12)
     assert result.partition.converged
 
@@ -123,7 +124,7 @@ def test_projected_lipschitz_boxes_bound_the_jacobian(random_model, fraction):
     assert_below(norms, result.partition.upper[box], "L_f*")
     region = np.linalg.norm(pts[:, :n], axis=1) >= inner
     assert result.bound.value >= norms[region].max()
-    assert result.bound.value == result.partition.upper_bound(relevant)
+    assert result.bound.value == canonical(result.partition.upper_bound(relevant), "upper_bound")
 
 
 def test_projected_lipschitz_boxes_on_a_small_box(random_model):
@@ -185,10 +186,10 @@ def _terms(l_f=2.0, l_fs=3.0, delta=0.1, e=0.05, m_r=4.0, kind="upper_bound"):
 def test_condition_arithmetic_by_hand():
     result = condition(*_terms(), alpha=1.0, eps_pd=0.5, r=1.2)
     lhs, rhs = (2 + 3) * 0.1 + 0.05, 1.0 * 0.5 * 1.44 / 4.0  # 0.55 and 0.18
-    assert lhs <= result.lhs.value <= lhs * (1 + 1e-14)
-    assert rhs * (1 - 1e-14) <= result.rhs.value <= rhs
+    assert lhs <= result.lhs.value <= canonical(lhs * (1 + 1e-14), "upper_bound")
+    assert canonical(rhs * (1 - 1e-14), "lower_bound") <= result.rhs.value <= rhs
     assert not result.holds and result.sound
-    assert result.ratio == pytest.approx(lhs / rhs, rel=1e-13)
+    assert result.ratio == pytest.approx(result.lhs.value / result.rhs.value, rel=1e-13)
     assert (result.lhs.kind, result.rhs.kind) == ("upper_bound", "lower_bound")
     passing = condition(*_terms(delta=0.01, e=0.0), alpha=5.0, eps_pd=0.5, r=1.2)  # 0.05 < 0.9
     assert passing.holds and passing.sound
@@ -284,10 +285,10 @@ def test_untrained_model_fails_with_consistent_terms(random_check, vanderpol_mod
     assert check.terms["e"].kind == "upper_bound" and check.terms["e_p99"].value <= t["e"]
     lhs = (t["L_f"] + t["L_f_star"]) * t["delta"] + t["e"]
     rhs = spec.alpha * spec.eps_pd * r * r / t["M_r"]
-    assert lhs <= t["lhs"] <= lhs * (1 + 1e-12)
-    assert rhs * (1 - 1e-12) <= t["rhs"] <= rhs
+    assert lhs <= t["lhs"] <= canonical(lhs * (1 + 1e-12), "upper_bound")
+    assert canonical(rhs * (1 - 1e-12), "lower_bound") <= t["rhs"] <= rhs
     assert t["lhs"] >= t["rhs"]
-    assert t["ratio"] == pytest.approx(t["lhs"] / t["rhs"])
+    assert t["ratio"] == pytest.approx(t["lhs"] / t["rhs"], rel=1e-5)  # each recorded to 6 digits
     for term in check.terms.values():
         assert term.kind in KINDS and isinstance(term.method, str) and term.method
 
@@ -344,25 +345,26 @@ def test_closed_form_dense_data_pass_with_hand_terms(closed_form_checks):
     check = closed_form_checks["dense"]
     t = {k: v.value for k, v in check.terms.items()}
     # L_f = ||[-I, 0]|| = 1: exact for a linear map
-    assert 1.0 <= t["L_f"] <= 1.0 + 1e-9 and t["L_f_sampled"] == pytest.approx(1.0, abs=1e-12)
+    assert 1.0 <= t["L_f"] <= canonical(1.0 + 1e-9, "upper_bound") and t["L_f_sampled"] == pytest.approx(1.0, abs=1e-12)
     # u* = 0: L_u = 0
     assert 0.0 <= t["L_u"] <= 1e-50 and t["L_u_sampled"] == 0.0  # rounding floor 2**-400, square-rooted
     # delta: above the true value, and tight here (see test_data_terms)
-    assert DENSE_TRUE_DELTA <= t["delta"] <= DENSE_TRUE_DELTA * (1 + 1e-6)
+    assert DENSE_TRUE_DELTA <= t["delta"] <= canonical(DENSE_TRUE_DELTA * (1 + 1e-6), "upper_bound")
     # e = 0: every sample is outside ||x||^2 < eps_proj, where f* = f exactly (up to rounding, bounded)
     assert 0.0 <= t["e"] <= 1e-13 and check.terms["e"].kind == "upper_bound"
     # M_r = max_X ||gradV|| = max_X ||x|| = sqrt(2), exact (gradV's enclosure is the box itself)
-    assert SQRT2 <= t["M_r"] <= SQRT2 * (1 + 1e-9)
-    assert all(SQRT2 <= row["M_r"] <= SQRT2 * (1 + 1e-9) for row in check.details["radii"])
+    m_r_above = canonical(SQRT2 * (1 + 1e-9), "upper_bound")  # recorded to 6 digits, rounded up
+    assert SQRT2 <= t["M_r"] <= m_r_above
+    assert all(SQRT2 <= row["M_r"] <= m_r_above for row in check.details["radii"])
     # L_f* = 1 on ||x|| >= r - delta = 0.87: the sampled value is exact, the bound above it
     assert t["L_f_star_sampled"] == pytest.approx(1.0, abs=1e-9)
     assert t["L_f_star"] >= 1.0 and math.isfinite(t["L_f_star"])
     hand_lhs, hand_rhs = hand_condition(DENSE_TRUE_DELTA, R)
     assert hand_lhs < hand_rhs  # by hand: 0.0663 < 0.5728
     assert t["lhs"] >= hand_lhs and t["rhs"] <= hand_rhs
-    assert t["rhs"] == pytest.approx(hand_rhs, rel=1e-9)  # alpha eps_pd r^2 / M_r with the exact M_r
+    assert t["rhs"] == pytest.approx(hand_rhs, rel=2e-5)  # alpha eps_pd r^2 / M_r, M_r and rhs to 6 digits
     lhs = (t["L_f"] + t["L_f_star"]) * t["delta"] + t["e"]
-    assert lhs <= t["lhs"] <= lhs * (1 + 1e-12)
+    assert lhs <= t["lhs"] <= canonical(lhs * (1 + 1e-12), "upper_bound")
     assert check.status == "pass", check.summary
     assert check.terms["lhs"].kind == "upper_bound" and check.terms["rhs"].kind == "lower_bound"
 
@@ -385,8 +387,8 @@ def test_closed_form_sparse_data_fail(closed_form_checks):
     t = {k: v.value for k, v in check.terms.items()}
     hand_lhs, hand_rhs = hand_condition(SPARSE_TRUE_DELTA, R)
     assert hand_lhs > hand_rhs  # by hand: 0.7071 > 0.5728
-    assert SPARSE_TRUE_DELTA <= t["delta"] <= SPARSE_TRUE_DELTA * (1 + 1e-6)
-    assert 0.0 <= t["e"] <= 1e-13 and SQRT2 <= t["M_r"] <= SQRT2 * (1 + 1e-9)
+    assert SPARSE_TRUE_DELTA <= t["delta"] <= canonical(SPARSE_TRUE_DELTA * (1 + 1e-6), "upper_bound")
+    assert 0.0 <= t["e"] <= 1e-13 and SQRT2 <= t["M_r"] <= canonical(SQRT2 * (1 + 1e-9), "upper_bound")
     assert t["lhs"] >= hand_lhs and not t["lhs"] < t["rhs"]
     assert check.status == "fail", check.summary
     assert check.terms["r_star"].value is None

@@ -38,6 +38,7 @@ from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import round_down, round_up
 from verify.arithmetic._partition import bisect, grid_boxes
 from verify._sampling import cells_per_dim
+from verify.certificate._numbers import canonical
 
 DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
 
@@ -46,11 +47,16 @@ DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
 #: always given in full). coils-refine samples new data in the listed cells.
 LISTED_CELLS = 2000
 
-#: Cells evaluated per refinement round from three dimensions on: this many chunks of ``batch``
-#: cells, which a cluster evaluates in parallel (:func:`verify._cell_pool.cell_pool`). The count is
-#: fixed, so that the partition, and so the certificate, does not depend on the number of
-#: workers. In the plane a round is one chunk (four children of ``batch // 4`` cells).
+#: Cells evaluated per refinement round from three dimensions on: at most this many chunks of
+#: ``batch`` cells, which a cluster evaluates in parallel (:func:`verify._cell_pool.cell_pool`).
+#: The chunks depend only on the count of cells (:func:`chunks`), so that the partition, and so
+#: the certificate, does not depend on the number of workers. In the plane a round is one chunk
+#: (four children of ``batch // 4`` cells).
 ROUND_CHUNKS = 8
+
+#: From three dimensions on, a set of cells is cut into :data:`ROUND_CHUNKS` equal chunks while
+#: each still holds this many cells, so that a short round spreads over the workers too.
+MIN_CHUNK = 256
 
 
 @dataclass(frozen=True)
@@ -118,6 +124,19 @@ def round_cells(dims: int, batch: int) -> int:
     return batch if dims <= 2 else ROUND_CHUNKS * batch
 
 
+def chunks(count: int, batch: int, dims: int) -> list[slice]:
+    """The chunks, of at most ``batch`` cells each, that ``count`` cells are evaluated in: in the
+    plane ``batch`` at a time; from three dimensions on, equal ones (sizes differing by at most
+    one), as many as ``batch`` needs and at least :data:`ROUND_CHUNKS` while each keeps
+    :data:`MIN_CHUNK` cells. The enclosures are evaluated a chunk at a time (some of their
+    roundings are decided per chunk), so the chunks must depend on the count alone."""
+    if dims <= 2 or not count:
+        return [slice(i, min(i + batch, count)) for i in range(0, count, batch)]
+    parts = max(-(-count // batch), min(ROUND_CHUNKS, -(-count // MIN_CHUNK)))
+    edges = [count * k // parts for k in range(parts + 1)]
+    return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+
 def _split4(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Split boxes into 2^n (four in the plane), sharing the cuts exactly."""
     mid = 0.5 * (lo + hi)
@@ -130,21 +149,24 @@ def _split4(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.vstack(los), np.vstack(his)
 
 
-def classify(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: float, batch: int = 2048):
+def classify_chunk(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: float):
     """Bounds of V, the upper bound of Vdot and the state of each box (``enclosure`` as in
-    :func:`check_cells`, evaluated ``batch`` boxes at a time): ``decrease`` where Vdot < 0 is
+    :func:`check_cells`, evaluated on all the boxes at once): ``decrease`` where Vdot < 0 is
     proven, ``fail`` where Vdot >= 0 at the centre (outside the ball), ``excluded`` inside the
     ball, ``unknown`` otherwise."""
-    out = []
-    for i in range(0, len(lo), batch):
-        v, vdot, centre = enclosure(lo[i:i + batch], hi[i:i + batch])
-        refuted = np.zeros(len(v.lo), bool) if centre is None else centre.lo[:, 0] >= 0
-        middle = 0.5 * (lo[i:i + batch] + hi[i:i + batch])  # a counterexample must lie outside the ball
-        refuted &= np.sqrt((middle**2).sum(1)) >= excluded_radius
-        state = np.where(vdot.hi[:, 0] < 0, DECREASE, np.where(refuted, FAIL, UNKNOWN))
-        out.append((v.lo[:, 0], v.hi[:, 0], vdot.hi[:, 0], state))
-    v_lo, v_hi, vdot_hi, state = (np.concatenate(p) for p in zip(*out))
-    return v_lo, v_hi, vdot_hi, np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, state)
+    v, vdot, centre = enclosure(lo, hi)
+    refuted = np.zeros(len(v.lo), bool) if centre is None else centre.lo[:, 0] >= 0
+    middle = 0.5 * (lo + hi)  # a counterexample must lie outside the ball
+    refuted &= np.sqrt((middle**2).sum(1)) >= excluded_radius
+    state = np.where(vdot.hi[:, 0] < 0, DECREASE, np.where(refuted, FAIL, UNKNOWN))
+    return v.lo[:, 0], v.hi[:, 0], vdot.hi[:, 0], np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, state)
+
+
+def classify(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: float, batch: int = 2048):
+    """:func:`classify_chunk` of the boxes, chunk by chunk (:func:`chunks`)."""
+    parts = [classify_chunk(enclosure, lo[part], hi[part], excluded_radius)
+             for part in chunks(len(lo), batch, lo.shape[1])]
+    return tuple(np.concatenate(column) for column in zip(*parts))
 
 
 class _Store:
@@ -190,10 +212,15 @@ def _lowest(values: np.ndarray, index: np.ndarray, count: int) -> np.ndarray:
     return index[np.argsort(values, kind="stable")[:count]]
 
 
+def closed_loop_enclosure(spec: ModelSpec, system: System):
+    """The true closed loop's enclosure ``(lo, hi) -> (V, Vdot, Vdot at centres)`` (:func:`decrease_enclosure`)."""
+    return lambda lo, hi: decrease_enclosure(spec, system, lo, hi)
+
+
 def classify_closed_loop(spec: ModelSpec, system: System, lo: np.ndarray, hi: np.ndarray, excluded_radius: float,
                          batch: int = 2048):
-    """:func:`classify` with the true closed loop's enclosure (:func:`decrease_enclosure`)."""
-    return classify(lambda a, b: decrease_enclosure(spec, system, a, b), lo, hi, excluded_radius, batch)
+    """:func:`classify` with the true closed loop's enclosure (:func:`closed_loop_enclosure`)."""
+    return classify(closed_loop_enclosure(spec, system), lo, hi, excluded_radius, batch)
 
 
 def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, target_level: float,
@@ -327,10 +354,10 @@ def certified_region(cells: GridCells, excluded_radius: float) -> Region:
     unknown = cells.v_lo[cells.state == UNKNOWN]
     c_f = float(fail.min()) if fail.size else np.inf
     c_u = float(unknown.min()) if unknown.size else np.inf
-    level = float(round_down(min(c_x, c_f, c_u)))
+    level = canonical(float(round_down(min(c_x, c_f, c_u))), "lower_bound")  # the same on every CPU
     limiting = ["boundary of X", "failing cell", "unproven cell"][int(np.argmin([c_x, c_f, c_u]))]
     in_ball = _meets_ball(cells.lo, cells.hi, excluded_radius)
-    inner_level = float(round_up(cells.v_hi[in_ball].max())) if in_ball.any() else 0.0
+    inner_level = canonical(float(round_up(cells.v_hi[in_ball].max())), "upper_bound") if in_ball.any() else 0.0
     area = np.prod(cells.hi - cells.lo, axis=1)
     inside = _component(cells.lo, cells.hi, cells.v_hi <= level, in_ball)
     return Region(level, inner_level, float(area[inside].sum()), limiting)
@@ -390,13 +417,33 @@ def _component(lo: np.ndarray, hi: np.ndarray, selected: np.ndarray, seeds: np.n
 PROOF_COLUMNS = ("state", "v_lo", "v_hi", "vdot_hi")
 STATE_NAMES = {DECREASE: "decrease", FAIL: "fail", UNKNOWN: "unknown", EXCLUDED: "excluded"}
 
+#: Significant bits (of float64's 53) of the prover's bounds in a proof file, about three decimal
+#: digits: the file, and so its hash in the certificate, is then the same on every CPU, although
+#: the bounds' last bits are not (:mod:`verify.certificate._numbers`).
+PROOF_BOUND_BITS = 10
+
+
+def rounded_outward(values: np.ndarray, up: bool, bits: int = PROOF_BOUND_BITS) -> np.ndarray:
+    """``values`` rounded up (or down) to ``bits`` significant bits, exactly: the trailing bits of
+    the float64 encoding are cleared, which truncates toward zero, and where that went the wrong
+    way one unit of the last kept bit is added to the magnitude. Non-finite values pass."""
+    v = np.ascontiguousarray(values, dtype=np.float64)
+    encoded = v.view(np.int64)
+    unit = np.int64(1) << np.int64(52 - (bits - 1))
+    truncated = encoded & ~(unit - np.int64(1))
+    wrong_way = ((v > 0) if up else (v < 0)) & (truncated != encoded)
+    out = np.where(wrong_way, truncated + unit, truncated).view(np.float64)
+    return np.where(np.isfinite(v), out, v)
+
 
 def proof_file(cells: GridCells) -> bytes:
     """Every cell as a row ``[*lo, *hi, state, v_lo, v_hi, vdot_hi]`` of a float64 ``.npy`` file
     (deterministic bytes: no pickle, no timestamp): the proof that an independent checker
-    replays without trusting any of its bounds."""
-    rows = np.hstack([cells.lo, cells.hi, np.stack([cells.state.astype(np.float64), cells.v_lo, cells.v_hi,
-                                                    cells.vdot_hi], axis=1)])
+    replays without trusting any of its bounds. The corners are exact; the prover's bounds are
+    rounded outward to :data:`PROOF_BOUND_BITS` bits (:func:`rounded_outward`)."""
+    bounds = [rounded_outward(cells.v_lo, up=False), rounded_outward(cells.v_hi, up=True),
+              rounded_outward(cells.vdot_hi, up=True)]
+    rows = np.hstack([cells.lo, cells.hi, np.stack([cells.state.astype(np.float64), *bounds], axis=1)])
     buffer = io.BytesIO()
     np.save(buffer, np.ascontiguousarray(rows, dtype="<f8"), allow_pickle=False)
     return buffer.getvalue()
@@ -441,7 +488,7 @@ def shell_cells(spec: ModelSpec, system: System, inner_radius: float, outer_radi
     edge = np.full(n, float(outer_radius))
     lo, hi = grid_boxes(-edge, edge, cells_per_dim(initial, n))
     smallest = min_size * 2 * outer_radius
-    enclose = lambda a, b: decrease_enclosure(spec, system, a, b)
+    enclose = closed_loop_enclosure(spec, system)
     evaluated, out_of_time, spent = 0, False, False
     proven_count, failed = 0, 0
     while True:

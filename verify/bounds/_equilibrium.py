@@ -38,6 +38,7 @@ import scipy.linalg
 from verify.arithmetic._interval import Interval, Jet, round_down, round_up
 from verify.arithmetic._partition import grid_boxes
 from verify.arithmetic._psd import certify_positive_definite
+from verify.certificate._numbers import round_significant, round_to_multiple
 
 #: ``closed_loop(lo, hi) -> Jet`` of F over boxes (B, n): values and Jacobians enclosed.
 ClosedLoop = Callable[[np.ndarray, np.ndarray], Jet]
@@ -68,10 +69,13 @@ DEFINITE_MARGIN = 1e-3
 #: depend on it (any proposal is proven as it is).
 PROPOSAL_DIGITS = {"point": 12, "matrix": 6}
 
+#: Resolution of the Krawczyk contraction a certificate records (:class:`EquilibriumBox`).
+CONTRACTION_STEP = "0.01"
+
 
 def quantized(values, digits: int, symmetric: bool = True) -> np.ndarray:
     """``values`` rounded to ``digits`` significant digits (a symmetric matrix stays exactly so)."""
-    rounded = np.array([float(f"{v:.{digits - 1}e}") for v in np.ravel(values)]).reshape(np.shape(values))
+    rounded = np.array([round_significant(float(v), digits) for v in np.ravel(values)]).reshape(np.shape(values))
     return 0.5 * (rounded + rounded.T) if symmetric and rounded.ndim == 2 else rounded
 
 
@@ -104,8 +108,9 @@ def newton_point(closed_loop: ClosedLoop, start: np.ndarray, steps: int = NEWTON
 class EquilibriumBox:
     """The outcome of the Krawczyk test on the box ``[lo, hi]``.
 
-    ``proven``: F has exactly one zero in the box. ``contraction`` is max over coordinates of
-    the half-width of K(X) over that of X (below 1 where proven; an exact ratio of bounds).
+    ``proven``: F has exactly one zero in the box. ``contraction`` bounds from above the largest
+    ratio over coordinates of K(X)'s half-width to X's (below 1 where proven), rounded up to a
+    multiple of :data:`CONTRACTION_STEP`: its smaller digits are rounding noise of F(m) and Y.
     """
 
     lo: np.ndarray
@@ -144,8 +149,8 @@ def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> Equi
     image = (slope * offset[None, :]).sum(axis=1)
     k = -y_value + m + image
     proven = bool(np.all(k.lo > lo) & np.all(k.hi < hi))
-    contraction = float(np.max(np.maximum(m - k.lo, k.hi - m) / np.maximum(hi - m, m - lo)))
-    return EquilibriumBox(lo, hi, proven, contraction)
+    ratios = round_up(round_up(np.maximum(m - k.lo, k.hi - m)) / round_down(np.maximum(hi - m, m - lo)))
+    return EquilibriumBox(lo, hi, proven, round_to_multiple(float(np.max(ratios)), CONTRACTION_STEP, "up"))
 
 
 def lyapunov_matrix(jacobian: np.ndarray) -> np.ndarray | None:

@@ -1,13 +1,62 @@
-"""Numbers in certificates: JSON has no infinity or NaN, so they are written as strings.
+"""Numbers in certificates: JSON has no infinity or NaN, so they are written as strings; and the
+values a certificate records are rounded, in the direction that keeps them true, to a precision
+that does not depend on the CPU.
 
 :func:`json_safe` writes them, :func:`number` reads any certificate value back as a float.
+:func:`canonical` rounds a term's value (docs/design.md section 6, "Canonical values"): bounds
+computed on another CPU or with another BLAS, SIMD kernel or torch differ in their last bits
+(``tanh``, ``exp`` and dot products round differently), and :data:`SIGNIFICANT_DIGITS`
+significant digits hide such differences (relative 1e-16 to 1e-11) except at the rare value
+that lies that close to a rounding boundary.
 """
 from __future__ import annotations
 
+import decimal
 import math
 from typing import Any, Mapping
 
 _NON_FINITE = ("inf", "-inf", "nan")
+
+#: Significant decimal digits of every bound and estimate a certificate records.
+SIGNIFICANT_DIGITS = 6
+
+#: How each kind of term is rounded (:func:`canonical`): bounds outward, estimates to the
+#: nearest; exact values and stated assumptions are recorded as they are.
+ROUNDING = {"upper_bound": "up", "lower_bound": "down", "estimate": "nearest"}
+
+
+def round_significant(value: float, digits: int, direction: str = "nearest") -> float:
+    """The float nearest to ``value`` rounded to ``digits`` significant decimal digits: to the
+    nearest such decimal, or to the nearest one above (``"up"``) or below (``"down"``) that
+    still lies on that side of ``value`` once read back as a float. Idempotent, monotone, and
+    computed exactly (``decimal``), so the same on every machine; non-finite values pass."""
+    if not math.isfinite(value) or value == 0.0:
+        return value
+    context = decimal.Context(prec=digits, rounding=decimal.ROUND_HALF_EVEN)
+    nearest = context.plus(decimal.Decimal(value))
+    rounded = float(nearest)
+    if direction == "up" and rounded < value:
+        rounded = float(context.next_plus(nearest))
+    elif direction == "down" and rounded > value:
+        rounded = float(context.next_minus(nearest))
+    return rounded
+
+
+def round_to_multiple(value: float, step: str, direction: str) -> float:
+    """``value`` rounded ``"up"`` or ``"down"`` to a multiple of the decimal ``step`` (a string,
+    so that the step is exact): for a bound whose small values are rounding noise. Read back as a
+    float, the multiple stays on its side of ``value`` (rounding to floats is monotone)."""
+    if not math.isfinite(value):
+        return value
+    mode = decimal.ROUND_CEILING if direction == "up" else decimal.ROUND_FLOOR
+    return float(decimal.Decimal(value).quantize(decimal.Decimal(step), rounding=mode))
+
+
+def canonical(value: float, kind: str) -> float:
+    """A term's value as a certificate records it: bounds rounded outward, estimates to the
+    nearest, to :data:`SIGNIFICANT_DIGITS` significant digits (:data:`ROUNDING`)."""
+    direction = ROUNDING.get(kind)
+    return value if direction is None else round_significant(value, SIGNIFICANT_DIGITS, direction)
 
 
 def json_safe(value: Any) -> Any:

@@ -3,7 +3,9 @@
 Kinds (docs/design.md section 6): ``upper_bound`` and ``lower_bound`` hold mathematically
 (rounding included); ``exact`` is computed without approximation beyond float64 evaluation of a
 finite formula; ``estimate`` comes from sampling or a solver's unchecked output and never
-decides a verdict; ``assumption`` is stated by the user and recorded as such.
+decides a verdict; ``assumption`` is stated by the user and recorded as such. A term's value is
+recorded rounded to the same precision on every CPU (:func:`verify.certificate._numbers.canonical`):
+bounds outward, estimates to the nearest.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
 
 from coils.commandline import EXIT_USAGE
+from verify.certificate._numbers import canonical
 
 KINDS = ("upper_bound", "lower_bound", "exact", "estimate", "assumption")
 
@@ -63,7 +66,7 @@ class Term:
         if self.kind not in KINDS:
             raise ValueError(f"unknown term kind {self.kind!r}")
         if self.value is not None:
-            object.__setattr__(self, "value", float(self.value))
+            object.__setattr__(self, "value", canonical(float(self.value), self.kind))
 
     def to_json(self) -> dict[str, Any]:
         return {"value": self.value, "kind": self.kind, "method": self.method}

@@ -29,13 +29,17 @@ from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Jet
 from verify.bounds import _enclosures as enc
 from verify.bounds._cells import shell_cells
-from verify.bounds._equilibrium import (COVER_SPLITS, KRAWCZYK_RADIUS, PROPOSAL_DIGITS, RATE_FRACTION, jacobian_at,
-                                        krawczyk, newton_point, quantized, stable_ellipsoid)
+from verify.bounds._equilibrium import (CONTRACTION_STEP, COVER_SPLITS, KRAWCZYK_RADIUS, PROPOSAL_DIGITS,
+                                        RATE_FRACTION, jacobian_at, krawczyk, newton_point, quantized,
+                                        stable_ellipsoid)
+from verify.certificate._numbers import round_to_multiple
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, IndexColumn, register
 from verify.checks._regions import ball_outside_x, excluded_term
 
 NAME = "stability"
+#: Resolution of the recorded bound of ``||f*(0, u*(0))||``, which is 0 up to rounding noise.
+RESIDUAL_STEP = "1e-9"
 TITLE = "Equilibrium and local exponential stability of the true closed loop"
 TERMS = {
     "equilibrium_norm": "‖x_e‖ of the true closed loop's equilibrium",
@@ -90,8 +94,9 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
         return _fail("inconclusive", f"not sound here: {why}", terms, {}, start)
     closed_loop = closed_loop_jets(spec, system)
     residual = learned_residual(spec)
-    terms["learned_equilibrium_residual"] = Term(residual, "upper_bound",
-                                                 "interval enclosure of f*(0, u*(0)), which is 0 by construction")
+    terms["learned_equilibrium_residual"] = Term(round_to_multiple(residual, RESIDUAL_STEP, "up"), "upper_bound",
+                                                 "interval enclosure of f*(0, u*(0)), which is 0 by construction "
+                                                 f"(rounded up to a multiple of {RESIDUAL_STEP}: below, rounding noise)")
     if not np.isfinite(residual):
         return _fail("fail", "BUG: the enclosure of f*(0, u*(0)) excludes 0, which the construction guarantees",
                      terms, {}, start)
@@ -103,10 +108,11 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                      "from the origin did not settle)", terms, {}, start)
     radius = KRAWCZYK_RADIUS * max(1.0, float(np.max(np.abs(guess))))
     box = krawczyk(closed_loop, guess, radius)
-    terms["krawczyk_contraction"] = Term(box.contraction, "exact",
+    terms["krawczyk_contraction"] = Term(box.contraction, "upper_bound",
                                          "half-widths of the Krawczyk operator K(X) = m − Y F(m) + (I − Y J(X))(X − m), "
                                          "enclosed in interval arithmetic (Y the inverse of J's midpoint), over those "
-                                         "of X; the test compares the enclosure's bounds with X's")
+                                         f"of X, rounded up to a multiple of {CONTRACTION_STEP}; the test compares the "
+                                         "enclosure's bounds with X's")
     details = {"equilibrium_box": {"lo": box.lo.tolist(), "hi": box.hi.tolist()},
                "equilibrium_estimate": guess.tolist()}
     if not box.proven:
