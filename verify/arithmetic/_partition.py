@@ -158,7 +158,7 @@ def refine_max(bound_fn: BoxFn, sample_fn: PointFn, lo, hi, *, splits: int | tup
             out_of_time = True
             break
         candidates = np.flatnonzero(mask)
-        take = candidates[np.argsort(-upper[candidates])[:batch]]
+        take = candidates[np.argsort(-upper[candidates], kind="stable")[:batch]]  # ties: on every CPU alike
         child_lo, child_hi = bisect(box_lo[take], box_hi[take], scale, axes[take])
         child_upper, child_axes, child_sampled = _evaluate(bound_fn, sample_fn, child_lo, child_hi, chunk)
         keep = np.ones(len(box_lo), bool)

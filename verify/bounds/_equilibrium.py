@@ -64,9 +64,10 @@ ROBUST_MARGIN = 0.05
 DEFINITE_MARGIN = 1e-3
 
 
-#: Significant digits kept of a proposal (Newton's point, P, Y, the shifts of the definiteness
-#: tests): solvers and LAPACK round differently on other CPUs, and the certificate must not
-#: depend on it (any proposal is proven as it is).
+#: Digits kept of a proposal: solvers and LAPACK round differently on other CPUs, and the
+#: certificate must not depend on it (any proposal is proven as it is). P, Y and the shifts of
+#: the definiteness tests keep 6 significant digits; Newton's point 12 decimals of its scale
+#: (:func:`proposed_point`), so that its components at rounding level are 0.
 PROPOSAL_DIGITS = {"point": 12, "matrix": 6}
 
 #: Resolution of the Krawczyk contraction a certificate records (:class:`EquilibriumBox`).
@@ -101,7 +102,17 @@ def newton_point(closed_loop: ClosedLoop, start: np.ndarray, steps: int = NEWTON
         x = x - step
         if np.max(np.abs(step)) <= 1e-15 * max(1.0, float(np.max(np.abs(x)))):
             break
-    return quantized(x, PROPOSAL_DIGITS["point"]) if np.all(np.isfinite(x)) else None
+    return proposed_point(x) if np.all(np.isfinite(x)) else None
+
+
+def proposed_point(x: np.ndarray) -> np.ndarray:
+    """``x`` rounded to :data:`PROPOSAL_DIGITS` ``["point"]`` decimals of its scale, the power of
+    ten at or above ``max(1, |x|_inf)``: an absolute grid, so that a component that is 0 up to
+    rounding noise (a coordinate of the equilibrium that symmetry keeps at 0) is 0 on every CPU,
+    which significant digits would keep as noise, and so is -0.0 (``+ 0.0``). Each step is an
+    exactly rounded operation."""
+    scale = 10.0 ** max(0, math.ceil(math.log10(max(1.0, float(np.max(np.abs(x)))))))
+    return np.round(x / scale, PROPOSAL_DIGITS["point"]) * scale + 0.0
 
 
 @dataclass(frozen=True)
