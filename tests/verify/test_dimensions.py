@@ -29,6 +29,7 @@ from verify._sampling import cells_per_dim, estimate_points, quasi_random_count
 from verify._settings import VerifySettings
 from verify.arithmetic._extract import model_spec
 from verify.arithmetic._partition import INITIAL_BOXES, grid_boxes, initial_splits
+from verify.certificate._numbers import canonical
 from verify.bounds._cells import EXCLUDED, check_cells
 from verify.checks._grid import SAMPLING_GRID, grid_check, sampled_level, true_decrease_samples
 from verify.checks._model import CONTROLLER_BOXES
@@ -152,7 +153,8 @@ def test_the_grid_check_of_the_closed_form_three_state_case():
     assert check.terms["simulated_basin_fraction"].value == 1.0
     assert check.terms["certified_starts_leaving_region"].value == 0
     assert "scrambled Sobol points (seed 0)" in check.terms["sampled_level"].method
-    assert sampled_level(model, LINEAR3, 0.05, seed=0) == check.terms["sampled_level"].value  # reproducible
+    again = sampled_level(model, LINEAR3, 0.05, seed=0)  # reproducible, recorded to 6 digits
+    assert canonical(again, "estimate") == check.terms["sampled_level"].value
 
 
 def jacobian_norms(function, z: torch.Tensor) -> np.ndarray:
@@ -207,7 +209,8 @@ def test_every_check_runs_on_a_three_state_system_and_every_bound_holds():
     grid = certificate.checks["grid"]
     for term in ("sampled_level", "certified_area_fraction", "simulated_basin_fraction"):
         assert "scrambled Sobol points (seed 0)" in grid.terms[term].method
-    assert sampled_level(model, LINEAR3, value("grid", "excluded_radius"), seed=0) == value("grid", "sampled_level")
+    again = sampled_level(model, LINEAR3, value("grid", "excluded_radius"), seed=0)
+    assert canonical(again, "estimate") == value("grid", "sampled_level")
 
     # the report draws the planar figures on the slices x3 = 0 and x1 = 0
     from verify.report import render_report
