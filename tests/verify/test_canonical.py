@@ -18,9 +18,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from verify.bounds._cells import rounded_outward
+from verify.bounds._cells import PROOF_BOUND_BITS
 from verify.certificate import Term
-from verify.certificate._numbers import SIGNIFICANT_DIGITS, canonical, round_significant, round_to_multiple
+from verify.certificate._numbers import (SIGNIFICANT_DIGITS, canonical, round_significant, round_to_multiple,
+                                         rounded_outward)
 
 ROOT = Path(__file__).resolve().parents[2]
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
@@ -80,13 +81,13 @@ def test_proof_bounds_rounded_outward_keep_ten_bits():
     rng = np.random.default_rng(0)
     values = rng.normal(size=20_000) * np.exp(rng.normal(size=20_000) * 20)
     values[:4] = (0.0, 1.0, -np.inf, np.inf)
-    up, down = rounded_outward(values, up=True), rounded_outward(values, up=False)
+    up, down = rounded_outward(values, PROOF_BOUND_BITS, up=True), rounded_outward(values, PROOF_BOUND_BITS, up=False)
     assert (down <= values).all() and (values <= up).all()
     finite = np.isfinite(values) & (values != 0)
     assert np.max((up[finite] - down[finite]) / np.abs(values[finite])) <= 2.0**-9 * (1 + 1e-12)
     mantissas = np.frexp(up[finite])[0] * 2**10
     assert np.array_equal(mantissas, np.round(mantissas))  # at most 10 significant bits
-    assert np.array_equal(rounded_outward(up, up=True), up) and np.array_equal(up[:4], values[:4])
+    assert np.array_equal(rounded_outward(up, PROOF_BOUND_BITS, up=True), up) and np.array_equal(up[:4], values[:4])
 
 
 @pytest.mark.slow

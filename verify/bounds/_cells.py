@@ -38,7 +38,7 @@ from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import round_down, round_up
 from verify.arithmetic._partition import bisect, grid_boxes
 from verify._sampling import cells_per_dim
-from verify.certificate._numbers import canonical
+from verify.certificate._numbers import canonical, rounded_outward
 
 DECREASE, FAIL, UNKNOWN, EXCLUDED = 0, 1, 2, 3
 
@@ -423,26 +423,14 @@ STATE_NAMES = {DECREASE: "decrease", FAIL: "fail", UNKNOWN: "unknown", EXCLUDED:
 PROOF_BOUND_BITS = 10
 
 
-def rounded_outward(values: np.ndarray, up: bool, bits: int = PROOF_BOUND_BITS) -> np.ndarray:
-    """``values`` rounded up (or down) to ``bits`` significant bits, exactly: the trailing bits of
-    the float64 encoding are cleared, which truncates toward zero, and where that went the wrong
-    way one unit of the last kept bit is added to the magnitude. Non-finite values pass."""
-    v = np.ascontiguousarray(values, dtype=np.float64)
-    encoded = v.view(np.int64)
-    unit = np.int64(1) << np.int64(52 - (bits - 1))
-    truncated = encoded & ~(unit - np.int64(1))
-    wrong_way = ((v > 0) if up else (v < 0)) & (truncated != encoded)
-    out = np.where(wrong_way, truncated + unit, truncated).view(np.float64)
-    return np.where(np.isfinite(v), out, v)
-
-
 def proof_file(cells: GridCells) -> bytes:
     """Every cell as a row ``[*lo, *hi, state, v_lo, v_hi, vdot_hi]`` of a float64 ``.npy`` file
     (deterministic bytes: no pickle, no timestamp): the proof that an independent checker
     replays without trusting any of its bounds. The corners are exact; the prover's bounds are
     rounded outward to :data:`PROOF_BOUND_BITS` bits (:func:`rounded_outward`)."""
-    bounds = [rounded_outward(cells.v_lo, up=False), rounded_outward(cells.v_hi, up=True),
-              rounded_outward(cells.vdot_hi, up=True)]
+    bounds = [rounded_outward(cells.v_lo, PROOF_BOUND_BITS, up=False),
+              rounded_outward(cells.v_hi, PROOF_BOUND_BITS, up=True),
+              rounded_outward(cells.vdot_hi, PROOF_BOUND_BITS, up=True)]
     rows = np.hstack([cells.lo, cells.hi, np.stack([cells.state.astype(np.float64), *bounds], axis=1)])
     buffer = io.BytesIO()
     np.save(buffer, np.ascontiguousarray(rows, dtype="<f8"), allow_pickle=False)

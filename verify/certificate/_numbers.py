@@ -3,7 +3,8 @@ values a certificate records are rounded, in the direction that keeps them true,
 that does not depend on the CPU.
 
 :func:`json_safe` writes them, :func:`number` reads any certificate value back as a float.
-:func:`canonical` rounds a term's value (docs/design.md section 6, "Canonical values"): bounds
+:func:`canonical` rounds a term's value, :func:`rounded_outward` an array of bounds (the grid
+proof file's) to a number of bits (docs/design.md section 6, "Canonical values"): bounds
 computed on another CPU or with another BLAS, SIMD kernel or torch differ in their last bits
 (``tanh``, ``exp`` and dot products round differently), and :data:`SIGNIFICANT_DIGITS`
 significant digits hide such differences (relative 1e-16 to 1e-11) except at the rare value
@@ -14,6 +15,8 @@ from __future__ import annotations
 import decimal
 import math
 from typing import Any, Mapping
+
+import numpy as np
 
 _NON_FINITE = ("inf", "-inf", "nan")
 
@@ -57,6 +60,19 @@ def canonical(value: float, kind: str) -> float:
     nearest, to :data:`SIGNIFICANT_DIGITS` significant digits (:data:`ROUNDING`)."""
     direction = ROUNDING.get(kind)
     return value if direction is None else round_significant(value, SIGNIFICANT_DIGITS, direction)
+
+
+def rounded_outward(values: np.ndarray, bits: int, up: bool) -> np.ndarray:
+    """``values`` rounded up (or down) to ``bits`` significant bits, exactly: the trailing bits of
+    the float64 encoding are cleared, which truncates toward zero, and where that went the wrong
+    way one unit of the last kept bit is added to the magnitude. Non-finite values pass."""
+    v = np.ascontiguousarray(values, dtype=np.float64)
+    encoded = v.view(np.int64)
+    unit = np.int64(1) << np.int64(52 - (bits - 1))
+    truncated = encoded & ~(unit - np.int64(1))
+    wrong_way = ((v > 0) if up else (v < 0)) & (truncated != encoded)
+    out = np.where(wrong_way, truncated + unit, truncated).view(np.float64)
+    return np.where(np.isfinite(v), out, v)
 
 
 def json_safe(value: Any) -> Any:
