@@ -174,6 +174,6 @@ def replay(certificate_path: str | Path, model_path: str | Path, system, progres
                                    f"halvings spent), the first around {centre.tolist()}")
             return result
         lo, hi = _split(lo, hi)
-    result.claim = (f"every true trajectory starting in {{V <= {level:.6g}}} (the component of the origin) stays "
-                    f"in it and reaches the ball ||x|| <= {radius:.6g}")
+    result.claim = (f"every true trajectory starting in {{V <= {level!r}}} (the component of the origin) stays "
+                    f"in it and reaches the ball ||x|| <= {radius!r}")
     return result

@@ -7,7 +7,8 @@ screenshot is not blank (many colours, the verdict banner's colour among them), 
 in the rendered DOM, the page requested nothing but ``file://`` URLs, and nothing was logged as
 an error. A control page proves the harness sees a request to another host and a console error.
 
-Skipped, with the reason, where Chromium is not installed (Debian: ``apt-get install chromium``).
+Skipped, with the reason, where Chromium is not installed (Debian: ``apt-get install chromium``),
+except in CI (``CI=true``, which .ci/run's runner sets), where a missing Chromium fails the test.
 """
 from __future__ import annotations
 
@@ -26,8 +27,14 @@ from pathlib import Path
 import pytest
 
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (/usr/bin/chromium missing; "
-                                                         "Debian: apt-get install chromium)")
+IN_CI = os.environ.get("CI", "").lower() == "true"
+pytestmark = pytest.mark.skipif(CHROMIUM is None and not IN_CI, reason="Chromium is not installed (/usr/bin/chromium "
+                                                                       "missing; Debian: apt-get install chromium)")
+
+
+def test_chromium_is_installed_where_ci_runs():
+    """In CI the browser test is required: .ci/run installs Chromium, and its absence fails here."""
+    assert CHROMIUM is not None, "Chromium is not installed: .ci/run must install it (apt-get install chromium)"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--disable-extensions", "--disable-default-apps", "--mute-audio", "--hide-scrollbars",
@@ -254,7 +261,7 @@ def test_harness_sees_requests_and_errors(browser, site):
 def test_report_renders_offline(browser, site, tmp_path):
     page = browser.open((site / "vanderpol" / "report.html").as_uri())
     assert "Verdict: FAIL" in page["text"] and "What is proven" in page["text"]
-    assert "What is not proven" in page["text"] and "fails by a factor of" in page["text"]
+    assert "What is not proven" in page["text"] and "times the computed RHS" in page["text"]
     assert_clean(page)
     assert_not_blank(page, (255, 235, 233), tmp_path / "report.png")  # the fail banner's background
 

@@ -8,6 +8,7 @@ sampling and simulation cannot prove that, but they must never contradict it.
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -87,15 +88,44 @@ def test_region_claims_survive_dense_sampling_and_simulation(name):
     assert tested or certificate.verdict != "pass"
 
 
+#: What another x86-64 CPU changes: numpy's SIMD kernels (tanh, exp, sin, ...), OpenBLAS's dot
+#: product kernels, torch's vectorised kernels and MKL's instruction set.
+OTHER_CPU = {"NPY_DISABLE_CPU_FEATURES": "X86_V3", "OPENBLAS_CORETYPE": "Sandybridge",
+             "ATEN_CPU_CAPABILITY": "default", "MKL_ENABLE_INSTRUCTIONS": "SSE4_2"}
+
+
+def _gate() -> dict[str, list[str]]:
+    """reports/gate.txt: the checks each gated bundled model must pass."""
+    gate = {}
+    for line in (REPORTS / "gate.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            model, _, *checks = line.split()
+            gate[Path(model).parent.name] = checks
+    return gate
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SYSTEMS)
-def test_bundled_certificate_is_reproduced_by_coils_verify(name, tmp_path):
-    """A fresh coils-verify of the bundled model gives its certificate.json, timings aside."""
+def test_bundled_certificate_is_reproduced_by_coils_verify_with_another_cpus_kernels(name, tmp_path):
+    """The one recomputation of each bundled certificate in CI: a fresh coils-verify of the
+    bundled model under :data:`OTHER_CPU` gives its certificate.json (timings aside) and its proof
+    files byte for byte, and its exit code is 0 with the checks of reports/gate.txt passed where
+    the model is gated. (Without canonical values every bound of Van der Pol's differed in its
+    last digits under these kernels, and the proof's hash too.)"""
     out = tmp_path / "certificate.json"
+    environment = {**os.environ, **OTHER_CPU}
     code = subprocess.run([sys.executable, "-m", "verify.commands._verify", f"reports/{name}/model.pt", "--system",
-                           name, "--json", str(out), "--quiet"], cwd=ROOT, timeout=1800).returncode
-    assert code in (0, 1, 3)
+                           name, "--json", str(out), "--quiet"], cwd=ROOT, env=environment, timeout=1800).returncode
     again, shipped = json.loads(out.read_text()), json.loads((REPORTS / name / "certificate.json").read_text())
     for document in (again, shipped):
         document.pop("timings")
     assert again == shipped
+    proofs = sorted(p.name for p in tmp_path.glob("certificate.*.proof.*"))
+    assert proofs == sorted(p.name for p in (REPORTS / name).glob("certificate.*.proof.*"))
+    for proof in proofs:
+        assert (tmp_path / proof).read_bytes() == (REPORTS / name / proof).read_bytes(), proof
+    gated = _gate().get(name)
+    if gated is not None:
+        assert code == 0 and all(again["checks"][check]["status"] == "pass" for check in gated)
+    else:
+        assert code in (1, 3)

@@ -1,20 +1,13 @@
 """Canonical values: every bound and estimate a certificate records is rounded, in the direction
 that keeps it true, so that last-bit differences between CPUs and libraries do not show.
 
-The slow tests run coils-verify on the bundled models with numpy's SIMD dispatch, OpenBLAS's
-kernel and torch's CPU capability switched to older ones, as another CPU would have them, and
-require the bundled certificates, byte for byte (timings aside), and their proof files.
+tests/test_bundled.py runs coils-verify on the bundled models with other CPU kernels and requires
+the bundled certificates and proof files byte for byte.
 """
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
-import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -23,12 +16,7 @@ from verify.certificate import Term
 from verify.certificate._numbers import (SIGNIFICANT_DIGITS, canonical, round_significant, round_to_multiple,
                                          rounded_outward)
 
-ROOT = Path(__file__).resolve().parents[2]
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
-#: What another x86-64 CPU changes: numpy's SIMD kernels (tanh, exp, sin, ...), OpenBLAS's dot
-#: product kernels, torch's vectorised kernels and MKL's instruction set.
-OTHER_CPU = {"NPY_DISABLE_CPU_FEATURES": "X86_V3", "OPENBLAS_CORETYPE": "Sandybridge",
-             "ATEN_CPU_CAPABILITY": "default", "MKL_ENABLE_INSTRUCTIONS": "SSE4_2"}
 
 
 def _digits(value: float) -> int:
@@ -88,23 +76,3 @@ def test_proof_bounds_rounded_outward_keep_ten_bits():
     mantissas = np.frexp(up[finite])[0] * 2**10
     assert np.array_equal(mantissas, np.round(mantissas))  # at most 10 significant bits
     assert np.array_equal(rounded_outward(up, PROOF_BOUND_BITS, up=True), up) and np.array_equal(up[:4], values[:4])
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ["vanderpol", "pendulum", "bicycle", "unicycle"])
-def test_bundled_certificate_is_reproduced_with_another_cpus_kernels(name, tmp_path):
-    """A bundled certificate (every check: Lipschitz SDPs, data terms, the grid proof, stability)
-    from coils-verify under :data:`OTHER_CPU`; without canonical values every bound of Van der
-    Pol's differed in its last digits, and the proof's hash too. (The cart-pole's takes half an
-    hour; its canonical values are those of the others.)"""
-    out = tmp_path / "certificate.json"
-    environment = {**os.environ, **OTHER_CPU}
-    code = subprocess.run([sys.executable, "-m", "verify.commands._verify", f"reports/{name}/model.pt", "--system",
-                           name, "--json", str(out), "--quiet"], cwd=ROOT, env=environment, timeout=1800).returncode
-    assert code in (0, 1, 3)
-    again, shipped = json.loads(out.read_text()), json.loads((ROOT / "reports" / name / "certificate.json").read_text())
-    for document in (again, shipped):
-        document.pop("timings")
-    assert again == shipped
-    proof = "certificate.grid.proof.npy"
-    assert (tmp_path / proof).read_bytes() == (ROOT / "reports" / name / proof).read_bytes()

@@ -221,5 +221,5 @@ def test_the_local_data_figure_shows_the_grid_checks_set_beside_the_datas(decay,
     inputs = FigureInputs(certificate, model, system, 41, 5, 1.0, 1, 1.0)
     legend = lambda check: [t.get_text() for t in region_portrait(inputs, check, check).legends[0].get_texts()]
     grid_level = certificate.value("grid", "level")
-    assert grid_level is not None and f"set certified by grid (V <= {grid_level:.4g})" in legend("local_data")
+    assert grid_level is not None and f"set certified by grid (V <= {grid_level!r})" in legend("local_data")
     assert not any("set certified by" in text for text in legend("grid"))

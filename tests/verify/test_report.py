@@ -137,7 +137,7 @@ def test_verdict_banner_and_every_term(certificate, page):
     for name, check in certificate["checks"].items():
         for term_name, term in check["terms"].items():
             assert f"<code>{term_name}</code>" in page, term_name
-            assert report.show(term["value"]) in text, (term_name, term["value"])
+            assert report.said(term["value"], term["kind"]) in text, (term_name, term["value"])
             assert report.KIND_LABELS[term["kind"]] in text
             assert term["method"] in text
     for shown in ("∞", "−∞", "NaN", "n/a", "4.548", "0.2688", "1.545e+08"):
@@ -150,8 +150,10 @@ def test_plain_words_proven_and_not_proven(page):
     not_proven = text.split("What is not proven")[1].split("Checks")[0]
     assert "Every true trajectory starting in {V <= 0.2}" in proven
     assert "by construction the learned closed loop" in proven and "outside N_r" in proven
-    assert "not established at r = 0.13: with the computed bounds it fails by a factor of 1.545e+08" in not_proven
-    assert "e = 1.942 (an upper bound) alone is 2430 times the right-hand side" in not_proven
+    # LHS and the ratio rounded up, RHS rounded down (the float 0.0007993 lies below the decimal 0.0007993)
+    assert ("not established at r = 0.13: the computed LHS = 123500 is 1.545e+08 times the computed RHS = 0.0007992"
+            in not_proven)
+    assert "e = 1.942 (an upper bound) alone is about 2430 times the right-hand side" in not_proven
     assert "r_star: none" in not_proven
     assert "Assumed:" in not_proven and "L_assumed" in not_proven
     assert "Theorem 2" not in proven
@@ -415,7 +417,8 @@ def test_index_lists_every_system(certificate):
     assert report.INDEX_MARK in page
     assert 'href="vanderpol/report.html"' in page and 'href="pendulum/report.html"' in page
     assert 'href="vanderpol/certificate.json"' in page
-    assert "4.548" in text and "1.942" in text and "0.2688" in text and "25.0%" in text
+    # the float 4.548 lies above the decimal 4.548: its upper bound is printed 4.549
+    assert "4.549" in text and "1.942" in text and "0.2688" in text and "25.0%" in text
     assert text.count("FAIL") >= 2
     assert "http://" not in page and "https://" not in page
 

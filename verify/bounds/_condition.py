@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from verify.arithmetic._interval import round_down, round_up
+from verify.certificate._numbers import said
 from verify.certificate._result import Term
 
 SOUND_KINDS = ("upper_bound", "exact")
@@ -59,7 +60,7 @@ def condition(L_f: Term, L_f_star: Term, delta: Term, e: Term, M_r: Term,
     under = " (a bound if the stated assumptions hold)" if assumed else ""
     return ConditionResult(
         Term(lhs, kind_l, "(L_f + L_f*) delta + e, rounded up" + under),
-        Term(rhs, kind_r, f"alpha eps_pd r^2 / M_r at r = {r:.4g}, rounded down"),
+        Term(rhs, kind_r, f"alpha eps_pd r^2 / M_r at r = {said(r, 'exact')}, rounded down"),
         holds=lhs < rhs, sound=sound, assumed=assumed)
 
 

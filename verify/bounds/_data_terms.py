@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Interval, round_up
+from verify.certificate._numbers import said
 from verify.certificate._result import Term
 from verify import _sampling
 
@@ -90,7 +91,7 @@ def data_density(x_lb, x_ub, u_lim, data_x: np.ndarray, data_u: np.ndarray,
     worst = int(np.argmax(upper_at_centre))
     value = float(np.nextafter(upper_at_centre[worst] + inflation, np.inf))
     method = (f"KD-tree distance from (c, u*(c)) at {cells_per_dim}^{len(x_lb)} cell centres to the data in "
-              f"X x U, plus half-diagonal {half_diagonal:.3g} x sqrt(1 + L_u^2), L_u = {u_lipschitz:.4g}")
+              f"X x U, plus half-diagonal {said(half_diagonal, 'exact')} x sqrt(1 + L_u^2), L_u = {said(u_lipschitz, 'upper_bound')}")
     return DensityResult(
         delta=Term(value, "upper_bound", method),
         grid_max=Term(float(distance.max()), "estimate", "largest distance at the grid centres (a lower estimate of delta)"),

@@ -16,6 +16,7 @@ from coils.systems import System
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._partition import Partition, meets_outside_ball, refine_max
+from verify.certificate._numbers import said
 from verify.certificate._result import Term
 
 
@@ -86,6 +87,6 @@ def gradient_floor(spec: ModelSpec, system: System, r: float, settings, deadline
         worst = (boxes.lo[k].tolist(), boxes.hi[k].tolist())
     return FloorResult(status,
                        Term(lower, "lower_bound", f"interval enclosures of gradV on {int(region.sum())} boxes "
-                                                  f"meeting X minus N_r, r = {r:.4g}"),
+                                                  f"meeting X minus N_r, r = {said(r, 'exact')}"),
                        Term(sampled, "estimate", "smallest ||gradV|| sampled at box centres outside N_r"),
                        needed, worst)

@@ -23,6 +23,7 @@ from verify.arithmetic._extract import ModelSpec
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
 from verify.bounds._projected import correction_jacobian, projected_jacobian_bound, projected_jacobian_norm
 from verify.arithmetic._partition import Partition, meets_outside_ball, refine_max
+from verify.certificate._numbers import said
 from verify.certificate._result import Term
 
 JacobianFn = Callable[[object, object], object]
@@ -141,7 +142,7 @@ def projected_model_lipschitz(spec: ModelSpec, system: System, inner_radius: flo
                            rel_tol=settings.lipschitz_rel_tol, max_boxes=settings.fstar_max_boxes, deadline=deadline,
                            progress=progress)
     mask = relevant(partition.lo, partition.hi)
-    result = _result(partition, mask, f"f* over {{||x|| >= {inner_radius:.4g}}} x U", _FSTAR_METHOD)
+    result = _result(partition, mask, f"f* over {{||x|| >= {said(inner_radius, 'exact')}}} x U", _FSTAR_METHOD)
     if partition.converged or not mask.any():
         return result
     return LipschitzResult(Term(result.bound.value, result.bound.kind,
@@ -156,9 +157,9 @@ def _worst_box(spec: ModelSpec, partition: Partition, mask: np.ndarray) -> str:
     w = correction_jacobian(spec, partition.lo[k:k + 1, :n], partition.hi[k:k + 1, :n])[1]
     state = ("inactive (f* = f_hat)" if w.hi[0] < 0 else "active" if w.lo[0] > 0 else
              "undecided (the enclosure of gradV^T f_hat + alpha V contains 0: both sides' Jacobians are hulled)")
-    centre = ", ".join(f"{v:.4g}" for v in 0.5 * (partition.lo[k, :n] + partition.hi[k, :n]))
-    width = ", ".join(f"{v:.2g}" for v in partition.hi[k, :n] - partition.lo[k, :n])
-    return (f"the largest box bound is on x in a box centred at ({centre}) of sides ({width}), where the "
+    centre = ", ".join(said(v, "estimate") for v in 0.5 * (partition.lo[k, :n] + partition.hi[k, :n]))
+    width = ", ".join(said(v, "estimate") for v in partition.hi[k, :n] - partition.lo[k, :n])
+    return (f"the largest box bound is on x in a box centred at about ({centre}) of sides about ({width}), where the "
             f"projection is {state}")
 
 

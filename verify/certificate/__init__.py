@@ -19,7 +19,7 @@ from verify.certificate._numbers import (
     full as full,
     json_safe as json_safe,
     number as number,
-    percent as percent,
+    said as said,
     sentence as sentence,
     show as show,
 )

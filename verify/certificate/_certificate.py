@@ -26,7 +26,7 @@ from coils.errors import InputError
 from coils.files import guard_output, write_atomic, write_text_atomic
 from coils.systems import System
 from verify.certificate._claim import ClaimLevel, StabilityClaim, stability_claim
-from verify.certificate._numbers import json_safe, number
+from verify.certificate._numbers import json_safe, number, said
 from verify.certificate._result import Check, ExitCode, Term, Verdict, combine_status
 
 SCHEMA_VERSION = 4
@@ -160,8 +160,8 @@ class Certificate:
                            f", below the required {ClaimLevel(require_claim).headline}")
         lower = claim.area_fraction_lower or 0.0
         if min_area is not None and not lower >= min_area:
-            reasons.append(f"the certified share of X is at least {100 * lower:.1f}% (lower bound), below the required "
-                           f"{100 * min_area:.1f}%")
+            reasons.append(f"the certified share of X is at least {said(lower, 'lower_bound', percent=True)} "
+                           f"(lower bound), below the required {said(min_area, 'exact', percent=True)}")
         return reasons
 
     def exit_code(self, accept_assumptions: bool = False, min_area: float | None = None,

@@ -22,7 +22,7 @@ import enum
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from verify.certificate._numbers import json_safe, percent
+from verify.certificate._numbers import json_safe, said
 from verify.certificate._result import Check, Verdict
 
 
@@ -82,8 +82,9 @@ class StabilityClaim:
         if self.level == ClaimLevel.NONE:
             return f"NOT CERTIFIED: {self.limit}"
         assumed = " (under stated assumptions)" if self.under_assumptions else ""
-        return (f"{self.level.headline.upper()}{assumed} on {percent(self.area_fraction)} of X "
-                f"(at least {percent(self.area_fraction_lower)}), by {' + '.join(self.checks)}: {self.statement}")
+        return (f"{self.level.headline.upper()}{assumed} on {said(self.area_fraction, 'estimate', percent=True)} of X "
+                f"(at least {said(self.area_fraction_lower, 'lower_bound', percent=True)}), "
+                f"by {' + '.join(self.checks)}: {self.statement}")
 
 
 def _value(check: Check, name: str) -> float | None:
@@ -128,9 +129,9 @@ def _claim_from(best, checks: Mapping[str, Check], registry) -> StabilityClaim:
             limit = f"the {upgrade.name} check proves convergence from another ball than the {best.name} check's"
         else:
             norm = _value(found, "equilibrium_norm")
-            statement = (f"every true trajectory starting in {{V <= {_value(region, best.region.level_term):.4g}}} "
+            statement = (f"every true trajectory starting in {{V <= {said(_value(region, best.region.level_term), 'exact')}}} "
                          f"(component of the origin) stays in it and converges exponentially to the true closed "
-                         f"loop's equilibrium x_e (||x_e|| <= {norm:.3g}), which is unique nearby and locally "
+                         f"loop's equilibrium x_e (||x_e|| <= {said(norm, 'upper_bound')}), which is unique nearby and locally "
                          "exponentially stable: this set lies in its region of attraction")
             return StabilityClaim(ClaimLevel.ASYMPTOTIC, statement, (best.name, upgrade.name), area, lower, None,
                                   assumed or found.status == Verdict.PASS_UNDER_ASSUMPTIONS, "")

@@ -98,8 +98,50 @@ def number(value: Any) -> float | None:
     return None
 
 
+#: How a number of each kind is printed in a sentence (:func:`said`): on its proven side.
+_SAID_ROUNDING = {"upper_bound": decimal.ROUND_CEILING, "lower_bound": decimal.ROUND_FLOOR,
+                  "estimate": decimal.ROUND_HALF_EVEN}
+
+
+def said(value: Any, kind: str, digits: int = 4, percent: bool = False) -> str:
+    """A number as a sentence of a certificate, a report or the index prints it, on its proven
+    side (docs/design.md section 6, "Numbers in sentences"): an upper bound rounded up, a lower
+    bound rounded down, to ``digits`` significant digits; an estimate to the nearest; an exact
+    value or a stated assumption exactly (the shortest decimal that reads back as the same float).
+
+    The rounding is done on the float's exact binary value (``decimal``), so a printed upper
+    bound is never below ``value`` and a printed lower bound never above it. ``percent`` prints
+    ``100 value`` followed by "%", rounded the same way (one decimal for bounds and estimates).
+    Values that are not finite numbers are shown as by :func:`show`.
+    """
+    parsed = number(value)
+    if parsed is None or not math.isfinite(parsed):
+        return show(value)
+    exact = decimal.Decimal(parsed) * (100 if percent else 1)
+    mode = _SAID_ROUNDING.get(kind)
+    if mode is None:  # exact or assumption: the shortest decimal that is this float
+        text = _plain(decimal.Decimal(repr(parsed)) * (100 if percent else 1))
+    elif percent:  # one decimal, kept: "20.0%"
+        text = format(exact.quantize(decimal.Decimal("0.1"), rounding=mode), "f")
+    else:
+        text = _plain(decimal.Context(prec=digits, rounding=mode).plus(exact))
+    return text + ("%" if percent else "")
+
+
+def _plain(value: decimal.Decimal) -> str:
+    """``value`` without trailing zeros: positional between 1e-4 and 1e6, else scientific."""
+    if value == 0:
+        return "0"
+    value = value.normalize()
+    if decimal.Decimal("1e-4") <= abs(value) < decimal.Decimal("1e6"):
+        return format(value, "f")
+    mantissa, exponent = format(value, "e").split("e")
+    return f"{mantissa}e{int(exponent):+03d}"
+
+
 def show(value: Any, digits: int = 4) -> str:
-    """A value for the eye: 4 significant digits, "n/a" for null, ∞ for "inf"."""
+    """A value for the eye that is not a bound (a setting, a count, a size): 4 significant
+    digits, "n/a" for null, ∞ for "inf". Bounds and estimates are printed by :func:`said`."""
     if value is None:
         return "n/a"
     if isinstance(value, bool):
@@ -121,14 +163,6 @@ def show(value: Any, digits: int = 4) -> str:
 def full(value: Any) -> str:
     """The exact value (shown as a tooltip): repr of a float, else as :func:`show`."""
     return repr(float(value)) if isinstance(value, float) else show(value, 17)
-
-
-def percent(value: Any) -> str:
-    """A share as a percentage with one decimal (as :func:`show` where it is not a finite number)."""
-    parsed = number(value)
-    if parsed is None or not math.isfinite(parsed):
-        return show(value)
-    return f"{100 * parsed:.1f}%"
 
 
 def sentence(text: str) -> str:

@@ -18,6 +18,7 @@ from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
 from verify._cell_pool import cell_pool
 from verify.bounds._cells import LISTED_CELLS, PROOF_COLUMNS, STATE_NAMES, proof_file, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
+from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
 from verify.checks._regions import PORTRAIT_SLICE_NOTE, ball_outside_x, excluded_term, portrait, region_claims
@@ -231,7 +232,7 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                                               "area of cells with V <= c throughout, over the area of X"),
         "simulated_basin_fraction": Term(basin_fraction, "estimate",
                                          f"share of {basin_starts} from which the true closed loop "
-                                         f"ends within {BASIN_RADIUS_FRACTION:g} x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s "
+                                         f"ends within {BASIN_RADIUS_FRACTION:g} x half-width of X ({said(basin_radius, 'exact')}) after {BASIN_SECONDS:g} s "
                                          f"(RK4, step {BASIN_STEP:g} s)"
                                          + not_simulated),
         "certified_over_basin": Term(area_fraction / basin_fraction if basin_fraction else None, "estimate",
@@ -243,13 +244,14 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                                                    f"certified initial states not within the basin radius after {BASIN_SECONDS:g} s "
                                                    "(slow, not a contradiction)" + not_simulated),
     }
-    claim = (f"every true trajectory starting in {{V <= {region.level:.4g}}} (component of the origin, "
-             f"{100 * area_fraction:.1f}% of X) stays in it and reaches the ball ||x|| <= {excluded:.3g}")
+    claim = (f"every true trajectory starting in {{V <= {said(region.level, 'exact')}}} (component of the origin, "
+             f"about {said(terms['certified_area_fraction'].value, 'estimate', percent=True)} of X) stays in it and "
+             f"reaches the ball ||x|| <= {said(excluded, 'exact')}")
     if diverged:  # None (not simulated) or 0: no contradiction seen
         status, summary = "fail", (f"BUG: {diverged} simulated trajectories from inside the certified region leave it; "
                                    "the certificate contradicts the simulation and must not be trusted")
     elif certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
-        status, summary = "inconclusive", (f"{_spent(cells)} before the sampled level {target:.4g} was reached; "
+        status, summary = "inconclusive", (f"{_spent(cells)} before the sampled level {said(target, 'estimate')} (an estimate) was reached; "
                                            f"proven so far: {claim}")
     elif certified:
         status, summary = "pass", claim
@@ -257,7 +259,8 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
         status, summary = "inconclusive", f"{_spent(cells)} before a region could be certified"
     else:
         status, summary = "fail", (f"no sublevel set certified: the decrease of V is refuted or unproven at level "
-                                   f"{region.level:.4g} <= {region.inner_level:.4g} (V on the excluded ball)")
+                                   f"{said(region.level, 'exact')} <= {said(region.inner_level, 'exact')} "
+                                   "(an upper bound of V on the excluded ball)")
     details = {
         "cells": counts, "cells_evaluated": cells.cells_evaluated, "time_budget_spent": cells.out_of_time,
         "cell_budget_spent": cells.cell_budget_spent,

@@ -34,6 +34,7 @@ from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, LISTED_CELLS, UNKNOW
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.bounds._lipschitz import true_system_lipschitz
 from verify.bounds._data_terms import label_check
+from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
 from verify.checks._regions import PORTRAIT_SLICE_NOTE, ball_outside_x, portrait, region_claims
@@ -127,9 +128,9 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         "label_mismatch": labels.term,
         "samples_used": Term(int(inside.sum()), "exact", "samples inside X x U"),
     }
-    share = 100 * float(area[decrease].sum()) / x_area
-    claim = (f"from {enclose.basis}: every true trajectory starting in {{V <= {region.level:.4g}}} "
-             f"stays in it and reaches ||x|| <= {radius:.3g}; decrease proven on {share:.1f}% of X")
+    share = said(terms["decrease_area_fraction"].value, "lower_bound", percent=True)
+    claim = (f"from {enclose.basis}: every true trajectory starting in {{V <= {said(region.level, 'exact')}}} "
+             f"stays in it and reaches ||x|| <= {said(radius, 'exact')}; decrease proven on at least {share} of X")
     if certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
         status, summary = "inconclusive", f"cell budget spent before every cell was decided; proven so far: {claim}"
     elif certified:
@@ -140,11 +141,11 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         status = "inconclusive"
         spent = "; the cell budget was spent" if cells.budget_spent else ""
         summary = (f"not certified from these data: no sublevel set of V around the origin for any excluded "
-                   f"radius up to {radius:.3g} (decrease proven on {share:.1f}% of X); samples on the closed "
+                   f"radius up to {said(radius, 'exact')} (decrease proven on at least {share} of X); samples on the closed "
                    f"loop (x, u*(x)) in the {int(need_data.sum())} cells the data cannot prove would raise "
                    f"the level{spent}")
     if not labels.consistent:
-        status, summary = "fail", (f"the data labels differ from the formula of f by up to {labels.mismatch:.4g}, "
+        status, summary = "fail", (f"the data labels differ from the formula of f by up to {said(labels.term.value, labels.term.kind)}, "
                                    "beyond rounding: they are not samples of this system")
     details = {
         "cells": {"decrease": int(decrease.sum()), "unknown": int((cells.state == UNKNOWN).sum()),

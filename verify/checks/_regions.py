@@ -5,7 +5,7 @@ import time
 from typing import Callable
 
 from verify.bounds._cells import ball_inside_box
-from verify.certificate._numbers import sentence
+from verify.certificate._numbers import said, sentence
 from verify.certificate._result import Check, Term, Verdict
 from verify.checks._registry import Claims
 
@@ -42,7 +42,7 @@ def ball_outside_x(check: str, system, settings, start: float) -> Check | None:
     if ball_inside_box(system.x_lb, system.x_ub, excluded_radius):
         return None
     return Check(check, "fail", {"excluded_radius": excluded_term(settings, excluded_radius)},
-                 f"not applicable: the excluded ball ||x|| <= {excluded_radius:.3g} is not strictly inside X "
+                 f"not applicable: the excluded ball ||x|| <= {said(excluded_radius, 'exact')} is not strictly inside X "
                  f"(lower {list(system.x_lb)}, upper {list(system.x_ub)}), so no sublevel set around the origin "
                  "can be certified", {}, time.perf_counter() - start)
 

@@ -32,7 +32,7 @@ from verify.bounds._cells import shell_cells
 from verify.bounds._equilibrium import (CONTRACTION_STEP, COVER_SPLITS, KRAWCZYK_RADIUS, PROPOSAL_DIGITS,
                                         RATE_FRACTION, jacobian_at, krawczyk, newton_point, quantized,
                                         stable_ellipsoid)
-from verify.certificate._numbers import round_to_multiple
+from verify.certificate._numbers import round_to_multiple, said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, IndexColumn, register
 from verify.checks._regions import ball_outside_x, excluded_term
@@ -117,7 +117,7 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                "equilibrium_estimate": guess.tolist()}
     if not box.proven:
         return _fail("fail", f"no equilibrium proven: the Krawczyk operator does not map the box around Newton's "
-                     f"point {np.round(guess, 6).tolist()} into itself (contraction {box.contraction:.3g}, must be < 1)",
+                     f"point {np.round(guess, 6).tolist()} into itself (contraction {said(terms['krawczyk_contraction'].value, 'upper_bound')}, must be < 1)",
                      terms, details, start)
     terms["equilibrium_norm"] = Term(box.norm_upper, "upper_bound", "largest ||x|| over the Krawczyk box")
     terms["equilibrium_box_width"] = Term(box.width, "exact",
@@ -133,7 +133,7 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
     if ellipsoid is None:
         return _fail("fail", "x_e is not proven exponentially stable: no positive definite P gives an ellipsoid "
                      "around it on which (x - x_e)^T P (x - x_e) is proven to decrease (largest real part of the "
-                     f"Jacobian's eigenvalues {terms['spectral_abscissa'].value:.3g})", terms, details, start)
+                     f"Jacobian's eigenvalues {said(terms['spectral_abscissa'].value, 'estimate')}, an estimate)", terms, details, start)
     details["lyapunov_matrix"] = ellipsoid.lyapunov.p.tolist()
     method = (f"{ellipsoid.method}; P A + A^T P + 2 beta P proven negative definite (Rump) for every A in the "
               f"Jacobian enclosures of a {COVER_SPLITS}^n cover of E's bounding box")
@@ -146,25 +146,24 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                                           "sqrt(rho / lambda_max(P)) - ||x_e||, lambda_max(P) bounded by a "
                                           "definiteness proof")
     details["ellipsoid_extent"] = ellipsoid.extent.tolist()
-    stated = (f"the true closed loop has exactly one equilibrium x_e with ||x_e|| <= {box.norm_upper:.3g} in a box "
-              f"of side {box.width:.2g}, and it is locally exponentially stable: the ellipsoid E = "
-              f"{{(x - x_e)^T P (x - x_e) <= {ellipsoid.rho:.4g}}} (|x_i - x_e,i| <= {np.max(ellipsoid.extent):.3g}) "
-              f"is invariant and W(x(t)) <= e^(-{2 * ellipsoid.beta:.3g} t) W(x(0)) on it")
+    stated = _stated(terms)
     if ellipsoid.ball_radius >= excluded:
         terms["driven_radius"] = Term(excluded, "exact", "the excluded ball lies inside E")
-        details["claim"] = f"{stated}; E contains the excluded ball ||x|| <= {excluded:.3g}"
+        details["claim"] = f"{stated}; E contains the excluded ball ||x|| <= {said(excluded, 'exact')}"
         return Check(NAME, "pass", terms, details["claim"], details, time.perf_counter() - start)
 
     stage("stability: shell")
     inner = ellipsoid.ball_radius
     shell = shell_cells(spec, system, inner, excluded, deadline=deadline)
     details["shell_cells"] = {**shell.state_counts, "evaluated": shell.cells_evaluated}
-    shortfall = (f"the largest ball proven inside E has radius {inner:.3g} < {excluded:.3g} (the excluded ball)")
+    inner_said = said(terms["ellipsoid_ball_radius"].value, "lower_bound")
+    shortfall = (f"the largest ball proven inside E has radius {inner_said} < {said(excluded, 'exact')} "
+                 "(the excluded ball)")
     if shell.proven:
         terms["driven_radius"] = Term(inner, "exact", "the ball inside E; Vdot < 0 proven on the shell up to the "
                                       "excluded ball (interval jets of the true closed loop on cells)")
-        details["claim"] = (f"{stated}; it contains the ball ||x|| <= {inner:.3g}, and the true Vdot < 0 on the shell "
-                            f"{inner:.3g} <= ||x|| <= {excluded:.3g}")
+        details["claim"] = (f"{stated}; it contains the ball ||x|| <= {said(inner, 'exact')}, and the true Vdot < 0 "
+                            f"on the shell {said(inner, 'exact')} <= ||x|| <= {said(excluded, 'exact')}")
         return Check(NAME, "pass", terms, details["claim"], details, time.perf_counter() - start)
     if shell.state_counts["fail"]:
         return _fail("fail", f"{stated}; but {shortfall}, and the decrease of V is refuted on "
@@ -174,6 +173,19 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
     return _fail("inconclusive" if shell.out_of_time or shell.cell_budget_spent else "fail",
                  f"{stated}; but {shortfall}, and the decrease of V on the shell between them is not proven: {why}",
                  terms, details, start)
+
+
+def _stated(terms: dict[str, Term]) -> str:
+    """What the equilibrium and ellipsoid steps prove, every number on its proven side (the box's
+    side and E's level exactly, ||x_e|| and E's extent rounded up, the decay rate rounded down)."""
+    value = {name: term.value for name, term in terms.items()}
+    return (f"the true closed loop has exactly one equilibrium x_e with ||x_e|| <= "
+            f"{said(value['equilibrium_norm'], 'upper_bound')} in a box of side "
+            f"{said(value['equilibrium_box_width'], 'exact')}, and it is locally exponentially stable: the ellipsoid "
+            f"E = {{(x - x_e)^T P (x - x_e) <= {said(value['ellipsoid_level'], 'exact')}}} (|x_i - x_e,i| <= "
+            f"{said(value['ellipsoid_extent'], 'upper_bound')}) is invariant and W(x(t)) <= e^(-k t) W(x(0)) on it "
+            f"with k = {said(2 * value['decay_rate'], 'lower_bound')} (a proven lower bound of the decay rate, "
+            "not the loop's speed)")
 
 
 def _claims(certificate, check: Check) -> Claims:

@@ -14,7 +14,7 @@ from verify.arithmetic._extract import ModelSpec
 from verify.bounds._gradient import gradient_floor, gradient_norm_partition
 from verify.bounds._lipschitz import controller_lipschitz, projected_model_lipschitz, true_system_lipschitz
 from verify.arithmetic._partition import meets_outside_ball
-from verify.certificate._numbers import number, sentence, show
+from verify.certificate._numbers import number, said, sentence, show
 from verify.certificate._result import Check, Term, Verdict
 from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, IndexColumn, register
 from verify.bounds._condition import candidate_radii, condition
@@ -144,29 +144,31 @@ def _status(result, optimistic, floor, budget_spent: bool, r: float, labels) -> 
     or every bound converged; inconclusive when a term is missing or a spent budget leaves the
     question open."""
     if not labels.consistent:
-        return "fail", (f"the data labels differ from the formula of f by up to {labels.mismatch:.4g}, beyond "
+        return "fail", (f"the data labels differ from the formula of f by up to {said(labels.term.value, labels.term.kind)}, beyond "
                         "rounding: they are not samples of this system")
     if result.missing:
         return "inconclusive", f"a term of Theorem 2 is unavailable: {result.lhs.method}"
+    r_said = said(r, "exact")
     if floor.status == "fail":
-        return "fail", (f"Theorem 2 does not apply at r = {r:.4g}: ||gradV||^2 < eps_proj somewhere outside N_r, "
+        return "fail", (f"Theorem 2 does not apply at r = {r_said}: ||gradV||^2 < eps_proj somewhere outside N_r, "
                         "so the projection does not guarantee the decrease there")
-    gap = f"LHS {result.lhs.value:.4g} vs RHS {result.rhs.value:.4g}, ratio {result.ratio:.3g}"
-    proven = (f"the true Vdot < 0 on X outside the ball ||x|| <= {r:.4g}, so every true trajectory that stays "
+    gap = (f"LHS {said(result.lhs.value, result.lhs.kind)} vs RHS {said(result.rhs.value, result.rhs.kind)}, "
+           f"ratio {said(result.ratio, result.lhs.kind)}")
+    proven = (f"the true Vdot < 0 on X outside the ball ||x|| <= {r_said}, so every true trajectory that stays "
               "in X reaches that ball")
     if result.holds and (result.sound or result.assumed) and floor.status == "pass" and (
             labels.assumed or not result.sound):
-        return "pass_under_assumptions", (f"Theorem 2's condition holds at r = {r:.4g} ({gap}) under the stated "
+        return "pass_under_assumptions", (f"Theorem 2's condition holds at r = {r_said} ({gap}) under the stated "
                                           f"assumptions: if they hold, {proven}")
     if result.holds and result.sound and floor.status == "pass":
-        return "pass", f"Theorem 2's condition holds at r = {r:.4g} ({gap}): {proven}"
+        return "pass", f"Theorem 2's condition holds at r = {r_said} ({gap}): {proven}"
     if result.holds:
         why = "estimated terms" if not (result.sound or result.assumed) else "an unproven eps_proj floor precondition"
-        return "inconclusive", f"the condition holds at r = {r:.4g} ({gap}) only with {why} (not a proof)"
+        return "inconclusive", f"the condition holds at r = {r_said} ({gap}) only with {why} (not a proof)"
     if budget_spent and optimistic.holds:
-        return "inconclusive", (f"not established at r = {r:.4g} ({gap}); a bound did not converge within its "
+        return "inconclusive", (f"not established at r = {r_said} ({gap}); a bound did not converge within its "
                                 "budget and tighter bounds could still satisfy the condition")
-    return "fail", f"Theorem 2's condition is not established at r = {r:.4g}: {gap}"
+    return "fail", f"Theorem 2's condition is not established at r = {r_said}: {gap}"
 
 
 def _or(preferred: Term, fallback: Term) -> Term:
@@ -195,8 +197,8 @@ def _claims(certificate, check: Check) -> Claims:
     lines = []
     if ratio is not None and lhs is not None and rhs is not None and math.isfinite(ratio) and ratio >= 1:
         lines.append(f"Theorem 2's condition (L_f + L_f*) δ + e < α eps_pd r² / M_r is not established at "
-                     f"r = {show(r)}: with the computed bounds it fails by a factor of {show(ratio)} "
-                     f"(LHS = {show(lhs)}, RHS = {show(rhs)}). Nothing is proven here about true trajectories "
+                     f"r = {said(r, 'exact')}: the computed LHS = {said(lhs, 'upper_bound')} is "
+                     f"{said(ratio, 'upper_bound')} times the computed RHS = {said(rhs, 'lower_bound')}. Nothing is proven here about true trajectories "
                      "reaching N_r.")
     else:
         lines.append(sentence(check.summary))
@@ -206,28 +208,33 @@ def _claims(certificate, check: Check) -> Claims:
     m_r, m_r_sampled = value("M_r"), value("M_r_sampled")
     best_rhs = rhs * m_r / m_r_sampled if rhs and m_r and m_r_sampled and m_r_sampled > 0 else rhs
     if e is not None and rhs and rhs > 0 and best_rhs and e > best_rhs:
-        lines.append(f"The data error e = {show(e)} (an upper bound) alone is {show(e / rhs)} times the right-hand side, "
-                     f"and still {show(e / best_rhs)} times it with M_r at its sampled value: no tighter bound of "
+        lines.append(f"The data error e = {said(e, 'upper_bound')} (an upper bound) alone is about "
+                     f"{said(e / rhs, 'estimate')} times the right-hand side, and still about "
+                     f"{said(e / best_rhs, 'estimate')} times it with M_r at its sampled value: no tighter bound of "
                      "L_f, L_f*, δ or M_r can close the gap at this r; only a more accurate model can.")
     optimistic = value("lhs_with_sampled_values")
     if optimistic is not None and rhs and rhs > 0 and optimistic > rhs:
         lines.append(f"Even with the sampled (optimistic) values of L_f, L_f* and δ the left-hand side would be "
-                     f"{show(optimistic)}, {show(optimistic / rhs)} times the right-hand side.")
+                     f"{said(optimistic, 'estimate')} (an estimate), about {said(optimistic / rhs, 'estimate')} times "
+                     "the right-hand side.")
     return Claims(not_proven=tuple(lines))
 
 
 def _view(certificate) -> dict:
     """The condition with the certificate's numbers, and the table of every radius tried."""
     config = certificate.model.get("config") or {}
-    values = {name: show(certificate.value(NAME, name))
+    check = certificate.checks[NAME]
+    values = {name: said(check.terms[name].value, check.terms[name].kind) if name in check.terms else "n/a"
               for name in ("L_f", "L_f_star", "delta", "e", "M_r", "lhs", "rhs", "ratio", "r_star", "r")}
     radii = []
-    for row in certificate.checks[NAME].details.get("radii") or []:
+    for row in check.details.get("radii") or []:
         lhs, rhs = number(row.get("lhs")), number(row.get("rhs"))
-        radii.append({"r": show(row.get("r")), "lhs": show(row.get("lhs")), "rhs": show(row.get("rhs")),
-                      "ratio": show(lhs / rhs) if lhs is not None and rhs else "n/a", "holds": bool(row.get("holds")),
-                      "M_r": show(row.get("M_r")), "L_f_star": show(row.get("L_f_star"))})
-    return {"t2": values, "radii": radii, "holds": certificate.checks[NAME].status == Verdict.PASS,
+        radii.append({"r": said(row.get("r"), "exact"), "lhs": said(lhs, "upper_bound"),
+                      "rhs": said(rhs, "lower_bound"),
+                      "ratio": said(lhs / rhs, "upper_bound") if lhs is not None and rhs else "n/a",
+                      "holds": bool(row.get("holds")), "M_r": said(row.get("M_r"), "upper_bound"),
+                      "L_f_star": said(row.get("L_f_star"), "upper_bound")})
+    return {"t2": values, "radii": radii, "holds": check.status == Verdict.PASS,
             "alpha": show(config.get("alpha")), "eps_pd": show(config.get("eps_pd"))}
 
 

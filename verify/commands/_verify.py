@@ -13,7 +13,7 @@ from coils.commandline import OneLineArgumentParser, run_command
 from verify import checks as registry
 from verify._certify import certify_file
 from verify._settings import VerifySettings
-from verify.certificate import Certificate, ClaimLevel, guard_certificate_path
+from verify.certificate import Certificate, ClaimLevel, guard_certificate_path, said
 from verify.report import check_output_path, report_from_model_file
 
 
@@ -93,7 +93,7 @@ def _print_summary(certificate: Certificate, path: Path, gate: list[str]) -> Non
     for found in registry.registered():
         if found.print_terms and found.name in certificate.checks:
             for name, term in certificate.checks[found.name].terms.items():
-                shown = "n/a" if term.value is None else f"{term.value:.6g}"
+                shown = said(term.value, term.kind, digits=6)
                 print(f"    {name:<18} {shown:>14}  {term.kind:<12} {term.method}")
     print(f"certificate: {path}")
 

@@ -37,7 +37,7 @@ from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify import checks as registry
-from verify.certificate import Certificate, number
+from verify.certificate import Certificate, number, said
 from verify.checks._grid import BASIN_GRID, BASIN_SECONDS, simulate_convergence
 from verify.report._slices import Slice, default_slices
 
@@ -229,7 +229,7 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
     handles = [Line2D([], [], color="#8c959f", lw=0.6, label="level lines of V")]
     if _region(ax, plane, level):
         handles.append(Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL,
-                             label=f"certified {{V <= {level:.4g}}}"))
+                             label=f"certified {{V <= {said(level, 'exact')}}}"))
     compare = registry.region_checks() if registry.definition(check).needs_data else ()
     for other in compare:  # beside the data's set, the sets certified from f's formula
         other_level = certificate.value(other.name, other.region.level_term) if other.name != check else None
@@ -237,7 +237,7 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
             ax.contour(plane.xs, plane.ys, plane.component(other_level).astype(float).T, levels=[0.5],
                        colors=["#1f6feb"], linewidths=1.0, zorder=4)
             handles.append(Line2D([], [], color="#1f6feb", lw=1.0,
-                                  label=f"set certified by {other.name} (V <= {other_level:.4g})"))
+                                  label=f"set certified by {other.name} (V <= {said(other_level, 'exact')})"))
     sampled = certificate.value(check, "sampled_level")
     if sampled is not None and sampled > 0:
         mask = plane.component(sampled).astype(float)
@@ -245,7 +245,7 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
             ax.contour(plane.xs, plane.ys, mask.T, levels=[0.5], colors=[PASS], linewidths=0.9,
                        linestyles="dotted", zorder=4)
             handles.append(Line2D([], [], color=PASS, lw=0.9, ls="dotted",
-                                  label=f"sampled level {sampled:.4g} (estimate)"))
+                                  label=f"sampled level {said(sampled, 'estimate')} (estimate)"))
     failing, failing_listed, _ = _cells(certificate, check, "failing_cells", inputs.slice)
     unknown, unknown_listed, unknown_drawn = _cells(certificate, check, "unknown_cells", inputs.slice)
     _rectangles(ax, failing, FAIL, 0.75)
@@ -266,7 +266,7 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
     radius = certificate.value(check, "excluded_radius")
     if radius:
         ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=5))
-        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {radius:.3g}"))
+        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {said(radius, 'exact')}"))
     if basin is not None:
         xs, ys, converged = basin
         if converged.any():
@@ -275,7 +275,7 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
             ax.contour(xs, ys, converged.T.astype(float), levels=[0.5], colors=[BASIN], linewidths=1.2,
                        linestyles="dashed", zorder=4)
         handles.append(Line2D([], [], color=BASIN, lw=1.2, ls="dashed",
-                              label=f"simulated basin, {100 * converged.mean():.1f}% of starts (estimate)"))
+                              label=f"simulated basin, {said(float(converged.mean()), 'estimate', percent=True)} of starts (estimate)"))
     if paths is not None:
         for j in range(paths.shape[1]):
             ax.plot(paths[:, j, 0], paths[:, j, 1], color="black", lw=1.0, zorder=6)
@@ -337,10 +337,10 @@ def stability_figure(inputs: FigureInputs, check: str = "stability") -> Figure |
     ax.fill(boundary[:, 0], boundary[:, 1], color=SET_FILL, alpha=0.35, zorder=1)
     ax.plot(boundary[:, 0], boundary[:, 1], color=PASS, lw=1.2, zorder=3)
     handles = [Patch(facecolor=SET_FILL, alpha=0.35, edgecolor=PASS,
-                     label=f"E = {{(x - x_e)^T P (x - x_e) <= {rho:.4g}}} (certified)")]
+                     label=f"E = {{(x - x_e)^T P (x - x_e) <= {said(rho, 'exact')}}} (certified)")]
     if radius:
         ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=2))
-        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {radius:.3g}"))
+        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {said(radius, 'exact')}"))
     if _simulates(system) and radius:
         angles = np.linspace(0.0, 2 * np.pi, STABILITY_STARTS, endpoint=False)
         starts = cut.embed(radius * np.cos(angles), radius * np.sin(angles))
@@ -378,7 +378,7 @@ def lyapunov_figure(certificate: Certificate, system: System, cut: Slice, plane:
         if level is not None and math.isfinite(level) and plane.component(level).any():
             ax.contour(plane.xs, plane.ys, plane.component(level).T.astype(float), levels=[0.5], colors=[PASS],
                        linewidths=1.6, linestyles=style, zorder=3)
-            handles.append(Line2D([], [], color=PASS, lw=1.6, ls=style, label=f"certified level c = {level:.4g} ({check})"))
+            handles.append(Line2D([], [], color=PASS, lw=1.6, ls=style, label=f"certified level c = {said(level, 'exact')} ({check})"))
     figure.colorbar(filled, ax=ax, label="V(x)", format="%.3g")
     _frame(ax, system, cut, "Learned Lyapunov function V")
     if handles:
@@ -406,9 +406,9 @@ def condition_figure(certificate: Certificate, check: str) -> Figure | None:
     optimistic = certificate.value(check, "lhs_with_sampled_values")
     if checked and optimistic and math.isfinite(optimistic) and optimistic > 0:
         ax.loglog([checked], [optimistic], marker="D", ls="none", color=FAIL, markerfacecolor="white",
-                  label=f"LHS with sampled values at r checked: {optimistic:.3g} (estimate)")
+                  label=f"LHS with sampled values at r checked: {said(optimistic, 'estimate')} (estimate)")
     if checked:
-        ax.axvline(checked, color="#57606a", lw=0.8, ls=":", label=f"r checked = {checked:.3g}")
+        ax.axvline(checked, color="#57606a", lw=0.8, ls=":", label=f"r checked = {said(checked, 'exact')}")
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("radius r of the excluded ball N_r")
     ax.set_ylabel("value")
@@ -486,9 +486,9 @@ def _area_words(certificate: Certificate) -> str:
     parts = []
     for found in registry.region_checks():
         check = found.name
-        value = certificate.value(check, found.region.area_term)
-        if value is not None:
-            parts.append(f"{check} {100 * value:.1f}%")
+        term = certificate.term(check, found.region.area_term)
+        if term is not None and term.value is not None:
+            parts.append(f"{check} {said(term.value, term.kind, percent=True)}")
     return ", ".join(parts) + " of X" if parts else "no region checks"
 
 

@@ -26,7 +26,7 @@ from markupsafe import Markup
 from coils.errors import InputError
 from coils.files import file_sha256, guard_output, has_mark, write_text_atomic
 from verify import checks as registry
-from verify.certificate import Certificate, Check, full, percent, sentence, show
+from verify.certificate import Certificate, Check, full, said, sentence, show
 from verify.report._slices import Slice, default_slices, state_labels
 
 TEMPLATES = Path(__file__).with_name("templates")
@@ -62,7 +62,7 @@ def _title(name: str) -> str:
 
 
 def _terms(check: Check) -> list[dict]:
-    return [{"name": name, "label": registry.label(check.name, name), "value": show(term.value),
+    return [{"name": name, "label": registry.label(check.name, name), "value": said(term.value, term.kind),
              "exact": full(term.value), "kind": term.kind, "kind_label": KIND_LABELS.get(term.kind, term.kind),
              "method": term.method, "companion": bool(COMPANION.match(name))}
             for name, term in check.terms.items()]
@@ -82,7 +82,7 @@ def _claims(certificate: Certificate) -> tuple[list[str], list[str], list[str]]:
                               f"its result is not interpreted): {check.summary}.".replace("..", "."))
         for term_name, term in check.terms.items():
             if term.kind == "assumption":
-                assumed.append(f"{term_name} = {show(term.value)} is stated by the user, not proven "
+                assumed.append(f"{term_name} = {said(term.value, term.kind)} is stated by the user, not proven "
                                f"({term.method}); every conclusion that uses it depends on it.")
     return proven, not_proven, list(dict.fromkeys(assumed))
 
@@ -149,8 +149,9 @@ def claim_view(certificate: Certificate) -> dict[str, Any]:
     """The stability claim as the report's headline and the index's first column show it."""
     claim = certificate.claim
     return {"level": claim.level.value, "headline": claim.level.headline, "statement": sentence(claim.statement),
-            "checks": list(claim.checks), "area": percent(claim.area_fraction),
-            "area_lower": percent(claim.area_fraction_lower), "radius": show(claim.radius),
+            "checks": list(claim.checks), "area": said(claim.area_fraction, "estimate", percent=True),
+            "area_lower": said(claim.area_fraction_lower, "lower_bound", percent=True),
+            "radius": said(claim.radius, "exact"),
             "under_assumptions": claim.under_assumptions, "limit": claim.limit}
 
 
@@ -196,7 +197,7 @@ def report_context(certificate: Certificate, figures: Mapping[str, str] | None =
 def _environment() -> Environment:
     env = Environment(loader=FileSystemLoader(str(TEMPLATES)), autoescape=True, undefined=StrictUndefined,
                       trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
-    env.filters.update(show=show, percent=percent)
+    env.filters.update(show=show)
     env.globals.update(STATUS_WORDS=STATUS_WORDS)
     return env
 
@@ -243,12 +244,12 @@ def index_row(name: str, certificate: Certificate, report: str, certificate_file
         term = certificate.term(check, column.term)
         if term is None:
             return {"value": "n/a", "kind": ""}
-        shown = percent(term.value) if column.percent else show(term.value)
+        shown = said(term.value, term.kind, percent=column.percent)
         return {"value": shown, "kind": KIND_LABELS.get(term.kind, "")}
 
     closed_loop = (certificate.model.get("training_metrics") or {}).get("closed_loop") or {}
     cells = {column.key: cell(check, column) for table in ("systems", "refinement") for check, column in _columns(table)}
-    cells["residual_max"] = {"value": show(closed_loop.get("residual", {}).get("max")) if closed_loop else "n/a",
+    cells["residual_max"] = {"value": said(closed_loop.get("residual", {}).get("max"), "estimate") if closed_loop else "n/a",
                              "kind": KIND_LABELS["estimate"] if closed_loop else ""}
     return {"name": name, "claim": claim_view(certificate), "verdict": certificate.verdict.value,
             "verdict_word": STATUS_WORDS[certificate.verdict.value],

@@ -11,7 +11,7 @@ import numpy as np
 from coils.files import write_text_atomic
 from coils.systems import System
 from verify import checks as registry
-from verify.certificate import Certificate, Verdict, combine_status, json_safe
+from verify.certificate import Certificate, Verdict, combine_status, json_safe, said
 
 
 def verdict_over(certificate: Certificate, required: Sequence[str]) -> Verdict:
@@ -44,7 +44,7 @@ def describe(index: int, summary: dict, added: int, total: int, seconds: float) 
         if found.name in summary:
             entry = summary[found.name]
             area = entry[found.region.set_area_term or found.region.area_term]
-            parts.append(f"{found.name} {entry['status']} " + ("n/a" if area is None else f"{100 * area:.1f}% of X"))
+            parts.append(f"{found.name} {entry['status']} " + ("n/a" if area is None else f"about {said(area, 'estimate', percent=True)} of X"))
     parts.append(f"+{added} samples ({total} in all), {seconds:.0f} s")
     return ", ".join(parts)
 
