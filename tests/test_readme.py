@@ -71,3 +71,13 @@ def test_quick_start_main_job(tmp_path):
         assert done.returncode == 0, done.stdout + done.stderr  # as the README says: exit 0 on Van der Pol
     assert (tmp_path / "model.pt").is_file() and (tmp_path / "model.certificate.json").is_file()
     assert done.stdout.startswith("claim: ASYMPTOTICALLY STABLE"), done.stdout
+
+
+@pytest.mark.slow
+def test_python_example_certifies_the_bundled_model():
+    """The README's Python block, run as written from the repository's root."""
+    (source,) = [b for b in _blocks("python") if "verify.certify(" in b]
+    done = subprocess.run([sys.executable, "-c", source], cwd=ROOT, capture_output=True, text=True, timeout=900,
+                          env=ENV)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("ASYMPTOTICALLY STABLE"), done.stdout
