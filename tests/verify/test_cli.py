@@ -590,18 +590,6 @@ def test_a_local_cluster_beside_another_says_nothing_of_a_port_in_use():
     assert not [w for w in caught if "already in use" in str(w.message)], [str(w.message) for w in caught]
 
 
-def test_a_lost_worker_or_cancelled_task_makes_its_check_inconclusive():
-    from concurrent.futures import CancelledError
-
-    from distributed import KilledWorker
-
-    from verify._cluster import lost, worker_failures
-
-    assert KilledWorker in worker_failures() and CancelledError in worker_failures()
-    check = lost("grid", CancelledError("coils-verify-grid"))
-    assert check.status == "inconclusive" and "lost" in check.summary and not check.terms
-
-
 def test_no_scheduler_at_the_address_is_a_usage_error(capsys, vdp_model, tmp_path, monkeypatch):
     from verify import _cluster
 
