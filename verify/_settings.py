@@ -69,8 +69,9 @@ class VerifySettings:
         decrease is proven is a lower bound at any budget. With 40,000 cells the bundled models
         certify within 8,000-23,000 cells in 6-20 s (measured: bench/RESULTS.md).
     local_radius_factors : tuple of float
-        Excluded radii the local-data check tries, smallest first, in units of
-        ``excluded_fraction`` half-widths: it keeps the smallest that certifies a region.
+        Excluded radii the local-data check tries, in units of ``excluded_fraction``
+        half-widths, smallest first whatever their order here: it keeps the smallest that
+        certifies a region.
     time_budget : float
         Seconds for the whole run of a two-state system; twice as many for each further state
         (:meth:`seconds`).

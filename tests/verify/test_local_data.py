@@ -21,6 +21,7 @@ from coils.data import Dataset
 from coils.errors import InputError
 from verify.arithmetic._extract import model_spec
 from verify.bounds._lipschitz import true_lipschitz_on_boxes, true_system_lipschitz, xu_box
+from verify.bounds._cells import EXCLUDED, check_cells
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.checks._local_data import local_data_check
 from verify._settings import VerifySettings
@@ -72,6 +73,40 @@ def test_the_check_chooses_the_smallest_radius_that_certifies(decay):
     assert shorter.status == "inconclusive" and shorter.terms["level"].value is None
     assert shorter.details["cells_evaluated"] < settings.local_max_cells  # both radii tried, not cut short
     assert shorter.terms["excluded_radius"].value == max(smaller) * 0.1
+
+
+def ring_rhs(x, u, m, p):
+    """xdot = -x (||x||^2 - 0.04) + 0 u: every trajectory from 0 < ||x|| < 1 ends on the ring ||x|| = 0.2."""
+    shrink = x[0] * x[0] + x[1] * x[1] - 0.04
+    return [-x[0] * shrink + 0 * u[0], -x[1] * shrink]
+
+
+def test_the_order_of_the_radius_factors_does_not_matter(decay):
+    """Trajectories from inside the ring ||x|| = 0.2 never reach ||x|| <= 0.1, and X is thin
+    enough (|x_2| <= 0.42) that the ball of radius 0.4 certifies nothing either. Trying 0.4 first
+    must not leave the cells excluded by its ball unchecked when 0.1 is tried next (a false pass);
+    either order is the documented one, smallest first."""
+    _, model, spec = decay
+    system = coils.System(name="ring", formula="xdot = -x (|x|^2 - 0.04)", x_lb=(-1, -0.42), x_ub=(1, 0.42),
+                          u_lim=(1.0,), rhs=ring_rhs)
+    data = grid_data(system, 60)
+    settings = replace(LOCAL, excluded_fraction=0.1, local_max_cells=8000)
+    larger_first, smaller_first = (local_data_check(model, spec, system, data, replace(settings, local_radius_factors=f))
+                                   for f in ((4.0, 1.0), (1.0, 4.0)))
+    assert larger_first.status != "pass" and larger_first.terms["level"].value is None, larger_first.summary
+    assert larger_first.terms["excluded_radius"].value == smaller_first.terms["excluded_radius"].value
+    assert larger_first.terms["excluded_radius"].method == smaller_first.terms["excluded_radius"].method
+
+
+def test_a_partition_is_continued_only_for_a_ball_no_smaller(decay):
+    """A partition made for the ball of radius 0.4 has cells excluded, never classified, outside
+    the ball of radius 0.1: continuing it there is refused; continuing it for a larger ball is not."""
+    system, _, spec = decay
+    cells = check_cells(spec, system, 0.4, target_level=np.inf, initial=8, max_cells=64)
+    assert np.any(cells.state == EXCLUDED)
+    with pytest.raises(ValueError, match="larger ball"):
+        check_cells(spec, system, 0.1, target_level=np.inf, initial=8, max_cells=64, start=cells)
+    check_cells(spec, system, 0.6, target_level=np.inf, initial=8, max_cells=64, start=cells)
 
 
 def test_cells_far_from_the_data_need_data_and_the_check_says_where(decay, decay_data):

@@ -249,9 +249,11 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     times the width of X, or a budget is spent. The estimate only steers the effort; the level
     is always the bound's.
 
-    ``start`` continues from an earlier partition (of the same enclosure) with a larger
-    ``excluded_radius``: its cells keep their bounds, those now inside the ball are excluded,
-    and its evaluated cells count against ``max_cells``. With ``stop_when_capped`` (for a
+    ``start`` continues from an earlier partition (of the same enclosure) made for a ball no
+    larger than this one: its cells keep their bounds, those now inside the ball are excluded,
+    and its evaluated cells count against ``max_cells``. A cell excluded by a larger ball was
+    never classified, so a ``start`` with an excluded cell not inside this ball is refused
+    (ValueError): it would count as decided. With ``stop_when_capped`` (for a
     ``target_level`` of infinity) no cell is split whose V lies above a further cap of the level:
     the lower bound of V on an unproven cell too small to split, and the upper bound of V on a
     boundary cell whose V is known within ``rel_tol`` (such a cell is not split either: it would
@@ -277,7 +279,10 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         evaluated = cells.size
     else:
         lo, hi = start.lo, start.hi
-        state = np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, start.state)
+        inside = _inside_ball(lo, hi, excluded_radius)
+        if np.any((start.state == EXCLUDED) & ~inside):
+            raise ValueError("check_cells: start was excluded from a larger ball than excluded_radius")
+        state = np.where(inside, EXCLUDED, start.state)
         cells = _Store(lo=lo, hi=hi, v_lo=start.v_lo, v_hi=start.v_hi, vdot_hi=start.vdot_hi, state=state,
                        boundary=start.on_boundary, in_ball=_meets_ball(lo, hi, excluded_radius),
                        large=np.any(hi - lo > smallest, axis=1))

@@ -11,10 +11,10 @@ Theorem 2's global delta and L.
 Near the origin the margin -Vdot / ||gradV|| shrinks like ||x||, and with it the distance to the
 data that the bound tolerates: samples on the closed loop, denser toward the origin, are what it
 needs (``coils-refine --data-only`` places them). The check therefore chooses its own excluded
-ball: for radii growing from ``excluded_fraction`` half-widths (factors ``local_radius_factors``),
-the cells limiting the certified level are split, lowest V first, until the level is capped by a
-cell the data cannot prove even at its centre (listed as needing data), every cell below it is
-decided, or the budget is spent; the smallest radius with a certified region is kept. The
+ball: for radii growing from ``excluded_fraction`` half-widths (factors ``local_radius_factors``,
+sorted), the cells limiting the certified level are split, lowest V first, until the level is
+capped by a cell the data cannot prove even at its centre (listed as needing data), every cell
+below it is decided, or the budget is spent; the smallest radius with a certified region is kept. The
 region is then built exactly as in the ``grid`` check. Only a bound of f's rate of change is
 needed (no formula of f); the formula, where known, gives it on each hull and checks the labels.
 """
@@ -52,15 +52,23 @@ TERMS = {
 }
 
 
+def radius_factors(settings) -> list[float]:
+    """``local_radius_factors`` smallest first, in whatever order they were given: each radius
+    continues the partition of the one before, which is sound only for a growing ball
+    (:func:`verify.bounds._cells.check_cells`), and the first radius that certifies is then the
+    smallest."""
+    return sorted(settings.local_radius_factors)
+
+
 def candidate_radii(system: System, settings) -> list[float]:
     """The excluded radii the check may try, smallest first (it stops at the first ball not
     strictly inside X)."""
     base = settings.excluded_fraction * system.half_width
-    return [factor * base for factor in settings.local_radius_factors]
+    return [factor * base for factor in radius_factors(settings)]
 
 
 def _radius_term(settings, radius: float, certified: bool, tried: int) -> Term:
-    factors = ", ".join(f"{f:g}" for f in settings.local_radius_factors[:tried])
+    factors = ", ".join(f"{f:g}" for f in radius_factors(settings)[:tried])
     which = "smallest" if certified else "largest"
     outcome = "for which a region certifies" if certified else "tried; none certifies a region"
     return Term(radius, "exact", f"the {which} of the radii ({factors}) x {settings.excluded_fraction:g} "
@@ -70,7 +78,8 @@ def _radius_term(settings, radius: float, certified: bool, tried: int) -> Term:
 def certify_from_data(spec: ModelSpec, system: System, enclose, settings, deadline=None):
     """The cells and the region at the smallest candidate radius with a certified region, else at
     the last radius tried (module docstring); returns ``(cells, region, radius, certified, tried)``.
-    One partition serves every radius: each continues the refinement of the one before."""
+    One partition serves every radius: each continues the refinement of the one before, a
+    smaller ball (:func:`candidate_radii`)."""
     cells = region = None
     tried = 0
     for radius in candidate_radii(system, settings):
