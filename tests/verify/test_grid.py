@@ -430,3 +430,26 @@ def test_region_counts_the_origins_component_and_bounds_v_on_the_whole_ball():
     assert region.area_lower == pytest.approx(4 * 0.25)  # the centre alone, not the outer ring's 20 cells
     assert region.inner_level >= 0.1  # the centre cells meet the ball ||x|| <= 0.3 though none lies inside it
     assert certified_region(cells, 2.5).level == -np.inf  # a ball wider than X: nothing is certified
+
+
+def test_the_certified_area_is_a_lower_bound_of_the_exact_area_of_its_cells():
+    """X = [-1, 1]^2 in 30 x 30 cells, V = 1 on the boundary cells and at most 0.5 inside: the
+    certified cells are the 28 x 28 inner ones, whose float areas sum to above their exact area
+    (3.4844444444444456 > 3.48444...); the recorded area, and its share of X, are at most the
+    exact values (computed in rationals) and within 1e-12 of them."""
+    from fractions import Fraction
+
+    from verify.arithmetic._partition import grid_boxes, share_lower
+    from verify.bounds._cells import GridCells
+
+    lo, hi = grid_boxes(np.array([-1.0, -1.0]), np.array([1.0, 1.0]), 30)
+    boundary = np.any((lo <= -1.0) | (hi >= 1.0), axis=1)
+    cells = GridCells(lo=lo, hi=hi, v_lo=np.where(boundary, 1.0, 0.0), v_hi=np.where(boundary, 1.0, 0.5),
+                      vdot_hi=np.full(len(lo), -1.0), state=np.full(len(lo), DECREASE), on_boundary=boundary,
+                      out_of_time=False, cells_evaluated=len(lo))
+    region = certified_region(cells, 0.05)
+    exact = sum((Fraction(b[0]) - Fraction(a[0])) * (Fraction(b[1]) - Fraction(a[1]))
+                for a, b in zip(lo[~boundary], hi[~boundary]))
+    assert exact * (1 - Fraction(1, 10**12)) <= Fraction(region.area_lower) <= exact
+    share = share_lower(region.area_lower, [-1.0, -1.0], [1.0, 1.0])
+    assert exact / 4 * (1 - Fraction(1, 10**12)) <= Fraction(share) <= exact / 4

@@ -7,13 +7,15 @@ dense sample, the partition tiles the box exactly, and ``target`` decisions are 
 """
 from __future__ import annotations
 
+from fractions import Fraction
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from verify.arithmetic._interval import Interval
-from verify.arithmetic._partition import bisect, grid_boxes, meets_outside_ball, refine_max
+from verify.arithmetic._partition import bisect, grid_boxes, meets_outside_ball, refine_max, share_lower, volume_lower
 
 LO, HI = np.array([-1.0, -1.5]), np.array([2.0, 1.0])
 
@@ -234,3 +236,24 @@ def test_refine_max_halves_the_side_the_bound_names():
     assert_tiles(partition, LO, HI)
     assert np.all(partition.hi[:, 0] - partition.lo[:, 0] == pytest.approx((HI[0] - LO[0]) / 4))
     assert partition.upper_bound() >= 1.0
+
+
+def _exact_volume(lo, hi) -> Fraction:
+    return sum((np.prod([Fraction(b) - Fraction(a) for a, b in zip(low, high)]) for low, high in zip(lo, hi)),
+               Fraction(0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-3.0, -0.01), min_size=2, max_size=3), st.floats(0.01, 3.0), st.integers(1, 12))
+def test_volume_and_share_are_lower_bounds_of_the_exact_ones(lows, reach, splits):
+    """On a grid of boxes of X (awkward bounds, 2 or 3 dimensions) the summed volume and its share
+    of X are at most the exact rational values, and within 1e-12 of them (the share of the whole
+    grid is at most 1, which the plain float sum is not always)."""
+    x_lb = np.array(lows)
+    x_ub = x_lb + reach + np.arange(len(lows))
+    lo, hi = grid_boxes(x_lb, x_ub, splits)
+    exact = _exact_volume(lo, hi)
+    volume = volume_lower(lo, hi)
+    assert exact * (1 - Fraction(1, 10**12)) <= Fraction(volume) <= exact
+    whole = _exact_volume(x_lb[None], x_ub[None])
+    assert (exact / whole) * (1 - Fraction(1, 10**12)) <= Fraction(share_lower(volume, x_lb, x_ub)) <= exact / whole

@@ -11,6 +11,7 @@ bounds answer queries on sub-regions (e.g. ``X`` minus balls of several radii) a
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -18,6 +19,7 @@ from typing import Callable
 import numpy as np
 
 from verify._sampling import cells_per_dim
+from verify.arithmetic._interval import round_down, round_up
 
 BoxFn = Callable[[np.ndarray, np.ndarray], np.ndarray | tuple[np.ndarray, np.ndarray]]
 PointFn = Callable[[np.ndarray], np.ndarray]
@@ -79,6 +81,31 @@ def bisect(lo: np.ndarray, hi: np.ndarray, scale: np.ndarray,
     left_hi[rows, axis] = cut
     right_lo[rows, axis] = cut
     return np.vstack([lo, right_lo]), np.vstack([left_hi, hi])
+
+
+def volume_lower(lo: np.ndarray, hi: np.ndarray) -> float:
+    """Lower bound of the summed volume of the boxes ``[lo, hi]`` (K, p); of the volume of their
+    union where their interiors are disjoint (the cells of a partition).
+
+    Each side is the float difference rounded down (:func:`round_down`: at most the exact side),
+    each product of sides rounded down, and the sum (:func:`math.fsum`, correctly rounded)
+    rounded down; every step is kept nonnegative, so the result is at most the exact sum.
+    """
+    sides = np.maximum(round_down(np.asarray(hi, float) - np.asarray(lo, float)), 0.0)
+    volumes = sides[:, 0]
+    for k in range(1, sides.shape[1]):
+        volumes = np.maximum(round_down(volumes * sides[:, k]), 0.0)
+    return max(float(round_down(math.fsum(volumes))), 0.0)
+
+
+def share_lower(volume: float, lo, hi) -> float:
+    """Lower bound of ``volume`` (at least 0) over the volume of the box ``[lo, hi]``: the quotient
+    by an upper bound of that volume (each side and each product rounded up), rounded down."""
+    sides = round_up(np.subtract(hi, lo, dtype=np.float64))
+    whole = sides[0]
+    for side in sides[1:]:
+        whole = round_up(whole * side)
+    return max(float(round_down(volume / whole)), 0.0)
 
 
 def _evaluate(bound_fn: BoxFn, sample_fn: PointFn, lo: np.ndarray, hi: np.ndarray, chunk: int):

@@ -36,7 +36,7 @@ from coils.systems import System
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import round_down, round_up
-from verify.arithmetic._partition import bisect, grid_boxes
+from verify.arithmetic._partition import bisect, grid_boxes, volume_lower
 from verify._sampling import cells_per_dim
 from verify.certificate._numbers import canonical, rounded_outward
 
@@ -336,7 +336,7 @@ class Region:
 
     level: float            # c: every cell meeting {V <= c} outside B is proven decreasing
     inner_level: float      # upper bound of V over the whole excluded ball B
-    area_lower: float       # area of the cells with V_hi <= c connected to B (inside Omega_c)
+    area_lower: float       # lower bound of the area of the cells with V_hi <= c connected to B (inside Omega_c)
     limiting: str           # what bounds c: "boundary of X", "failing cell", "unproven cell"
 
 
@@ -363,9 +363,8 @@ def certified_region(cells: GridCells, excluded_radius: float) -> Region:
     limiting = ["boundary of X", "failing cell", "unproven cell"][int(np.argmin([c_x, c_f, c_u]))]
     in_ball = _meets_ball(cells.lo, cells.hi, excluded_radius)
     inner_level = canonical(float(round_up(cells.v_hi[in_ball].max())), "upper_bound") if in_ball.any() else 0.0
-    area = np.prod(cells.hi - cells.lo, axis=1)
     inside = _component(cells.lo, cells.hi, cells.v_hi <= level, in_ball)
-    return Region(level, inner_level, float(area[inside].sum()), limiting)
+    return Region(level, inner_level, volume_lower(cells.lo[inside], cells.hi[inside]), limiting)
 
 
 def touching_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -16,6 +16,7 @@ from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
+from verify.arithmetic._partition import share_lower
 from verify._cell_pool import cell_pool
 from verify.bounds._cells import LISTED_CELLS, PROOF_COLUMNS, STATE_NAMES, proof_file, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.certificate._result import Check, Term
@@ -194,7 +195,6 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
     _, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID, settings.seed)
-    x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
     area_fraction = float(inside.mean()) if certified else 0.0
     basin_radius = BASIN_RADIUS_FRACTION * hw  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
     basin_fraction, diverged, slow = None, None, None
@@ -227,8 +227,9 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
         "excluded_radius": excluded_term(settings, excluded),
         "certified_area_fraction": Term(area_fraction, "estimate",
                                         f"share of {_points_of_x(sampling)} in the component of {{V <= c}} at the origin"),
-        "certified_area_fraction_lower": Term(region.area_lower / x_area if certified else 0.0, "lower_bound",
-                                              "area of cells with V <= c throughout, over the area of X"),
+        "certified_area_fraction_lower": Term(share_lower(region.area_lower, system.x_lb, system.x_ub)
+                                              if certified else 0.0, "lower_bound",
+                                              "area of cells with V <= c throughout, over the area of X, rounded down"),
         "simulated_basin_fraction": Term(basin_fraction, "estimate",
                                          f"share of {basin_starts} from which the true closed loop "
                                          f"ends within {BASIN_RADIUS_FRACTION:g} x half-width of X ({basin_radius:.3g}) after {BASIN_SECONDS:g} s "

@@ -29,6 +29,7 @@ from coils.data import Dataset
 from coils.model import CoILSModel
 from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
+from verify.arithmetic._partition import share_lower, volume_lower
 from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, LISTED_CELLS, UNKNOWN, ball_inside_box, certified_region,
                                   check_cells, listed_cells)
 from verify.bounds._data_decrease import DataDecreaseBound
@@ -115,9 +116,8 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     enclose = DataDecreaseBound(spec, system, points, data.xdot[inside], lf.value, settings.local_neighbours,
                                 labels.mismatch)
     cells, region, radius, certified, tried = certify_from_data(spec, system, enclose, settings, deadline)
-    area = np.prod(cells.hi - cells.lo, axis=1)
-    x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
     decrease = cells.state == DECREASE
+    decrease_share = share_lower(volume_lower(cells.lo[decrease], cells.hi[decrease]), system.x_lb, system.x_ub)
     need_data = cells.state == FAIL            # not provable at the centre from these data
     open_cells = need_data | (cells.state == UNKNOWN)
     listed = np.asarray(listed_cells(cells, open_cells)).reshape(-1, 2 * system.state_dim)
@@ -126,17 +126,18 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         wanted_u = model64.u_star(torch.as_tensor(wanted)).numpy()
     terms = {
         "L_f": lf,
-        "decrease_area_fraction": Term(float(area[decrease].sum()) / x_area, "lower_bound",
-                                       "area of cells where the data prove Vdot < 0, over the area of X"),
+        "decrease_area_fraction": Term(decrease_share, "lower_bound",
+                                       "area of cells where the data prove Vdot < 0, over the area of X, rounded down"),
         "level": Term(region.level if certified else None, "lower_bound" if certified else "estimate",
                       f"largest certified sublevel set from data (limited by: {_limit(region.limiting)})"),
-        "certified_area_fraction_lower": Term(region.area_lower / x_area if certified else 0.0, "lower_bound",
-                                              "area of cells with V <= c throughout, over the area of X"),
+        "certified_area_fraction_lower": Term(share_lower(region.area_lower, system.x_lb, system.x_ub)
+                                              if certified else 0.0, "lower_bound",
+                                              "area of cells with V <= c throughout, over the area of X, rounded down"),
         "excluded_radius": _radius_term(settings, radius, certified, tried),
         "label_mismatch": labels.term,
         "samples_used": Term(int(inside.sum()), "exact", "samples inside X x U"),
     }
-    share = 100 * float(area[decrease].sum()) / x_area
+    share = 100 * decrease_share
     claim = (f"from {enclose.basis}: every true trajectory starting in {{V <= {region.level:.4g}}} "
              f"stays in it and reaches ||x|| <= {radius:.3g}; decrease proven on {share:.1f}% of X")
     if certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
