@@ -13,16 +13,18 @@ equilibrium, Jacobian and decay rate is known exactly:
 from __future__ import annotations
 
 from dataclasses import replace
+from fractions import Fraction
 
 import numpy as np
 import pytest
+from hypothesis import given, settings as hypothesis_settings, strategies as st
 
 import coils
 from grid_fixtures import core_system, linear_system, saddle_system, zero_model
 from verify import certify
 from verify.checks import _grid as grid_check_module
 from verify.arithmetic._extract import model_spec
-from verify.bounds._equilibrium import krawczyk, newton_point
+from verify.bounds._equilibrium import dyadic_box, krawczyk, newton_point
 from verify.certificate import Certificate, CertificateError, Check, ClaimLevel, ExitCode, Term, stability_claim
 from verify.checks._stability import closed_loop_jets, stability_check
 from verify._settings import VerifySettings
@@ -61,6 +63,21 @@ def test_krawczyk_encloses_the_true_equilibrium_off_the_origin():
     assert box.norm_upper >= np.hypot(0.3, 0.2)
     # a box around a point that is not an equilibrium is not proven to hold one
     assert not krawczyk(closed_loop, np.array([0.3 + 1e-3, -0.2]), 1e-6).proven
+
+
+@hypothesis_settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3) | st.floats(-1e-5, 1e-5), min_size=1, max_size=4),
+       st.floats(1e-9, 1e-2))
+def test_the_krawczyk_box_holds_centre_plus_minus_radius_and_its_sides_are_exact(centre, radius):
+    """Every side hi - lo of the box, computed in floats, is the exact (rational) difference, so
+    ``equilibrium_box_width`` is exact; the box holds centre +- radius and is barely larger."""
+    m = np.array(centre)
+    lo, hi = dyadic_box(m, radius)
+    for a, b, c in zip(lo, hi, m):
+        assert Fraction(float(b - a)) == Fraction(float(b)) - Fraction(float(a))
+        assert Fraction(float(a)) <= Fraction(float(c)) - Fraction(radius)
+        assert Fraction(float(b)) >= Fraction(float(c)) + Fraction(radius)
+    assert np.all(hi - lo <= 2 * radius + 8 * np.spacing(np.max(np.abs(m)) + radius))
 
 
 def test_a_stable_linear_closed_loop_passes_at_a_rate_no_faster_than_the_true_one():

@@ -6,9 +6,10 @@ Jacobian over boxes (first-order jets of F; where F has kinks, of its Clarke gen
 Jacobian, for which the mean-value inclusion ``F(y) - F(x) in co J([x, y]) (y - x)`` holds:
 Clarke, *Optimization and Nonsmooth Analysis*, Thm. 2.6.5).
 
-**Existence and uniqueness (Krawczyk).** For a box X with midpoint m and a nonsingular float
-matrix Y, the Krawczyk operator ``K(X) = m - Y F(m) + (I - Y J(X)) (X - m)`` contains the image of X
-under ``g(x) = x - Y F(x)``. If ``K(X)`` lies in the interior of X, g maps X into itself, so F has a
+**Existence and uniqueness (Krawczyk).** For a box X, a point m of X (here Newton's point, the
+box's centre up to the outward rounding of its corners) and a nonsingular float matrix Y, the
+Krawczyk operator ``K(X) = m - Y F(m) + (I - Y J(X)) (X - m)`` contains the image of X under
+``g(x) = x - Y F(x)``. If ``K(X)`` lies in the interior of X, g maps X into itself, so F has a
 zero in X (Brouwer), and it is the only one (every matrix of ``J(X)`` is then nonsingular; Krawczyk
 1969, Moore 1977; Neumaier, *Interval Methods for Systems of Equations*, Thm. 5.1.8).
 
@@ -131,8 +132,9 @@ class EquilibriumBox:
 
     @property
     def width(self) -> float:
-        """Upper bound of the box's largest side."""
-        return float(np.max(round_up(self.hi - self.lo)))
+        """The box's largest side, exact: the corners lie on a dyadic grid on which float
+        subtraction is exact (:func:`dyadic_box`)."""
+        return float(np.max(self.hi - self.lo))
 
     @property
     def norm_upper(self) -> float:
@@ -142,10 +144,26 @@ class EquilibriumBox:
         return float(round_up(math.sqrt(float(round_up(math.fsum(squares))))))
 
 
-def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> EquilibriumBox:
-    """The Krawczyk test of the box ``centre +- radius`` (module docstring)."""
+def dyadic_box(centre: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """The corners of a box holding ``centre +- radius``, on the grid of multiples of
+    ``q = 2^(e-52)``, ``2^e`` the power of two above ``max |centre_i| + radius`` (rounded up).
+
+    Each corner is the bound rounded outward (round_down, round_up) and then to the grid (exact:
+    q is a power of two), so it is ``k q`` with ``|k| <= 2^52``, and each side ``hi_i - lo_i`` is
+    a multiple of q below ``2^53 q``: a float, which the subtraction therefore returns exactly
+    (so :attr:`EquilibriumBox.width` is exact). The box grows by at most ``q``, two units in the
+    last place of its largest corner, per side.
+    """
     m = np.asarray(centre, dtype=np.float64)
-    lo, hi = round_down(m - radius), round_up(m + radius)
+    top = float(round_up(np.max(np.abs(m)) + radius))
+    q = math.ldexp(1.0, math.frexp(top)[1] - 52)
+    return np.floor(round_down(m - radius) / q) * q, np.ceil(round_up(m + radius) / q) * q
+
+
+def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> EquilibriumBox:
+    """The Krawczyk test of a box holding ``centre +- radius`` (:func:`dyadic_box`; module docstring)."""
+    m = np.asarray(centre, dtype=np.float64)
+    lo, hi = dyadic_box(m, radius)
     n = len(m)
     jacobian = closed_loop(lo[None], hi[None]).grad[0]  # (n, n): J[i, k] = dF_i / dx_k over X
     try:

@@ -122,7 +122,9 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
     terms["equilibrium_norm"] = Term(box.norm_upper, "upper_bound", "largest ||x|| over the Krawczyk box")
     terms["equilibrium_box_width"] = Term(box.width, "exact",
                                           f"box of half-width {KRAWCZYK_RADIUS:g} x max(1, ||x_e||_inf) around Newton's "
-                                          "point, proven to hold exactly one zero of f(x, u*(x)) (Krawczyk)")
+                                          "point, its corners rounded outward to a dyadic grid (so that each side is "
+                                          "a float, computed exactly), proven to hold exactly one zero of f(x, u*(x)) "
+                                          "(Krawczyk)")
 
     stage("stability: ellipsoid")
     jacobian = jacobian_at(closed_loop, guess)
@@ -147,7 +149,7 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                                           "definiteness proof")
     details["ellipsoid_extent"] = ellipsoid.extent.tolist()
     stated = (f"the true closed loop has exactly one equilibrium x_e with ||x_e|| <= {box.norm_upper:.3g} in a box "
-              f"of side {box.width:.2g}, and it is locally exponentially stable: the ellipsoid E = "
+              f"of side {box.width!r}, and it is locally exponentially stable: the ellipsoid E = "
               f"{{(x - x_e)^T P (x - x_e) <= {ellipsoid.rho:.4g}}} (|x_i - x_e,i| <= {np.max(ellipsoid.extent):.3g}) "
               f"is invariant and W(x(t)) <= e^(-{2 * ellipsoid.beta:.3g} t) W(x(0)) on it")
     if ellipsoid.ball_radius >= excluded:
