@@ -36,7 +36,7 @@ from coils.systems import System
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import round_down, round_up
-from verify.arithmetic._partition import bisect, grid_boxes
+from verify.arithmetic._partition import bisect, grid_boxes, volume_lower
 from verify._sampling import cells_per_dim
 from verify.certificate._numbers import canonical, rounded_outward
 
@@ -249,9 +249,11 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     times the width of X, or a budget is spent. The estimate only steers the effort; the level
     is always the bound's.
 
-    ``start`` continues from an earlier partition (of the same enclosure) with a larger
-    ``excluded_radius``: its cells keep their bounds, those now inside the ball are excluded,
-    and its evaluated cells count against ``max_cells``. With ``stop_when_capped`` (for a
+    ``start`` continues from an earlier partition (of the same enclosure) made for a ball no
+    larger than this one: its cells keep their bounds, those now inside the ball are excluded,
+    and its evaluated cells count against ``max_cells``. A cell excluded by a larger ball was
+    never classified, so a ``start`` with an excluded cell not inside this ball is refused
+    (ValueError): it would count as decided. With ``stop_when_capped`` (for a
     ``target_level`` of infinity) no cell is split whose V lies above a further cap of the level:
     the lower bound of V on an unproven cell too small to split, and the upper bound of V on a
     boundary cell whose V is known within ``rel_tol`` (such a cell is not split either: it would
@@ -277,7 +279,10 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         evaluated = cells.size
     else:
         lo, hi = start.lo, start.hi
-        state = np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, start.state)
+        inside = _inside_ball(lo, hi, excluded_radius)
+        if np.any((start.state == EXCLUDED) & ~inside):
+            raise ValueError("check_cells: start was excluded from a larger ball than excluded_radius")
+        state = np.where(inside, EXCLUDED, start.state)
         cells = _Store(lo=lo, hi=hi, v_lo=start.v_lo, v_hi=start.v_hi, vdot_hi=start.vdot_hi, state=state,
                        boundary=start.on_boundary, in_ball=_meets_ball(lo, hi, excluded_radius),
                        large=np.any(hi - lo > smallest, axis=1))
@@ -331,7 +336,7 @@ class Region:
 
     level: float            # c: every cell meeting {V <= c} outside B is proven decreasing
     inner_level: float      # upper bound of V over the whole excluded ball B
-    area_lower: float       # area of the cells with V_hi <= c connected to B (inside Omega_c)
+    area_lower: float       # lower bound of the area of the cells with V_hi <= c connected to B (inside Omega_c)
     limiting: str           # what bounds c: "boundary of X", "failing cell", "unproven cell"
 
 
@@ -358,9 +363,8 @@ def certified_region(cells: GridCells, excluded_radius: float) -> Region:
     limiting = ["boundary of X", "failing cell", "unproven cell"][int(np.argmin([c_x, c_f, c_u]))]
     in_ball = _meets_ball(cells.lo, cells.hi, excluded_radius)
     inner_level = canonical(float(round_up(cells.v_hi[in_ball].max())), "upper_bound") if in_ball.any() else 0.0
-    area = np.prod(cells.hi - cells.lo, axis=1)
     inside = _component(cells.lo, cells.hi, cells.v_hi <= level, in_ball)
-    return Region(level, inner_level, float(area[inside].sum()), limiting)
+    return Region(level, inner_level, volume_lower(cells.lo[inside], cells.hi[inside]), limiting)
 
 
 def touching_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -11,10 +11,10 @@ Theorem 2's global delta and L.
 Near the origin the margin -Vdot / ||gradV|| shrinks like ||x||, and with it the distance to the
 data that the bound tolerates: samples on the closed loop, denser toward the origin, are what it
 needs (``coils-refine --data-only`` places them). The check therefore chooses its own excluded
-ball: for radii growing from ``excluded_fraction`` half-widths (factors ``local_radius_factors``),
-the cells limiting the certified level are split, lowest V first, until the level is capped by a
-cell the data cannot prove even at its centre (listed as needing data), every cell below it is
-decided, or the budget is spent; the smallest radius with a certified region is kept. The
+ball: for radii growing from ``excluded_fraction`` half-widths (factors ``local_radius_factors``,
+sorted), the cells limiting the certified level are split, lowest V first, until the level is
+capped by a cell the data cannot prove even at its centre (listed as needing data), every cell
+below it is decided, or the budget is spent; the smallest radius with a certified region is kept. The
 region is then built exactly as in the ``grid`` check. Only a bound of f's rate of change is
 needed (no formula of f); the formula, where known, gives it on each hull and checks the labels.
 """
@@ -29,6 +29,7 @@ from coils.data import Dataset
 from coils.model import CoILSModel
 from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
+from verify.arithmetic._partition import share_lower, volume_lower
 from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, LISTED_CELLS, UNKNOWN, ball_inside_box, certified_region,
                                   check_cells, listed_cells)
 from verify.bounds._data_decrease import DataDecreaseBound
@@ -53,15 +54,23 @@ TERMS = {
 }
 
 
+def radius_factors(settings) -> list[float]:
+    """``local_radius_factors`` smallest first, in whatever order they were given: each radius
+    continues the partition of the one before, which is sound only for a growing ball
+    (:func:`verify.bounds._cells.check_cells`), and the first radius that certifies is then the
+    smallest."""
+    return sorted(settings.local_radius_factors)
+
+
 def candidate_radii(system: System, settings) -> list[float]:
     """The excluded radii the check may try, smallest first (it stops at the first ball not
     strictly inside X)."""
     base = settings.excluded_fraction * system.half_width
-    return [factor * base for factor in settings.local_radius_factors]
+    return [factor * base for factor in radius_factors(settings)]
 
 
 def _radius_term(settings, radius: float, certified: bool, tried: int) -> Term:
-    factors = ", ".join(f"{f:g}" for f in settings.local_radius_factors[:tried])
+    factors = ", ".join(f"{f:g}" for f in radius_factors(settings)[:tried])
     which = "smallest" if certified else "largest"
     outcome = "for which a region certifies" if certified else "tried; none certifies a region"
     return Term(radius, "exact", f"the {which} of the radii ({factors}) x {settings.excluded_fraction:g} "
@@ -71,7 +80,8 @@ def _radius_term(settings, radius: float, certified: bool, tried: int) -> Term:
 def certify_from_data(spec: ModelSpec, system: System, enclose, settings, deadline=None):
     """The cells and the region at the smallest candidate radius with a certified region, else at
     the last radius tried (module docstring); returns ``(cells, region, radius, certified, tried)``.
-    One partition serves every radius: each continues the refinement of the one before."""
+    One partition serves every radius: each continues the refinement of the one before, a
+    smaller ball (:func:`candidate_radii`)."""
     cells = region = None
     tried = 0
     for radius in candidate_radii(system, settings):
@@ -107,9 +117,8 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     enclose = DataDecreaseBound(spec, system, points, data.xdot[inside], lf.value, settings.local_neighbours,
                                 labels.mismatch)
     cells, region, radius, certified, tried = certify_from_data(spec, system, enclose, settings, deadline)
-    area = np.prod(cells.hi - cells.lo, axis=1)
-    x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
     decrease = cells.state == DECREASE
+    decrease_share = share_lower(volume_lower(cells.lo[decrease], cells.hi[decrease]), system.x_lb, system.x_ub)
     need_data = cells.state == FAIL            # not provable at the centre from these data
     open_cells = need_data | (cells.state == UNKNOWN)
     listed = np.asarray(listed_cells(cells, open_cells)).reshape(-1, 2 * system.state_dim)
@@ -118,12 +127,13 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         wanted_u = model64.u_star(torch.as_tensor(wanted)).numpy()
     terms = {
         "L_f": lf,
-        "decrease_area_fraction": Term(float(area[decrease].sum()) / x_area, "lower_bound",
-                                       "area of cells where the data prove Vdot < 0, over the area of X"),
+        "decrease_area_fraction": Term(decrease_share, "lower_bound",
+                                       "area of cells where the data prove Vdot < 0, over the area of X, rounded down"),
         "level": Term(region.level if certified else None, "lower_bound" if certified else "estimate",
                       f"largest certified sublevel set from data (limited by: {_limit(region.limiting)})"),
-        "certified_area_fraction_lower": Term(region.area_lower / x_area if certified else 0.0, "lower_bound",
-                                              "area of cells with V <= c throughout, over the area of X"),
+        "certified_area_fraction_lower": Term(share_lower(region.area_lower, system.x_lb, system.x_ub)
+                                              if certified else 0.0, "lower_bound",
+                                              "area of cells with V <= c throughout, over the area of X, rounded down"),
         "excluded_radius": _radius_term(settings, radius, certified, tried),
         "label_mismatch": labels.term,
         "samples_used": Term(int(inside.sum()), "exact", "samples inside X x U"),

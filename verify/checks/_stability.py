@@ -122,7 +122,9 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
     terms["equilibrium_norm"] = Term(box.norm_upper, "upper_bound", "largest ||x|| over the Krawczyk box")
     terms["equilibrium_box_width"] = Term(box.width, "exact",
                                           f"box of half-width {KRAWCZYK_RADIUS:g} x max(1, ||x_e||_inf) around Newton's "
-                                          "point, proven to hold exactly one zero of f(x, u*(x)) (Krawczyk)")
+                                          "point, its corners rounded outward to a dyadic grid (so that each side is "
+                                          "a float, computed exactly), proven to hold exactly one zero of f(x, u*(x)) "
+                                          "(Krawczyk)")
 
     stage("stability: ellipsoid")
     jacobian = jacobian_at(closed_loop, guess)
