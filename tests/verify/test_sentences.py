@@ -102,8 +102,8 @@ def _rules(certificate: Certificate):
         (r" on " + NUM + "% of X", near_percent("claim.area")),
         (r"at least " + NUM + "%", lambda p: p <= 100 * get("claim.area_lower")),
         (r"r = " + NUM, equal("theorem2.r")),
-        (r"LHS = ?" + NUM, upper("theorem2.lhs")),
-        (r"RHS = ?" + NUM, lower("theorem2.rhs")),
+        (r"LHS (?:= )?" + NUM, upper("theorem2.lhs")),
+        (r"RHS (?:= )?" + NUM, lower("theorem2.rhs")),
         (r"ratio " + NUM, upper("theorem2.ratio")),
         (r"is " + NUM + " times the computed RHS", upper("theorem2.ratio")),
         (r"e = " + NUM + r" \(an upper bound\)", upper("theorem2.e")),
@@ -113,7 +113,8 @@ def _rules(certificate: Certificate):
 
 
 #: Digits that are names, not numbers.
-_NAMES = re.compile(r"Theorem \d|W\(x\(0\)\)|r\^2|r²|x_e,i|g_[fuV]|L_f\*?|\bN_r\b|eps_\w+|\(1 \+ L_u\^2\)")
+_NAMES = re.compile(r"Theorem \d|W\(x\(0\)\)|r\^2|r²|x_e,i|g_[fuV]|L_f\*?|\bN_r\b|eps_\w+|\(1 \+ L_u\^2\)"
+                    r"|\(0(?:, u\*\(0\))?\) = 0")  # V(0) = 0 and f_hat(0, u*(0)) = 0: zero by construction
 
 
 def _sentences(certificate: Certificate) -> list[str]:

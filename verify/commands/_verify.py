@@ -93,7 +93,7 @@ def _print_summary(certificate: Certificate, path: Path, gate: list[str]) -> Non
     for found in registry.registered():
         if found.print_terms and found.name in certificate.checks:
             for name, term in certificate.checks[found.name].terms.items():
-                shown = said(term.value, term.kind, digits=6)
+                shown = said(term.value, "exact")  # the recorded value, as the certificate holds it
                 print(f"    {name:<18} {shown:>14}  {term.kind:<12} {term.method}")
     print(f"certificate: {path}")
 
