@@ -625,3 +625,32 @@ def test_a_pole_of_f_inside_x_is_inconclusive_in_one_line(capsys, tmp_path):
     assert code == 3 and "Traceback" not in err
     assert cert["checks"]["grid"]["status"] == "inconclusive"
     assert "ZeroDivisionError" in cert["checks"]["grid"]["summary"]
+
+
+def test_accept_assumptions_end_to_end(capsys, closed_form_files, tmp_path):
+    """A system known only as a torch function with a stated L_f: Theorem 2 passes under that
+    assumption; coils-verify exits 3 without --accept-assumptions, 0 with it, and the certificate
+    and the terminal name the assumption."""
+    spec, _, data_path, _ = closed_form_files
+    source = tmp_path / "decay_data_only.py"
+    source.write_text("from coils import System\n"
+                      "DECAY = System(name='decay, data only', formula='unknown', x_lb=(-1, -1), x_ub=(1, 1),\n"
+                      "               u_lim=(1.0,), torch_f=lambda x, u: -x + 0 * u, lipschitz_bound=1.0)\n")
+    system = coils.get_system(f"{source}:DECAY")
+    model = coils.CoILSModel(system, coils.ModelConfig(alpha=2.0, eps_pd=0.5, hidden_f=(8, 8), hidden_u=(8, 8),
+                                                       hidden_v=(8, 8)))
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.zero_()
+    model_path = tmp_path / "data_only.pt"
+    coils.save_checkpoint(model_path, model, train_config=None, dataset={"kind": "file", "path": str(data_path)},
+                          metrics={})
+    argv = [model_path, "--system", f"{source}:DECAY", "--data", data_path, "--checks", "model", "theorem2",
+            "--r", "0.9", "--require", "model", "theorem2"]
+    code, out, _ = run(capsys, argv + ["--json", tmp_path / "stated.json"])
+    cert = load(tmp_path / "stated.json")
+    assert code == 3 and cert["verdict"] == "pass_under_assumptions"
+    assert cert["checks"]["theorem2"]["terms"]["L_f"]["kind"] == "assumption"
+    assert "under assumptions" in out.lower() or "pass_under_assumptions" in out
+    code, _, _ = run(capsys, argv + ["--json", tmp_path / "accepted.json", "--accept-assumptions"])
+    assert code == 0 and load(tmp_path / "accepted.json")["verdict"] == "pass_under_assumptions"

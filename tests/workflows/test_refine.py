@@ -23,7 +23,7 @@ from workflows.refine._collect import closed_loop_controls, grid_in_cells, state
 from workflows.refine._plan import default_required, finished, guiding_cells
 from verify import certify_file
 from verify._settings import VerifySettings
-from forgery import consistent
+from tests.verify.forgery import consistent
 
 #: the local-data check on a coarse partition: about a second per verification
 FAST = VerifySettings(local_max_cells=300, local_initial=8)
