@@ -97,6 +97,10 @@ class VerifySettings:
     time_budget: float = 900.0
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if not self.local_radius_factors or min(self.local_radius_factors) <= 0:
+            raise ValueError(f"local_radius_factors must be positive numbers, got {self.local_radius_factors!r}")
+
     def grid_cells(self, dims: int) -> int:
         """The grid check's cell budget for ``dims`` states: ``grid_max_cells`` for one or two,
         ten times as many for each further state (the cells a region needs grow about that fast:

@@ -25,7 +25,7 @@ from verify.bounds._cells import EXCLUDED, check_cells
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.checks._local_data import local_data_check
 from verify._settings import VerifySettings
-from conftest import grid_data
+from conftest import decay_rhs, grid_data
 
 #: a wide excluded ball (0.2): there -||x||^2 beats the data's spacing with a 3000-cell budget
 LOCAL = VerifySettings(local_initial=16, local_max_cells=3000, max_boxes=800, excluded_fraction=0.2)
@@ -96,6 +96,20 @@ def test_the_order_of_the_radius_factors_does_not_matter(decay):
     assert larger_first.status != "pass" and larger_first.terms["level"].value is None, larger_first.summary
     assert larger_first.terms["excluded_radius"].value == smaller_first.terms["excluded_radius"].value
     assert larger_first.terms["excluded_radius"].method == smaller_first.terms["excluded_radius"].method
+
+
+def test_radius_factors_whose_smallest_ball_leaves_x_make_the_check_not_applicable(decay):
+    """Factors all above 1 whose smallest ball is not strictly inside X: the check fails as not
+    applicable, saying so in one line (it used to stop with an exception); none is refused."""
+    _, model, spec = decay
+    system = coils.System(name="thin", formula="xdot = -x", x_lb=(-1, -0.12), x_ub=(1, 0.12), u_lim=(1.0,),
+                          rhs=decay_rhs)
+    check = local_data_check(model, spec, system, grid_data(system, 20),
+                             replace(LOCAL, excluded_fraction=0.1, local_radius_factors=(2.0, 4.0)))
+    assert check.status == "fail" and check.summary.startswith("not applicable: the excluded ball ||x|| <= 0.2 ")
+    assert check.terms["excluded_radius"].method == "2 x 0.1 x half-width of X"
+    with pytest.raises(ValueError, match="positive"):
+        replace(LOCAL, local_radius_factors=())
 
 
 def test_a_partition_is_continued_only_for_a_ball_no_smaller(decay):

@@ -101,7 +101,7 @@ def certify_from_data(spec: ModelSpec, system: System, enclose, settings, deadli
 def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data: Dataset, settings,
                      deadline=None, stage=lambda name: None) -> Check:
     start = time.perf_counter()
-    refused = ball_outside_x(NAME, system, settings, start)
+    refused = ball_outside_x(NAME, system, settings, start, radius_factors(settings)[0])
     if refused is not None:
         return refused
     lf = true_system_lipschitz(system, settings, deadline).bound

@@ -35,21 +35,23 @@ def region_claims(title: str, basis: str) -> Callable[[object, Check], Claims]:
     return claims
 
 
-def ball_outside_x(check: str, system, settings, start: float) -> Check | None:
+def ball_outside_x(check: str, system, settings, start: float, factor: float = 1.0) -> Check | None:
     """The failed ``check`` where the region argument cannot apply, else None: it needs the
-    closed excluded ball (and so the origin) strictly inside X."""
-    excluded_radius = settings.excluded_fraction * system.half_width
+    closed excluded ball of ``factor`` times the default radius (and so the origin) strictly
+    inside X."""
+    excluded_radius = factor * settings.excluded_fraction * system.half_width
     if ball_inside_box(system.x_lb, system.x_ub, excluded_radius):
         return None
-    return Check(check, "fail", {"excluded_radius": excluded_term(settings, excluded_radius)},
+    return Check(check, "fail", {"excluded_radius": excluded_term(settings, excluded_radius, factor)},
                  f"not applicable: the excluded ball ||x|| <= {said(excluded_radius, 'exact')} is not strictly inside X "
                  f"(lower {list(system.x_lb)}, upper {list(system.x_ub)}), so no sublevel set around the origin "
                  "can be certified", {}, time.perf_counter() - start)
 
 
-def excluded_term(settings, excluded_radius: float) -> Term:
+def excluded_term(settings, excluded_radius: float, factor: float = 1.0) -> Term:
     """The ``excluded_radius`` term of a region check."""
-    return Term(excluded_radius, "exact", f"{settings.excluded_fraction} x half-width of X")
+    scale = "" if factor == 1.0 else f"{factor:g} x "
+    return Term(excluded_radius, "exact", f"{scale}{settings.excluded_fraction} x half-width of X")
 
 
 def portrait(check: str, title: str) -> Callable[[object], object]:
