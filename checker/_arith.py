@@ -84,12 +84,16 @@ class I:
 
     def square(self) -> "I":
         low = np.where((self.lo <= 0) & (self.hi >= 0), 0.0, np.minimum(self.lo**2, self.hi**2))
-        return I(_down(np.maximum(low, 0.0)), _up(np.maximum(self.lo**2, self.hi**2)))
+        return I(np.maximum(_down(low), 0.0), _up(np.maximum(self.lo**2, self.hi**2)))  # squares are >= 0
 
     def __pow__(self, power: int):
         if power != 2:
             raise ArithmeticError("the checker supports x**2 only")
         return self.square()
+
+    def arrange(self, shape_only) -> "I":
+        """Both bounds rearranged by ``shape_only`` (a transpose or reshape: no arithmetic)."""
+        return I(shape_only(self.lo), shape_only(self.hi))
 
     def sum(self, axis: int) -> "I":
         """Outward sum along ``axis`` (each partial sum widened)."""
@@ -112,6 +116,53 @@ def matmul(x: I, weight: np.ndarray, bias: np.ndarray | None = None) -> I:
         centre = centre + bias
     spread = _up(_up(spread + error) + _TINY, 2)
     return I(_down(centre - spread), _up(centre + spread))
+
+
+def stack(parts: list, axis: int) -> I:
+    """Intervals (or floats) stacked along a new ``axis``, as ``np.stack``."""
+    parts = [I.of(part) for part in parts]
+    return I(np.stack(np.broadcast_arrays(*[p.lo for p in parts]), axis),
+             np.stack(np.broadcast_arrays(*[p.hi for p in parts]), axis))
+
+
+def positive_definite(m: I) -> np.ndarray:
+    """Whether every symmetric matrix in each interval matrix of ``m`` (..., n, n) is positive
+    definite (a proof where True). Taking ``m``'s symmetric part ``[m] ∩ [m]^T`` with midpoint C
+    and radius R, every such A = C + D has ``|D| <= R``, so ``lambda_min(A) >= lambda_min(C) - r``
+    with ``r >= ||R||_F >= ||D||_2`` (Weyl; Rump 2006 proves definiteness the same way); and
+    ``C - r I`` is positive definite where its Cholesky factorisation in interval arithmetic
+    meets only positive pivots (Alefeld and Mayer 1993: each point matrix's factors lie in the
+    interval ones)."""
+    lo = np.maximum(m.lo, np.swapaxes(m.lo, -1, -2))
+    hi = np.minimum(m.hi, np.swapaxes(m.hi, -1, -2))
+    if np.any(lo > hi):
+        return np.zeros(m.lo.shape[:-2], dtype=bool)  # no symmetric matrix inside: nothing to prove
+    centre = 0.5 * lo + 0.5 * hi
+    radius = I(_up(np.maximum(hi - centre, centre - lo)))
+    n = lo.shape[-1]
+    squares = radius.square().arrange(lambda a: a.reshape(*a.shape[:-2], n * n)).sum(axis=-1)
+    r = sqrt(I(squares.hi)).hi
+    return _cholesky_positive(I(centre) - I(r)[..., None, None] * np.eye(n))
+
+
+def _cholesky_positive(t: I) -> np.ndarray:
+    """Whether the interval Cholesky factorisation of the (..., n, n) matrices ``t`` (read from
+    the lower triangle) meets only pivots with positive lower bounds."""
+    n = t.lo.shape[-1]
+    ok = np.ones(t.lo.shape[:-2], dtype=bool)
+    factor = {}
+    for j in range(n):
+        pivot = t[..., j, j]
+        for k in range(j):
+            pivot = pivot - factor[j, k].square()
+        ok &= pivot.lo > 0
+        factor[j, j] = sqrt(I(np.where(ok, pivot.lo, 1.0), np.where(ok, pivot.hi, 1.0)))  # failed: any value
+        for i in range(j + 1, n):
+            entry = t[..., i, j]
+            for k in range(j):
+                entry = entry - factor[i, k] * factor[j, k]
+            factor[i, j] = entry / factor[j, j]
+    return ok
 
 
 def _libm(function, lo, hi) -> I:

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from checker._arith import Elementary, I, matmul, smooth_relu, smooth_relu_slope, tanh, tanh_slope
+from checker._arith import Elementary, I, matmul, smooth_relu, smooth_relu_slope, stack, tanh, tanh_slope
+from checker._jet import Jet, JetElementary
 
 V_OUTPUT_SCALE = 10.0
 
@@ -50,6 +51,20 @@ class Network:
             h = self._act(matmul(h, weight, bias))[0]
         weight, bias = self.layers[-1]
         return matmul(h, weight, bias)
+
+    def value_and_jacobian(self, x: I) -> tuple[I, I]:
+        """The network's values (B, m) and Jacobians (B, m, n) over the boxes ``x`` (forward mode:
+        each layer's Jacobian is its slopes times its weight times the previous one's)."""
+        b, n = x.lo.shape
+        h, jac = x, I(np.broadcast_to(np.eye(n), (b, n, n)))
+        for k, (weight, bias) in enumerate(self.layers):
+            z = matmul(h, weight, bias)
+            columns = matmul(jac.arrange(lambda a: np.swapaxes(a, 1, 2).reshape(b * n, -1)), weight)
+            jac = columns.arrange(lambda a: np.swapaxes(a.reshape(b, n, -1), 1, 2))
+            if k < len(self.layers) - 1:
+                h, slope = self._act(z)
+                jac = slope[:, :, None] * jac
+        return z, jac
 
     def value_and_gradient(self, x: I) -> tuple[I, I]:
         """A scalar-output network's value (B,) and gradient (B, n) over the boxes ``x``."""
@@ -111,6 +126,16 @@ class Model:
 
     def controller(self, x: I) -> I:
         return self.u_lim * tanh(self.g_u.value(x))
+
+    def closed_loop(self, system, lo: np.ndarray, hi: np.ndarray) -> tuple[I, I]:
+        """The true ``F(x) = f(x, u*(x))`` (B, n) and its Jacobian (B, n, n) over the boxes."""
+        out, jac = self.g_u.value_and_jacobian(I(lo, hi))
+        u = self.u_lim * tanh(out)
+        du = (self.u_lim * tanh_slope(out))[:, :, None] * jac
+        controls = [Jet(u[:, j], du[:, j]) for j in range(u.lo.shape[1])]
+        states = Jet.variables(lo, hi)
+        f = [states[0]._lift(fi) for fi in system.rhs(states, controls, JetElementary, system.params)]
+        return stack([fi.value for fi in f], 1), stack([fi.grad for fi in f], 1)
 
     def true_decrease(self, system, lo: np.ndarray, hi: np.ndarray) -> tuple[I, I]:
         """V and the true Vdot = gradV . f(x, u*(x)) over the boxes (B,)."""

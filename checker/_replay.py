@@ -57,29 +57,34 @@ def _system_record(system) -> dict:
             "x_ub": list(system.x_ub), "u_lim": list(system.u_lim)}
 
 
-def load_inputs(certificate_path: Path, model_path: Path, system) -> tuple[dict, np.ndarray, Model]:
-    """The certificate, the proof's cells and the model, every file checked against its hash."""
+def load_inputs(certificate_path: Path, model_path: Path, system) -> tuple[dict, Model]:
+    """The certificate and the model, the model file and the system checked against its records."""
     certificate = json.loads(certificate_path.read_text())
-    grid = (certificate.get("checks") or {}).get("grid")
-    if not grid or grid.get("status") != "pass":
-        raise Rejected("the certificate holds no passed grid check: there is no claim to replay")
-    proof = grid["details"].get("proof") or {}
-    proof_path = certificate_path.with_name(f"{certificate_path.stem}.grid.proof.npy")
-    if not proof_path.is_file():
-        raise Rejected(f"the proof file {proof_path.name} is missing")
-    if _sha256(proof_path) != proof.get("sha256"):
-        raise Rejected(f"{proof_path.name} is not the proof the certificate hashes (SHA-256 differs)")
     if _sha256(model_path) != certificate["model"].get("sha256"):
         raise Rejected(f"{model_path.name} is not the model file of the certificate (SHA-256 differs)")
     recorded = {key: certificate["system"].get(key) for key in ("formula", "parameters", "x_lb", "x_ub", "u_lim")}
     if recorded != _system_record(system):
         raise Rejected("the system is not the one the certificate is about (formula, parameters, X or u_lim differ)")
-    cells = np.load(io.BytesIO(proof_path.read_bytes()), allow_pickle=False)
     payload = torch.load(io.BytesIO(model_path.read_bytes()), map_location="cpu", weights_only=True)
-    return certificate, cells, Model.from_payload(payload)
+    return certificate, Model.from_payload(payload)
 
 
-def _covers(lo: np.ndarray, hi: np.ndarray, x_lb: np.ndarray, x_ub: np.ndarray) -> str | None:
+def proof_bytes(certificate: dict, certificate_path: Path, check: str, suffix: str) -> bytes:
+    """The proof file ``NAME.CHECK.SUFFIX`` beside the certificate, of the passed check ``check``
+    whose details hash it (SHA-256)."""
+    found = (certificate.get("checks") or {}).get(check)
+    if not found or found.get("status") != "pass":
+        raise Rejected(f"the certificate holds no passed {check} check: there is no claim to replay")
+    path = certificate_path.with_name(f"{certificate_path.stem}.{check}.{suffix}")
+    if not path.is_file():
+        raise Rejected(f"the proof file {path.name} is missing")
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != (found["details"].get("proof") or {}).get("sha256"):
+        raise Rejected(f"{path.name} is not the proof the certificate hashes (SHA-256 differs)")
+    return data
+
+
+def covers(lo: np.ndarray, hi: np.ndarray, x_lb: np.ndarray, x_ub: np.ndarray) -> str | None:
     """None if the boxes tile X (inside it, interiors pairwise disjoint, volumes summing exactly
     to X's: then their union is X), else why not. The last two are decided, exactly, on the
     boxes after :func:`checker._tiling.merged` (which tile X exactly when the proof's do)."""
@@ -93,6 +98,18 @@ def _covers(lo: np.ndarray, hi: np.ndarray, x_lb: np.ndarray, x_ub: np.ndarray) 
     return None
 
 
+def meets_ball(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
+    """Boxes that may meet the closed ball ``||x|| <= radius`` (decided with slack: never missed)."""
+    near = np.clip(0.0, lo, hi)
+    return np.sqrt((near**2).sum(1)) * (1 - 1e-12) <= radius
+
+
+def inside_ball(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
+    """Boxes that surely lie in the open ball ``||x|| < radius``."""
+    far = np.maximum(np.abs(lo), np.abs(hi))
+    return np.sqrt((far**2).sum(1)) * (1 + 1e-12) < radius
+
+
 def _decided(model: Model, system, lo, hi, level, radius, x_lb, x_ub) -> np.ndarray:
     """Boxes on which (3)-(5) of the module docstring hold, by the checker's enclosures.
 
@@ -100,25 +117,23 @@ def _decided(model: Model, system, lo, hi, level, radius, x_lb, x_ub) -> np.ndar
     touches the boundary of X, or Vdot >= 0 throughout a box outside the ball where V <= c.
     """
     value, vdot = model.true_decrease(system, lo, hi)
-    near = np.clip(0.0, lo, hi)
-    far = np.maximum(np.abs(lo), np.abs(hi))
-    meets_ball = np.sqrt((near**2).sum(1)) * (1 - 1e-12) <= radius
-    inside_ball = np.sqrt((far**2).sum(1)) * (1 + 1e-12) < radius
+    meets, inside = meets_ball(lo, hi, radius), inside_ball(lo, hi, radius)
     boundary = np.any((lo <= x_lb) | (hi >= x_ub), axis=1)
     above = value.lo > level
     below = value.hi <= level
-    refuted = (boundary & below) | (~meets_ball & below & (vdot.lo >= 0))
+    refuted = (boundary & below) | (~meets & below & (vdot.lo >= 0))
     if refuted.any():
         k = int(np.argmax(refuted))
         raise Rejected(f"refuted on the box {lo[k].tolist()} - {hi[k].tolist()}: "
                        + ("V <= c on the boundary of X" if boundary[k] and below[k] else "Vdot >= 0 where V <= c"))
-    ok = ~meets_ball | (value.hi < level)
-    ok &= inside_ball | above | (vdot.hi < 0)
+    ok = ~meets | (value.hi < level)
+    ok &= inside | above | (vdot.hi < 0)
     ok &= ~boundary | above
     return ok
 
 
-def _split(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def split(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each box halved in every dimension (2^n boxes)."""
     mid = 0.5 * (lo + hi)
     n = lo.shape[1]
     corners = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T
@@ -127,53 +142,55 @@ def _split(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return new_lo, new_hi
 
 
-def replay(certificate_path: str | Path, model_path: str | Path, system, progress=lambda boxes: None) -> Replay:
-    """Replay the grid proof beside ``certificate_path`` (module docstring)."""
-    result = Replay()
-    try:
-        certificate, cells, model = load_inputs(Path(certificate_path), Path(model_path), system)
-    except Rejected as exc:
-        result.failures.append(str(exc))
-        return result
-    terms = certificate["checks"]["grid"]["terms"]
-    level, radius = float(terms["level"]["value"]), float(terms["excluded_radius"]["value"])
-    x_lb, x_ub = np.asarray(system.x_lb, dtype=np.float64), np.asarray(system.x_ub, dtype=np.float64)
-    n = len(x_lb)
-    if not (np.all(x_lb < -radius) and np.all(x_ub > radius)):
-        result.failures.append("the excluded ball is not strictly inside X")
-    lo, hi = np.ascontiguousarray(cells[:, :n]), np.ascontiguousarray(cells[:, n:2 * n])
-    result.cells = len(lo)
-    why = _covers(lo, hi, x_lb, x_ub)
-    if why:
-        result.failures.append(why)
-    if result.failures:
-        return result
-    depth = 0
+def settle(lo: np.ndarray, hi: np.ndarray, decided, result: Replay, progress) -> None:
+    """Decide every box with ``decided(lo, hi) -> bool array`` (which raises :class:`Rejected`
+    where the claim is refuted), splitting the undecided ones in 2^n, up to the budget (else
+    :class:`Rejected`). A box whose enclosure meets a pole or loses its meaning is undecided."""
+    n, depth = lo.shape[1], 0
     while len(lo):
         open_lo, open_hi = [], []
         for start in range(0, len(lo), _BATCH):
             a, b = lo[start:start + _BATCH], hi[start:start + _BATCH]
             try:
-                ok = _decided(model, system, a, b, level, radius, x_lb, x_ub)
-            except ArithmeticError:  # an enclosure met a pole or lost its meaning: split and retry
+                ok = decided(a, b)
+            except ArithmeticError:
                 ok = np.zeros(len(a), dtype=bool)
-            except Rejected as exc:
-                result.failures.append(str(exc))
-                return result
             open_lo.append(a[~ok])
             open_hi.append(b[~ok])
             result.boxes += len(a)
             progress(result.boxes)
         lo, hi = np.concatenate(open_lo), np.concatenate(open_hi)
-        if not len(lo):
-            break
         depth += 1
-        if depth > MAX_DEPTH or result.boxes + len(lo) * 2**n > MAX_BOXES:
+        if len(lo) and (depth > MAX_DEPTH or result.boxes + len(lo) * 2**n > MAX_BOXES):
             centre = 0.5 * (lo[0] + hi[0])
-            result.failures.append(f"{len(lo)} boxes left undecided (budget of {MAX_BOXES} boxes or {MAX_DEPTH} "
-                                   f"halvings spent), the first around {centre.tolist()}")
-            return result
-        lo, hi = _split(lo, hi)
+            raise Rejected(f"{len(lo)} boxes left undecided (budget of {MAX_BOXES} boxes or {MAX_DEPTH} "
+                           f"halvings spent), the first around {centre.tolist()}")
+        if len(lo):
+            lo, hi = split(lo, hi)
+
+
+def replay(certificate_path: str | Path, model_path: str | Path, system, progress=lambda boxes: None) -> Replay:
+    """Replay the grid proof beside ``certificate_path`` (module docstring)."""
+    result = Replay()
+    try:
+        certificate, model = load_inputs(Path(certificate_path), Path(model_path), system)
+        proof = proof_bytes(certificate, Path(certificate_path), "grid", "proof.npy")
+        cells = np.load(io.BytesIO(proof), allow_pickle=False)
+        terms = certificate["checks"]["grid"]["terms"]
+        level, radius = float(terms["level"]["value"]), float(terms["excluded_radius"]["value"])
+        x_lb, x_ub = np.asarray(system.x_lb, dtype=np.float64), np.asarray(system.x_ub, dtype=np.float64)
+        n = len(x_lb)
+        if not (np.all(x_lb < -radius) and np.all(x_ub > radius)):
+            raise Rejected("the excluded ball is not strictly inside X")
+        lo, hi = np.ascontiguousarray(cells[:, :n]), np.ascontiguousarray(cells[:, n:2 * n])
+        result.cells = len(lo)
+        why = covers(lo, hi, x_lb, x_ub)
+        if why:
+            raise Rejected(why)
+        settle(lo, hi, lambda a, b: _decided(model, system, a, b, level, radius, x_lb, x_ub), result, progress)
+    except Rejected as exc:
+        result.failures.append(str(exc))
+        return result
     result.claim = (f"every true trajectory starting in {{V <= {level:.6g}}} (the component of the origin) stays "
                     f"in it and reaches the ball ||x|| <= {radius:.6g}")
     return result

@@ -21,7 +21,7 @@ import verify
 from checker import _tiling, replay
 from checker._arith import I, matmul, sin, tanh
 from checker._model import Model
-from checker._replay import _covers
+from checker._replay import covers
 
 sys.path.insert(0, str(Path(__file__).with_name("verify")))
 from grid_fixtures import saddle_system, stabilising_model  # noqa: E402
@@ -216,7 +216,7 @@ def test_partitions_by_bisection_tile_X(n):
     tree test alone (the cells unmerged); the merge leaves few boxes to it."""
     lo, hi, x_lb, x_ub = _bisected(n, 3000, seed=n)
     assert len(np.unique(np.prod(hi - lo, axis=1).round(12))) >= 10
-    assert _covers(lo, hi, x_lb, x_ub) is None
+    assert covers(lo, hi, x_lb, x_ub) is None
     assert len(_tiling.merged(lo, hi)[0]) < len(lo) / 10
     assert not _tiling.overlap(lo, hi)
     assert _tiling.volume(lo, hi) == _tiling.volume(x_lb[None], x_ub[None])
@@ -243,7 +243,7 @@ def test_a_cell_nudged_one_ulp_into_its_neighbour_overlaps(n, side):
         else:
             k, d = _interior_face(-hi, -lo, -x_lb, rng)
             nudged_lo[k, d] = np.nextafter(lo[k, d], -np.inf)
-        assert _covers(nudged_lo, nudged_hi, x_lb, x_ub) == OVERLAP
+        assert covers(nudged_lo, nudged_hi, x_lb, x_ub) == OVERLAP
         assert _tiling.overlap(nudged_lo, nudged_hi)
 
 
@@ -273,12 +273,12 @@ def test_a_removed_duplicated_or_one_ulp_short_cell_is_caught(n):
     lo, hi, x_lb, x_ub = _bisected(n, 3000, seed=20 + n)
     rng = np.random.default_rng(n)
     for k in rng.choice(len(lo), 3, replace=False):
-        assert _covers(np.delete(lo, k, 0), np.delete(hi, k, 0), x_lb, x_ub) == SHORT
-        assert _covers(np.insert(lo, 0, lo[k], 0), np.insert(hi, 0, hi[k], 0), x_lb, x_ub) == OVERLAP
+        assert covers(np.delete(lo, k, 0), np.delete(hi, k, 0), x_lb, x_ub) == SHORT
+        assert covers(np.insert(lo, 0, lo[k], 0), np.insert(hi, 0, hi[k], 0), x_lb, x_ub) == OVERLAP
         cell, d = _interior_face(lo, hi, x_ub, rng)
         short = hi.copy()
         short[cell, d] = np.nextafter(hi[cell, d], -np.inf)
-        assert _covers(lo, short, x_lb, x_ub) == SHORT
+        assert covers(lo, short, x_lb, x_ub) == SHORT
 
 
 def test_the_proof_of_the_fixture_tiles_X(proven):
@@ -287,7 +287,7 @@ def test_the_proof_of_the_fixture_tiles_X(proven):
     cells = np.load(folder / "certificate.grid.proof.npy")
     lo, hi = cells[:, :2], cells[:, 2:4]
     assert len(np.unique(hi - lo, axis=0)) > 1
-    assert _covers(lo, hi, np.array(system.x_lb), np.array(system.x_ub)) is None
+    assert covers(lo, hi, np.array(system.x_lb), np.array(system.x_ub)) is None
 
 
 def test_a_tiling_no_merge_reduces_is_tested_exactly():
@@ -297,9 +297,9 @@ def test_a_tiling_no_merge_reduces_is_tested_exactly():
     hi = np.array([[2, 1], [3, 2], [3, 3], [1, 3], [2, 2]], dtype=float) * 0.1
     x_lb, x_ub = np.zeros(2), np.full(2, 0.30000000000000004)  # 3 * 0.1, as the corners are rounded
     assert len(_tiling.merged(lo, hi)[0]) == 5
-    assert _covers(lo, hi, x_lb, x_ub) is None
+    assert covers(lo, hi, x_lb, x_ub) is None
     hi[0, 1] = np.nextafter(hi[0, 1], np.inf)
-    assert _covers(lo, hi, x_lb, x_ub) == OVERLAP
+    assert covers(lo, hi, x_lb, x_ub) == OVERLAP
 
 
 def test_the_tiling_test_agrees_with_brute_force():
@@ -329,7 +329,7 @@ def test_the_tiling_test_agrees_with_brute_force():
             lo, hi = np.vstack([lo, upper_lo]), np.vstack([hi, hi[k]])
             hi[k, d] = cut
         verdict = _reference_covers(lo, hi, x_lb, x_ub)
-        assert _covers(lo, hi, x_lb, x_ub) == verdict, (trial, edit)
+        assert covers(lo, hi, x_lb, x_ub) == verdict, (trial, edit)
         verdicts.add(verdict)
     assert {None, OVERLAP, SHORT} <= verdicts
 

@@ -122,12 +122,16 @@ class EquilibriumBox:
     ``proven``: F has exactly one zero in the box. ``contraction`` bounds from above the largest
     ratio over coordinates of K(X)'s half-width to X's (below 1 where proven), rounded up to a
     multiple of :data:`CONTRACTION_STEP`: its smaller digits are rounding noise of F(m) and Y.
+    ``centre`` is the midpoint m and ``preconditioner`` the matrix Y of the test (None where the
+    Jacobian's midpoint is singular): the stability proof file records them for coils-check.
     """
 
     lo: np.ndarray
     hi: np.ndarray
     proven: bool
     contraction: float
+    centre: np.ndarray | None = None
+    preconditioner: np.ndarray | None = None
 
     @property
     def width(self) -> float:
@@ -161,7 +165,7 @@ def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> Equi
     k = -y_value + m + image
     proven = bool(np.all(k.lo > lo) & np.all(k.hi < hi))
     ratios = round_up(round_up(np.maximum(m - k.lo, k.hi - m)) / round_down(np.maximum(hi - m, m - lo)))
-    return EquilibriumBox(lo, hi, proven, round_to_multiple(float(np.max(ratios)), CONTRACTION_STEP, "up"))
+    return EquilibriumBox(lo, hi, proven, round_to_multiple(float(np.max(ratios)), CONTRACTION_STEP, "up"), m, y)
 
 
 def lyapunov_matrix(jacobian: np.ndarray) -> np.ndarray | None:
@@ -207,12 +211,14 @@ class QuadraticLyapunov:
 
     ``extent_unit[i]`` is an upper bound of ``|x_i - x_e,i|`` on ``{W <= 1}`` (so of
     ``sqrt(rho) extent_unit[i]`` on ``{W <= rho}``); ``lambda_max`` an upper bound of P's largest
-    eigenvalue.
+    eigenvalue. ``shifts[i]`` is the s_i of the proof ``P - s_i e_i e_i^T`` positive definite
+    (so ``W >= s_i (x_i - x_e,i)^2``) behind ``extent_unit[i] >= 1 / sqrt(s_i)``.
     """
 
     p: np.ndarray
     extent_unit: np.ndarray
     lambda_max: float
+    shifts: np.ndarray
 
     @classmethod
     def prove(cls, p: np.ndarray) -> "QuadraticLyapunov | None":
@@ -221,18 +227,19 @@ class QuadraticLyapunov:
             return None
         n = len(p)
         inverse_diag = quantized(np.diag(np.linalg.inv(p)), PROPOSAL_DIGITS["matrix"])  # LAPACK: a proposal
-        extent = np.empty(n)
+        extent, shifts = np.empty(n), np.empty(n)
         for i in range(n):  # x^T P x >= s x_i^2 when P - s e_i e_i^T is PSD, so |x_i| <= 1 / sqrt(s)
             s = float(round_down(1.0 / (inverse_diag[i] * (1.0 + DEFINITE_MARGIN))))
             matrix, error = _shifted(p, i, s)
             if not (s > 0 and _definite(matrix, error)):
                 return None
             extent[i] = float(round_up(math.sqrt(float(round_up(1.0 / s)))) * (1 + 4e-16))
+            shifts[i] = s
         top = float(round_up(quantized(np.linalg.eigvalsh(p).max(), PROPOSAL_DIGITS["matrix"]) * (1.0 + DEFINITE_MARGIN)))
         matrix, error = _shifted(p, None, top)
         if not _definite(matrix, error):
             return None
-        return cls(p, extent, top)
+        return cls(p, extent, top, shifts)
 
     def ball_radius(self, rho: float, centre_norm: float) -> float:
         """A radius R (rounded down) with the ball ||x|| <= R inside ``{W <= rho}``: for x in the
@@ -257,7 +264,10 @@ def _vertex_matrices(jacobian: Interval) -> Interval:
     return Interval(vertices)
 
 
-def _bounding_cover(lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float, splits: int):
+def ellipsoid_cover(lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float,
+                    splits: int = COVER_SPLITS) -> tuple[np.ndarray, np.ndarray]:
+    """The ``splits^n`` boxes (lo, hi) covering the bounding box of ``{W <= rho}`` for every x_e in
+    the Krawczyk box: the cover on which :func:`decrease_proven` encloses the Jacobian."""
     half = round_up(math.sqrt(rho) * lyapunov.extent_unit * (1 + 4e-16))
     return grid_boxes(round_down(box.lo - half), round_up(box.hi + half), splits)
 
@@ -268,7 +278,7 @@ def decrease_proven(closed_loop: ClosedLoop, lyapunov: QuadraticLyapunov, box: E
     enclosure of every box of a ``splits^n`` cover of ``{W <= rho}``'s bounding box (module
     docstring): on each vertex matrix of the enclosures (small n), or on the enclosure with its
     radius as a norm-bounded perturbation (Rump's test with an error bound)."""
-    lo, hi = _bounding_cover(lyapunov, box, rho, splits)
+    lo, hi = ellipsoid_cover(lyapunov, box, rho, splits)
     try:
         jacobian = _vertex_matrices(closed_loop(lo, hi).grad)  # (B', n, n)
     except (ArithmeticError, ValueError):  # an enclosure meets a pole of f: nothing proven there

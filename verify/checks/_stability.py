@@ -19,6 +19,8 @@ region of attraction (the stability claim, :mod:`verify.certificate._claim`).
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 
 import numpy as np
@@ -30,14 +32,18 @@ from verify.arithmetic._interval import Jet
 from verify.bounds import _enclosures as enc
 from verify.bounds._cells import shell_cells
 from verify.bounds._equilibrium import (CONTRACTION_STEP, COVER_SPLITS, KRAWCZYK_RADIUS, PROPOSAL_DIGITS,
-                                        RATE_FRACTION, jacobian_at, krawczyk, newton_point, quantized,
-                                        stable_ellipsoid)
+                                        RATE_FRACTION, CertifiedEllipsoid, EquilibriumBox, ellipsoid_cover,
+                                        jacobian_at, krawczyk, newton_point, quantized, stable_ellipsoid)
 from verify.certificate._numbers import round_to_multiple
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, IndexColumn, register
 from verify.checks._regions import ball_outside_x, excluded_term
 
 NAME = "stability"
+#: The proof file's suffix: ``NAME.stability.proof.json`` beside the certificate ``NAME.json``.
+PROOF_SUFFIX = "proof.json"
+#: The proof file's ``format`` field (a reader refuses any other).
+PROOF_FORMAT = "coils-stability-proof-1"
 #: Resolution of the recorded bound of ``||f*(0, u*(0))||``, which is 0 up to rounding noise.
 RESIDUAL_STEP = "1e-9"
 TITLE = "Equilibrium and local exponential stability of the true closed loop"
@@ -74,6 +80,36 @@ def learned_residual(spec: ModelSpec) -> float:
     if not np.all(value.contains(0.0)):
         return float("inf")  # the construction is broken: the check fails
     return float(np.max(value.mag()))
+
+
+def proof_file(box: EquilibriumBox, ellipsoid: CertifiedEllipsoid, excluded: float, driven: float) -> bytes:
+    """What the stability proof rests on, as JSON data (deterministic bytes; floats written so
+    that they read back exactly): the Krawczyk box X with its midpoint m and preconditioner Y;
+    P with the shifts s_i and the bound lambda_max of its definiteness proofs; the level rho, the
+    rate beta and the cover of E's bounding box on whose Jacobian enclosures the decrease is
+    proven; the excluded and the driven radius. coils-check proves it all again (docs/checks.md)."""
+    cover_lo, cover_hi = ellipsoid_cover(ellipsoid.lyapunov, box, ellipsoid.rho)
+    lyapunov = ellipsoid.lyapunov
+    document = {
+        "format": PROOF_FORMAT,
+        "krawczyk": {"lo": box.lo.tolist(), "hi": box.hi.tolist(), "midpoint": box.centre.tolist(),
+                     "preconditioner": box.preconditioner.tolist()},
+        "lyapunov": {"matrix": lyapunov.p.tolist(), "shifts": lyapunov.shifts.tolist(),
+                     "lambda_max": lyapunov.lambda_max},
+        "ellipsoid": {"level": ellipsoid.rho, "decay_rate": ellipsoid.beta,
+                      "cover": {"lo": cover_lo.tolist(), "hi": cover_hi.tolist()}},
+        "balls": {"excluded_radius": excluded, "driven_radius": driven},
+    }
+    return (json.dumps(document, sort_keys=True, allow_nan=False) + "\n").encode()
+
+
+def _passed(terms: dict, details: dict, start: float, box, ellipsoid, excluded: float, driven: float) -> Check:
+    """The pass, with its proof file attached and hashed in ``details``."""
+    proof = proof_file(box, ellipsoid, excluded, driven)
+    details["proof"] = {"file": f"CERTIFICATE.{NAME}.{PROOF_SUFFIX} (beside CERTIFICATE.json)",
+                        "sha256": hashlib.sha256(proof).hexdigest(), "format": PROOF_FORMAT,
+                        "replay": "coils-check CERTIFICATE.json"}
+    return Check(NAME, "pass", terms, details["claim"], details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
 
 
 def _fail(status: str, summary: str, terms: dict, details: dict, start: float) -> Check:
@@ -153,7 +189,7 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
     if ellipsoid.ball_radius >= excluded:
         terms["driven_radius"] = Term(excluded, "exact", "the excluded ball lies inside E")
         details["claim"] = f"{stated}; E contains the excluded ball ||x|| <= {excluded:.3g}"
-        return Check(NAME, "pass", terms, details["claim"], details, time.perf_counter() - start)
+        return _passed(terms, details, start, box, ellipsoid, excluded, excluded)
 
     stage("stability: shell")
     inner = ellipsoid.ball_radius
@@ -165,7 +201,7 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                                       "excluded ball (interval jets of the true closed loop on cells)")
         details["claim"] = (f"{stated}; it contains the ball ||x|| <= {inner:.3g}, and the true Vdot < 0 on the shell "
                             f"{inner:.3g} <= ||x|| <= {excluded:.3g}")
-        return Check(NAME, "pass", terms, details["claim"], details, time.perf_counter() - start)
+        return _passed(terms, details, start, box, ellipsoid, excluded, inner)
     if shell.state_counts["fail"]:
         return _fail("fail", f"{stated}; but {shortfall}, and the decrease of V is refuted on "
                      f"{shell.state_counts['fail']} cells of the shell between them", terms, details, start)
