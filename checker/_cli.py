@@ -1,8 +1,8 @@
-"""``coils-check CERTIFICATE.json``: replay a certificate's grid proof independently of the prover.
+"""``coils-check CERTIFICATE.json``: replay a certificate's proofs independently of the prover.
 
-Exit codes: 0 the claim is replayed; 1 it is not (the reasons on stdout); 2 usage or input error.
-Only the grid proof is replayed: an asymptotic claim also rests on the stability check, which
-the output says it has not replayed.
+The grid proof is always replayed; where the certificate's claim is asymptotic, the stability
+proof too, and the claim is "replayed whole" only when both are. Exit codes: 0 the claim is
+replayed; 1 it is not (one line on stdout: which proof, and what failed); 2 usage or input error.
 """
 from __future__ import annotations
 
@@ -14,16 +14,18 @@ from pathlib import Path
 from tqdm import tqdm
 
 from checker._replay import replay
+from checker._stability import replay_stability
 from coils.commandline import OneLineArgumentParser, run_command
 from coils.errors import InputError
 from coils.systems import get_system
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = OneLineArgumentParser(prog="coils-check", description="Replay the grid proof written beside a certificate, "
-                              "in an arithmetic of its own, trusting none of the prover's bounds.",
+    p = OneLineArgumentParser(prog="coils-check", description="Replay the grid proof (and, for an asymptotic claim, the "
+                              "stability proof) written beside a certificate, in an arithmetic of its own, "
+                              "trusting none of the prover's bounds.",
                               epilog="exit codes: 0 replayed, 1 not replayed, 2 usage or input error")
-    p.add_argument("certificate", help="certificate.json written by coils-verify (its proof file beside it)")
+    p.add_argument("certificate", help="certificate.json written by coils-verify (its proof files beside it)")
     p.add_argument("--model", help="the model file (default: the file the certificate names, beside it)")
     p.add_argument("--system", help="the system, where the certificate's is a Python file (never imported "
                                     "from the certificate's record)")
@@ -52,16 +54,24 @@ def _run(args: argparse.Namespace) -> int:
     model = Path(args.model) if args.model else (path.with_name(named) if named else None)
     if model is None or not model.is_file():
         raise InputError(f"model file {model} not found; pass --model")
+    system = _system(certificate, args.system)
+    asymptotic = (certificate.get("claim") or {}).get("level") == "asymptotic"
     with tqdm(desc="coils-check", unit="box", disable=args.quiet or None, file=sys.stderr) as bar:
-        result = replay(path, model, _system(certificate, args.system), lambda boxes: bar.update(boxes - bar.n))
-    if result.accepted:
-        print(f"replayed ({result.cells} cells, {result.boxes} boxes evaluated): {result.claim}")
-        if (certificate.get("claim") or {}).get("level") == "asymptotic":
-            print("not replayed: the stability check (the equilibrium and its ellipsoid), on which the certificate's "
-                  "claim 'asymptotically stable' also rests; coils-check replays the grid proof only")
+        grid = replay(path, model, system, lambda boxes: bar.update(boxes - bar.n))
+        if not grid.accepted:
+            print("not replayed: the grid proof: " + "; ".join(grid.failures))
+            return 1
+        stability = replay_stability(path, model, system, lambda boxes: bar.update(grid.boxes + boxes - bar.n)) \
+            if asymptotic else None
+    print(f"replayed the grid proof ({grid.cells} cells, {grid.boxes} boxes evaluated): {grid.claim}")
+    if stability is None:
         return 0
-    print("not replayed: " + "; ".join(result.failures))
-    return 1
+    if not stability.accepted:
+        print("not replayed: the stability proof: " + "; ".join(stability.failures))
+        return 1
+    print(f"replayed the stability proof ({stability.boxes} boxes of the shell evaluated): {stability.claim}")
+    print("replayed whole: the certificate's asymptotic claim (the grid and the stability proof)")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

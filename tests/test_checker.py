@@ -1,7 +1,9 @@
 """coils-check replays a grid proof on its own, and catches every tampering: the proof edited,
 a cell removed, the level raised, the model or the system swapped. Its tiling test is exact on
 partitions of thousands of cells in 3 and 4 dimensions (a cell one ulp off is caught), and it
-replays 4-dimensional proofs in an arithmetic that encloses the cart-pole's V and Vdot."""
+replays 4-dimensional proofs in an arithmetic that encloses the cart-pole's V and Vdot. It
+replays the stability proof too, and rejects P edited, the Krawczyk box moved, the level raised,
+the proof swapped, or the certificate's stability terms edited."""
 from __future__ import annotations
 
 import hashlib
@@ -18,6 +20,7 @@ import torch
 
 import coils
 import verify
+import verify.checks._grid as grid_check_module
 from checker import _tiling, replay
 from checker._arith import I, matmul, sin, tanh
 from checker._model import Model
@@ -29,19 +32,22 @@ from grid_fixtures import saddle_system, stabilising_model  # noqa: E402
 
 @pytest.fixture(scope="module")
 def proven(tmp_path_factory):
-    """A passed grid certificate of the saddle stabilised by a hand-set controller, its proof and model."""
+    """A passed grid and stability certificate (asymptotic claim) of the saddle stabilised by a
+    hand-set controller, its proofs and model (the simulated basin, an estimate, coarse)."""
     folder = tmp_path_factory.mktemp("proof")
     system = saddle_system()
     coils.save_checkpoint(folder / "model.pt", stabilising_model(system), train_config=None, dataset={}, metrics={})
-    certificate = verify.certify_file(folder / "model.pt", system=system, checks=["grid"], workers=1)
-    assert certificate.checks["grid"].status == "pass"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(grid_check_module, "BASIN_STEP", 0.1)
+        certificate = verify.certify_file(folder / "model.pt", system=system, checks=["grid", "stability"], workers=1)
+    assert certificate.claim.level.value == "asymptotic"
     certificate.write(folder / "certificate.json")
     return folder, system
 
 
 def _copy(proven, tmp_path) -> Path:
     folder, _ = proven
-    for name in ("model.pt", "certificate.json", "certificate.grid.proof.npy"):
+    for name in ("model.pt", "certificate.json", "certificate.grid.proof.npy", "certificate.stability.proof.json"):
         shutil.copy(folder / name, tmp_path / name)
     return tmp_path
 
@@ -122,20 +128,21 @@ def test_the_checker_cli_exit_codes(proven, tmp_path, capsys):
     assert "--system" in capsys.readouterr().err
 
 
-def test_the_checker_says_what_it_did_not_replay(proven, tmp_path, capsys, monkeypatch):
-    """An asymptotic claim also rests on the stability check, which coils-check does not replay."""
+def test_the_checker_replays_an_asymptotic_claim_whole(proven, tmp_path, capsys, monkeypatch):
+    """Both proofs replayed, and said so; a practical claim rests on the grid proof alone."""
     from checker import _cli
 
     folder = _copy(proven, tmp_path)
     monkeypatch.setattr(_cli, "_system", lambda certificate, named: proven[1])
     assert _cli.main([str(folder / "certificate.json"), "--quiet"]) == 0
-    assert "not replayed" not in capsys.readouterr().out  # the claim is practical: nothing else to say
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("replayed the grid proof (") and lines[1].startswith("replayed the stability proof")
+    assert lines[2].startswith("replayed whole: the certificate's asymptotic claim")
     document = json.loads((folder / "certificate.json").read_text())
-    document["claim"]["level"] = "asymptotic"
+    document["claim"]["level"] = "practical"
     (folder / "certificate.json").write_text(json.dumps(document))
     assert _cli.main([str(folder / "certificate.json"), "--quiet"]) == 0
-    lines = capsys.readouterr().out.splitlines()
-    assert lines[0].startswith("replayed (") and lines[1].startswith("not replayed: the stability check")
+    assert capsys.readouterr().out.splitlines()[1:] == []
 
 
 def test_checker_arithmetic_encloses_exact_values():
@@ -440,3 +447,147 @@ def test_a_four_dimensional_proof_is_replayed(tmp_path):
     assert result.cells == 256 and result.boxes > 256 and (result.boxes - 256) % 16 == 0
     refuted = replay(_hand_made_certificate(tmp_path, system, lo, hi, 0.6, 0.3), tmp_path / "model.pt", system)
     assert not refuted.accepted and "V <= c on the boundary of X" in refuted.failures[0]
+
+
+# --- the stability replay (checker._stability) ----------------------------------------------------
+
+def _forge(folder: Path, edit_proof=None, edit_check=None) -> None:
+    """Edit the stability proof and/or the certificate's stability check, the proof re-hashed and
+    the certificate's copies of P and the box updated, as a forger would."""
+    path, proof_path = folder / "certificate.json", folder / "certificate.stability.proof.json"
+    document, proof = json.loads(path.read_text()), json.loads(proof_path.read_text())
+    check = document["checks"]["stability"]
+    if edit_proof is not None:
+        edit_proof(proof)
+        proof_path.write_text(json.dumps(proof))
+        check["details"]["lyapunov_matrix"] = proof["lyapunov"]["matrix"]
+        check["details"]["equilibrium_box"] = {key: proof["krawczyk"][key] for key in ("lo", "hi")}
+        check["terms"]["ellipsoid_level"]["value"] = proof["ellipsoid"]["level"]
+    if edit_check is not None:
+        edit_check(check)
+    check["details"]["proof"]["sha256"] = hashlib.sha256(proof_path.read_bytes()).hexdigest()
+    path.write_text(json.dumps(document))
+
+
+def _check_cli(proven, folder: Path, capsys, monkeypatch) -> tuple[int, str]:
+    from checker import _cli
+
+    monkeypatch.setattr(_cli, "_system", lambda certificate, named: proven[1])
+    code = _cli.main([str(folder / "certificate.json"), "--quiet"])
+    return code, capsys.readouterr().out.splitlines()[-1]
+
+
+def _raised_level(proof: dict) -> None:
+    """rho raised 20-fold, and the cover (8 x 8 boxes) redrawn around the larger E as verify would."""
+    proof["ellipsoid"]["level"] *= 20.0
+    lo, hi = (np.array(proof["krawczyk"][key]) for key in ("lo", "hi"))
+    half = 1.01 * np.sqrt(proof["ellipsoid"]["level"] / np.array(proof["lyapunov"]["shifts"]))
+    edges = [np.linspace(a, b, 9) for a, b in zip(lo - half, hi + half)]
+    index = np.array(np.meshgrid(np.arange(8), np.arange(8), indexing="ij")).reshape(2, -1).T
+    proof["ellipsoid"]["cover"] = {"lo": [[edges[d][i[d]] for d in range(2)] for i in index],
+                                   "hi": [[edges[d][i[d] + 1] for d in range(2)] for i in index]}
+
+
+def _moved_box(proof: dict) -> None:
+    width = np.array(proof["krawczyk"]["hi"]) - np.array(proof["krawczyk"]["lo"])
+    for key in ("lo", "hi", "midpoint"):
+        proof["krawczyk"][key] = (np.array(proof["krawczyk"][key]) + 0.01 + 10 * width).tolist()
+
+
+def _edited_p(proof: dict) -> None:
+    p = np.array(proof["lyapunov"]["matrix"])
+    p[0, 1] = p[1, 0] = 1.2 * np.sqrt(p[0, 0] * p[1, 1])  # indefinite
+    proof["lyapunov"]["matrix"] = p.tolist()
+
+
+def _scaled_term(name: str, factor: float):
+    def edit(check: dict) -> None:
+        check["terms"][name]["value"] *= factor
+    return edit
+
+
+@pytest.mark.parametrize("edit_proof, edit_check, reason", [
+    (_edited_p, None, "not proven positive definite: P"),
+    (_moved_box, None, "Krawczyk operator"),
+    (_raised_level, None, "decrease of W"),
+    (lambda proof: proof["ellipsoid"].update(level=proof["ellipsoid"]["level"] * 4), None, "do not cover E"),
+    (lambda proof: proof["ellipsoid"].update(decay_rate=proof["ellipsoid"]["decay_rate"] * 50), None, "decrease of W"),
+    (lambda proof: proof["balls"].update(driven_radius=0.5, excluded_radius=0.5), None, "driven ball ||x|| <= 0.5 is not proven"),
+    (None, _scaled_term("equilibrium_norm", 1e-3), "||x_e|| may exceed"),
+    (None, _scaled_term("ellipsoid_level", 1.5), "level is not the proof's"),
+    (None, _scaled_term("ellipsoid_ball_radius", 20.0), "not proven inside E"),
+    (None, _scaled_term("excluded_radius", 0.5), "not the grid check's"),
+    (None, _scaled_term("decay_rate", 2.0), "decay rate exceeds"),
+])
+def test_a_tampered_stability_proof_or_claim_is_rejected(proven, tmp_path, capsys, monkeypatch, edit_proof,
+                                                         edit_check, reason):
+    folder = _copy(proven, tmp_path)
+    _forge(folder, edit_proof, edit_check)
+    code, last = _check_cli(proven, folder, capsys, monkeypatch)
+    assert code == 1 and last.startswith("not replayed: the stability proof: ") and reason in last, last
+
+
+def test_a_swapped_or_missing_stability_proof_is_rejected(proven, tmp_path, capsys, monkeypatch):
+    folder = _copy(proven, tmp_path)
+    proof_path = folder / "certificate.stability.proof.json"
+    proof_path.write_text(proof_path.read_text().replace("}", " }", 1))  # the same data, other bytes
+    code, last = _check_cli(proven, folder, capsys, monkeypatch)
+    assert code == 1 and "SHA-256 differs" in last
+    proof_path.unlink()
+    code, last = _check_cli(proven, folder, capsys, monkeypatch)
+    assert code == 1 and "certificate.stability.proof.json is missing" in last
+    document = json.loads((folder / "certificate.json").read_text())
+    del document["checks"]["stability"]  # an asymptotic claim without its stability check
+    (folder / "certificate.json").write_text(json.dumps(document))
+    code, last = _check_cli(proven, folder, capsys, monkeypatch)
+    assert code == 1 and "no passed stability check" in last
+
+
+def test_a_shell_left_to_the_checker_is_replayed_or_refuted(proven, tmp_path):
+    """With the driven ball shrunk (the shell between it and B left to the checker's own cover),
+    the true Vdot < 0 is replayed on the shell; the saddle's hand-set V decreases there."""
+    from checker._stability import replay_stability
+
+    folder = _copy(proven, tmp_path)
+    radius = 0.6 * json.loads((folder / "certificate.stability.proof.json").read_text())["balls"]["driven_radius"]
+    _forge(folder, lambda proof: proof["balls"].update(driven_radius=radius),
+           lambda check: check["terms"]["driven_radius"].update(value=radius))
+    result = replay_stability(folder / "certificate.json", folder / "model.pt", proven[1])
+    assert result.accepted, result.failures
+    assert "Vdot < 0 on the shell" in result.claim and result.boxes > 0
+
+
+def test_positive_definiteness_is_proven_only_where_it_holds():
+    from checker._arith import positive_definite
+
+    matrices = I(np.array([[[2.0, 1.0], [1.0, 2.0]], [[1.0, 2.0], [2.0, 1.0]], [[1.0, 0.0], [0.0, 1e-300]]]))
+    assert positive_definite(matrices).tolist() == [True, False, False]  # the last: too close to tell
+    wide = I(np.array([[1.0, -0.9], [-0.9, 1.0]]), np.array([[1.0, 0.9], [0.9, 1.0]]))
+    assert not positive_definite(wide[None])[0]  # holds [[1, 0.9], [0.9, 1]] but also near-singular members
+    assert positive_definite(I(np.eye(3) * 0.5, np.eye(3) + 0.1)[None])[0]
+
+
+def test_the_checker_jets_enclose_the_closed_loop_jacobian(proven):
+    """The checker's Jacobian of f(x, u*(x)) against torch's autograd at random points and boxes."""
+    system = proven[1]
+    model = Model.from_payload(torch.load(proven[0] / "model.pt", weights_only=True))
+    torch_model = stabilising_model(system).double()
+    x = np.random.default_rng(1).uniform(-1, 1, (6, 2))
+    value, jacobian = model.closed_loop(system, x - 0.01, x + 0.01)
+    for k, point in enumerate(torch.tensor(x)):
+        exact = torch.autograd.functional.jacobian(lambda z: system.f(z[None], torch_model._u_star(z[None]))[0], point)
+        assert np.all((jacobian.lo[k] <= exact.numpy()) & (exact.numpy() <= jacobian.hi[k]))
+
+
+@pytest.mark.slow
+def test_a_bundled_planar_certificate_replays_whole(tmp_path, capsys):
+    """The Van der Pol model's certificate (grid and stability), written by coils-verify, replays with exit 0."""
+    from checker._cli import main
+    from verify.commands._verify import main as verify_main
+
+    bundled = Path(__file__).parents[1] / "reports" / "vanderpol" / "model.pt"
+    shutil.copy(bundled, tmp_path / "model.pt")
+    verify_main([str(tmp_path / "model.pt"), "--system", "vanderpol", "--checks", "grid", "stability",
+                 "--json", str(tmp_path / "certificate.json")])
+    assert main([str(tmp_path / "certificate.json"), "--quiet"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].startswith("replayed whole")
