@@ -185,3 +185,18 @@ def test_the_stability_figure_draws_the_certified_ellipsoid_and_nothing_without_
     assert stability_figure(inputs) is not None
     failed = certify(zero_model(saddle_system()), saddle_system(), settings=SETTINGS, checks=["stability"])
     assert stability_figure(FigureInputs(failed, model, saddle_system(), 21, 5, 1.0, 1, 1.0)) is None
+
+
+def test_a_pass_writes_its_proof_file_hashed_in_its_details():
+    """The stability proof (JSON data for coils-check), its SHA-256 in ``details.proof``."""
+    import hashlib
+    import json
+
+    check = run(linear_system(a=1.0, w=0.5))
+    assert check.status == "pass"
+    data = check.attachments["proof.json"]
+    assert hashlib.sha256(data).hexdigest() == check.details["proof"]["sha256"]
+    proof = json.loads(data)
+    assert proof["lyapunov"]["matrix"] == check.details["lyapunov_matrix"]
+    assert proof["ellipsoid"]["level"] == check.terms["ellipsoid_level"].value
+    assert len(proof["ellipsoid"]["cover"]["lo"]) == 8**2
