@@ -175,7 +175,7 @@ def _agree(check: dict, grid: dict, proof: dict, proven: dict) -> None:
          "the equilibrium box is not the proof's"),
         (terms["decay_rate"] <= proven["beta"], "the decay rate exceeds the proven one"),
         (terms["equilibrium_norm"] >= proven["norm"], "||x_e|| may exceed the claimed bound"),
-        (terms["equilibrium_box_width"] >= proven["width"], "the equilibrium box is wider than claimed"),
+        (terms["equilibrium_box_width"] == proven["width"], "the equilibrium box's side is not the claimed one"),
         (terms["ellipsoid_extent"] >= proven["extent"], "E's extent may exceed the claimed bound"),
         (ball_inside(proven["top"], proven["norm"], terms["ellipsoid_ball_radius"], proven["rho"]),
          "the claimed ball around the origin is not proven inside E"),
@@ -200,7 +200,20 @@ def _replayed(model: Model, system, proof: dict, result: Replay, progress) -> di
     if driven < excluded:
         _shell(model, system, driven, excluded, result, progress)
     return {"rho": rho, "beta": beta, "top": top, "norm": norm, "extent": float(extent.max()),
-            "width": float(np.max((I(box[1]) - I(box[0])).hi)), "driven": driven, "excluded": excluded}
+            "width": _exact_width(*box), "driven": driven, "excluded": excluded}
+
+
+def _exact_width(lo: np.ndarray, hi: np.ndarray) -> float:
+    """The box's largest side, exact: the float differences ``hi - lo`` with their rounding error
+    found by TwoSum (Knuth; exact in round-to-nearest) and required to be zero, else the box is
+    rejected (a certificate records its side as an exact value)."""
+    a, b = np.asarray(hi, dtype=np.float64), -np.asarray(lo, dtype=np.float64)
+    s = a + b
+    b_virtual = s - a
+    error = (a - (s - b_virtual)) + (b - b_virtual)
+    if np.any(error != 0) or not np.all(np.isfinite(s)):
+        raise Rejected("the equilibrium box's sides are not exact floats, so its recorded side cannot be exact")
+    return float(np.max(s))
 
 
 def replay_stability(certificate_path: str | Path, model_path: str | Path, system,

@@ -518,6 +518,7 @@ def _scaled_term(name: str, factor: float):
     (None, _scaled_term("ellipsoid_ball_radius", 20.0), "not proven inside E"),
     (None, _scaled_term("excluded_radius", 0.5), "not the grid check's"),
     (None, _scaled_term("decay_rate", 2.0), "decay rate exceeds"),
+    (None, _scaled_term("equilibrium_box_width", 2.0), "side is not the claimed one"),
 ])
 def test_a_tampered_stability_proof_or_claim_is_rejected(proven, tmp_path, capsys, monkeypatch, edit_proof,
                                                          edit_check, reason):
