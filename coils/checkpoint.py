@@ -10,8 +10,9 @@ import io
 import os
 import pickle
 import platform
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Mapping
 
 import numpy as np
@@ -69,6 +70,28 @@ class Checkpoint:
     versions: Mapping[str, str]
     path: Path
     sha256: str = ""  # of the bytes the model was read from
+    recorded_system: Mapping[str, Any] = field(default_factory=dict)  # the system spec the file records
+
+
+def system_differences(recorded: Mapping[str, Any] | System, system: System) -> list[str]:
+    """What differs between the system a model was trained on (a :class:`System`, or the spec a
+    model file records) and ``system`` (empty: the same). A recorded user's file is never
+    imported: it is compared by path and object name."""
+    if isinstance(recorded, Mapping):
+        if recorded.get("kind") == "file":
+            spec = system.spec
+            if spec.get("kind") != "file":
+                return ["system (the model file records a system file, not a bundled system)"]
+            same_path = Path(str(recorded.get("path"))).resolve() == Path(str(spec.get("path"))).resolve()
+            return ([] if same_path else ["system file"]) + ([] if recorded.get("object") == spec.get("object")
+                                                            else ["object name"])
+        try:
+            recorded = get_system(recorded)
+        except InputError:
+            return ["system (the model file's system is unknown to this toolkit)"]
+    fields = {"name": lambda s: s.name, "formula": lambda s: s.formula, "parameters": lambda s: dict(s.params),
+              "X": lambda s: (s.x_lb, s.x_ub), "u_lim": lambda s: s.u_lim, "state names": lambda s: s.state_names}
+    return [name for name, value in fields.items() if value(recorded) != value(system)]
 
 
 def is_checkpoint(path: str | Path) -> bool:
@@ -160,7 +183,8 @@ def load_checkpoint(path: str | Path, system: System | str | None = None) -> Che
         model=model,
         train_config=None if train_config is None else config_from_dict(TrainConfig, train_config, strict=False),
         dataset=payload.get("dataset", {}), metrics=payload.get("metrics", {}),
-        versions=payload.get("versions", {}), path=path, sha256=payload["sha256"])
+        versions=payload.get("versions", {}), path=path, sha256=payload["sha256"],
+        recorded_system=MappingProxyType(dict(recorded)) if isinstance(recorded, Mapping) else MappingProxyType({}))
 
 
 def model_from_payload(payload: Mapping[str, Any], system: System, source: str = "the model") -> CoILSModel:

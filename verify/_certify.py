@@ -21,7 +21,8 @@ from typing import Any, Callable, Mapping, Sequence
 from tqdm import tqdm
 
 import coils
-from coils.checkpoint import Checkpoint, library_versions, load_checkpoint, model_from_payload, model_payload
+from coils.checkpoint import (Checkpoint, library_versions, load_checkpoint, model_from_payload, model_payload,
+                              system_differences)
 from coils.data import Dataset, load_dataset, sample_dataset, validate
 from coils.errors import InputError
 from coils.systems import System, get_system
@@ -218,13 +219,13 @@ def certify(model: coils.CoILSModel, system: System | str | None = None, data: D
     checks = list(checks) if checks else default_checks(data is not None)
     return _certify(model, system, data, settings, checks, required, workers, scheduler, show_progress,
                     {"path": None, "sha256": None, "weights_sha256": weights_sha256(model),
-                     "config": _plain_config(model.config)}, None, time.perf_counter())
+                     "config": _plain_config(model.config)}, None, time.perf_counter(), model.system)
 
 
 def _certify(model: coils.CoILSModel, system: System, data: Dataset | None, settings: VerifySettings,
              checks: Sequence[str], required: Sequence[str] | None, workers: int, scheduler: str | None,
              show_progress: bool, model_record: Mapping[str, Any], dataset_record: Mapping[str, Any] | None,
-             start: float) -> Certificate:
+             start: float, trained_on: System | Mapping[str, Any]) -> Certificate:
     deadline = time.monotonic() + settings.seconds(system.state_dim)
     r, checks, required = _checks_asked(system, settings, checks, required)
     if needs_data(checks):
@@ -270,9 +271,12 @@ def _certify(model: coils.CoILSModel, system: System, data: Dataset | None, sett
         dataset_record = ({"kind": "in memory", "digest": data.digest, "n": len(data)} if data is not None
                           else {"kind": "not used"})
     versions = {**library_versions(), "coils_toolkit": _toolkit_version()}
+    differs = system_differences(trained_on, system)
+    trained_spec = dict(trained_on.spec) if isinstance(trained_on, System) else dict(trained_on)
     return Certificate.create(system=system, model=model_record, dataset=dataset_record, checks=results,
                               required=required, settings={**_plain_config(settings), "r": r}, versions=versions,
-                              timings=timings)
+                              timings=timings, trained_on={"matches_model": not differs, "differs_from_model": differs,
+                                                           "model_spec": trained_spec})
 
 
 def certify_file(model_path: str | Path, *, system: str | None = None, data: str | None = None,
@@ -304,7 +308,7 @@ def certify_file(model_path: str | Path, *, system: str | None = None, data: str
                     "training_metrics": {k: v for k, v in checkpoint.metrics.items() if k != "loss_history"},
                     "trained_with": dict(checkpoint.versions)}
     return _certify(model, model.system, dataset, settings, checks, required, workers or default_workers(),
-                    scheduler, show_progress, model_record, dataset_record, start)
+                    scheduler, show_progress, model_record, dataset_record, start, checkpoint.recorded_system)
 
 
 def _plain_config(config) -> dict | None:

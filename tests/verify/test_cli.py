@@ -637,3 +637,111 @@ def test_a_pole_of_f_inside_x_is_inconclusive_in_one_line(capsys, tmp_path):
     assert code == 3 and "Traceback" not in err
     assert cert["checks"]["grid"]["status"] == "inconclusive"
     assert "ZeroDivisionError" in cert["checks"]["grid"]["summary"]
+
+
+# --- what a first user met (issue 27, item 8) ----------------------------------------------------
+def _closed_form_model_check(closed_form_files, tmp_path, *extra):
+    spec, model_path, _, _ = closed_form_files
+    return [model_path, "--system", spec, "--checks", "model", "--r", "0.9", "--json", tmp_path / "c.json", *extra]
+
+
+def test_an_unmet_threshold_is_in_the_certificate_the_report_and_the_exit_code(capsys, closed_form_files, tmp_path):
+    """--require-claim with only the model check run: the required checks pass, the claim is
+    none, so the run exits 1; the certificate records the thresholds, their outcome, the exit
+    code 1 and the verdict fail (its checks' verdict pass), reads back valid, and the report
+    says exit code 1."""
+    from verify.certificate import Certificate, CertificateError
+
+    argv = _closed_form_model_check(closed_form_files, tmp_path, "--require-claim", "practical", "--min-area", "0.5",
+                                    "--report", tmp_path / "c.html")
+    code, out, err = run(capsys, argv)
+    assert code == 1, out + err
+    cert = load(tmp_path / "c.json")
+    assert cert["verdict"] == "fail" and cert["exit_code"] == 1
+    thresholds = cert["thresholds"]
+    assert thresholds["verdict_of_checks"] == "pass" and thresholds["met"] is False
+    assert thresholds["require_claim"] == "practical" and thresholds["min_area"] == 0.5
+    assert thresholds["required_checks"] == ["model"] and thresholds["accept_assumptions"] is False
+    assert len(thresholds["unmet"]) == 2
+    assert Certificate.read(tmp_path / "c.json").exit_code() == 1  # validates on reading
+    assert "Exit code of <code>coils-verify</code>: 1" in (tmp_path / "c.html").read_text()
+    assert "verdict: FAIL" in out and "exit code: 1" in out
+    tampered = {**cert, "verdict": "pass"}
+    with pytest.raises(CertificateError):
+        Certificate.from_json(tampered)
+    # without thresholds the same run passes, and says so
+    code, _, _ = run(capsys, _closed_form_model_check(closed_form_files, tmp_path, "--quiet"))
+    cert = load(tmp_path / "c.json")
+    assert code == 0 and cert["verdict"] == "pass" and cert["exit_code"] == 0 and cert["thresholds"]["met"]
+
+
+def test_quiet_prints_one_line_on_stderr_when_the_exit_is_not_0(capsys, closed_form_files, tmp_path):
+    code, out, err = run(capsys, _closed_form_model_check(closed_form_files, tmp_path, "--require-claim", "practical",
+                                                          "--quiet"))
+    assert code == 1 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("coils-verify: exit 1") and "threshold not met" in lines[0]
+
+
+def test_a_replaced_certificate_is_said_and_its_stale_proof_files_go(capsys, closed_form_files, tmp_path):
+    """A quick run over a certificate that had a grid proof: one line says so, the proof file
+    of the old certificate is removed, files of other certificates stay."""
+    old = {"schema_version": SCHEMA_VERSION, "verdict": "pass", "checks": {"grid": {}, "model": {}}}
+    (tmp_path / "c.json").write_text(json.dumps(old))
+    stale = tmp_path / "c.grid.proof.npy"
+    stale.write_bytes(b"old proof")
+    others = [tmp_path / "c.certificate.grid.proof.npy", tmp_path / "cx.grid.proof.npy", tmp_path / "c.notes.txt"]
+    for other in others:
+        other.write_bytes(b"keep")
+    code, out, _ = run(capsys, _closed_form_model_check(closed_form_files, tmp_path))
+    assert code == 0
+    replaced = [line for line in out.splitlines() if line.startswith("replaced the certificate")]
+    assert len(replaced) == 1 and "grid" in replaced[0] and stale.name in replaced[0]
+    assert not stale.exists() and all(other.exists() for other in others)
+    code, out, _ = run(capsys, _closed_form_model_check(closed_form_files, tmp_path))
+    assert "replaced the certificate" in out and "proof file" not in out
+
+
+def test_a_first_certificate_is_not_said_to_replace_anything(capsys, closed_form_files, tmp_path):
+    code, out, _ = run(capsys, _closed_form_model_check(closed_form_files, tmp_path))
+    assert code == 0 and "replaced" not in out
+
+
+def test_the_users_system_file_is_recorded_relative_never_absolute(capsys, closed_form_files, tmp_path):
+    """--system given as an absolute PATH:NAME: the certificate and the report name the file
+    relative to the certificate's folder; no absolute path of this machine appears."""
+    sub = tmp_path / "out"
+    sub.mkdir()
+    spec, model_path, _, _ = closed_form_files
+    code, out, err = run(capsys, [model_path, "--system", spec, "--checks", "model", "--r", "0.9",
+                                  "--json", sub / "c.json", "--report", sub / "c.html", "--quiet"])
+    assert code == 0, out + err
+    cert = load(sub / "c.json")
+    assert cert["system"]["spec"] == {"kind": "file", "path": "../decay.py", "object": "DECAY"}
+    assert cert["system"]["model_spec"]["path"] == "../decay.py"
+    assert str(tmp_path) not in (sub / "c.json").read_text()
+    assert str(tmp_path) not in (sub / "c.html").read_text()
+
+
+_VARIANT_SOURCE = """
+import dataclasses
+import coils
+
+base = coils.get_system("vanderpol")
+VDP = dataclasses.replace(base, params={"mu": 2.0})
+"""
+
+
+def test_a_model_verified_against_another_plant_gets_a_notice(capsys, vdp_model, tmp_path):
+    """The vanderpol model against a variant of the same shape with another mu: one notice on
+    stderr, and the certificate's system record says what differs."""
+    (tmp_path / "variant.py").write_text(_VARIANT_SOURCE)
+    code, out, err = run(capsys, [vdp_model, "--system", f"{tmp_path / 'variant.py'}:VDP", "--checks", "model",
+                                  "--json", tmp_path / "c.json"])
+    notices = [line for line in err.splitlines() if line.startswith("notice:")]
+    assert len(notices) == 1 and "parameters" in notices[0] and "vanderpol" in notices[0], err
+    cert = load(tmp_path / "c.json")
+    assert cert["system"]["matches_model"] is False and cert["system"]["differs_from_model"] == ["parameters"]
+    assert cert["system"]["model_spec"] == {"kind": "bundled", "name": "vanderpol"}
+    code, out, err = run(capsys, [vdp_model, "--checks", "model", "--json", tmp_path / "c.json"])
+    assert "notice:" not in err and load(tmp_path / "c.json")["system"]["matches_model"] is True

@@ -7,6 +7,7 @@ from verify.certificate._certificate import (
     CertificateError as CertificateError,
     guard_certificate_path as guard_certificate_path,
     is_certificate_file as is_certificate_file,
+    stale_attachments as stale_attachments,
     system_record as system_record,
     validate as validate,
 )

@@ -7,13 +7,16 @@ Exit codes: 0 every required check passed (and the claim meets ``--require-claim
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 from pathlib import Path
 
 from coils.commandline import OneLineArgumentParser, run_command
 from verify import checks as registry
 from verify._certify import certify_file
 from verify._settings import VerifySettings
-from verify.certificate import Certificate, ClaimLevel, guard_certificate_path
+from verify.certificate import (Certificate, ClaimLevel, ExitCode, Verdict, guard_certificate_path,
+                                is_certificate_file, stale_attachments)
 from verify.report import check_output_path, report_from_model_file
 
 
@@ -85,7 +88,9 @@ def _output_path(args: argparse.Namespace) -> Path:
 
 def _print_summary(certificate: Certificate, path: Path, gate: list[str]) -> None:
     print(f"claim: {certificate.claim.line}")
-    print(f"verdict: {certificate.verdict.value.upper()}  (required: {', '.join(certificate.required)})")
+    verdict, of_checks = certificate.verdict, certificate.verdict_of_checks
+    because = f"; the required checks: {of_checks.value}, a threshold is not met" if verdict != of_checks else ""
+    print(f"verdict: {verdict.value.upper()}  (required: {', '.join(certificate.required)}{because})")
     for reason in gate:
         print(f"  threshold not met: {reason}")
     for name, check in certificate.checks.items():
@@ -109,6 +114,48 @@ def _workers(text: str) -> int:
     return value
 
 
+def _previous_checks(path: Path) -> list[str] | None:
+    """The checks of the certificate at ``path`` (None: no certificate there)."""
+    if not is_certificate_file(path):
+        return None
+    document = json.loads(path.read_text())
+    return list(document.get("checks") or {}) if isinstance(document.get("checks"), dict) else []
+
+
+def _replaced_line(path: Path, previous: list[str], certificate: Certificate, removed: list[Path]) -> str:
+    """One line: the certificate at ``path`` was replaced, and what it had that this one has not."""
+    lost = [name for name in previous if name not in certificate.checks]
+    line = f"replaced the certificate {path}"
+    if lost:
+        line += f" (it also had the checks {', '.join(lost)}, not run now)"
+    if removed:
+        line += f"; removed its proof file{'s' if len(removed) > 1 else ''} {', '.join(p.name for p in removed)}"
+    return line
+
+
+def _trained_on_line(certificate: Certificate) -> str | None:
+    """One line where the system verified against is not the one the model file records."""
+    system = certificate.system
+    if system.get("matches_model", True):
+        return None
+    spec = system.get("model_spec") or {}
+    trained = spec.get("name") if spec.get("kind") == "bundled" else f"{spec.get('path')}:{spec.get('object')}"
+    return (f"notice: the model was trained on system {trained}, verified here against {system.get('name')} "
+            f"({', '.join(system.get('differs_from_model') or [])} differ)")
+
+
+def _exit_line(certificate: Certificate, code: int, path: Path) -> str:
+    """The one line ``--quiet`` prints (on stderr) where the exit code is not 0."""
+    unmet = certificate.thresholds_record()["unmet"]
+    not_passed = [f"{name} {certificate.checks[name].status.value}" for name in certificate.required
+                  if certificate.checks[name].status != Verdict.PASS]
+    why = ("threshold not met: " + "; ".join(unmet) if code == ExitCode.FAIL and not not_passed
+           else "required checks: " + ", ".join(not_passed))
+    if certificate.verdict_of_checks == Verdict.PASS_UNDER_ASSUMPTIONS and code == ExitCode.INCONCLUSIVE:
+        why += " (pass --accept-assumptions to accept them)"
+    return f"coils-verify: exit {code}, verdict {certificate.verdict.value}: {why}; certificate: {path}"
+
+
 def _run(args: argparse.Namespace) -> int:
     path = _output_path(args)
     if args.report:
@@ -118,15 +165,28 @@ def _run(args: argparse.Namespace) -> int:
     certificate = certify_file(args.model, system=args.system, data=args.data, settings=settings,
                                checks=args.checks, required=args.require, show_progress=not args.quiet,
                                workers=args.workers, scheduler=args.scheduler)
+    certificate = certificate.with_thresholds(min_area=args.min_area, require_claim=args.require_claim,
+                                              accept_assumptions=args.accept_assumptions)
+    certificate = certificate.paths_relative_to(path.parent)  # as written, and as the report shows it
+    previous = _previous_checks(path)
+    removed = stale_attachments(path, certificate)
     certificate.write(path, force=True)  # the path was checked before the run
     if args.report:
         report_from_model_file(args.report, certificate, args.model, args.system, args.force)
-    gate = certificate.gate(args.min_area, args.require_claim)
+    code = int(certificate.exit_code())
+    trained_on = _trained_on_line(certificate)
+    if trained_on:
+        print(trained_on, file=sys.stderr)
     if not args.quiet:
-        _print_summary(certificate, path, gate)
+        if previous is not None:
+            print(_replaced_line(path, previous, certificate, removed))
+        _print_summary(certificate, path, certificate.thresholds_record()["unmet"])
+        print(f"exit code: {code}")
         if args.report:
             print(f"report: {args.report}")
-    return int(certificate.exit_code(args.accept_assumptions, args.min_area, args.require_claim))
+    elif code != 0:
+        print(_exit_line(certificate, code, path), file=sys.stderr)
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:

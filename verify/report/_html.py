@@ -154,6 +154,26 @@ def claim_view(certificate: Certificate) -> dict[str, Any]:
             "under_assumptions": claim.under_assumptions, "limit": claim.limit}
 
 
+def _verdict_meaning(certificate: Certificate) -> str:
+    if certificate.verdict != certificate.verdict_of_checks:
+        return (f"the required checks {STATUS_WORDS[certificate.verdict_of_checks.value].lower()}, but a threshold the "
+                "run was asked to meet is not met")
+    return VERDICT_MEANING[certificate.verdict.value]
+
+
+def _thresholds_view(certificate: Certificate) -> dict[str, Any]:
+    """The thresholds asked (beyond the required checks) and the ones not met."""
+    record = certificate.thresholds_record()
+    asked = []
+    if record["require_claim"] is not None:
+        asked.append(f"--require-claim {record['require_claim']}")
+    if record["min_area"] is not None:
+        asked.append(f"--min-area {show(record['min_area'])}")
+    if record["accept_assumptions"]:
+        asked.append("--accept-assumptions")
+    return {"asked": asked, "unmet": list(record["unmet"])}
+
+
 def report_context(certificate: Certificate, figures: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Everything the report template shows, derived from the certificate alone (plus figures)."""
     verdict = certificate.verdict.value
@@ -169,7 +189,8 @@ def report_context(certificate: Certificate, figures: Mapping[str, str] | None =
     model = certificate.model
     return {
         "claim": claim_view(certificate),
-        "verdict": verdict, "verdict_word": STATUS_WORDS[verdict], "verdict_meaning": VERDICT_MEANING[verdict],
+        "verdict": verdict, "verdict_word": STATUS_WORDS[verdict], "verdict_meaning": _verdict_meaning(certificate),
+        "thresholds": _thresholds_view(certificate),
         "exit_code": int(certificate.exit_code()), "exit_code_accepting": int(certificate.exit_code(True)),
         "required": list(certificate.required),
         "schema_version": certificate.schema_version,
