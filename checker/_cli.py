@@ -43,9 +43,13 @@ def _system(certificate: dict, named: str | None):
 def _run(args: argparse.Namespace) -> int:
     path = Path(args.certificate)
     try:
-        certificate = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"cannot read certificate {path}: {exc}") from None
+        certificate = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"cannot read certificate {path}: {exc.strerror or exc}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise InputError(f"{path} is not a certificate JSON file: coils-check expects the certificate .json that "
+                         "coils-verify writes (MODEL.certificate.json by default), and the model file with --model "
+                         "if it is not beside it") from None
     if not isinstance(certificate, dict) or not isinstance(certificate.get("model"), dict):
         raise InputError(f"{path} is not a certificate")
     named = Path(str(certificate["model"].get("path") or "")).name

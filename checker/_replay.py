@@ -72,8 +72,11 @@ def load_inputs(certificate_path: Path, model_path: Path, system) -> tuple[dict,
     if _sha256(model_path) != certificate["model"].get("sha256"):
         raise Rejected(f"{model_path.name} is not the model file of the certificate (SHA-256 differs)")
     recorded = {key: certificate["system"].get(key) for key in ("formula", "parameters", "x_lb", "x_ub", "u_lim")}
-    if recorded != _system_record(system):
-        raise Rejected("the system is not the one the certificate is about (formula, parameters, X or u_lim differ)")
+    given = _system_record(system)
+    if recorded != given:
+        differ = list(dict.fromkeys({"x_lb": "X", "x_ub": "X"}.get(key, key) for key in recorded
+                                    if recorded[key] != given[key]))
+        raise Rejected(f"the system is not the one the certificate is about (what differs: {', '.join(differ)})")
     cells = np.load(io.BytesIO(proof_path.read_bytes()), allow_pickle=False)
     payload = torch.load(io.BytesIO(model_path.read_bytes()), map_location="cpu", weights_only=True)
     return certificate, cells, Model.from_payload(payload)

@@ -26,6 +26,22 @@ class OneLineArgumentParser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
 
 
+def name_choice(names: Sequence[str], flag: str) -> Callable[[str], str]:
+    """An argparse ``type`` for one of ``names`` (a flag taking several, ``nargs="+"``): a list
+    written with commas gets the hint to separate the names with spaces."""
+    def parse(text: str) -> str:
+        if text in names:
+            return text
+        parts = [part.strip() for part in text.split(",") if part.strip()]
+        if "," in text and parts and all(part in names for part in parts):
+            raise argparse.ArgumentTypeError(f"{text!r}: separate the names with spaces, not commas: "
+                                             f"{flag} {' '.join(parts)}")
+        raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(names)})")
+
+    parse.__name__ = "name"
+    return parse
+
+
 def single_threaded() -> None:
     """One thread for torch and for BLAS, here and in processes started from here.
 

@@ -98,15 +98,25 @@ def validate(dataset: Dataset, system: System) -> Dataset:
         raise InputError(f"dataset arrays have different lengths: x {x.shape[0]}, u {u.shape[0]}, xdot {xdot.shape[0]}")
     if x.shape[0] < 2:
         raise InputError("dataset needs at least 2 samples")
-    if x.shape[1] != system.state_dim or xdot.shape[1] != system.state_dim:
+    n = system.state_dim
+    if x.shape[1] != n:
         raise InputError(f"dataset has state dimension {x.shape[1]} (xdot {xdot.shape[1]}), "
-                         f"system {system.name} has {system.state_dim}")
+                         f"system {system.name} has {n}")
+    if xdot.shape[1] != n:
+        columns = ", ".join(f"xdot{i}" for i in range(n))
+        raise InputError(f"dataset has {xdot.shape[1]} xdot column{'s' if xdot.shape[1] != 1 else ''} for a state of "
+                         f"dimension {n} (system {system.name}): xdot columns are "
+                         f"{'missing' if xdot.shape[1] < n else 'too many'}; a dataset needs one derivative per "
+                         f"state component ({columns})")
     if u.shape[1] != system.control_dim:
         raise InputError(f"dataset has control dimension {u.shape[1]}, system {system.name} has {system.control_dim}")
     for name, array in (("x", x), ("u", u), ("xdot", xdot)):
         bad = ~np.isfinite(array).all(axis=1)
         if bad.any():
-            raise InputError(f"dataset {name} has NaN or Inf in {int(bad.sum())} rows (first row {int(np.argmax(bad))})")
+            first = int(np.argmax(bad))
+            line = f", line {first + 2} of the CSV file" if str(dataset.source).endswith(".csv") else ""
+            raise InputError(f"dataset {name} has NaN or Inf in {int(bad.sum())} rows (the first is row {first}, "
+                             f"counting data rows from 0{line})")
     return dataset
 
 
@@ -173,6 +183,12 @@ def _read_csv(path: Path) -> Dataset:
     groups = {"xdot": [i for i, h in enumerate(header) if h.startswith("xdot")]}
     groups["x"] = [i for i, h in enumerate(header) if h.startswith("x") and i not in groups["xdot"]]
     groups["u"] = [i for i, h in enumerate(header) if h.startswith("u")]
+    missing = [name for name in ("x", "u", "xdot") if not groups[name]]
+    if missing and sum(map(len, groups.values())) == len(header):
+        raise InputError(f"{path}: no {' and no '.join(f'{name}*' for name in missing)} columns in the header "
+                         f"{','.join(header)}"
+                         + ("; xdot columns are missing: a dataset needs the measured derivative of every state "
+                            "component (xdot0, xdot1, ...)" if "xdot" in missing else ""))
     if not all(groups.values()) or sum(map(len, groups.values())) != len(header):
         raise InputError(f"{path}: header must name columns x*, u*, xdot* only, got {','.join(header)}")
     try:

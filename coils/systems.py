@@ -254,6 +254,41 @@ def _load_from_file(path_text: str, object_name: str) -> System:
     return System(**{**{f: getattr(system, f) for f in system.__dataclass_fields__}, "spec": spec})
 
 
+def system_names_in(path: Path) -> list[str]:
+    """The names a Python file assigns a ``System(...)`` call to at its top level, read from its
+    syntax tree (the file is not run)."""
+    import ast
+
+    try:
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, SyntaxError, ValueError):
+        return []
+
+    def builds_system(value: ast.AST | None) -> bool:
+        func = value.func if isinstance(value, ast.Call) else None
+        return (isinstance(func, ast.Name) and func.id == "System") or (
+            isinstance(func, ast.Attribute) and func.attr == "System")
+
+    names = []
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and builds_system(node.value):
+            names += [target.id for target in node.targets if isinstance(target, ast.Name)]
+        elif isinstance(node, ast.AnnAssign) and builds_system(node.value) and isinstance(node.target, ast.Name):
+            names.append(node.target.id)
+    return names
+
+
+def _name_the_object(path_text: str) -> str:
+    """The message for a system file named without the System object in it."""
+    path = Path(path_text)
+    if not path.is_file():
+        return f"system file not found: {path} (a system file is named as path/to/file.py:NAME)"
+    found = system_names_in(path)
+    listed = (f"; it defines {', '.join(found)}: e.g. {path_text}:{found[0]}" if found
+              else "; no top-level NAME = System(...) was found in it")
+    return f"name the coils.System object in the file too, as {path_text}:NAME{listed}"
+
+
 def get_system(name_or_spec: str | Mapping[str, str] | System) -> System:
     """Return a system by bundled name, by ``"path/to/file.py:NAME"``, or by a stored spec.
 
@@ -276,6 +311,10 @@ def get_system(name_or_spec: str | Mapping[str, str] | System) -> System:
         return BUNDLED[text]
     if ":" in text and text.rsplit(":", 1)[0].endswith(".py"):
         path_text, object_name = text.rsplit(":", 1)
+        if not object_name:
+            raise InputError(_name_the_object(path_text))
         return _load_from_file(path_text, object_name)
+    if text.endswith(".py"):
+        raise InputError(_name_the_object(text))
     raise InputError(
         f"unknown system {text!r}: use one of {', '.join(BUNDLED)} or path/to/file.py:NAME")

@@ -440,3 +440,23 @@ def test_a_four_dimensional_proof_is_replayed(tmp_path):
     assert result.cells == 256 and result.boxes > 256 and (result.boxes - 256) % 16 == 0
     refuted = replay(_hand_made_certificate(tmp_path, system, lo, hi, 0.6, 0.3), tmp_path / "model.pt", system)
     assert not refuted.accepted and "V <= c on the boundary of X" in refuted.failures[0]
+
+
+# --- what a first user met (issue 27, item 8) ----------------------------------------------------
+def test_a_model_file_given_as_the_certificate_is_a_one_line_usage_error(tmp_path, capsys):
+    from checker._cli import main
+
+    model = tmp_path / "model.pt"
+    coils.save_checkpoint(model, coils.CoILSModel(coils.get_system("vanderpol"), coils.ModelConfig(
+        hidden_f=(4,), hidden_u=(4,), hidden_v=(4,))), train_config=None, dataset={}, metrics={})
+    assert main([str(model), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "expects the certificate .json" in err[0]
+    assert "utf-8" not in err[0].lower() and "codec" not in err[0]
+
+
+def test_another_system_names_what_differs(proven, tmp_path):
+    folder = _copy(proven, tmp_path)
+    result = replay(folder / "certificate.json", folder / "model.pt", saddle_system(a=0.6))
+    assert not result.accepted and "(what differs: parameters)" in result.failures[0], result.failures
+    assert "formula" not in result.failures[0] and "u_lim" not in result.failures[0]

@@ -273,3 +273,30 @@ def test_npy_content_named_npz(tmp_path):
     with open(tmp_path / "a.npz", "wb") as handle:
         np.save(handle, np.zeros((4, 5)))
     _expect_one_line_error(tmp_path / "a.npz")
+
+
+# --- what a first user met (issue 27, item 8) ----------------------------------------------------
+@pytest.mark.parametrize("header, columns", [(["x0", "x1", "u0"], [0, 1, 2]),              # no xdot at all
+                                             (["x0", "x1", "u0", "xdot0"], [0, 1, 2, 3])])  # one of two
+def test_missing_xdot_columns_are_named_missing(tmp_path, header, columns):
+    arrays = _good_arrays()
+    table = np.hstack([arrays["x"], arrays["u"], arrays["xdot"]])[:, columns]
+    _write_csv(tmp_path / "d.csv", header, table)
+    message = _expect_one_line_error(tmp_path / "d.csv", VDP, "xdot columns are missing")
+    assert "xdot1" in message
+
+
+def test_missing_xdot_array_component_is_named_missing(tmp_path):
+    arrays = _good_arrays()
+    arrays["xdot"] = arrays["xdot"][:, :1]
+    np.savez(tmp_path / "d.npz", **arrays)
+    _expect_one_line_error(tmp_path / "d.npz", VDP, "xdot columns are missing")
+
+
+def test_the_first_nonfinite_row_says_rows_count_from_0(tmp_path):
+    arrays = _good_arrays()
+    table = np.hstack([arrays["x"], arrays["u"], arrays["xdot"]])
+    table[5, 0] = math.nan
+    _write_csv(tmp_path / "n.csv", ["x0", "x1", "u0", "xdot0", "xdot1"], table)
+    message = _expect_one_line_error(tmp_path / "n.csv", VDP, "row 5, counting data rows from 0")
+    assert "line 7 of the CSV file" in message  # after the header, 1-based

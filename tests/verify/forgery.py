@@ -1,14 +1,21 @@
 """Certificates edited by hand for tests: after editing a document's checks, :func:`consistent`
-recomputes its verdict and its stability claim, so that it reads as a certificate (and only the
-edit is what a test exercises)."""
+recomputes its verdict, its exit code and thresholds' outcome, and its stability claim, so that
+it reads as a certificate (and only the edit is what a test exercises)."""
 from __future__ import annotations
 
-from verify.certificate import checks_from_json, combine_status, stability_claim
+from verify.certificate import Certificate, checks_from_json, combine_status, stability_claim
 
 
 def consistent(document: dict) -> dict:
-    """``document`` with the verdict and claim that its (edited) checks give."""
+    """``document`` with the verdict, exit code, thresholds and claim that its (edited) checks give."""
     checks = checks_from_json(document)
     document["verdict"] = combine_status(checks[name].status for name in document["required"]).value
     document["claim"] = stability_claim(checks).to_json()
+    if "thresholds" in document:
+        asked = {k: document["thresholds"][k] for k in ("require_claim", "min_area", "accept_assumptions")}
+        written = Certificate(required=tuple(document["required"]), system=document["system"],
+                              model=document["model"], dataset=document["dataset"], checks=checks,
+                              settings=document["settings"], versions={}, thresholds=asked).to_json()
+        for key in ("verdict", "exit_code", "thresholds"):
+            document[key] = written[key]
     return document

@@ -745,3 +745,43 @@ def test_a_model_verified_against_another_plant_gets_a_notice(capsys, vdp_model,
     assert cert["system"]["model_spec"] == {"kind": "bundled", "name": "vanderpol"}
     code, out, err = run(capsys, [vdp_model, "--checks", "model", "--json", tmp_path / "c.json"])
     assert "notice:" not in err and load(tmp_path / "c.json")["system"]["matches_model"] is True
+
+
+def test_a_comma_separated_check_list_gets_the_syntax_hint(capsys, vdp_model):
+    code, _, err = run(capsys, [vdp_model, "--checks", "model,grid"])
+    assert_usage_error(code, err, "--checks model grid")
+    code, _, err = run(capsys, [vdp_model, "--checks", "model", "--require", "model,grid"])
+    assert_usage_error(code, err, "--require model grid")
+    code, _, err = run(capsys, [vdp_model, "--checks", "modle"])
+    assert_usage_error(code, err, "invalid choice: 'modle'")
+
+
+def test_a_system_file_without_its_object_name_gets_the_syntax_hint(capsys, vdp_model, tmp_path):
+    """--system file.py: the hint names PATH:NAME and the System objects the file defines (read
+    from its syntax, never run: the file would write a marker)."""
+    marker = tmp_path / "ran.txt"
+    source = f"open({str(marker)!r}, 'w').write('ran')\n" + _VARIANT_SOURCE + "\nOTHER: coils.System = coils.System(" \
+             "name='o', formula='', x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,))\n"
+    (tmp_path / "variant.py").write_text(source)
+    for given in (tmp_path / "variant.py", f"{tmp_path / 'variant.py'}:"):
+        code, _, err = run(capsys, [vdp_model, "--system", given, "--checks", "model"])
+        assert_usage_error(code, err, f"{tmp_path / 'variant.py'}:NAME")
+        assert "OTHER" in err and not marker.exists()
+    code, _, err = run(capsys, [vdp_model, "--system", tmp_path / "none.py", "--checks", "model"])
+    assert_usage_error(code, err, "system file not found")
+
+
+def test_a_dataset_without_its_xdot_columns_says_they_are_missing(capsys, vdp_model, tmp_path):
+    rng = np.random.default_rng(0)
+    table = np.hstack([rng.uniform(-1, 1, (50, 2)), rng.uniform(-1, 1, (50, 1))])
+    (tmp_path / "d.csv").write_text("x0,x1,u0\n" + "\n".join(",".join(map(repr, row)) for row in table) + "\n")
+    code, _, err = run(capsys, [vdp_model, "--data", tmp_path / "d.csv", "--checks", "theorem2"])
+    assert_usage_error(code, err, "xdot columns are missing")
+
+
+def test_re_rendering_a_report_from_a_model_file_says_it_expects_a_certificate_json(capsys, vdp_model, tmp_path):
+    from verify.commands import _report
+
+    code = _report.main([str(vdp_model), str(vdp_model), "-o", str(tmp_path / "r.html")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "is not a certificate JSON file" in err[0] and "codec" not in err[0]

@@ -338,3 +338,21 @@ def test_the_exit_code_comes_from_checks_refine_ran_itself(tiny_model, tmp_path)
     code = refine_cli.main([str(model), "--certificate", str(path), "--require", "local_data", "-o",
                             str(tmp_path / "out"), "--quiet"])
     assert code == 3
+
+
+def test_measure_says_what_it_wrote(tiny_model, tmp_path, capsys):
+    """--measure writes the states to measure and refine.json: the last line names them, never
+    'nothing written'."""
+    model, certificate, _ = tiny_model
+    code = refine_cli.main([str(model), "--certificate", str(certificate), "--require", "local_data", "--data-only",
+                            "--measure", "--rounds", "1", "--samples", "200", "-o", str(tmp_path / "out")])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert code == 3 and (tmp_path / "out" / "round_1" / "needed_states.csv").is_file()
+    assert "nothing written" not in out[-1] and "needed_states.csv" in out[-1], out[-1]
+
+
+def test_a_comma_separated_require_gets_the_syntax_hint(tiny_model, tmp_path, capsys):
+    model, _, _ = tiny_model
+    assert refine_cli.main([str(model), "--require", "grid,local_data", "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--require grid local_data" in err[0]

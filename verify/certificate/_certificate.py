@@ -190,9 +190,12 @@ class Certificate:
     def read(cls, path: str | Path) -> "Certificate":
         """Read ``certificate.json`` (raises :class:`InputError`, one line)."""
         try:
-            document = json.loads(Path(path).read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputError(f"cannot read certificate {path}: {exc}") from None
+            document = json.loads(Path(path).read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise InputError(f"cannot read certificate {path}: {exc.strerror or exc}") from None
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise InputError(f"{path} is not a certificate JSON file (expected the certificate .json that "
+                             "coils-verify writes)") from None
         try:
             return cls.from_json(document)
         except CertificateError as exc:

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from coils.commandline import OneLineArgumentParser, run_command
+from coils.commandline import OneLineArgumentParser, name_choice, run_command
 from verify import checks as registry
 from verify._certify import certify_file
 from verify._settings import VerifySettings
@@ -42,7 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="certificate path (default: MODEL with suffix .certificate.json)")
     p.add_argument("--report", metavar="PATH", help="also write the HTML report of the certificate to PATH")
     names = registry.names()
-    p.add_argument("--require", nargs="+", metavar="CHECK", choices=names,
+    p.add_argument("--require", nargs="+", metavar="CHECK", type=name_choice(names, "--require"),
                    help="checks that gate the exit code (default: those the stability claim rests on: "
                         f"{', '.join(registry.stability_basis(names, True))} where f's formula is known, "
                         f"{', '.join(registry.stability_basis(names, False))} where it is not); one of {', '.join(names)}")
@@ -52,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
                         "reach the excluded ball)")
     p.add_argument("--min-area", type=_fraction, metavar="FRACTION",
                    help="exit 1 unless the claim's certified share of X (its lower bound) is at least FRACTION")
-    p.add_argument("--checks", nargs="+", metavar="CHECK", choices=names,
+    p.add_argument("--checks", nargs="+", metavar="CHECK", type=name_choice(names, "--checks"),
                    help="checks to run (default: every check that applies)")
     p.add_argument("--lipsdp-solver", default=defaults.lipsdp_solver,
                    help="cvxpy solver for LipSDP: auto (clarabel for small LMIs, CVXOPT for large) or a name")

@@ -15,7 +15,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from coils.checkpoint import load_checkpoint
-from coils.commandline import OneLineArgumentParser, run_command
+from coils.commandline import OneLineArgumentParser, name_choice, run_command
 from verify import ExitCode, VerifySettings, Verdict
 from workflows.refine._plan import RefineSettings, default_required, guiding_checks
 from workflows.refine._refine import refine
@@ -39,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="dataset .npz/.csv the model was trained on (default: the recorded one)")
     p.add_argument("-o", "--out", help="directory for the rounds (default: MODEL with suffix .refine); "
                                        "must not exist or be empty")
-    p.add_argument("--require", nargs="+", metavar="CHECK", choices=guiding_checks(),
+    p.add_argument("--require", nargs="+", metavar="CHECK", type=name_choice(guiding_checks(), "--require"),
                    help=f"checks that must pass (default: {' and '.join(default_required(True))} where the system "
                         f"has sound bounds of f, else {' and '.join(default_required(False))})")
     p.add_argument("--rounds", type=int, default=defaults.rounds, help=f"at most this many rounds (default {defaults.rounds})")
@@ -80,8 +80,16 @@ def _run(args: argparse.Namespace) -> int:
                     show_progress=not quiet)
     best = result["rounds"][result["best_round"]]
     if not quiet:
+        if result["data_needed"]:
+            written = f"; the states to measure are in {result['data_needed']} (the record in {out / 'refine.json'})"
+        elif len(result["rounds"]) > 1:
+            written = f"; rounds in {out}"
+        elif (out / "refine.json").is_file():
+            written = f"; no round made, the record is in {out}"
+        else:
+            written = "; nothing written"
         print(f"best: round {best['round']} ({os.path.normpath(out / best['model'])}), verdict {best['verdict']}"
-              + (f"; rounds in {out}" if len(result["rounds"]) > 1 else "; nothing written"))
+              + written)
     if result["data_needed"]:
         return int(ExitCode.INCONCLUSIVE)
     return int(ExitCode.of(Verdict(result["verdict"])))  # from checks this run computed on the best model
