@@ -592,3 +592,23 @@ def test_a_bundled_planar_certificate_replays_whole(tmp_path, capsys):
                  "--json", str(tmp_path / "certificate.json")])
     assert main([str(tmp_path / "certificate.json"), "--quiet"]) == 0
     assert capsys.readouterr().out.splitlines()[-1].startswith("replayed whole")
+
+
+# --- what a first user met (issue 27, item 8) ----------------------------------------------------
+def test_a_model_file_given_as_the_certificate_is_a_one_line_usage_error(tmp_path, capsys):
+    from checker._cli import main
+
+    model = tmp_path / "model.pt"
+    coils.save_checkpoint(model, coils.CoILSModel(coils.get_system("vanderpol"), coils.ModelConfig(
+        hidden_f=(4,), hidden_u=(4,), hidden_v=(4,))), train_config=None, dataset={}, metrics={})
+    assert main([str(model), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "expects the certificate .json" in err[0]
+    assert "utf-8" not in err[0].lower() and "codec" not in err[0]
+
+
+def test_another_system_names_what_differs(proven, tmp_path):
+    folder = _copy(proven, tmp_path)
+    result = replay(folder / "certificate.json", folder / "model.pt", saddle_system(a=0.6))
+    assert not result.accepted and "(what differs: parameters)" in result.failures[0], result.failures
+    assert "formula" not in result.failures[0] and "u_lim" not in result.failures[0]
