@@ -36,7 +36,7 @@ from verify.certificate._claim import ClaimLevel, StabilityClaim, stability_clai
 from verify.certificate._numbers import json_safe, number, said
 from verify.certificate._result import Check, ExitCode, Term, Verdict, combine_status
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 _SCHEMA_FILE = Path(__file__).with_name("schema.json")
 
 

@@ -53,7 +53,7 @@ TERMS = {
     "krawczyk_contraction": "half-width of K(X) / half-width of X (below 1: proven)",
     "learned_equilibrium_residual": "‖f*(0, u*(0))‖∞ of the learned closed loop",
     "spectral_abscissa": "largest real part of the Jacobian's eigenvalues at x_e",
-    "decay_rate": "rate β: W(x(t)) ≤ e^(−2βt) W(x(0)) on E",
+    "decay_rate": "β, a proven lower bound of the decay rate (not the loop's speed): W(x(t)) ≤ e^(−2βt) W(x(0)) on E",
     "ellipsoid_level": "level ρ of E = {(x − x_e)ᵀ P (x − x_e) ≤ ρ}",
     "ellipsoid_extent": "largest |x_i − x_e,i| on E",
     "ellipsoid_ball_radius": "radius of a ball around the origin inside E",
