@@ -34,6 +34,7 @@ from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, LISTED_CELLS, UNKNOW
                                   check_cells, listed_cells)
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.bounds._lipschitz import true_system_lipschitz
+from verify.bounds._quotients import stated_bounds_check
 from verify.bounds._data_terms import label_check
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
@@ -45,6 +46,7 @@ NAME = "local_data"
 TITLE = "Local data-driven check"
 TERMS = {
     "L_f": "Lipschitz constant of the true f on X × U",
+    "L_f_data_lower": "largest difference quotient of nearby samples: a lower bound of L_f that the data prove",
     "decrease_area_fraction": "share of X where the data prove Vdot < 0",
     "level": "certified level c of {V ≤ c}, from the data",
     "certified_area_fraction_lower": "share of X covered by cells wholly inside the certified set",
@@ -113,6 +115,12 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
               & np.all(np.abs(data.u) <= np.asarray(system.u_lim), axis=1))
     points = np.hstack([data.x, data.u])[inside]
     labels = label_check(system, data.x[inside], data.u[inside], data.xdot[inside])
+    data_lower, contradicted = stated_bounds_check(system, lf, data.x, data.u, data.xdot, labels.mismatch,
+                                                   labels.assumed)
+    if contradicted:
+        return Check(NAME, "fail", {"L_f": lf, "L_f_data_lower": data_lower, "label_mismatch": labels.term},
+                     f"the stated assumptions do not hold for these data: {contradicted}", {},
+                     time.perf_counter() - start)
     stage("local_data: cells")
     enclose = DataDecreaseBound(spec, system, points, data.xdot[inside], lf.value, settings.local_neighbours,
                                 labels.mismatch)
@@ -127,6 +135,7 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         wanted_u = model64.u_star(torch.as_tensor(wanted)).numpy()
     terms = {
         "L_f": lf,
+        "L_f_data_lower": data_lower,
         "decrease_area_fraction": Term(decrease_share, "lower_bound",
                                        "area of cells where the data prove Vdot < 0, over the area of X, rounded down"),
         "level": Term(region.level if certified else None, "lower_bound" if certified else "estimate",

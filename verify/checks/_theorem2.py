@@ -13,6 +13,7 @@ from verify.bounds._enclosures import controller_bounds
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._gradient import gradient_floor, gradient_norm_partition
 from verify.bounds._lipschitz import controller_lipschitz, projected_model_lipschitz, true_system_lipschitz
+from verify.bounds._quotients import stated_bounds_check
 from verify.arithmetic._partition import meets_outside_ball
 from verify.certificate._numbers import number, said, sentence, show
 from verify.certificate._result import Check, Term, Verdict
@@ -25,6 +26,7 @@ TERMS = {
     "r": "radius of the excluded ball N_r",
     "L_f": "Lipschitz constant of the true f on X × U",
     "L_f_sampled": "largest sampled Jacobian norm of f (below any bound)",
+    "L_f_data_lower": "largest difference quotient of nearby samples: a lower bound of L_f that the data prove",
     "L_f_star": "Lipschitz constant of f* on {‖x‖ ≥ r − δ} × U",
     "L_f_star_sampled": "largest sampled Jacobian norm of f*",
     "L_u": "Lipschitz constant of the controller u* on X (inflates δ)",
@@ -64,6 +66,8 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
         delta = density.delta
     stage("e (data error)")
     labels = label_check(system, data.x, data.u, data.xdot)
+    data_lower, contradicted = stated_bounds_check(system, lf.bound, data.x, data.u, data.xdot, labels.mismatch,
+                                                   labels.assumed)
     err = data_error(round_up(sample_error_bounds(spec, data.x, data.u, data.xdot) + labels.mismatch), data.x, data.u)
     radii = candidate_radii(r, system.half_width, settings.r_candidates)
     stage("M_r (gradient bound)")
@@ -107,7 +111,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                             "estimate", "largest ||gradV|| sampled at box centres outside N_r")
     terms = {
         "r": Term(r, "exact", "radius checked"),
-        "L_f": lf.bound, "L_f_sampled": lf.sampled,
+        "L_f": lf.bound, "L_f_sampled": lf.sampled, "L_f_data_lower": data_lower,
         "L_f_star": lfs_r, "L_f_star_sampled": lfs.sampled,
         "L_u": lu.bound, "L_u_sampled": lu.sampled,
         "delta": delta,
@@ -122,7 +126,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                            density.grid_max if density else delta, err.e, _or(gradient_sampled, m_r),
                            spec.alpha, spec.eps_pd, r)
     spent = any(p is not None and not p.converged for p in (lf.partition, lfs.partition, gradients))
-    status, summary = _status(result, optimistic, floor, spent, r, labels)
+    status, summary = _status(result, optimistic, floor, spent, r, labels, contradicted)
     terms["grad_V_norm_min"] = floor.lower
     terms["lhs_with_sampled_values"] = Term(optimistic.lhs.value, "estimate",
                                             "LHS with sampled L_f, L_f*, delta: no bound can be below this")
@@ -137,15 +141,19 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     return Check(NAME, status, terms, summary, details, time.perf_counter() - start)
 
 
-def _status(result, optimistic, floor, budget_spent: bool, r: float, labels) -> tuple[str, str]:
+def _status(result, optimistic, floor, budget_spent: bool, r: float, labels,
+            contradicted: str | None) -> tuple[str, str]:
     """pass only on a sound proof with Theorem 1's floor precondition proven (pass under
     assumptions where it rests on a stated L_f or on labels taken as exact); fail when the labels
-    disagree with f's formula, or the condition fails even with the sampled (optimistic) values
+    disagree with f's formula or the data contradict a stated bound of f's rate of change
+    (``contradicted``: why), or the condition fails even with the sampled (optimistic) values
     or every bound converged; inconclusive when a term is missing or a spent budget leaves the
     question open."""
     if not labels.consistent:
         return "fail", (f"the data labels differ from the formula of f by up to {said(labels.term.value, labels.term.kind)}, beyond "
                         "rounding: they are not samples of this system")
+    if contradicted:
+        return "fail", f"the stated assumptions do not hold for these data: {contradicted}"
     if result.missing:
         return "inconclusive", f"a term of Theorem 2 is unavailable: {result.lhs.method}"
     r_said = said(r, "exact")

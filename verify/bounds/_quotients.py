@@ -1,0 +1,118 @@
+"""Lower bounds of f's Lipschitz constants that the data prove, against the bounds a user states.
+
+For two samples ``z_i = (y_i, v_i)``, ``z_j`` whose labels differ from f by at most ``m`` (the
+labels' mismatch with f's formula, or 0 where the labels are taken as exact values of f),
+``||xdot_i - xdot_j|| - 2 m <= ||f(z_i) - f(z_j)|| <= L ||z_i - z_j||`` for every Lipschitz
+constant L of f on a convex set holding both. So each difference quotient is a lower bound of
+L_f on X x U, and of a stated per-box bound on every box that holds both samples. A stated bound
+below one is contradicted by the data (or the labels are not values of f): a check that rests on
+it fails, naming both numbers, rather than pass under assumptions that cannot both hold.
+
+Only near pairs are compared (each sample with its nearest neighbours in (x, u)): a quotient is
+largest where the samples are close, and the count stays linear in the samples.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from verify.arithmetic._interval import Interval, round_down, round_up
+from verify.bounds._lipschitz import true_lipschitz_on_boxes
+from verify.certificate._numbers import said
+from verify.certificate._result import Term
+
+#: Nearest neighbours of each sample whose quotients are computed.
+NEIGHBOURS = 4
+
+
+@dataclass(frozen=True)
+class Quotients:
+    """The pairs compared (indices into the samples, i < j), their boxes' corners and their
+    difference quotients, each rounded down (a lower bound of any Lipschitz constant of f on a
+    convex set holding both samples)."""
+
+    i: np.ndarray
+    j: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    lower: np.ndarray
+
+    @property
+    def largest(self) -> int | None:
+        """Index of the pair with the largest quotient (None: no pair)."""
+        return int(np.argmax(self.lower)) if len(self.lower) else None
+
+
+def difference_quotients(points: np.ndarray, xdot: np.ndarray, mismatch: float = 0.0,
+                         neighbours: int = NEIGHBOURS) -> Quotients:
+    """``(||xdot_i - xdot_j|| - 2 mismatch) / ||z_i - z_j||`` over each sample's nearest
+    neighbours in ``points`` (rows z = (x, u)), numerator rounded down and denominator rounded
+    up (interval arithmetic), so each quotient is a lower bound (module docstring)."""
+    z, labels = np.asarray(points, dtype=np.float64), np.asarray(xdot, dtype=np.float64)
+    k = min(neighbours + 1, len(z))
+    if k < 2:
+        empty = np.zeros(0, dtype=np.int64)
+        return Quotients(empty, empty, z[:0], z[:0], np.zeros(0))
+    _, index = cKDTree(z).query(z, k=k)
+    i = np.repeat(np.arange(len(z)), k - 1)
+    j = index[:, 1:].reshape(-1)
+    pairs = np.unique(np.sort(np.stack([i, j], axis=1), axis=1), axis=0)
+    i, j = pairs[:, 0], pairs[:, 1]
+    apart = np.any(z[i] != z[j], axis=1)
+    i, j = i[apart], j[apart]
+    gap = (Interval(labels[i]) - Interval(labels[j])).square().sum(axis=1).sqrt()
+    distance = (Interval(z[i]) - Interval(z[j])).square().sum(axis=1).sqrt()
+    numerator = np.maximum(round_down(gap.lo - 2.0 * round_up(mismatch)), 0.0)
+    lower = np.maximum(round_down(numerator / distance.hi), 0.0)
+    return Quotients(i, j, np.minimum(z[i], z[j]), np.maximum(z[i], z[j]), lower)
+
+
+def data_lower_term(quotients: Quotients, labels_assumed: bool) -> Term:
+    """The largest quotient as the term ``L_f_data_lower``."""
+    where = quotients.largest
+    value = None if where is None else float(quotients.lower[where])
+    basis = ("the labels taken as exact values of f (an assumption: f has no formula)" if labels_assumed
+             else "less twice the labels' mismatch with f's formula")
+    return Term(value, "lower_bound", f"largest difference quotient ||xdot_i - xdot_j|| / ||z_i - z_j|| over "
+                f"{len(quotients.lower)} pairs of nearest samples in (x, u), rounded down, {basis}")
+
+
+def contradiction(quotients: Quotients, rows: np.ndarray, stated_global: float | None,
+                  stated_per_box: Callable[[np.ndarray, np.ndarray], np.ndarray] | None) -> str | None:
+    """Why the stated bounds of f's rate of change contradict the data, or None: the stated
+    L_f below the largest quotient, or a stated per-box bound below the quotient of a pair on the
+    smallest box holding both samples. The sentence names both numbers and the two samples by
+    their ``rows`` in the data (counted from 0)."""
+    where = quotients.largest
+    if where is None:
+        return None
+    samples = lambda k: f"rows {rows[quotients.i[k]]} and {rows[quotients.j[k]]} of the data, counted from 0"
+    if stated_global is not None and stated_global < quotients.lower[where]:
+        return (f"the stated L_f = {said(stated_global, 'assumption')} is below "
+                f"{said(float(quotients.lower[where]), 'lower_bound')}, a lower bound of L_f that the data prove "
+                f"(the difference quotient of {samples(where)})")
+    if stated_per_box is not None:
+        stated = np.asarray(stated_per_box(quotients.lo, quotients.hi), dtype=np.float64).reshape(-1)
+        below = np.flatnonzero(stated < quotients.lower)
+        if len(below):
+            k = below[np.argmax(quotients.lower[below] - stated[below])]
+            return (f"the stated per-box bound {said(float(stated[k]), 'assumption')} on the smallest box holding "
+                    f"{samples(k)} is below {said(float(quotients.lower[k]), 'lower_bound')}, their difference "
+                    "quotient, a lower bound of f's Lipschitz constant there")
+    return None
+
+
+def stated_bounds_check(system, lf: Term, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, mismatch: float,
+                        labels_assumed: bool) -> tuple[Term, str | None]:
+    """The term ``L_f_data_lower`` from the samples inside X x U, and why the stated bounds of
+    f's rate of change (a stated L_f, a stated ``local_lipschitz``) contradict the data, or None."""
+    inside = (np.all((x >= system.x_lb) & (x <= system.x_ub), axis=1)
+              & np.all(np.abs(u) <= np.asarray(system.u_lim), axis=1))
+    quotients = difference_quotients(np.hstack([x, u])[inside], xdot[inside], mismatch)
+    stated = lf.value if lf.kind == "assumption" else None
+    per_box = true_lipschitz_on_boxes(system) if system.rhs is None else None  # the stated one, checked
+    return (data_lower_term(quotients, labels_assumed),
+            contradiction(quotients, np.flatnonzero(inside), stated, per_box))
