@@ -217,3 +217,19 @@ def test_a_pass_writes_its_proof_file_hashed_in_its_details():
     assert proof["lyapunov"]["matrix"] == check.details["lyapunov_matrix"]
     assert proof["ellipsoid"]["level"] == check.terms["ellipsoid_level"].value
     assert len(proof["ellipsoid"]["cover"]["lo"]) == 8**2
+
+
+def test_a_proven_ellipsoid_whose_link_fails_is_reported_as_proven():
+    """E proven but not reaching the excluded ball: the check fails (its link is not proven), yet
+    the report lists what E proves under "proven" and only the link under "not proven"."""
+    from verify.checks._stability import _claims
+
+    proven = "the true closed loop has exactly one equilibrium x_e ... is invariant"
+    summary = (f"{proven}; only the link to the grid check's ball fails: the largest ball proven inside E has "
+               "radius 0.01 < 0.05 (the excluded ball), and the decrease of V is refuted on 3 cells")
+    claims = _claims(None, Check("stability", "fail", {}, summary, {"proven_locally": proven}, 0.0))
+    assert len(claims.proven) == 1 and proven in claims.proven[0] and "only the link" not in claims.proven[0]
+    assert len(claims.not_proven) == 1 and "link to the grid check's excluded ball" in claims.not_proven[0]
+    assert proven not in claims.not_proven[0] and "refuted on 3 cells" in claims.not_proven[0]
+    bare = _claims(None, Check("stability", "fail", {}, "no equilibrium proven", {}, 0.0))
+    assert not bare.proven and bare.not_proven[0].endswith(": no equilibrium proven.")

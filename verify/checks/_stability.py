@@ -191,6 +191,7 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
         return _passed(terms, details, start, box, ellipsoid, excluded, excluded)
 
     stage("stability: shell")
+    details["proven_locally"] = stated  # a result even where the link to the excluded ball fails
     inner = ellipsoid.ball_radius
     shell = shell_cells(spec, system, inner, excluded, deadline=deadline)
     details["shell_cells"] = {**shell.state_counts, "evaluated": shell.cells_evaluated}
@@ -204,12 +205,14 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                             f"on the shell {said(inner, 'exact')} <= ||x|| <= {said(excluded, 'exact')}")
         return _passed(terms, details, start, box, ellipsoid, excluded, inner)
     if shell.state_counts["fail"]:
-        return _fail("fail", f"{stated}; but {shortfall}, and the decrease of V is refuted on "
-                     f"{shell.state_counts['fail']} cells of the shell between them", terms, details, start)
+        return _fail("fail", f"{stated}; only the link to the grid check's ball fails: {shortfall}, and the decrease "
+                     f"of V is refuted on {shell.state_counts['fail']} cells of the shell between them", terms, details,
+                     start)
     why = ("the time budget was spent" if shell.out_of_time else "the cell budget was spent" if shell.cell_budget_spent
            else f"it stays unproven on {shell.state_counts['unknown']} of the smallest cells")
     return _fail("inconclusive" if shell.out_of_time or shell.cell_budget_spent else "fail",
-                 f"{stated}; but {shortfall}, and the decrease of V on the shell between them is not proven: {why}",
+                 f"{stated}; only the link to the grid check's ball is not proven: {shortfall}, and the decrease of V "
+                 f"on the shell between them is not proven: {why}",
                  terms, details, start)
 
 
@@ -227,9 +230,16 @@ def _stated(terms: dict[str, Term]) -> str:
 
 
 def _claims(certificate, check: Check) -> Claims:
+    """A pass in its own words; where E is proven but its link to the grid check's ball is not,
+    the proven part under "proven" and only the link under "not proven"."""
+    method = "(interval Newton and a quadratic Lyapunov function, using the true system's formula)"
     if check.status == "pass":
-        return Claims(proven=(f"{TITLE}: {check.summary} (interval Newton and a quadratic Lyapunov function, "
-                              "using the true system's formula).",))
+        return Claims(proven=(f"{TITLE}: {check.summary} {method}.",))
+    local = check.details.get("proven_locally")
+    if local:
+        link = check.summary.split("; only ", 1)[-1]
+        return Claims(proven=(f"{TITLE}: {local} {method}.",),
+                      not_proven=(f"{TITLE}: E's link to the grid check's excluded ball: only {link}.",))
     return Claims(not_proven=(f"{TITLE}: {check.summary}.",))
 
 
