@@ -44,6 +44,7 @@ sys.path.insert(0, str(ROOT))
 from coils.checkpoint import copy_checkpoint  # noqa: E402
 from coils.errors import InputError  # noqa: E402
 from coils.files import write_text_atomic  # noqa: E402
+from verify import checks as registry  # noqa: E402
 from verify.certificate import Certificate  # noqa: E402
 from verify.report import INDEX_MARK, check_output_path, render_index  # noqa: E402
 
@@ -152,11 +153,11 @@ def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
         if not path.is_file():
             print(f"regenerate_reports: {path} missing; {name} left out of the index", file=sys.stderr)
             continue
-        entry = {"name": name, "certificate": Certificate.read(path), "report": f"{name}/report.html",
+        entry = {"name": name, "certificate": Certificate.read(path, claim_of=registry.claim_of), "report": f"{name}/report.html",
                  "certificate_file": f"{name}/certificate.json"}
         before = out / name / "trained" / "certificate.json"
         if before.is_file():
-            entry["before"] = {"certificate": Certificate.read(before), "report": f"{name}/trained/report.html",
+            entry["before"] = {"certificate": Certificate.read(before, claim_of=registry.claim_of), "report": f"{name}/trained/report.html",
                                "certificate_file": f"{name}/trained/certificate.json"}
             models = [load_checkpoint(out / name / where / "model.pt").model for where in ("trained", ".")]
             figure = refinement_figure((entry["before"]["certificate"], models[0]), (entry["certificate"], models[1]))

@@ -176,6 +176,7 @@ def browser(tmp_path_factory):
 
 def tiny_certificate(system, model):
     """A certificate of ``model`` with a passed model check, a failed Theorem 2 and a passed grid."""
+    from verify import checks as registry
     from verify.certificate import Certificate, Check, Term
 
     checks = {
@@ -198,8 +199,8 @@ def tiny_certificate(system, model):
     }
     certificate = Certificate.create(system=system, model={"path": "m.pt", "sha256": "0" * 64, "config": {}},
                                      dataset={"n": 1}, checks=checks, required=list(checks), settings={},
-                                     versions={}, timings={})
-    return Certificate.from_json(json.loads(certificate.dumps()))
+                                     versions={}, timings={}, claim_of=registry.claim_of)
+    return Certificate.from_json(json.loads(certificate.dumps()), claim_of=registry.claim_of)
 
 
 @pytest.fixture(scope="module")

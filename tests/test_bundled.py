@@ -33,7 +33,7 @@ MACHINE_PATH = re.compile(r"(?<![\w.:/])/(?:tmp|root|home|work|usr|Users|var)/")
 
 def _bundled(name: str, where: str = ".") -> tuple[Certificate, coils.CoILSModel]:
     folder = REPORTS / name / where
-    certificate = Certificate.read(folder / "certificate.json")
+    certificate = Certificate.read(folder / "certificate.json", claim_of=registry.claim_of)
     return certificate, coils.load_model(folder / "model.pt", name)
 
 
@@ -46,7 +46,7 @@ def test_there_are_bundled_systems():
                                            for path in REPORTS.glob("*/**/certificate.json")))
 def test_certificate_names_its_model_file_and_data(folder):
     name, folder = folder.split("/")[0], REPORTS / folder
-    certificate = Certificate.read(folder / "certificate.json")
+    certificate = Certificate.read(folder / "certificate.json", claim_of=registry.claim_of)
     assert certificate.model["sha256"] == file_sha256(folder / "model.pt")
     checkpoint = coils.load_checkpoint(folder / "model.pt", name)
     assert checkpoint.dataset.get("kind") in ("file", "refined")  # carried as files: never regenerated

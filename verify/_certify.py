@@ -9,14 +9,12 @@ in registration order.
 from __future__ import annotations
 
 import contextlib
-import copy
-import hashlib
 import os
 import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 from tqdm import tqdm
 
@@ -27,10 +25,9 @@ from coils.errors import InputError
 from coils.systems import System, get_system
 from verify import _cluster
 from verify import checks as registry
+from verify._execution import context_for, run_checks, weights_sha256
 from verify._settings import VerifySettings
-from verify.arithmetic._extract import model_spec
 from verify.certificate import Certificate, Check, system_record
-from verify.checks import CheckContext
 
 def _recorded_dataset(record: dict, system, model_dir: Path) -> tuple[Dataset, dict]:
     """The dataset a model file's record describes (relative paths are relative to the model file)."""
@@ -73,35 +70,6 @@ def default_workers() -> int:
     """Workers for the checks: 2 where this process may use two CPU cores, else 1."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return min(2, cores)
-
-
-def run_checks(context: CheckContext, names: Sequence[str], done: Callable[[], None] = lambda: None) -> dict:
-    """Run the registered checks ``names`` in order; each check's result by name.
-
-    A check that stops on an arithmetic failure (a divisor or a tan argument whose enclosure
-    meets a pole, an enclosure outside a function's domain, or two enclosures of one quantity
-    that do not meet) is inconclusive, with the reason in one line: never a pass, never a
-    traceback.
-    """
-    results = {}
-    for name in names:
-        context.stage(name)
-        start = time.perf_counter()
-        try:
-            results[name] = registry.definition(name).run(context)
-        except (ArithmeticError, ValueError, RuntimeError) as exc:
-            reason = " ".join(str(exc).split()) or type(exc).__name__
-            results[name] = Check(name, "inconclusive", {}, f"the check could not be completed ({type(exc).__name__}: "
-                                  f"{reason}); nothing is established by it", {}, time.perf_counter() - start)
-        done()
-    return results
-
-
-def context_for(model: coils.CoILSModel, system: System, dataset: Dataset | None, r: float, settings: VerifySettings,
-             deadline: float, stage: Callable[[str], None]) -> CheckContext:
-    model64 = copy.deepcopy(model).double().eval()
-    return CheckContext(model64=model64, spec=model_spec(model64), system=system, dataset=dataset, r=r,
-                        settings=settings, deadline=deadline, stage=stage)
 
 
 class _Progress:
@@ -163,17 +131,6 @@ def default_checks(with_data: bool) -> list[str]:
 def needs_data(checks: Sequence[str]) -> bool:
     """Whether any of ``checks`` reads the dataset."""
     return any(registry.definition(name).needs_data for name in checks)
-
-
-def weights_sha256(model: coils.CoILSModel) -> str:
-    """SHA-256 of a model's weights (names, dtypes, shapes and bytes, in state-dict order): what a
-    certificate of a model in memory, or of a model file, says it is about."""
-    digest = hashlib.sha256()
-    for name, tensor in model.state_dict().items():
-        tensor = tensor.detach().cpu().contiguous()
-        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)}".encode())
-        digest.update(tensor.numpy().tobytes())
-    return digest.hexdigest()
 
 
 def certify(model: coils.CoILSModel, system: System | str | None = None, data: Dataset | None = None, *,
@@ -272,7 +229,7 @@ def _certify(model: coils.CoILSModel, system: System, data: Dataset | None, sett
     versions = {**library_versions(), "coils_toolkit": _toolkit_version()}
     return Certificate.create(system=system, model=model_record, dataset=dataset_record, checks=results,
                               required=required, settings={**_plain_config(settings), "r": r}, versions=versions,
-                              timings=timings)
+                              timings=timings, claim_of=registry.claim_of)
 
 
 def certify_file(model_path: str | Path, *, system: str | None = None, data: str | None = None,

@@ -22,6 +22,7 @@ from coils.data import Dataset
 from coils.errors import InputError
 from coils.systems import System, get_system
 from verify import checks as registry
+from verify._execution import context_for, run_checks, weights_sha256
 from verify._settings import VerifySettings
 from verify.certificate import Check, system_record
 
@@ -94,8 +95,6 @@ def run_on_worker(payload: dict, system_spec: Mapping[str, str], expected_system
     the caller's), then the check ``name``, whose stages are sent to the caller as events of
     ``topic`` (:func:`follow_stages`)."""
     from distributed import get_worker
-
-    from verify._certify import context_for, run_checks, weights_sha256  # imports this module
 
     deadline = time.monotonic() + seconds_left
     single_threaded()  # as the caller's command line: one thread for torch and BLAS

@@ -17,6 +17,7 @@ from coils.data import load_dataset, sample_dataset, save_dataset
 from coils.train import train
 from workflows.refine import _cli as refine_cli
 from coils.files import file_sha256
+from verify import checks as registry
 from verify.certificate import Certificate
 from workflows.refine import RefineSettings, refine
 from workflows.refine._collect import closed_loop_controls, grid_in_cells, states_around_origin, states_in_cells
@@ -117,13 +118,14 @@ def test_zero_rounds_changes_nothing(tiny_model, tmp_path):
 def _passed_local_data() -> Certificate:
     from verify import Check
 
-    return Certificate(required=("local_data",), system={}, model={"sha256": None}, dataset={},
-                       checks={"local_data": Check("local_data", "pass", {}, "proven")}, settings={}, versions={})
+    checks = {"local_data": Check("local_data", "pass", {}, "proven")}
+    return Certificate(required=("local_data",), system={}, model={"sha256": None}, dataset={}, checks=checks,
+                       settings={}, versions={}, claim=registry.claim_of(checks))
 
 
 def test_new_samples_lie_in_the_cells_the_certificate_left_open(tiny_model):
     _, _, certificate = tiny_model
-    cells = guiding_cells(Certificate.from_json(certificate), ["local_data"])
+    cells = guiding_cells(Certificate.from_json(certificate, claim_of=registry.claim_of), ["local_data"])
     assert len(cells) == len(certificate["checks"]["local_data"]["details"]["unknown_cells"]) > 0
     states = states_in_cells(cells, 5000, np.random.default_rng(0))
     lo, hi = cells[:, None, :2], cells[:, None, 2:]
@@ -140,7 +142,7 @@ def test_round_samples_follow_the_closed_loop(tiny_model, tmp_path):
     parent = load_checkpoint(model).model
     data = load_dataset(tmp_path / "out" / "round_1" / "added.npz", parent.system)
     new_x, new_u = data.x, data.u
-    cells = guiding_cells(Certificate.read(certificate), ["local_data"])
+    cells = guiding_cells(Certificate.read(certificate, claim_of=registry.claim_of), ["local_data"])
     inside = np.all((new_x[None] >= cells[:, None, :2]) & (new_x[None] <= cells[:, None, 2:]), -1).any(0)
     assert inside.all()
     with torch.no_grad():
@@ -187,7 +189,7 @@ def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny
                     log=lambda line: None)
     rows = np.loadtxt(result["data_needed"], delimiter=",", skiprows=1)
     assert rows.shape == (ONE_ROUND.samples_per_round, 3)
-    cells = guiding_cells(Certificate.read(certificate), ["local_data"])
+    cells = guiding_cells(Certificate.read(certificate, claim_of=registry.claim_of), ["local_data"])
     inside = np.all((rows[None, :, :2] >= cells[:, None, :2]) & (rows[None, :, :2] <= cells[:, None, 2:]), -1)
     assert inside.any(0).all()
     assert len(result["rounds"]) == 1 and not (tmp_path / "out" / "round_1" / "model.pt").exists()
@@ -214,7 +216,7 @@ def test_a_data_only_round_keeps_the_model_and_adds_samples_on_the_closed_loop(t
         model64 = parent.model.double()
         np.testing.assert_array_equal(data.u, model64.u_star(torch.tensor(data.x)).numpy())
         np.testing.assert_allclose(data.xdot, parent.model.system.f(torch.tensor(data.x), torch.tensor(data.u)).numpy())
-    cells = guiding_cells(Certificate.read(certificate), ["local_data"])
+    cells = guiding_cells(Certificate.read(certificate, claim_of=registry.claim_of), ["local_data"])
     half = settings.samples_per_round // 2
     in_cells = np.all((data.x[None, :, :] >= cells[:, None, :2]) & (data.x[None, :, :] <= cells[:, None, 2:]), -1)
     assert in_cells[:, :len(data) - half].any(0).all()
@@ -243,11 +245,11 @@ def test_data_only_refinement_goes_on_while_data_cap_the_level(tiny_model):
     document = json.loads(open(certificate).read())
     document["checks"]["local_data"]["status"] = "pass"
     document["checks"]["local_data"]["details"]["level_capped_by_data"] = True
-    capped = Certificate.from_json(consistent(document))
+    capped = Certificate.from_json(consistent(document), claim_of=registry.claim_of)
     assert finished(capped, ["local_data"], ONE_ROUND)
     assert not finished(capped, ["local_data"], replace(ONE_ROUND, data_only=True))
     document["checks"]["local_data"]["details"]["level_capped_by_data"] = False
-    assert finished(Certificate.from_json(consistent(document)), ["local_data"], replace(ONE_ROUND, data_only=True))
+    assert finished(Certificate.from_json(consistent(document), claim_of=registry.claim_of), ["local_data"], replace(ONE_ROUND, data_only=True))
 
 
 def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(tiny_model, tmp_path):

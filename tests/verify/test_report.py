@@ -20,13 +20,14 @@ import torch
 
 import coils
 import verify
+from verify import checks as registry
 from coils.errors import InputError
 from verify.commands import _verify as cli
 from verify.commands import _report as report_command
 from verify.report import _html as report
 from verify.certificate import SCHEMA_VERSION, Certificate
 from verify.report import _figures as figures_module
-from verify.report._figures import build_figures
+from verify.report import build_figures
 from verify.certificate._result import Check, Term
 from verify._settings import VerifySettings
 
@@ -88,7 +89,7 @@ def hand_made_certificate(system_formula: str | None = None, method: str = "inte
     return Certificate.create(system=system, model={"path": "/m.pt", "sha256": "ab" * 32, "config": {"alpha": 1.0}},
                              dataset={"kind": "sampled", "n": 100, "digest": "cd" * 32}, checks=checks,
                              required=["model", "theorem2", "grid"], settings={"seed": 0},
-                             versions={"python": "3"}, timings={"total": 3.5}).to_json()
+                             versions={"python": "3"}, timings={"total": 3.5}, claim_of=registry.claim_of).to_json()
 
 
 @pytest.fixture(scope="module")
@@ -99,12 +100,12 @@ def certificate():
 
 def render(document: dict, figures: dict | None = None) -> str:
     """The report page of a certificate's JSON document."""
-    return report.render_html(Certificate.from_json(document), figures)
+    return report.render_html(Certificate.from_json(document, claim_of=registry.claim_of), figures)
 
 
 def render_index(entries) -> str:
-    entries = [dict(e, certificate=Certificate.from_json(e["certificate"]),
-                    **({"before": dict(e["before"], certificate=Certificate.from_json(e["before"]["certificate"]))}
+    entries = [dict(e, certificate=Certificate.from_json(e["certificate"], claim_of=registry.claim_of),
+                    **({"before": dict(e["before"], certificate=Certificate.from_json(e["before"]["certificate"], claim_of=registry.claim_of))}
                        if e.get("before") else {})) for e in entries]
     return report.render_index(entries)
 
@@ -115,7 +116,7 @@ def write_certificate(path: Path, document: dict) -> None:
 
 @pytest.fixture(scope="module")
 def figures(certificate):
-    return build_figures(Certificate.from_json(certificate), tiny_model(), **SMALL_FIGURES, loss_history=[1.0, 0.5, 0.2])
+    return build_figures(Certificate.from_json(certificate, claim_of=registry.claim_of), tiny_model(), **SMALL_FIGURES, loss_history=[1.0, 0.5, 0.2])
 
 
 @pytest.fixture(scope="module")
@@ -219,8 +220,8 @@ def test_missing_figures_are_noted(certificate):
 
 def test_rendering_is_deterministic(certificate):
     small = dict(SMALL_FIGURES, grid=15, basin_grid=5)
-    first = render(certificate, build_figures(Certificate.from_json(certificate), tiny_model(), **small))
-    again = render(certificate, build_figures(Certificate.from_json(certificate), tiny_model(), **small))
+    first = render(certificate, build_figures(Certificate.from_json(certificate, claim_of=registry.claim_of), tiny_model(), **small))
+    again = render(certificate, build_figures(Certificate.from_json(certificate, claim_of=registry.claim_of), tiny_model(), **small))
     assert first == again
 
 
@@ -263,8 +264,8 @@ def three_state_certificate() -> Certificate:
     }
     document = Certificate.create(system=LINEAR3, model={"path": "/m.pt", "sha256": "ab" * 32},
                                   dataset={"kind": "sampled", "n": 0}, checks=checks, required=["grid"],
-                                  settings={"seed": 0}, versions={}, timings={}).to_json()
-    return Certificate.from_json(json.loads(json.dumps(document)))
+                                  settings={"seed": 0}, versions={}, timings={}, claim_of=registry.claim_of).to_json()
+    return Certificate.from_json(json.loads(json.dumps(document)), claim_of=registry.claim_of)
 
 
 @pytest.fixture(scope="module")
@@ -450,7 +451,7 @@ def test_index_shows_each_refined_system_before_and_after(certificate):
 
     real = json.loads((DATA / "vanderpol_certificate.json").read_text())
     model = coils.CoILSModel(coils.get_system("vanderpol"), coils.ModelConfig(hidden_f=(4,), hidden_u=(4,), hidden_v=(4,)))
-    figure = svg_text(refinement_figure((Certificate.from_json(certificate), model), (Certificate.from_json(real), model),
+    figure = svg_text(refinement_figure((Certificate.from_json(certificate, claim_of=registry.claim_of), model), (Certificate.from_json(real, claim_of=registry.claim_of), model),
                                         grid=21), "refinement_vanderpol")
     page = render_index([
         {"name": "vanderpol", "certificate": real, "report": "vanderpol/report.html",

@@ -142,14 +142,14 @@ def _unchecked(certificate: Certificate, text: str) -> list[str]:
 
 @pytest.mark.parametrize("path", BUNDLED, ids=lambda p: str(p.relative_to(ROOT / "reports").parent))
 def test_every_number_of_every_bundled_sentence_is_on_its_proven_side(path):
-    certificate = Certificate.read(path)
+    certificate = Certificate.read(path, claim_of=registry.claim_of)
     problems = [p for text in _sentences(certificate) for p in _unchecked(certificate, text)]
     assert not problems, "\n".join(problems)
 
 
 def test_the_check_finds_a_number_rounded_to_nearest():
     """A sentence that prints ||x_e|| rounded to nearest, as before, is caught."""
-    certificate = Certificate.read(ROOT / "reports/pendulum/certificate.json")
+    certificate = Certificate.read(ROOT / "reports/pendulum/certificate.json", claim_of=registry.claim_of)
     norm = certificate.value("stability", "equilibrium_norm")
     assert _unchecked(certificate, f"x_e (||x_e|| <= {norm:.3g})") != []
     assert _unchecked(certificate, f"x_e (||x_e|| <= {said(norm, 'upper_bound')})") == []

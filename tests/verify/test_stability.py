@@ -23,7 +23,8 @@ from verify import certify
 from verify.checks import _grid as grid_check_module
 from verify.arithmetic._extract import model_spec
 from verify.bounds._equilibrium import krawczyk, newton_point
-from verify.certificate import Certificate, CertificateError, Check, ClaimLevel, ExitCode, Term, stability_claim
+from verify import checks as registry
+from verify.certificate import Certificate, CertificateError, Check, ClaimLevel, ExitCode, Term
 from verify.checks._stability import closed_loop_jets, stability_check
 from verify._settings import VerifySettings
 
@@ -115,10 +116,10 @@ def test_a_stable_system_is_claimed_asymptotically_stable_and_its_gates_apply():
     assert certificate.exit_code(min_area=min(1.0, claim.area_fraction_lower + 0.01)) == ExitCode.FAIL
     # the claim is part of the certificate, and a forged one is refused
     document = certificate.to_json()
-    assert Certificate.from_json(document).claim == claim
+    assert Certificate.from_json(document, claim_of=registry.claim_of).claim == claim
     document["claim"]["level"] = "practical"
     with pytest.raises(CertificateError, match="claim"):
-        Certificate.from_json(document)
+        Certificate.from_json(document, claim_of=registry.claim_of)
 
 
 def _check(name, status, **terms):
@@ -139,7 +140,7 @@ def test_the_claim_ladder(stability, level, limit):
     checks = {"grid": _check("grid", "pass", **GRID)}
     if stability is not None:
         checks["stability"] = stability
-    claim = stability_claim(checks)
+    claim = registry.claim_of(checks)
     assert claim.level == level and limit in claim.limit
     assert claim.area_fraction == 0.5 and claim.area_fraction_lower == 0.4
     assert (claim.radius is None) == (level == ClaimLevel.ASYMPTOTIC)
@@ -153,17 +154,17 @@ def test_the_strongest_rung_wins_over_a_larger_share_of_x():
     stability = _check("stability", "pass", excluded_radius=0.1, equilibrium_norm=0.01)
     data = _check("local_data", "pass", **{**GRID, "certified_area_fraction_lower": 0.45})
     checks = {"grid": _check("grid", "pass", **GRID), "stability": stability, "local_data": data}
-    claim = stability_claim(checks)
+    claim = registry.claim_of(checks)
     assert claim.level == ClaimLevel.ASYMPTOTIC and claim.checks == ("grid", "stability")
-    without = stability_claim({"grid": checks["grid"], "local_data": data})
+    without = registry.claim_of({"grid": checks["grid"], "local_data": data})
     assert without.level == ClaimLevel.PRACTICAL and without.checks == ("local_data",)
     assumed = _check("local_data", "pass_under_assumptions", **{**GRID, "certified_area_fraction_lower": 0.45})
-    assert stability_claim({"grid": checks["grid"], "local_data": assumed}).checks == ("grid",)
+    assert registry.claim_of({"grid": checks["grid"], "local_data": assumed}).checks == ("grid",)
 
 
 def test_no_region_no_claim_and_assumptions_never_meet_a_requirement():
-    assert stability_claim({"grid": _check("grid", "fail", **GRID)}).level == ClaimLevel.NONE
-    assumed = stability_claim({"local_data": _check("local_data", "pass_under_assumptions", **GRID,
+    assert registry.claim_of({"grid": _check("grid", "fail", **GRID)}).level == ClaimLevel.NONE
+    assumed = registry.claim_of({"local_data": _check("local_data", "pass_under_assumptions", **GRID,
                                                     decrease_area_fraction=0.9)})
     assert assumed.level == ClaimLevel.PRACTICAL and assumed.under_assumptions
     assert not assumed.meets("practical")

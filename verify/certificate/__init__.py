@@ -12,6 +12,7 @@ from verify.certificate._certificate import (
 )
 from verify.certificate._claim import (
     ClaimLevel as ClaimLevel,
+    ClaimRegion as ClaimRegion,
     StabilityClaim as StabilityClaim,
     stability_claim as stability_claim,
 )

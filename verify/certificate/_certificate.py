@@ -5,7 +5,8 @@
 fixed order, non-finite numbers as the strings ``"inf"``, ``"-inf"``, ``"nan"``) and
 :meth:`Certificate.from_json` reads one back, validated against ``schema.json`` and checked for
 consistency (every required check present, the verdict the one its required checks give, the
-stability claim the one its checks give).
+stability claim the one its checks give: ``claim_of``, the caller's, which knows the region
+checks' definitions; this package imports no check).
 What may differ between two runs of the same inputs and settings is kept apart under
 ``timings``: the wall-clock seconds, and (``timings.versions``) the library versions the run used;
 the same inputs and settings give the same certificate, timings aside, on any machine and with
@@ -18,14 +19,14 @@ from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import jsonschema
 
 from coils.errors import InputError
 from coils.files import guard_output, write_atomic, write_text_atomic
 from coils.systems import System
-from verify.certificate._claim import ClaimLevel, StabilityClaim, stability_claim
+from verify.certificate._claim import ClaimLevel, StabilityClaim
 from verify.certificate._numbers import json_safe, number, said
 from verify.certificate._result import Check, ExitCode, Term, Verdict, combine_status
 
@@ -76,7 +77,9 @@ class Certificate:
 
     Build one with :meth:`create` (from checks just run) or :meth:`from_json` (from a file's
     document). ``verdict`` is derived from the required checks: pass only if every one passed,
-    and a fail outranks an inconclusive.
+    and a fail outranks an inconclusive. ``claim`` is the strongest stability claim the checks
+    prove (:func:`verify.certificate.stability_claim`), computed by the caller, who knows the
+    region checks' definitions.
     """
 
     required: tuple[str, ...]
@@ -86,6 +89,7 @@ class Certificate:
     checks: Mapping[str, Check]
     settings: Mapping[str, Any]
     versions: Mapping[str, str]
+    claim: StabilityClaim
     timings: Mapping[str, float] = field(default_factory=dict)
     schema_version: int = SCHEMA_VERSION
 
@@ -107,36 +111,43 @@ class Certificate:
     @classmethod
     def create(cls, *, system: System, model: Mapping[str, Any], dataset: Mapping[str, Any],
                checks: Mapping[str, Check], required: Sequence[str], settings: Mapping[str, Any],
-               versions: Mapping[str, str], timings: Mapping[str, float]) -> "Certificate":
-        """The certificate of checks just run (each check's seconds go to ``timings``)."""
+               versions: Mapping[str, str], timings: Mapping[str, float],
+               claim_of: Callable[[Mapping[str, Check]], StabilityClaim]) -> "Certificate":
+        """The certificate of checks just run (each check's seconds go to ``timings``), with the
+        stability claim ``claim_of(checks)`` (as in :meth:`from_json`)."""
         timings = {k: round(v, 3) for k, v in {**timings, **{f"check.{n}": c.seconds for n, c in checks.items()}}.items()}
         return cls(required=tuple(required), system=system_record(system), model=model, dataset=dataset,
-                   checks=checks, settings=settings, versions=versions, timings=timings)
+                   checks=checks, settings=settings, versions=versions, claim=claim_of(checks), timings=timings)
 
     @classmethod
-    def from_json(cls, document: Any) -> "Certificate":
-        """A certificate from its JSON document (raises :class:`CertificateError`, one line)."""
+    def from_json(cls, document: Any, *, claim_of: Callable[[Mapping[str, Check]], StabilityClaim]) -> "Certificate":
+        """A certificate from its JSON document (raises :class:`CertificateError`, one line).
+
+        ``claim_of(checks)`` gives the stability claim of its checks (``verify.checks.claim_of``,
+        from the registered checks): a document that records another claim is refused.
+        """
         validate(document)
         timings = dict(document["timings"])
         versions = timings.pop("versions")
         checks = checks_from_json(document)
-        certificate = cls(required=tuple(document["required"]), system=document["system"], model=document["model"],
-                          dataset=document["dataset"], checks=checks, settings=document["settings"],
-                          versions=versions, timings=timings)
-        if certificate.claim.to_json() != document["claim"]:
+        claim = claim_of(checks)
+        if claim.to_json() != document["claim"]:
             raise CertificateError(f"not a valid certificate: its claim {document['claim'].get('level')!r} is not the "
-                                   f"one its checks give ({certificate.claim.level.value!r})")
-        return certificate
+                                   f"one its checks give ({claim.level.value!r})")
+        return cls(required=tuple(document["required"]), system=document["system"], model=document["model"],
+                   dataset=document["dataset"], checks=checks, settings=document["settings"], versions=versions,
+                   claim=claim, timings=timings)
 
     @classmethod
-    def read(cls, path: str | Path) -> "Certificate":
-        """Read ``certificate.json`` (raises :class:`InputError`, one line)."""
+    def read(cls, path: str | Path, *, claim_of: Callable[[Mapping[str, Check]], StabilityClaim]) -> "Certificate":
+        """Read ``certificate.json`` (raises :class:`InputError`, one line); ``claim_of`` as in
+        :meth:`from_json`."""
         try:
             document = json.loads(Path(path).read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise InputError(f"cannot read certificate {path}: {exc}") from None
         try:
-            return cls.from_json(document)
+            return cls.from_json(document, claim_of=claim_of)
         except CertificateError as exc:
             raise InputError(f"{path}: {exc}") from None
 
@@ -144,11 +155,6 @@ class Certificate:
     @property
     def verdict(self) -> Verdict:
         return combine_status(self.checks[name].status for name in self.required)
-
-    @property
-    def claim(self) -> StabilityClaim:
-        """The strongest stability claim the checks prove (:mod:`verify.certificate._claim`)."""
-        return stability_claim(self.checks)
 
     def gate(self, min_area: float | None = None, require_claim: ClaimLevel | str | None = None) -> list[str]:
         """Why a passed verdict must still not exit 0 under CI's thresholds (empty: none): the

@@ -12,15 +12,17 @@ A ladder, from the top:
 * ``none``: no region is certified.
 
 Of the passed region checks, the claim is the strongest: one that rests on no assumption first,
-then the higher rung, then the larger certified share of X. It is derived from the checks, like
-the verdict, and written into the certificate; a
-certificate whose recorded claim is not the one its checks give is refused on reading.
+then the higher rung, then the larger certified share of X. It is derived from the checks and the
+definitions of the region checks (:class:`ClaimRegion`, plain data the caller passes: this package
+imports no check), like the verdict, and written into the certificate; a certificate whose
+recorded claim is not the one its checks give is refused on reading
+(:meth:`verify.certificate.Certificate.from_json`).
 """
 from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from verify.certificate._numbers import json_safe, said
 from verify.certificate._result import Check, Verdict
@@ -87,16 +89,30 @@ class StabilityClaim:
                 f"by {' + '.join(self.checks)}: {self.statement}")
 
 
+@dataclass(frozen=True)
+class ClaimRegion:
+    """A check that certifies a sublevel set, as the claim reads it: its name, the names of its
+    terms that hold the level, the set's share of X and its lower bound, and the excluded ball's
+    radius; and the checks that turn its "reaches the ball" into convergence (``converged_by``,
+    each registered with ``converges_from`` naming it), in the order they are tried."""
+
+    name: str
+    level_term: str
+    area_term: str
+    area_lower_term: str
+    radius_term: str
+    converged_by: tuple[str, ...] = ()
+
+
 def _value(check: Check, name: str) -> float | None:
     term = check.terms.get(name)
     return None if term is None else term.value
 
 
-def stability_claim(checks: Mapping[str, Check]) -> StabilityClaim:
-    """The strongest claim ``checks`` prove (module docstring)."""
-    import verify.checks as registry  # registers the bundled checks (imported here: it imports this package)
-
-    regions = [d for d in registry.region_checks() if d.name in checks]
+def stability_claim(checks: Mapping[str, Check], regions: Sequence[ClaimRegion]) -> StabilityClaim:
+    """The strongest claim ``checks`` prove (module docstring), with ``regions`` the region
+    checks in their order (of certificates and reports)."""
+    regions = [d for d in regions if d.name in checks]
     passed = [d for d in regions if checks[d.name].status in PASSED]
     if not passed:
         why = "; ".join(f"{d.name}: {checks[d.name].summary}" for d in regions) or "no region check was run"
@@ -106,33 +122,33 @@ def stability_claim(checks: Mapping[str, Check]) -> StabilityClaim:
         lower = claim.area_fraction_lower
         return (not claim.under_assumptions, claim.level.rank, lower if lower is not None else -1.0)
 
-    return max((_claim_from(d, checks, registry) for d in passed), key=strength)
+    return max((_claim_from(d, checks) for d in passed), key=strength)
 
 
-def _claim_from(best, checks: Mapping[str, Check], registry) -> StabilityClaim:
+def _claim_from(best: ClaimRegion, checks: Mapping[str, Check]) -> StabilityClaim:
     """The claim of the passed region check ``best``: asymptotic where a check upgrades its ball
-    to convergence (``converges_from``), else practical."""
+    to convergence (``converged_by``), else practical."""
     region = checks[best.name]
-    radius = _value(region, best.region.radius_term)
-    area = _value(region, best.region.set_area_term or best.region.area_term)
-    lower = _value(region, best.region.area_lower_term)
+    radius = _value(region, best.radius_term)
+    area = _value(region, best.area_term)
+    lower = _value(region, best.area_lower_term)
     practical = str(region.details.get("claim") or region.summary).rstrip(".")
     assumed = region.status == Verdict.PASS_UNDER_ASSUMPTIONS
     limit = f"no check proves convergence from the {best.name} check's ball"
-    for upgrade in (d for d in registry.registered() if d.converges_from == best.name):
-        found = checks.get(upgrade.name)
+    for upgrade in best.converged_by:
+        found = checks.get(upgrade)
         if found is None:
-            limit = f"the {upgrade.name} check was not run"
+            limit = f"the {upgrade} check was not run"
         elif found.status not in PASSED:
-            limit = f"{upgrade.name}: {found.summary}"
-        elif _value(found, best.region.radius_term) != radius:
-            limit = f"the {upgrade.name} check proves convergence from another ball than the {best.name} check's"
+            limit = f"{upgrade}: {found.summary}"
+        elif _value(found, best.radius_term) != radius:
+            limit = f"the {upgrade} check proves convergence from another ball than the {best.name} check's"
         else:
             norm = _value(found, "equilibrium_norm")
-            statement = (f"every true trajectory starting in {{V <= {said(_value(region, best.region.level_term), 'exact')}}} "
+            statement = (f"every true trajectory starting in {{V <= {said(_value(region, best.level_term), 'exact')}}} "
                          f"(component of the origin) stays in it and converges exponentially to the true closed "
                          f"loop's equilibrium x_e (||x_e|| <= {said(norm, 'upper_bound')}), which is unique nearby and locally "
                          "exponentially stable: this set lies in its region of attraction")
-            return StabilityClaim(ClaimLevel.ASYMPTOTIC, statement, (best.name, upgrade.name), area, lower, None,
+            return StabilityClaim(ClaimLevel.ASYMPTOTIC, statement, (best.name, upgrade), area, lower, None,
                                   assumed or found.status == Verdict.PASS_UNDER_ASSUMPTIONS, "")
     return StabilityClaim(ClaimLevel.PRACTICAL, practical, (best.name,), area, lower, radius, assumed, limit)

@@ -17,11 +17,11 @@ from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
 from verify._cell_pool import cell_pool
-from verify.bounds._cells import LISTED_CELLS, PROOF_COLUMNS, STATE_NAMES, proof_file, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
+from verify.bounds._cells import PROOF_COLUMNS, STATE_NAMES, proof_file, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
-from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
-from verify.checks._regions import PORTRAIT_SLICE_NOTE, ball_outside_x, excluded_term, portrait, region_claims
+from verify.checks._registry import CheckContext, CheckDefinition, Region, register
+from verify.checks._regions import ball_outside_x, excluded_term, region_claims
 from verify._sampling import EstimatePoints, estimate_points
 
 
@@ -306,26 +306,8 @@ def _run(context: CheckContext) -> Check:
                       context.stage)
 
 
-#: What the figure shows, in its caption.
-_LEGEND = ("green, the certified sublevel set (component of the origin); red, cells where the decrease of V is refuted; "
-           "orange, cells where it is unproven; grey, the excluded ball; dashed blue, the boundary of the simulated basin "
-           "(dotted area, an estimate); black, true trajectories (simulated, 20 s; dot at the start, square at the end). "
-           f"The certificate lists at most {LISTED_CELLS} cells of each kind, lowest V first.")
-
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS,
     claims=region_claims(TITLE, "grid check, using the true system's formula shown below"),
-    figure=Figure("phase_portrait", f"Phase plane of the true closed loop f(x, u*(x)): {_LEGEND}",
-                  "Phase portrait not drawn (it needs the model file and at least two states).",
-                  portrait(NAME, "True closed loop: certified region (grid check)"),
-                  slice_caption=f"The true closed loop f(x, u*(x)) on the slice: {_LEGEND} {PORTRAIT_SLICE_NOTE}"),
     cost=25.0, requires_formula=True, claim_basis=True,
-    region=Region(level_term="level", area_term="certified_area_fraction", line_style="solid"),
-    index_columns=(
-        IndexColumn("level", "grid level c", "level", "Grid level c: the certified sublevel set {V ≤ c} of the true "
-                    "closed loop;"),
-        IndexColumn("area", "certified area", "certified_area_fraction", "certified area: its share of X.",
-                    percent=True, table="both"),
-        IndexColumn("over_basin", "certified / simulated basin", "certified_over_basin", percent=True,
-                    table="refinement"),
-        IndexColumn("excluded", "excluded radius", "excluded_radius", table="refinement"))))
+    region=Region(level_term="level", area_term="certified_area_fraction")))

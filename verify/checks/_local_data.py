@@ -29,15 +29,15 @@ from coils.data import Dataset
 from coils.model import CoILSModel
 from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
-from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, LISTED_CELLS, UNKNOWN, ball_inside_box, certified_region,
+from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_inside_box, certified_region,
                                   check_cells, listed_cells)
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.bounds._lipschitz import true_system_lipschitz
 from verify.bounds._data_terms import label_check
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
-from verify.checks._registry import CheckContext, CheckDefinition, Figure, IndexColumn, Region, register
-from verify.checks._regions import PORTRAIT_SLICE_NOTE, ball_outside_x, portrait, region_claims
+from verify.checks._registry import CheckContext, CheckDefinition, Region, register
+from verify.checks._regions import ball_outside_x, region_claims
 
 
 NAME = "local_data"
@@ -169,22 +169,9 @@ def _run(context: CheckContext) -> Check:
                             context.deadline, context.stage)
 
 
-#: The figure's caption.
-_CAPTION = ("Region certified from the data and bounds of f's rate of change alone: green, the certified sublevel set; "
-            f"orange, cells the data leave open (the certificate lists at most {LISTED_CELLS}, lowest V first: those that "
-            "cap the level); purple crosses, where new samples (x, u*(x)) would help most; solid blue, the set the grid "
-            "check certifies from f's formula, where it ran; dashed blue, the simulated basin (an estimate).")
-
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS,
     claims=region_claims(TITLE, "local-data check, using only the data and bounds of f's rate of change"),
-    figure=Figure("local_data", _CAPTION, "Local-data figure not drawn (it needs the model file and at least two states).",
-                  portrait(NAME, "True closed loop: region certified from data (local-data check)"),
-                  slice_caption=f"{_CAPTION} {PORTRAIT_SLICE_NOTE} The purple crosses are the centres of the cells "
-                                "drawn, projected onto the slice."),
     needs_data=True, cost=20.0, claim_basis=True,
-    region=Region(level_term="level", area_term="decrease_area_fraction", line_style="dashed",
-                  set_area_term="certified_area_fraction_lower"),
-    index_columns=(IndexColumn("local_area", "local_data certified (from data, lower bound)",
-                               "certified_area_fraction_lower", percent=True, table="both"),
-                   IndexColumn("local_radius", "local_data excluded radius", "excluded_radius"))))
+    region=Region(level_term="level", area_term="decrease_area_fraction",
+                  set_area_term="certified_area_fraction_lower")))

@@ -110,11 +110,5 @@ def _claims(certificate, check: Check) -> Claims:
                               + (f": {', '.join(failed)}." if failed else f": {check.summary}"),))
 
 
-def _view(certificate) -> dict:
-    check = certificate.checks[NAME]
-    return {"preconditions": list((check.details.get("checks") or {}).items())}
-
-
 DEFINITION = register(CheckDefinition(
-    name=NAME, title="Model checks (Theorem 1 preconditions)", run=_run, terms=TERMS, claims=_claims,
-    template="checks/model.html.j2", view=_view))
+    name=NAME, title="Model checks (Theorem 1 preconditions)", run=_run, terms=TERMS, claims=_claims))

@@ -1,4 +1,5 @@
-"""What the two region checks (``grid`` and ``local_data``) share: their report claims."""
+"""What the two region checks (``grid`` and ``local_data``) share: their report claims, the
+refusal where the excluded ball is not inside X, and the excluded radius's term."""
 from __future__ import annotations
 
 import time
@@ -8,12 +9,6 @@ from verify.bounds._cells import ball_inside_box
 from verify.certificate._numbers import said, sentence
 from verify.certificate._result import Check, Term, Verdict
 from verify.checks._registry import Claims
-
-#: What the figure of a region check shows on a 2-D slice of an X of three or more states.
-PORTRAIT_SLICE_NOTE = ("The cells are boxes of X: drawn are those whose box contains the slice, as the rectangle of "
-                       "their extent in its two coordinates. The simulated basin is that of initial states on the slice; "
-                       "the true trajectories start on the slice and leave it: drawn is their projection onto it.")
-
 
 def region_claims(title: str, basis: str) -> Callable[[object, Check], Claims]:
     """Claims of a check that certifies a sublevel set: on a pass, its claim (in the check's own
@@ -51,15 +46,3 @@ def excluded_term(settings, excluded_radius: float) -> Term:
     """The ``excluded_radius`` term of a region check."""
     return Term(excluded_radius, "exact", f"{settings.excluded_fraction} x half-width of X")
 
-
-def portrait(check: str, title: str) -> Callable[[object], object]:
-    """The figure of a region check: its certified set, cells and the simulated basin in a
-    plane of X (:func:`verify.report._figures.region_portrait`, imported only where a report is
-    drawn, so that checks never load matplotlib)."""
-
-    def draw(inputs):
-        from verify.report._figures import region_portrait
-
-        return region_portrait(inputs, check, title)
-
-    return draw

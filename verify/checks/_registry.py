@@ -2,16 +2,20 @@
 
 A :class:`CheckDefinition` holds everything about one check: its name and title, the terms it
 reports (each term's label beside the code that computes its value and method), how it runs
-(``run(context) -> Check``), the claims it contributes to the report, its figure, the index
-columns it fills, and what the orchestration needs to know (does it read the data, may it run
-how long does it usually take, does it certify a region that guides refinement). ``certify``, the
-report, the index, refinement and ``coils-verify`` iterate :func:`registered`; adding a check
-means writing one module that calls :func:`register`.
+(``run(context) -> Check``), the claims it contributes to the report, and what the orchestration
+needs to know (does it read the data, how long does it usually take, does it certify a region
+that guides refinement). ``certify``, the report, the index, refinement and ``coils-verify``
+iterate :func:`registered`; adding a check means writing one module that calls :func:`register`
+(and, for its figure, template or index columns, an entry in :mod:`verify.report._presentation`:
+checks import nothing of the report). :func:`claim_of` is the stability claim of a certificate's
+checks under the registered definitions, as certification writes it and as reading checks it.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable, Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable, Mapping
+
+from verify.certificate._claim import ClaimRegion, StabilityClaim, stability_claim
 
 if TYPE_CHECKING:
     from coils.data import Dataset
@@ -49,56 +53,25 @@ class Claims:
 
 
 @dataclass(frozen=True)
-class Figure:
-    """A check's figure in the report.
-
-    ``draw(inputs)`` returns a matplotlib figure or None (see :class:`verify.report.FigureInputs`).
-    ``planar`` figures are drawn from the model in a plane of X: X itself for two states, with
-    ``caption``; from three states on each default 2-D slice through the origin
-    (:mod:`verify.report._slices`), one figure per slice, with ``slice_caption`` (what the figure
-    shows on a slice; default ``caption``) led by which slice it is and followed by what a slice
-    leaves out (:meth:`verify.report._slices.Slice.caption`).
-    """
-
-    name: str
-    caption: str
-    missing: str
-    draw: Callable[[Any], Any]
-    planar: bool = True
-    slice_caption: str | None = None
-
-
-@dataclass(frozen=True)
 class Region:
     """A check that certifies a sublevel set {V <= c}: which of its terms hold the level and the
-    certified share of X, the line style of its level in the figure of V, and whether its failing
-    and open cells (``details.failing_cells``, ``details.unknown_cells``) guide refinement; for
-    the stability claim, the terms of the set's share of X (``set_area_term``, default
-    ``area_term``) and its lower bound, and of the excluded ball's radius."""
+    certified share of X, and whether its failing and open cells (``details.failing_cells``,
+    ``details.unknown_cells``) guide refinement; for the stability claim, the terms of the set's
+    share of X (``set_area_term``, default ``area_term``) and its lower bound, and of the excluded
+    ball's radius."""
 
     level_term: str
     area_term: str
-    line_style: str = "solid"
     guides_refinement: bool = True
     area_lower_term: str = "certified_area_fraction_lower"
     radius_term: str = "excluded_radius"
     set_area_term: str | None = None  # the certified set's share of X, where area_term is another area
 
-
-@dataclass(frozen=True)
-class IndexColumn:
-    """A column of ``reports/index.html`` filled from one term of a check.
-
-    ``table`` is ``systems`` (one row per system), ``refinement`` (before and after
-    ``coils-refine``) or ``both``.
-    """
-
-    key: str
-    header: str
-    term: str
-    note: str = ""
-    percent: bool = False
-    table: str = "systems"
+    @property
+    def terms(self) -> tuple[str, ...]:
+        """The names of the terms it refers to."""
+        return tuple(t for t in (self.level_term, self.area_term, self.area_lower_term, self.radius_term,
+                                 self.set_area_term) if t is not None)
 
 
 @dataclass(frozen=True)
@@ -116,10 +89,6 @@ class CheckDefinition:
         its value).
     claims : callable
         ``claims(certificate, check) -> Claims`` for the report's "proven / not proven" lists.
-    figure : Figure or None
-    template : str or None
-        A partial template (under ``verify/report/templates/``) shown in its section, with the
-        mapping ``view(certificate)`` as ``view``.
     needs_data : bool
         Whether ``run`` reads the dataset.
     cost : float
@@ -128,7 +97,7 @@ class CheckDefinition:
     requires_formula : bool
         Only sound where f has a component form (the verifier's interval arithmetic bounds f).
     region : Region or None
-    index_columns : tuple of IndexColumn
+        Its terms must be among ``terms``.
     print_terms : bool
         ``coils-verify`` prints every term of it, not only its status line.
     claim_basis : bool
@@ -137,7 +106,8 @@ class CheckDefinition:
         it is not).
     converges_from : str or None
         The region check whose "reaches the excluded ball" this check turns into convergence
-        to a proven, locally exponentially stable equilibrium when both pass on the same ball.
+        to a proven, locally exponentially stable equilibrium when both pass on the same ball
+        (checked where the claim is computed, :func:`claim_regions`: it may be registered later).
     """
 
     name: str
@@ -145,14 +115,10 @@ class CheckDefinition:
     run: Callable[[CheckContext], "Check"]
     terms: Mapping[str, str]
     claims: Callable[["Certificate", "Check"], Claims]
-    figure: Figure | None = None
-    template: str | None = None
-    view: Callable[["Certificate"], Mapping[str, Any]] | None = None
     needs_data: bool = False
     cost: float = 1.0
     requires_formula: bool = False
     region: Region | None = None
-    index_columns: tuple[IndexColumn, ...] = field(default_factory=tuple)
     print_terms: bool = False
     claim_basis: bool = False
     converges_from: str | None = None
@@ -162,9 +128,13 @@ _REGISTRY: dict[str, CheckDefinition] = {}
 
 
 def register(definition: CheckDefinition) -> CheckDefinition:
-    """Add a check to the registry (after those registered before it); its name must be new."""
+    """Add a check to the registry (after those registered before it); its name must be new and
+    its region's terms among its terms (ValueError)."""
     if definition.name in _REGISTRY:
         raise ValueError(f"a check named {definition.name!r} is already registered")
+    unknown = [t for t in (definition.region.terms if definition.region else ()) if t not in definition.terms]
+    if unknown:
+        raise ValueError(f"check {definition.name!r}: its region names terms it does not report: {', '.join(unknown)}")
     _REGISTRY[definition.name] = definition
     return definition
 
@@ -204,3 +174,26 @@ def label(check: str, term: str) -> str:
     """The label of ``term`` of ``check`` ("" where the check or the term is unknown)."""
     found = _REGISTRY.get(check)
     return "" if found is None else found.terms.get(term, "")
+
+
+def claim_regions() -> tuple[ClaimRegion, ...]:
+    """The registered region checks as the stability claim reads them
+    (:class:`verify.certificate.ClaimRegion`), each with the checks that converge from it.
+
+    Raises ValueError where a check's ``converges_from`` names no registered region check.
+    """
+    regions = {d.name for d in region_checks()}
+    dangling = [f"{d.name} -> {d.converges_from}" for d in _REGISTRY.values()
+                if d.converges_from is not None and d.converges_from not in regions]
+    if dangling:
+        raise ValueError(f"converges_from names no registered region check: {', '.join(dangling)}")
+    return tuple(ClaimRegion(d.name, d.region.level_term, d.region.set_area_term or d.region.area_term,
+                             d.region.area_lower_term, d.region.radius_term,
+                             tuple(u.name for u in _REGISTRY.values() if u.converges_from == d.name))
+                 for d in region_checks())
+
+
+def claim_of(checks: Mapping[str, "Check"]) -> StabilityClaim:
+    """The stability claim ``checks`` prove under the registered definitions: what certification
+    writes, and what :meth:`verify.certificate.Certificate.from_json` compares on reading."""
+    return stability_claim(checks, claim_regions())

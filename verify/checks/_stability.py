@@ -34,7 +34,7 @@ from verify.bounds._equilibrium import (CONTRACTION_STEP, COVER_SPLITS, KRAWCZYK
                                         stable_ellipsoid)
 from verify.certificate._numbers import round_to_multiple, said
 from verify.certificate._result import Check, Term
-from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, IndexColumn, register
+from verify.checks._registry import CheckContext, CheckDefinition, Claims, register
 from verify.checks._regions import ball_outside_x, excluded_term
 
 NAME = "stability"
@@ -200,28 +200,6 @@ def _run(context: CheckContext) -> Check:
                            context.stage)
 
 
-def _figure(inputs):
-    from verify.report._figures import stability_figure  # only where a report is drawn: no matplotlib in checks
-
-    return stability_figure(inputs, NAME)
-
-
-#: What the figure shows, in its caption.
-_LEGEND = ("green, the ellipsoid E on which the quadratic Lyapunov function is proven to decrease (invariant, inside "
-           "the region of attraction of x_e); red cross, the true equilibrium x_e proven unique in its box; grey, the grid "
-           "check's excluded ball, which E must contain; black, true trajectories from the ball's circle (simulated, an "
-           "estimate).")
-
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS, claims=_claims, requires_formula=True, claim_basis=True,
-    converges_from="grid", cost=4.0,
-    figure=Figure("stability", f"Close-up of the origin: {_LEGEND}",
-                  "Stability figure not drawn (it needs the model file, at least two states, and a certified ellipsoid).",
-                  _figure, slice_caption=f"Close-up of the origin on the slice: {_LEGEND} On the slice, E is drawn as "
-                  "its section by the slice and the excluded ball as its disc; x_e and the trajectories, which start on "
-                  "the ball's circle in the slice and leave it, are drawn projected onto the slice."),
-    index_columns=(
-        IndexColumn("equilibrium", "‖x_e‖", "equilibrium_norm", "‖x_e‖: distance of the true closed loop's proven "
-                    "equilibrium from the origin;"),
-        IndexColumn("ellipsoid_ball", "ball inside E", "ellipsoid_ball_radius", "ball inside E: radius of a ball around "
-                    "the origin inside the certified ellipsoid E (it must contain the excluded ball)."))))
+    converges_from="grid", cost=4.0))

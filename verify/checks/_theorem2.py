@@ -14,9 +14,9 @@ from verify.arithmetic._extract import ModelSpec
 from verify.bounds._gradient import gradient_floor, gradient_norm_partition
 from verify.bounds._lipschitz import controller_lipschitz, projected_model_lipschitz, true_system_lipschitz
 from verify.arithmetic._partition import meets_outside_ball
-from verify.certificate._numbers import number, said, sentence, show
+from verify.certificate._numbers import said, sentence
 from verify.certificate._result import Check, Term, Verdict
-from verify.checks._registry import CheckContext, CheckDefinition, Claims, Figure, IndexColumn, register
+from verify.checks._registry import CheckContext, CheckDefinition, Claims, register
 from verify.bounds._condition import candidate_radii, condition
 
 Stage = Callable[[str], None]
@@ -220,37 +220,6 @@ def _claims(certificate, check: Check) -> Claims:
     return Claims(not_proven=tuple(lines))
 
 
-def _view(certificate) -> dict:
-    """The condition with the certificate's numbers, and the table of every radius tried."""
-    config = certificate.model.get("config") or {}
-    check = certificate.checks[NAME]
-    values = {name: said(check.terms[name].value, check.terms[name].kind) if name in check.terms else "n/a"
-              for name in ("L_f", "L_f_star", "delta", "e", "M_r", "lhs", "rhs", "ratio", "r_star", "r")}
-    radii = []
-    for row in check.details.get("radii") or []:
-        lhs, rhs = number(row.get("lhs")), number(row.get("rhs"))
-        radii.append({"r": said(row.get("r"), "exact"), "lhs": said(lhs, "upper_bound"),
-                      "rhs": said(rhs, "lower_bound"),
-                      "ratio": said(lhs / rhs, "upper_bound") if lhs is not None and rhs else "n/a",
-                      "holds": bool(row.get("holds")), "M_r": said(row.get("M_r"), "upper_bound"),
-                      "L_f_star": said(row.get("L_f_star"), "upper_bound")})
-    return {"t2": values, "radii": radii, "holds": check.status == Verdict.PASS,
-            "alpha": show(config.get("alpha")), "eps_pd": show(config.get("eps_pd"))}
-
-
-def _figure(inputs):
-    from verify.report._figures import condition_figure  # matplotlib only where a report is drawn
-
-    return condition_figure(inputs.certificate, NAME)
-
-
 DEFINITION = register(CheckDefinition(
     name=NAME, title="Theorem 2 (data-driven, as in the paper)", run=_run, terms=TERMS, claims=_claims,
-    figure=Figure("theorem2", "Left- and right-hand side of the condition at every radius tried (log scales). "
-                  "The condition holds where the red line is below the green one.",
-                  "No radius data in the certificate.", _figure, planar=False),
-    template="checks/theorem2.html.j2", view=_view, needs_data=True, print_terms=True, cost=35.0,
-    index_columns=(IndexColumn("L_f", "L_f", "L_f", "L_f: Lipschitz constant of the true f on X × U."),
-                   IndexColumn("e", "e", "e", "e: largest model error over the data."),
-                   IndexColumn("delta", "δ", "delta", "δ: data density."),
-                   IndexColumn("ratio", "LHS / RHS", "ratio", "LHS / RHS: Theorem 2's condition needs < 1."))))
+    needs_data=True, print_terms=True, cost=35.0))

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from coils.commandline import OneLineArgumentParser, run_command
+from verify import checks as registry
 from verify.certificate import Certificate
 from verify.report import check_output_path, report_from_model_file
 
@@ -21,7 +22,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _run(args: argparse.Namespace) -> int:
     check_output_path(args.output, args.force, reserved=[args.certificate])
-    certificate = Certificate.read(args.certificate)
+    certificate = Certificate.read(args.certificate, claim_of=registry.claim_of)
     report_from_model_file(args.output, certificate, args.model, args.system, args.force)
     print(f"report: {args.output}")
     return 0

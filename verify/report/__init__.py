@@ -1,10 +1,10 @@
 """The self-contained HTML report of a certificate, its inline SVG figures and the report index."""
 from verify.report._figures import (
     FigureInputs as FigureInputs,
-    build_figures as build_figures,
     refinement_figure as refinement_figure,
     svg_text as svg_text,
 )
+from verify.report._presentation import build_figures as build_figures
 from verify.report._html import (
     INDEX_MARK as INDEX_MARK,
     REPORT_MARK as REPORT_MARK,

@@ -1,8 +1,9 @@
 """Inline SVG figures of the HTML report (:mod:`verify.report._html`).
 
 The certificate holds the numbers; the pictures need a little more: V on a grid, the simulated
-basin and a few trajectories of the true closed loop. :func:`build_figures` computes those from
-the model and the system and returns ``{name: svg}`` for :func:`verify.report._html.render_report`.
+basin and a few trajectories of the true closed loop, computed from the model and the system.
+:func:`verify.report._presentation.build_figures` draws every figure of a report with these
+functions and returns ``{name: svg}`` for :func:`verify.report._html.render_report`.
 The state-space figures are drawn in X's plane for two states, and on each default 2-D slice
 through the origin (:mod:`verify.report._slices`) for three or more.
 
@@ -20,7 +21,7 @@ import copy
 import io
 import math
 import re
-from typing import Any
+from typing import Any, Mapping
 
 import matplotlib
 import numpy as np
@@ -38,7 +39,7 @@ from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify import checks as registry
 from verify.certificate import Certificate, number, said
-from verify.checks._grid import BASIN_GRID, BASIN_SECONDS, simulate_convergence
+from verify.checks._grid import simulate_convergence
 from verify.report._slices import Slice, default_slices
 
 PASS, FAIL, AMBER = "#1a7f37", "#cf222e", "#e08a00"
@@ -362,9 +363,10 @@ def _shown(label: str, drawn: int, total: Any) -> str:
     return f"{label}: {total} cell{'' if total == 1 else 's'}" + (f" ({drawn} drawn)" if drawn < total else "")
 
 
-def lyapunov_figure(certificate: Certificate, system: System, cut: Slice, plane: _Plane) -> Figure:
+def lyapunov_figure(certificate: Certificate, system: System, cut: Slice, plane: _Plane,
+                    styles: Mapping[str, str]) -> Figure:
     """Filled contours of V on the slice ``cut`` (V on it: ``plane``) with the certified level
-    of every region check."""
+    of every region check, in its line style (``styles``, by check name)."""
     figure = _figure(6.2, 5.0)
     ax = figure.subplots()
     top = float(plane.values.max())
@@ -373,7 +375,7 @@ def lyapunov_figure(certificate: Certificate, system: System, cut: Slice, plane:
     ax.contour(plane.xs, plane.ys, plane.values.T, levels=levels, colors="#57606a", linewidths=0.35, zorder=2)
     handles = []
     for found in registry.region_checks():
-        check, style = found.name, found.region.line_style
+        check, style = found.name, styles[found.name]
         level = certificate.value(check, found.region.level_term)
         if level is not None and math.isfinite(level) and plane.component(level).any():
             ax.contour(plane.xs, plane.ys, plane.component(level).T.astype(float), levels=[0.5], colors=[PASS],
@@ -432,54 +434,6 @@ def training_figure(loss_history) -> Figure | None:
     ax.grid(alpha=0.3, which="both", lw=0.4)
     ax.set_title("Training loss (kernel-weighted, as recorded in the model file)", fontsize=10)
     return figure
-
-
-# --- entry point ------------------------------------------------------------------------------
-def build_figures(certificate: Certificate, model: CoILSModel, system: System | None = None, *,
-                  grid: int = 201, basin_grid: int = BASIN_GRID, basin_t_final: float = BASIN_SECONDS,
-                  trajectories: int = 5, trajectory_t_final: float = 20.0,
-                  loss_history=None) -> dict[str, str]:
-    """Every figure of the report that applies, as inline SVG strings keyed by name.
-
-    The figure of each check in the certificate that has one (:class:`~verify.checks.Figure`),
-    ``lyapunov`` and ``training`` (if ``loss_history`` is given: the model file's per-epoch
-    losses). Planar figures (``lyapunov`` and the checks' ``planar`` ones) are drawn on every
-    default slice of X (:func:`verify.report._slices.default_slices`), keyed by
-    :meth:`~verify.report._slices.Slice.key`: for two states X's plane under the figure's own
-    name, from three states on one figure per slice. Simulations need a system with dynamics.
-    The simulated basin is simulated as in :func:`verify.checks._grid.simulated_basin`
-    (``basin_t_final`` as there) from a ``basin_grid`` x ``basin_grid`` grid of the slice.
-    """
-    system = model.system if system is None else system
-    figures: dict[str, str] = {}
-    losses = training_figure(loss_history)
-    if losses is not None:
-        figures["training"] = svg_text(losses, "training")
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny batches, thousands of calls: one thread is much faster
-    try:
-        with torch.no_grad():
-            model64 = copy.deepcopy(model).double().eval()
-            options = (grid, basin_grid, basin_t_final, trajectories, trajectory_t_final)
-            per_slice = [FigureInputs(certificate, model64, system, *options, cut=cut)
-                         for cut in default_slices(system.state_names, system.state_dim)]
-            for inputs in per_slice:
-                key = inputs.slice.key("lyapunov")
-                figures[key] = svg_text(lyapunov_figure(certificate, system, inputs.slice, inputs.plane), key)
-            for name in certificate.checks:
-                found = registry.definition(name)
-                if found is None or found.figure is None:
-                    continue
-                figure_name = found.figure.name
-                targets = ([(inputs.slice.key(figure_name), inputs) for inputs in per_slice] if found.figure.planar
-                           else [(figure_name, FigureInputs(certificate, model64, system, *options))])
-                for key, inputs in targets:
-                    drawn = found.figure.draw(inputs)
-                    if drawn is not None:
-                        figures[key] = svg_text(drawn, key)
-    finally:
-        torch.set_num_threads(previous)
-    return figures
 
 
 def _area_words(certificate: Certificate) -> str:

@@ -3,9 +3,10 @@
 The certificate is the source of truth; the report is rendered from it and adds only pictures
 (inline SVG, see :mod:`verify.report._figures`). The page loads nothing from anywhere: CSS and
 SVG are inline, there is no script, and a Content-Security-Policy forbids every fetch, so it
-reads the same offline, in a CI artefact viewer or from ``file://``. Titles, term labels,
-claims, per-check sections and index columns come from the check registry
-(:mod:`verify.checks`); this module knows no check by name.
+reads the same offline, in a CI artefact viewer or from ``file://``. Titles, term labels and
+claims come from the check registry (:mod:`verify.checks`), each check's figure, section
+template and index columns from :mod:`verify.report._presentation`; this module knows no check by
+name.
 
 * :func:`render_html` -- pure: certificate (and SVG strings) in, HTML text out;
 * :func:`render_report` -- the same with the figures drawn from the model;
@@ -26,7 +27,9 @@ from markupsafe import Markup
 from coils.errors import InputError
 from coils.files import file_sha256, guard_output, has_mark, write_text_atomic
 from verify import checks as registry
+from verify._execution import weights_sha256
 from verify.certificate import Certificate, Check, full, said, sentence, show
+from verify.report._presentation import Figure, IndexColumn, build_figures, presentation
 from verify.report._slices import Slice, default_slices, state_labels
 
 TEMPLATES = Path(__file__).with_name("templates")
@@ -49,7 +52,7 @@ VERDICT_MEANING = {
 COMPANION = re.compile(r".*(_sampled|_p99|_grid|_solver_value|_with_sampled_values|_over_sampled)$")
 #: The words of the figure of V (section "Learned Lyapunov function V"; drawn by
 #: :func:`verify.report._figures.lyapunov_figure`, not by a check).
-LYAPUNOV_FIGURE = registry.Figure("lyapunov", "Filled contours of V over X; green, the certified level set(s).",
+LYAPUNOV_FIGURE = Figure("lyapunov", "Filled contours of V over X; green, the certified level set(s).",
                                   "Contours of V not drawn (they need the model file and at least two states).",
                                   draw=None, slice_caption="Filled contours of V on the slice; green, the certified "
                                   "level set(s) where they meet it.")
@@ -119,7 +122,7 @@ def _figures(figures: Mapping[str, str]) -> dict[str, Markup]:
     return checked
 
 
-def _figure_view(figure: registry.Figure | None, slices: Sequence[Slice]) -> dict | None:
+def _figure_view(figure: Figure | None, slices: Sequence[Slice]) -> dict | None:
     """A figure's panels as the page shows them: a planar figure once per slice of X (its key and
     caption from :class:`~verify.report._slices.Slice`), any other once; and its "not drawn" words."""
     if figure is None:
@@ -131,7 +134,7 @@ def _figure_view(figure: registry.Figure | None, slices: Sequence[Slice]) -> dic
 
 def _check_view(certificate: Certificate, check: Check, document: Mapping[str, Any],
                 slices: Sequence[Slice]) -> dict:
-    found = registry.definition(check.name)
+    shown = presentation(check.name)
     details = check.details
     return {
         "name": check.name, "title": _title(check.name), "status": check.status.value,
@@ -139,9 +142,9 @@ def _check_view(certificate: Certificate, check: Check, document: Mapping[str, A
         "seconds": show(certificate.timings.get(f"check.{check.name}")), "terms": _terms(check),
         "cells": list((details.get("cells") or {}).items()),
         "details": json.dumps(document["checks"][check.name]["details"], indent=1, allow_nan=False),
-        "figure": _figure_view(found.figure if found is not None else None, slices),
-        "template": found.template if found is not None else None,
-        "view": found.view(certificate) if found is not None and found.view is not None else {},
+        "figure": _figure_view(shown.figure, slices),
+        "template": shown.template,
+        "view": shown.view(certificate) if shown.view is not None else {},
     }
 
 
@@ -205,7 +208,7 @@ def _environment() -> Environment:
 def render_html(certificate: Certificate, figures: Mapping[str, str] | None = None) -> str:
     """The report of ``certificate`` as one self-contained HTML page (pure: no files, no model).
 
-    ``figures`` maps figure keys (each check's :class:`~verify.checks.Figure`, and ``lyapunov``
+    ``figures`` maps figure keys (each check's :class:`~verify.report._presentation.Figure`, and ``lyapunov``
     and ``training``; a planar figure of an X of three or more states once per slice,
     :meth:`verify.report._slices.Slice.key`) to inline SVG (see :func:`verify.report.build_figures`);
     missing ones are noted on the page.
@@ -223,9 +226,6 @@ def render_report(certificate: Certificate, model=None, system=None, **figure_op
     need the model), which must be the model the certificate is about (its weights' SHA-256,
     where the certificate records it). ``figure_options`` go to :func:`verify.report.build_figures`.
     """
-    from verify._certify import weights_sha256
-    from verify.report._figures import build_figures
-
     recorded = certificate.model.get("weights_sha256")
     if model is not None and recorded and weights_sha256(model) != recorded:
         raise InputError("the model is not the one this certificate is about (the SHA-256 of its weights differs)")
@@ -234,13 +234,13 @@ def render_report(certificate: Certificate, model=None, system=None, **figure_op
 
 
 # --- index ------------------------------------------------------------------------------------
-def _columns(table: str) -> list[tuple[str, registry.IndexColumn]]:
-    return [(found.name, column) for found in registry.registered() for column in found.index_columns
-            if column.table in (table, "both")]
+def _columns(table: str) -> list[tuple[str, IndexColumn]]:
+    return [(found.name, column) for found in registry.registered()
+            for column in presentation(found.name).index_columns if column.table in (table, "both")]
 
 
 def index_row(name: str, certificate: Certificate, report: str, certificate_file: str | None = None) -> dict:
-    def cell(check: str, column: registry.IndexColumn) -> dict:
+    def cell(check: str, column: IndexColumn) -> dict:
         term = certificate.term(check, column.term)
         if term is None:
             return {"value": "n/a", "kind": ""}

@@ -63,6 +63,7 @@ from coils.data import label, load_dataset, save_dataset
 from coils.errors import InputError
 from coils.files import file_sha256
 from verify import certify_file
+from verify import checks as registry
 from verify._certify import resolve_dataset
 from verify._settings import VerifySettings
 from verify.certificate import Certificate
@@ -73,7 +74,7 @@ from workflows.refine._update import Progress, no_progress, update
 
 
 def _input_certificate(certificate_path: str, model_path: str, required: Sequence[str]) -> Certificate:
-    certificate = Certificate.read(certificate_path)
+    certificate = Certificate.read(certificate_path, claim_of=registry.claim_of)
     if certificate.model.get("sha256") != file_sha256(model_path):
         raise InputError(f"{certificate_path} is not a certificate of {model_path} (its model hash differs)")
     missing = [name for name in required if name not in certificate.checks]
