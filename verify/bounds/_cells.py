@@ -259,61 +259,23 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     """
     x_lb, x_ub = np.asarray(system.x_lb, float), np.asarray(system.x_ub, float)
     smallest = min_size * (x_ub - x_lb)
-    if enclosure is not None:
-        classify_all = lambda a, b: classify(enclosure, a, b, excluded_radius, batch)
-    elif pool is not None:
-        classify_all = lambda a, b: pool.classify(spec, system, a, b, excluded_radius, batch)
-    else:
-        classify_all = lambda a, b: classify_closed_loop(spec, system, a, b, excluded_radius, batch)
-
-    def evaluate(a, b) -> dict[str, np.ndarray]:
-        v_lo, v_hi, vdot_hi, state = classify_all(a, b)
-        return {"lo": a, "hi": b, "v_lo": v_lo, "v_hi": v_hi, "vdot_hi": vdot_hi, "state": state,
-                "boundary": np.any((a <= x_lb) | (b >= x_ub), axis=1), "in_ball": _meets_ball(a, b, excluded_radius),
-                "large": np.any(b - a > smallest, axis=1)}
-
+    evaluate = _evaluator(_classifier(spec, system, excluded_radius, batch, enclosure, pool), x_lb, x_ub,
+                          excluded_radius, smallest)
     if start is None:
         cells = _Store(**evaluate(*grid_boxes(x_lb, x_ub, cells_per_dim(initial, len(x_lb)))))
         evaluated = cells.size
     else:
-        lo, hi = start.lo, start.hi
-        state = np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, start.state)
-        cells = _Store(lo=lo, hi=hi, v_lo=start.v_lo, v_hi=start.v_hi, vdot_hi=start.vdot_hi, state=state,
-                       boundary=start.on_boundary, in_ball=_meets_ball(lo, hi, excluded_radius),
-                       large=np.any(hi - lo > smallest, axis=1))
-        evaluated = start.cells_evaluated
+        cells, evaluated = _continued(start, excluded_radius, smallest), start.cells_evaluated
     parents = round_cells(len(x_lb), batch) // (4 if len(x_lb) <= 2 else 2)
     out_of_time, cell_budget_spent = False, False
-    while True:
-        alive, state, v_lo, v_hi = cells["alive"], cells["state"], cells["v_lo"], cells["v_hi"]
-        boundary = cells["boundary"]
-        limiting = alive & ((boundary & (state != EXCLUDED)) | (state == UNKNOWN) | (state == FAIL))
-        level = float(v_lo[limiting].min()) if limiting.any() else np.inf
-        in_ball = alive & cells["in_ball"]
-        inner = float(v_hi[in_ball].max()) if in_ball.any() else 0.0
-        large = cells["large"]
-        ball_limits = in_ball & (v_hi >= target_level)  # cells wider than B overestimate V on it: split them
-        wide = np.flatnonzero(ball_limits)
-        ball_limits[wide] = np.any(cells["hi"][wide] - cells["lo"][wide] > excluded_radius, axis=1)
-        if level >= (1 - rel_tol) * target_level or (target_level <= inner and not ball_limits.any()):
-            break  # close enough to the sampled level, or sampling shows nothing can be certified
-        settled = state == FAIL
-        cap = float(v_lo[alive & settled].min(initial=np.inf))  # the level never exceeds V on a counterexample
-        if stop_when_capped:  # nor the V of these cells
-            tight = alive & boundary & (state != EXCLUDED) & (v_hi - v_lo <= rel_tol * np.abs(v_hi))
-            stuck = alive & (state == UNKNOWN) & ~large
-            cap = min(cap, float(v_lo[stuck].min(initial=np.inf)), float(v_hi[tight].min(initial=np.inf)))
-            settled |= tight
-        candidates = np.flatnonzero((limiting & ~settled & large & (v_lo < min(target_level, cap))) | ball_limits)
-        if not candidates.size:
-            break
+    while (candidates := _to_split(cells, target_level, excluded_radius, rel_tol, stop_when_capped)).size:
         if evaluated >= max_cells:
             cell_budget_spent = True
             break
         if deadline is not None and time.monotonic() > deadline:
             out_of_time = True
             break
-        take = _lowest(v_lo[candidates], candidates, parents)
+        take = _lowest(cells["v_lo"][candidates], candidates, parents)
         children = evaluate(*split_cells(cells["lo"][take], cells["hi"][take], x_ub - x_lb))
         cells["alive"][take] = False
         cells.append(**children)
@@ -323,6 +285,63 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     final = cells.live()
     return GridCells(final["lo"], final["hi"], final["v_lo"], final["v_hi"], final["vdot_hi"], final["state"],
                      final["boundary"], out_of_time, evaluated, cell_budget_spent)
+
+
+def _classifier(spec: ModelSpec, system: System, excluded_radius: float, batch: int, enclosure, pool):
+    """``classify_all(lo, hi)`` of :func:`check_cells`: with ``enclosure``, else on the ``pool``,
+    else the true closed loop's here."""
+    if enclosure is not None:
+        return lambda a, b: classify(enclosure, a, b, excluded_radius, batch)
+    if pool is not None:
+        return lambda a, b: pool.classify(spec, system, a, b, excluded_radius, batch)
+    return lambda a, b: classify_closed_loop(spec, system, a, b, excluded_radius, batch)
+
+
+def _evaluator(classify_all, x_lb: np.ndarray, x_ub: np.ndarray, excluded_radius: float, smallest: np.ndarray):
+    """``evaluate(lo, hi)``: the columns of :class:`_Store` of new cells, classified."""
+
+    def evaluate(a, b) -> dict[str, np.ndarray]:
+        v_lo, v_hi, vdot_hi, state = classify_all(a, b)
+        return {"lo": a, "hi": b, "v_lo": v_lo, "v_hi": v_hi, "vdot_hi": vdot_hi, "state": state,
+                "boundary": np.any((a <= x_lb) | (b >= x_ub), axis=1), "in_ball": _meets_ball(a, b, excluded_radius),
+                "large": np.any(b - a > smallest, axis=1)}
+
+    return evaluate
+
+
+def _continued(start: GridCells, excluded_radius: float, smallest: np.ndarray) -> _Store:
+    """The cells of an earlier partition, with those now inside the (larger) ball excluded."""
+    lo, hi = start.lo, start.hi
+    state = np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, start.state)
+    return _Store(lo=lo, hi=hi, v_lo=start.v_lo, v_hi=start.v_hi, vdot_hi=start.vdot_hi, state=state,
+                  boundary=start.on_boundary, in_ball=_meets_ball(lo, hi, excluded_radius),
+                  large=np.any(hi - lo > smallest, axis=1))
+
+
+def _to_split(cells: _Store, target_level: float, excluded_radius: float, rel_tol: float,
+              stop_when_capped: bool) -> np.ndarray:
+    """The cells that the next round of :func:`check_cells` may split (its docstring); none once
+    the level is close enough to the sampled level, or sampling shows nothing can be certified."""
+    alive, state, v_lo, v_hi = cells["alive"], cells["state"], cells["v_lo"], cells["v_hi"]
+    boundary = cells["boundary"]
+    limiting = alive & ((boundary & (state != EXCLUDED)) | (state == UNKNOWN) | (state == FAIL))
+    level = float(v_lo[limiting].min()) if limiting.any() else np.inf
+    in_ball = alive & cells["in_ball"]
+    inner = float(v_hi[in_ball].max()) if in_ball.any() else 0.0
+    large = cells["large"]
+    ball_limits = in_ball & (v_hi >= target_level)  # cells wider than B overestimate V on it: split them
+    wide = np.flatnonzero(ball_limits)
+    ball_limits[wide] = np.any(cells["hi"][wide] - cells["lo"][wide] > excluded_radius, axis=1)
+    if level >= (1 - rel_tol) * target_level or (target_level <= inner and not ball_limits.any()):
+        return np.zeros(0, int)  # close enough to the sampled level, or sampling shows nothing can be certified
+    settled = state == FAIL
+    cap = float(v_lo[alive & settled].min(initial=np.inf))  # the level never exceeds V on a counterexample
+    if stop_when_capped:  # nor the V of these cells
+        tight = alive & boundary & (state != EXCLUDED) & (v_hi - v_lo <= rel_tol * np.abs(v_hi))
+        stuck = alive & (state == UNKNOWN) & ~large
+        cap = min(cap, float(v_lo[stuck].min(initial=np.inf)), float(v_hi[tight].min(initial=np.inf)))
+        settled |= tight
+    return np.flatnonzero((limiting & ~settled & large & (v_lo < min(target_level, cap))) | ball_limits)
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -168,23 +169,28 @@ def simulated_basin(model64: CoILSModel, system: System, radius: float, k: int =
     return points, converged, np.where(result.escaped, np.inf, peak)
 
 
+@dataclass(frozen=True)
+class _Simulated:
+    """What the simulated basin says (None: not simulated, the time budget was spent): the share
+    of starts that converge, and of the certified starts those that leave the region (a
+    contradiction) and those not yet converged (slow)."""
+
+    basin_fraction: float | None = None
+    diverged: int | None = None
+    slow: int | None = None
+
+
 def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, deadline=None,
                stage=lambda name: None) -> Check:
+    """The grid check (module docstring): the certified region, the sampled level and the
+    simulated basin of the true closed loop."""
     start = time.perf_counter()
-    hw = system.half_width
-    excluded = settings.excluded_fraction * hw
+    excluded = settings.excluded_fraction * system.half_width
     refused = ball_outside_x(NAME, system, settings, start)
     if refused is not None:
         return refused
     if system.rhs is None or not spec.continuous_controller:
-        why = ("the system has no component form, so f has no sound bounds" if system.rhs is None
-               else "the bang-bang controller is discontinuous")
-        stage("grid (estimate only)")
-        level = sampled_level(model64, system, excluded, seed=settings.seed)
-        return Check(NAME, "inconclusive", {
-            "level": Term(None, "estimate", f"not certified: {why}"),
-            "sampled_level": Term(level, "estimate", "dense sampling of the true Vdot (not a proof)")},
-            f"grid check not sound here: {why}; only a sampled estimate is reported", {}, time.perf_counter() - start)
+        return _estimate_only(model64, system, spec, settings, excluded, stage, start)
     stage("grid: sampled level")
     target = sampled_level(model64, system, excluded, seed=settings.seed)
     budget = settings.grid_cells(system.state_dim)
@@ -195,29 +201,59 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
     _, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID, settings.seed)
-    x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
     area_fraction = float(inside.mean()) if certified else 0.0
-    basin_radius = BASIN_RADIUS_FRACTION * hw  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
-    basin_fraction, diverged, slow = None, None, None
+    simulated = _Simulated()
     if not cells.out_of_time:  # a spent time budget makes the check inconclusive: no 10 s simulation more
         stage("grid: simulated basin")
-        _, converged, peak_v = simulated_basin(model64, system, basin_radius, return_peak_v=True, seed=settings.seed)
-        basin_fraction = float(converged.mean())
-        _, start_inside = region_mask(model64, system, region.level if certified else -np.inf, BASIN_GRID,
-                                      settings.seed)
-        # a certified start contradicts the certificate if its trajectory escapes or leaves {V <= c}
-        # (V must not increase along it); slow convergence within the simulated time does not
-        tolerance = 1e-6 * max(abs(region.level), 1e-12)
-        diverged = int((start_inside & (peak_v > region.level + tolerance)).sum()) if certified else 0
-        slow = int((start_inside & ~converged).sum())
+        simulated = _simulate(model64, system, settings, region.level, certified)
+    terms = _terms(system, settings, region, certified, target, area_fraction, simulated)
+    claim = (f"every true trajectory starting in {{V <= {said(region.level, 'exact')}}} (component of the origin, "
+             f"about {said(terms['certified_area_fraction'].value, 'estimate', percent=True)} of X) stays in it and "
+             f"reaches the ball ||x|| <= {said(excluded, 'exact')}")
+    status, summary = _verdict(cells, region, certified, target, simulated.diverged, claim)
+    details, proof = _details(cells, system, claim if status == "pass" else None)
+    return Check(NAME, status, terms, summary, details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
+
+
+def _estimate_only(model64: CoILSModel, system: System, spec: ModelSpec, settings, excluded: float, stage,
+                   start: float) -> Check:
+    """The inconclusive check where its argument is not sound (f without a component form, or a
+    discontinuous controller): only the sampled level, an estimate."""
+    why = ("the system has no component form, so f has no sound bounds" if system.rhs is None
+           else "the bang-bang controller is discontinuous")
+    stage("grid (estimate only)")
+    level = sampled_level(model64, system, excluded, seed=settings.seed)
+    return Check(NAME, "inconclusive", {
+        "level": Term(None, "estimate", f"not certified: {why}"),
+        "sampled_level": Term(level, "estimate", "dense sampling of the true Vdot (not a proof)")},
+        f"grid check not sound here: {why}; only a sampled estimate is reported", {}, time.perf_counter() - start)
+
+
+def _simulate(model64: CoILSModel, system: System, settings, level: float, certified: bool) -> _Simulated:
+    """The simulated basin, and the certified starts that leave {V <= level} or are slow."""
+    basin_radius = BASIN_RADIUS_FRACTION * system.half_width
+    _, converged, peak_v = simulated_basin(model64, system, basin_radius, return_peak_v=True, seed=settings.seed)
+    _, start_inside = region_mask(model64, system, level if certified else -np.inf, BASIN_GRID, settings.seed)
+    # a certified start contradicts the certificate if its trajectory escapes or leaves {V <= c}
+    # (V must not increase along it); slow convergence within the simulated time does not
+    tolerance = 1e-6 * max(abs(level), 1e-12)
+    diverged = int((start_inside & (peak_v > level + tolerance)).sum()) if certified else 0
+    return _Simulated(float(converged.mean()), diverged, int((start_inside & ~converged).sum()))
+
+
+def _terms(system: System, settings, region, certified: bool, target: float, area_fraction: float,
+           simulated: _Simulated) -> dict[str, Term]:
+    """The check's terms (:data:`TERMS`), each with its method."""
+    excluded = settings.excluded_fraction * system.half_width
+    basin_radius = BASIN_RADIUS_FRACTION * system.half_width  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
+    x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
+    basin_fraction, diverged, slow = simulated.basin_fraction, simulated.diverged, simulated.slow
     sampling = estimate_points(system, SAMPLING_GRID, settings.seed)  # only for the terms' methods
     basin = estimate_points(system, BASIN_GRID, settings.seed)
     basin_starts = (f"{basin.size} of X as initial states" if basin.quasi_random
                     else f"a {BASIN_GRID}^n grid of initial states")
     not_simulated = " (not simulated: the time budget was spent)" if basin_fraction is None else ""
-    counts = {name: int((cells.state == code).sum())
-              for name, code in (("decrease", DECREASE), ("fail", FAIL), ("unknown", UNKNOWN), ("excluded", EXCLUDED))}
-    terms = {
+    return {
         "level": Term(region.level if certified else None, "lower_bound" if certified else "estimate",
                       f"largest c with {{V <= c}} inside X and Vdot < 0 proven on every cell meeting it outside the "
                       f"excluded ball (limited by: {region.limiting}); interval jets of the true closed loop"),
@@ -244,29 +280,36 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                                                    f"certified initial states not within the basin radius after {BASIN_SECONDS:g} s "
                                                    "(slow, not a contradiction)" + not_simulated),
     }
-    claim = (f"every true trajectory starting in {{V <= {said(region.level, 'exact')}}} (component of the origin, "
-             f"about {said(terms['certified_area_fraction'].value, 'estimate', percent=True)} of X) stays in it and "
-             f"reaches the ball ||x|| <= {said(excluded, 'exact')}")
+
+
+def _verdict(cells, region, certified: bool, target: float, diverged: int | None, claim: str) -> tuple[str, str]:
+    """The status and summary: a contradiction seen in simulation fails; a spent budget is never a pass."""
     if diverged:  # None (not simulated) or 0: no contradiction seen
-        status, summary = "fail", (f"BUG: {diverged} simulated trajectories from inside the certified region leave it; "
-                                   "the certificate contradicts the simulation and must not be trusted")
-    elif certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
-        status, summary = "inconclusive", (f"{_spent(cells)} before the sampled level {said(target, 'estimate')} (an estimate) was reached; "
-                                           f"proven so far: {claim}")
-    elif certified:
-        status, summary = "pass", claim
-    elif cells.budget_spent:
-        status, summary = "inconclusive", f"{_spent(cells)} before a region could be certified"
-    else:
-        status, summary = "fail", (f"no sublevel set certified: the decrease of V is refuted or unproven at level "
-                                   f"{said(region.level, 'exact')} <= {said(region.inner_level, 'exact')} "
-                                   "(an upper bound of V on the excluded ball)")
+        return "fail", (f"BUG: {diverged} simulated trajectories from inside the certified region leave it; "
+                        "the certificate contradicts the simulation and must not be trusted")
+    if certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
+        return "inconclusive", (f"{_spent(cells)} before the sampled level {said(target, 'estimate')} (an estimate) was reached; "
+                                f"proven so far: {claim}")
+    if certified:
+        return "pass", claim
+    if cells.budget_spent:
+        return "inconclusive", f"{_spent(cells)} before a region could be certified"
+    return "fail", (f"no sublevel set certified: the decrease of V is refuted or unproven at level "
+                    f"{said(region.level, 'exact')} <= {said(region.inner_level, 'exact')} "
+                    "(an upper bound of V on the excluded ball)")
+
+
+def _details(cells, system: System, claim: str | None) -> tuple[dict, bytes]:
+    """The details (cell counts, the listed failing and open cells, the claim of a pass, the
+    proof file's record) and the proof file's bytes."""
+    counts = {name: int((cells.state == code).sum())
+              for name, code in (("decrease", DECREASE), ("fail", FAIL), ("unknown", UNKNOWN), ("excluded", EXCLUDED))}
     details = {
         "cells": counts, "cells_evaluated": cells.cells_evaluated, "time_budget_spent": cells.out_of_time,
         "cell_budget_spent": cells.cell_budget_spent,
         "failing_cells": listed_cells(cells, cells.state == FAIL),
         "unknown_cells": listed_cells(cells, cells.state == UNKNOWN),
-        "claim": claim if status == "pass" else None,
+        "claim": claim,
     }
     proof = proof_file(cells)
     details["proof"] = {"file": f"CERTIFICATE.{NAME}.{PROOF_SUFFIX} (beside CERTIFICATE.json)",
@@ -275,7 +318,7 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                                     *(f"hi_{i}" for i in range(system.state_dim)), *PROOF_COLUMNS],
                         "states": {name: float(code) for code, name in STATE_NAMES.items()},
                         "replay": "coils-check CERTIFICATE.json"}
-    return Check(NAME, status, terms, summary, details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
+    return details, proof
 
 
 def cells_progress(stage, budget: int, every: float = 1.0):

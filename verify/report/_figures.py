@@ -221,10 +221,22 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
     """Certified sublevel set of ``check``, its failing and unknown cells, excluded ball,
     simulated basin and true trajectories over V's level lines, on the slice of ``inputs``
     (the cells whose boxes contain it; trajectories from it, projected onto it)."""
-    certificate, system, plane, basin, paths = (inputs.certificate, inputs.system, inputs.plane, inputs.basin,
-                                                inputs.paths)
     figure = _figure(6.6, 5.6)
     ax = figure.subplots()
+    handles = _portrait_levels(ax, inputs, check) + _portrait_cells(ax, inputs, check)
+    radius = inputs.certificate.value(check, "excluded_radius")
+    if radius:
+        handles.append(_excluded_ball(ax, radius))
+    handles += _portrait_simulations(ax, inputs.basin, inputs.paths)
+    _frame(ax, inputs.system, inputs.slice, title)
+    figure.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=7.5, frameon=False)
+    return figure
+
+
+def _portrait_levels(ax, inputs: FigureInputs, check: str) -> list:
+    """V's level lines, the set certified by ``check``, beside a data check's set those certified
+    from f's formula, and the sampled level; their legend entries."""
+    certificate, plane = inputs.certificate, inputs.plane
     _v_lines(ax, plane)
     level = certificate.value(check, registry.definition(check).region.level_term)
     handles = [Line2D([], [], color="#8c959f", lw=0.6, label="level lines of V")]
@@ -247,12 +259,20 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
                        linestyles="dotted", zorder=4)
             handles.append(Line2D([], [], color=PASS, lw=0.9, ls="dotted",
                                   label=f"sampled level {said(sampled, 'estimate')} (estimate)"))
+    return handles
+
+
+def _portrait_cells(ax, inputs: FigureInputs, check: str) -> list:
+    """The failing and unknown cells ``check`` lists that meet the slice, and where it wants
+    data; their legend entries (with how many cells there are)."""
+    certificate = inputs.certificate
     failing, failing_listed, _ = _cells(certificate, check, "failing_cells", inputs.slice)
     unknown, unknown_listed, unknown_drawn = _cells(certificate, check, "unknown_cells", inputs.slice)
     _rectangles(ax, failing, FAIL, 0.75)
     _rectangles(ax, unknown, AMBER, 0.6)
     details = certificate.checks[check].details
     counts = details.get("cells") or {}
+    handles = []
     if failing_listed:
         label = _shown("decrease refuted", len(failing), counts.get("fail", failing_listed))
         handles.append(Patch(color=FAIL, alpha=0.75, label=label))
@@ -261,13 +281,22 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
         handles.append(Patch(color=AMBER, alpha=0.6, label=_shown("inconclusive", len(unknown), total)))
     wanted = details.get("data_wanted_at") or []
     if wanted:  # the centres of the listed unknown cells, in their order: those of the cells drawn
-        points = inputs.slice.project(np.asarray(wanted, dtype=float)[:, :system.state_dim][unknown_drawn])
+        points = inputs.slice.project(np.asarray(wanted, dtype=float)[:, :inputs.system.state_dim][unknown_drawn])
         ax.scatter(points[:, 0], points[:, 1], marker="x", s=10, color="#6639ba", linewidths=0.7, zorder=5)
         handles.append(Line2D([], [], ls="none", marker="x", color="#6639ba", label="data wanted at (x, u*(x))"))
-    radius = certificate.value(check, "excluded_radius")
-    if radius:
-        ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=5))
-        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {said(radius, 'exact')}"))
+    return handles
+
+
+def _excluded_ball(ax, radius: float, zorder: int = 5) -> Patch:
+    """The excluded ball ``||x|| <= radius``, drawn; its legend entry."""
+    ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=zorder))
+    return Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {said(radius, 'exact')}")
+
+
+def _portrait_simulations(ax, basin: tuple | None, paths: np.ndarray | None) -> list:
+    """The simulated basin (hatched, its boundary dashed) and the true trajectories (estimates);
+    their legend entries."""
+    handles = []
     if basin is not None:
         xs, ys, converged = basin
         if converged.any():
@@ -285,9 +314,7 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
                     markersize=3.5, zorder=6)
         handles.append(Line2D([], [], color="black", lw=1.0, marker="o", markersize=3.5,
                               label=f"{paths.shape[1]} true trajectories (simulated)"))
-    _frame(ax, system, inputs.slice, title)
-    figure.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=7.5, frameon=False)
-    return figure
+    return handles
 
 
 def ellipse_section(p: np.ndarray, rho: float, centre: np.ndarray, cut: Slice) -> tuple[np.ndarray, float, np.ndarray]:
@@ -340,8 +367,7 @@ def stability_figure(inputs: FigureInputs, check: str = "stability") -> Figure |
     handles = [Patch(facecolor=SET_FILL, alpha=0.35, edgecolor=PASS,
                      label=f"E = {{(x - x_e)^T P (x - x_e) <= {said(rho, 'exact')}}} (certified)")]
     if radius:
-        ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=2))
-        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {said(radius, 'exact')}"))
+        handles.append(_excluded_ball(ax, radius, zorder=2))
     if _simulates(system) and radius:
         angles = np.linspace(0.0, 2 * np.pi, STABILITY_STARTS, endpoint=False)
         starts = cut.embed(radius * np.cos(angles), radius * np.sin(angles))
@@ -470,8 +496,7 @@ def refinement_figure(before: tuple[Certificate, CoILSModel], after: tuple[Certi
             _rectangles(ax, _cells(certificate, check, "unknown_cells", cut)[0], AMBER, 0.6)
         radius = certificate.value(check, "excluded_radius") if shown is not None else None
         if radius:
-            ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6,
-                                zorder=5))
+            _excluded_ball(ax, radius)
         _frame(ax, system, cut, f"{word}: {_area_words(certificate)}")
     handles = [Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL, label=f"certified {{V <= c}} ({check or 'none'})"),
                Patch(color=FAIL, alpha=0.75, label="decrease refuted"), Patch(color=AMBER, alpha=0.6, label="inconclusive"),

@@ -51,17 +51,18 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from coils.checkpoint import load_checkpoint, rebase_dataset_record, save_checkpoint
 from coils.config import TrainConfig
-from coils.data import label, load_dataset, save_dataset
+from coils.data import Dataset, label, load_dataset, save_dataset
 from coils.errors import InputError
 from coils.files import file_sha256
+from coils.systems import System
 from verify import certify_file
 from verify import checks as registry
 from verify._certify import resolve_dataset
@@ -104,6 +105,31 @@ def _data_sources(checkpoint, source_dir: Path, data: str | None) -> tuple:
     return dataset, recorded, None
 
 
+@dataclass
+class _Rounds:
+    """A refinement in progress: what every round reads (``verify(path)`` certifies a model
+    file; ``here(path)`` names a file relative to the output directory) and what carries over
+    from round to round (the data so far, the samples added, the best round, the closed-loop
+    samples of the current controller, whether the last round fine-tuned)."""
+
+    settings: RefineSettings
+    required: list[str]
+    system: System
+    excluded_radius: float
+    train_config: TrainConfig
+    rng: np.random.Generator
+    source_dir: Path
+    base_record: dict
+    verify: Callable[[str], Certificate]
+    here: Callable[[Any], str]
+    progress: Progress
+    dataset: Dataset
+    added: Dataset | None
+    best: dict
+    closed_loop: Dataset | None = None  # samples with u = u*(x) of the current controller, for reshaping V
+    previous_fine_tuned: bool = False
+
+
 def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, data: str | None = None,
            certificate_path: str | None = None, required: Sequence[str] | None = None,
            settings: RefineSettings = RefineSettings(), verify_settings: VerifySettings = VerifySettings(),
@@ -123,7 +149,6 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         raise InputError(f"{out_dir} exists and is not an empty directory; refinement never overwrites")
     required = list(guiding_checks() if required is None else required)
     checkpoint = load_checkpoint(model_path, system)
-    system_obj = checkpoint.model.system
     source_dir = Path(model_path).resolve().parent  # base_record's relative paths start here
     dataset, base_record, added = _data_sources(checkpoint, source_dir, data)
     verify = lambda path, data=None: certify_file(path, system=system, data=data, settings=verify_settings,
@@ -147,80 +172,95 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     if certificate_path is None:  # keep the certificate computed for the input model too
         (out_dir / "round_0").mkdir()
         history[0]["certificate"] = here(certificate.write(out_dir / "round_0" / "certificate.json"))
-    certificate0 = certificate
-    rng = np.random.default_rng(settings.seed)
-    best = {"score": score(certificate, required), "model": checkpoint.model, "certificate": certificate,
-            "path": history[0]["model"], "metrics": dict(checkpoint.metrics)}
-    train_config = replace(checkpoint.train_config or TrainConfig(), warm_start_steps=0,
-                           epochs=settings.epochs, lr=settings.lr)
-    closed_loop = None  # samples with u = u*(x) of the current controller, for reshaping V
-    previous_fine_tuned = False
-    excluded_radius = verify_settings.excluded_fraction * system_obj.half_width
+    model_system = checkpoint.model.system
+    rounds = _Rounds(
+        settings=settings, required=required, system=model_system,
+        excluded_radius=verify_settings.excluded_fraction * model_system.half_width,
+        train_config=replace(checkpoint.train_config or TrainConfig(), warm_start_steps=0, epochs=settings.epochs,
+                             lr=settings.lr),
+        rng=np.random.default_rng(settings.seed), source_dir=source_dir, base_record=base_record, verify=verify,
+        here=here, progress=progress, dataset=dataset, added=added,
+        best={"score": score(certificate, required), "model": checkpoint.model, "certificate": certificate,
+              "path": history[0]["model"], "metrics": dict(checkpoint.metrics)})
     for index in range(1, settings.rounds + 1):
         if time.perf_counter() - start >= settings.budget_seconds:
             log(f"time budget of {settings.budget_seconds:.0f} s spent before round {index}")
             break
-        round_start = time.perf_counter()
-        round_dir = out_dir / f"round_{index}"
-        round_dir.mkdir()
-        # plan
-        plan = plan_round(best["certificate"], required, previous_fine_tuned, settings)
-        previous_fine_tuned = plan.fine_tune
-        cells = guiding_cells(best["certificate"], required)
-        if not len(cells):  # a failed check listed no cell: sample all of X
-            cells = whole_domain(system_obj)
-        # collect
-        if settings.data_only:
-            states, controls = collect_for_local_data(cells, best["model"], excluded_radius, settings, rng)
-        else:
-            states, controls = collect(plan, cells, best["model"], excluded_radius, settings, rng)
-        if settings.measure:
-            path = round_dir / "needed_states.csv"
-            write_needed_states(path, states, controls, system_obj)
-            log(f"the states where data is needed are in {path}; measure xdot there, add the samples "
-                "to the data and refine again with --data")
-            result["data_needed"] = str(path)
-            break
-        new = label(system_obj, states, controls, f"refine(round={index})")
-        added = new if added is None else added.concat(new)
-        dataset = dataset.concat(new)
-        save_dataset(round_dir / "added.npz", added)
-        # update
-        if plan.reshape:
-            loop_samples = new.subset(np.arange(len(new) - plan.on_loop, len(new)), "closed loop")
-            closed_loop = loop_samples if closed_loop is None else closed_loop.concat(loop_samples)
-        elif plan.fine_tune:
-            closed_loop = None  # the controller changes: earlier closed-loop samples are off its loop
-        model, metrics = update(best["model"], plan, dataset, closed_loop, train_config, excluded_radius, settings,
-                                index, progress)
-        metrics = metrics or dict(best["metrics"])
-        metrics["refinement"] = {"round": index, "parent": best["path"], "samples_added": len(states),
-                                 "fine_tuned": plan.fine_tune, "reshaped": plan.reshape}
-        round_model = round_dir / "model.pt"
-        save_checkpoint(round_model, model, train_config=train_config, metrics=metrics,
-                        dataset={"kind": "refined", "base": rebase_dataset_record(base_record, source_dir, round_dir),
-                                 "added": "added.npz",
-                                 "digest": dataset.digest, "n": len(dataset)})
-        # record
-        certificate = verify(str(round_model))
-        round_certificate = certificate.write(round_dir / "certificate.json")
-        record = {"round": index, "model": here(round_model), "certificate": here(round_certificate),
-                  "samples_added": len(states), "samples_total": len(dataset), "fine_tuned": plan.fine_tune,
-                  "reshaped": plan.reshape, "seconds": time.perf_counter() - round_start, **round_summary(certificate, required)}
-        history.append(record)
-        log(describe(index, record, len(states), len(dataset), record["seconds"]))
-        if score(certificate, required) > best["score"]:
-            best = {"score": score(certificate, required), "model": model, "certificate": certificate,
-                    "path": record["model"], "metrics": metrics}
-            result["best_round"] = index
-        if finished(certificate, required, settings):
+        if not _round(rounds, index, out_dir / f"round_{index}", result, log):
             break
     if result["data_needed"]:  # only the user can measure there: nothing more is established
         result["verdict"] = "inconclusive"
     else:
-        own = best["certificate"] if result["best_round"] else certificate0
+        own = rounds.best["certificate"] if result["best_round"] else certificate
         result["verdict"] = _own_verdict(own, None if result["best_round"] else certificate_path,
                                          lambda: verify(model_path, data), required)
     result["seconds"] = time.perf_counter() - start
     write_record(out_dir / "refine.json", result)
     return result
+
+
+def _round(rounds: _Rounds, index: int, round_dir: Path, result: dict, log: Callable[[str], None]) -> bool:
+    """Round ``index``: plan, collect, update, record (into ``result``); whether another round
+    may follow (not once its states are for the user to measure, nor once it finished)."""
+    round_start = time.perf_counter()
+    round_dir.mkdir()
+    plan = plan_round(rounds.best["certificate"], rounds.required, rounds.previous_fine_tuned, rounds.settings)
+    rounds.previous_fine_tuned = plan.fine_tune
+    states, controls = _collect(rounds, plan)
+    if rounds.settings.measure:
+        path = round_dir / "needed_states.csv"
+        write_needed_states(path, states, controls, rounds.system)
+        log(f"the states where data is needed are in {path}; measure xdot there, add the samples "
+            "to the data and refine again with --data")
+        result["data_needed"] = str(path)
+        return False
+    new = label(rounds.system, states, controls, f"refine(round={index})")
+    rounds.added = new if rounds.added is None else rounds.added.concat(new)
+    rounds.dataset = rounds.dataset.concat(new)
+    save_dataset(round_dir / "added.npz", rounds.added)
+    model, metrics = _update(rounds, plan, new, index, round_dir / "model.pt", len(states))
+    certificate = rounds.verify(str(round_dir / "model.pt"))
+    round_certificate = certificate.write(round_dir / "certificate.json")
+    record = {"round": index, "model": rounds.here(round_dir / "model.pt"),
+              "certificate": rounds.here(round_certificate),
+              "samples_added": len(states), "samples_total": len(rounds.dataset), "fine_tuned": plan.fine_tune,
+              "reshaped": plan.reshape, "seconds": time.perf_counter() - round_start,
+              **round_summary(certificate, rounds.required)}
+    result["rounds"].append(record)
+    log(describe(index, record, len(states), len(rounds.dataset), record["seconds"]))
+    if score(certificate, rounds.required) > rounds.best["score"]:
+        rounds.best = {"score": score(certificate, rounds.required), "model": model, "certificate": certificate,
+                       "path": record["model"], "metrics": metrics}
+        result["best_round"] = index
+    return not finished(certificate, rounds.required, rounds.settings)
+
+
+def _collect(rounds: _Rounds, plan) -> tuple[np.ndarray, np.ndarray]:
+    """The states and controls of a round, in the cells the best certificate left failing or open
+    (all of X where a failed check listed none)."""
+    cells = guiding_cells(rounds.best["certificate"], rounds.required)
+    if not len(cells):  # a failed check listed no cell: sample all of X
+        cells = whole_domain(rounds.system)
+    if rounds.settings.data_only:
+        return collect_for_local_data(cells, rounds.best["model"], rounds.excluded_radius, rounds.settings, rounds.rng)
+    return collect(plan, cells, rounds.best["model"], rounds.excluded_radius, rounds.settings, rounds.rng)
+
+
+def _update(rounds: _Rounds, plan, new: Dataset, index: int, round_model: Path, samples_added: int) -> tuple[Any, dict]:
+    """The round's model (fine-tuned, reshaped or kept) and its metrics, saved to ``round_model``
+    with a dataset record of the original data and the samples added so far."""
+    if plan.reshape:
+        loop_samples = new.subset(np.arange(len(new) - plan.on_loop, len(new)), "closed loop")
+        rounds.closed_loop = loop_samples if rounds.closed_loop is None else rounds.closed_loop.concat(loop_samples)
+    elif plan.fine_tune:
+        rounds.closed_loop = None  # the controller changes: earlier closed-loop samples are off its loop
+    model, metrics = update(rounds.best["model"], plan, rounds.dataset, rounds.closed_loop, rounds.train_config,
+                            rounds.excluded_radius, rounds.settings, index, rounds.progress)
+    metrics = metrics or dict(rounds.best["metrics"])
+    metrics["refinement"] = {"round": index, "parent": rounds.best["path"], "samples_added": samples_added,
+                             "fine_tuned": plan.fine_tune, "reshaped": plan.reshape}
+    save_checkpoint(round_model, model, train_config=rounds.train_config, metrics=metrics,
+                    dataset={"kind": "refined",
+                             "base": rebase_dataset_record(rounds.base_record, rounds.source_dir, round_model.parent),
+                             "added": "added.npz", "digest": rounds.dataset.digest, "n": len(rounds.dataset)})
+    return model, metrics
