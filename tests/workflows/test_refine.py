@@ -24,6 +24,7 @@ from workflows.refine._collect import closed_loop_controls, grid_in_cells, state
 from workflows.refine._plan import default_required, finished, guiding_cells
 from verify import certify_file
 from verify._settings import VerifySettings
+from tests.verify.conftest import _single_thread  # noqa: F401  (autouse: one torch thread, as in tests/verify)
 from tests.verify.forgery import consistent
 
 #: the local-data check on a coarse partition: about a second per verification
