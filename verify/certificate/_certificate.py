@@ -64,12 +64,12 @@ def validate(document: Any) -> None:
     if missing:
         raise CertificateError(f"not a valid certificate: required checks without a result: {', '.join(missing)}")
     expected = combine_status(document["checks"][name]["status"] for name in document["required"])
-    thresholds = document.get("thresholds")
-    of_checks = document["verdict"] if thresholds is None else thresholds["verdict_of_checks"]
+    thresholds = document["thresholds"]
+    of_checks = thresholds["verdict_of_checks"]
     if of_checks != expected.value or document["verdict"] not in (of_checks, Verdict.FAIL.value):
         raise CertificateError(f"not a valid certificate: verdict {document['verdict']!r} is not the one its "
                                f"required checks give ({expected.value!r})")
-    if thresholds is not None and thresholds["required_checks"] != document["required"]:
+    if thresholds["required_checks"] != document["required"]:
         raise CertificateError("not a valid certificate: thresholds.required_checks is not its required checks")
 
 
@@ -176,7 +176,7 @@ class Certificate:
         if claim.to_json() != document["claim"]:
             raise CertificateError(f"not a valid certificate: its claim {document['claim'].get('level')!r} is not the "
                                    f"one its checks give ({claim.level.value!r})")
-        asked = {k: v for k, v in (document.get("thresholds") or {}).items() if k in NO_THRESHOLDS}
+        asked = {k: v for k, v in document["thresholds"].items() if k in NO_THRESHOLDS}
         certificate = cls(required=tuple(document["required"]), system=document["system"], model=document["model"],
                           dataset=document["dataset"], checks=checks, settings=document["settings"],
                           versions=versions, claim=claim, timings=timings, thresholds=asked)
@@ -185,7 +185,7 @@ class Certificate:
                                    f"required checks and thresholds give ({certificate.verdict.value!r})")
         written = certificate.to_json()
         for key in ("exit_code", "thresholds"):
-            if key in document and document[key] != written[key]:
+            if document[key] != written[key]:
                 raise CertificateError(f"not a valid certificate: its {key} is not the one its checks and "
                                        "thresholds give")
         return certificate
