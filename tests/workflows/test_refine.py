@@ -253,16 +253,22 @@ def test_data_only_refinement_goes_on_while_data_cap_the_level(tiny_model):
     assert finished(Certificate.from_json(consistent(document), claim_of=registry.claim_of), ["local_data"], replace(ONE_ROUND, data_only=True))
 
 
-def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(tiny_model, tmp_path):
-    """Given a certificate whose grid check passes, the round fine-tunes g_V alone, and half its
-    samples have u = u*(x) exactly (the closed-loop samples V is reshaped on): half of those
-    uniform over X, half around the excluded ball."""
-    model, certificate, _ = tiny_model
+def _forged_grid_pass(certificate, tmp_path):
+    """The certificate with a passed grid check added (made consistent as coils-verify would)."""
     passed = json.loads(open(certificate).read())
     passed["checks"]["grid"] = {"status": "pass", "summary": "forged", "details": {}, "terms": {
         "certified_area_fraction": {"value": 0.1, "kind": "estimate", "method": "forged"}}}
     forged = tmp_path / "grid_passed.json"
     forged.write_text(json.dumps(consistent(passed)))
+    return forged
+
+
+def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(tiny_model, tmp_path):
+    """Given a certificate whose grid check passes, the round fine-tunes g_V alone, and half its
+    samples have u = u*(x) exactly (the closed-loop samples V is reshaped on): half of those
+    uniform over X, half around the excluded ball."""
+    model, certificate, _ = tiny_model
+    forged = _forged_grid_pass(certificate, tmp_path)
     settings = replace(ONE_ROUND, reshape_steps=5)
     result = refine(str(model), tmp_path / "out", certificate_path=str(forged), required=["grid", "local_data"],
                     settings=settings, verify_settings=FAST, log=lambda line: None)
@@ -318,11 +324,7 @@ def test_a_grid_pass_that_is_not_required_does_not_stop_fine_tuning(tiny_model, 
     """Only a required grid check decides between fine-tuning and reshaping (the rounds verify
     only the required checks)."""
     model, certificate, _ = tiny_model
-    passed = json.loads(open(certificate).read())
-    passed["checks"]["grid"] = {"status": "pass", "summary": "forged", "details": {}, "terms": {
-        "certified_area_fraction": {"value": 0.1, "kind": "estimate", "method": "forged"}}}
-    forged = tmp_path / "grid_passed.json"
-    forged.write_text(json.dumps(consistent(passed)))
+    forged = _forged_grid_pass(certificate, tmp_path)
     result = refine(str(model), tmp_path / "out", certificate_path=str(forged), required=["local_data"],
                     settings=replace(ONE_ROUND, reshape_steps=5), verify_settings=FAST, log=lambda line: None)
     record = result["rounds"][1]
