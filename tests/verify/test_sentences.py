@@ -95,6 +95,7 @@ def _rules(certificate: Certificate):
         (r"\|x_i - x_e,i\| <= " + NUM, upper("stability.ellipsoid_extent")),
         (r"with k = " + NUM, lambda p: get("stability.decay_rate") is not None and p <= 2 * get("stability.decay_rate")),
         (r"proven inside E has radius " + NUM, lower("stability.ellipsoid_ball_radius")),
+        (r"< " + NUM + r" \(the excluded ball\)", equal("stability.excluded_radius")),
         (r"\|\|x\|\| <= " + NUM, lambda p: p in radii),
         (NUM + r" <= \|\|x\|\| <= ", lambda p: p in radii),
         (r"decrease proven on at least " + NUM + "%", lambda p: p <= 100 * get("local_data.decrease_area_fraction")),
@@ -107,6 +108,10 @@ def _rules(certificate: Certificate):
         (r"ratio " + NUM, upper("theorem2.ratio")),
         (r"is " + NUM + " times the computed RHS", upper("theorem2.ratio")),
         (r"e = " + NUM + r" \(an upper bound\)", upper("theorem2.e")),
+        (r"radius up to " + NUM, equal("local_data.excluded_radius")),
+        (r"at level " + NUM + r" <= ", lambda p: get("grid.inner_level") is not None and p <= get("grid.inner_level")),
+        (NUM + r" \(an upper bound of V on the excluded ball\)", equal("grid.inner_level")),
+        (r"\b(\d+) cells\b", lambda p: p == int(p) >= 0),  # counts of cells: exact integers
         (r"about " + NUM + " times", lambda p: p > 0),  # a ratio of two recorded values, said to be approximate
         (r"would be " + NUM + r" \(an estimate\)", lambda p: p > 0),
     ]
@@ -114,7 +119,8 @@ def _rules(certificate: Certificate):
 
 #: Digits that are names, not numbers.
 _NAMES = re.compile(r"Theorem \d|W\(x\(0\)\)|r\^2|r²|x_e,i|g_[fuV]|L_f\*?|\bN_r\b|eps_\w+|\(1 \+ L_u\^2\)"
-                    r"|\(0(?:, u\*\(0\))?\) = 0")  # V(0) = 0 and f_hat(0, u*(0)) = 0: zero by construction
+                    r"|\(0(?:, u\*\(0\))?\) = 0"  # V(0) = 0 and f_hat(0, u*(0)) = 0: zero by construction
+                    r"|[<>]=? 0(?![.\d])")  # the sign conditions: Vdot < 0
 
 
 def _sentences(certificate: Certificate) -> list[str]:
