@@ -667,6 +667,7 @@ def test_an_unmet_threshold_is_in_the_certificate_the_report_and_the_exit_code(c
     none, so the run exits 1; the certificate records the thresholds, their outcome, the exit
     code 1 and the verdict fail (its checks' verdict pass), reads back valid, and the report
     says exit code 1."""
+    from verify import checks as registry
     from verify.certificate import Certificate, CertificateError
 
     argv = _closed_form_model_check(closed_form_files, tmp_path, "--require-claim", "practical", "--min-area", "0.5",
@@ -680,12 +681,12 @@ def test_an_unmet_threshold_is_in_the_certificate_the_report_and_the_exit_code(c
     assert thresholds["require_claim"] == "practical" and thresholds["min_area"] == 0.5
     assert thresholds["required_checks"] == ["model"] and thresholds["accept_assumptions"] is False
     assert len(thresholds["unmet"]) == 2
-    assert Certificate.read(tmp_path / "c.json").exit_code() == 1  # validates on reading
+    assert Certificate.read(tmp_path / "c.json", claim_of=registry.claim_of).exit_code() == 1  # validates on reading
     assert "Exit code of <code>coils-verify</code>: 1" in (tmp_path / "c.html").read_text()
     assert "verdict: FAIL" in out and "exit code: 1" in out
     tampered = {**cert, "verdict": "pass"}
     with pytest.raises(CertificateError):
-        Certificate.from_json(tampered)
+        Certificate.from_json(tampered, claim_of=registry.claim_of)
     # without thresholds the same run passes, and says so
     code, _, _ = run(capsys, _closed_form_model_check(closed_form_files, tmp_path, "--quiet"))
     cert = load(tmp_path / "c.json")

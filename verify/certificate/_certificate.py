@@ -5,7 +5,8 @@
 fixed order, non-finite numbers as the strings ``"inf"``, ``"-inf"``, ``"nan"``) and
 :meth:`Certificate.from_json` reads one back, validated against ``schema.json`` and checked for
 consistency (every required check present, the verdict the one its required checks and its
-thresholds give, the stability claim the one its checks give).
+thresholds give, the stability claim the one its checks give: ``claim_of``, the caller's, which
+knows the region checks' definitions; this package imports no check).
 The thresholds a run was asked to meet (``--require-claim``, ``--min-area``,
 ``--accept-assumptions``, and the required checks) are recorded under ``thresholds`` with their
 outcome, and the exit code they give under ``exit_code``: a pass of the required checks whose
@@ -25,14 +26,14 @@ from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import jsonschema
 
 from coils.errors import InputError
 from coils.files import guard_output, write_atomic, write_text_atomic
 from coils.systems import System
-from verify.certificate._claim import ClaimLevel, StabilityClaim, stability_claim
+from verify.certificate._claim import ClaimLevel, StabilityClaim
 from verify.certificate._numbers import json_safe, number, said
 from verify.certificate._result import Check, ExitCode, Term, Verdict, combine_status
 
@@ -63,12 +64,12 @@ def validate(document: Any) -> None:
     if missing:
         raise CertificateError(f"not a valid certificate: required checks without a result: {', '.join(missing)}")
     expected = combine_status(document["checks"][name]["status"] for name in document["required"])
-    thresholds = document.get("thresholds")
-    of_checks = document["verdict"] if thresholds is None else thresholds["verdict_of_checks"]
+    thresholds = document["thresholds"]
+    of_checks = thresholds["verdict_of_checks"]
     if of_checks != expected.value or document["verdict"] not in (of_checks, Verdict.FAIL.value):
         raise CertificateError(f"not a valid certificate: verdict {document['verdict']!r} is not the one its "
                                f"required checks give ({expected.value!r})")
-    if thresholds is not None and thresholds["required_checks"] != document["required"]:
+    if thresholds["required_checks"] != document["required"]:
         raise CertificateError("not a valid certificate: thresholds.required_checks is not its required checks")
 
 
@@ -111,7 +112,9 @@ class Certificate:
 
     Build one with :meth:`create` (from checks just run) or :meth:`from_json` (from a file's
     document). ``verdict`` is derived from the required checks: pass only if every one passed,
-    and a fail outranks an inconclusive.
+    and a fail outranks an inconclusive. ``claim`` is the strongest stability claim the checks
+    prove (:func:`verify.certificate.stability_claim`), computed by the caller, who knows the
+    region checks' definitions.
     """
 
     required: tuple[str, ...]
@@ -121,6 +124,7 @@ class Certificate:
     checks: Mapping[str, Check]
     settings: Mapping[str, Any]
     versions: Mapping[str, str]
+    claim: StabilityClaim
     timings: Mapping[str, float] = field(default_factory=dict)
     schema_version: int = SCHEMA_VERSION
     #: what the run was asked to meet beyond its required checks (:data:`NO_THRESHOLDS`' keys)
@@ -146,35 +150,42 @@ class Certificate:
     def create(cls, *, system: System, model: Mapping[str, Any], dataset: Mapping[str, Any],
                checks: Mapping[str, Check], required: Sequence[str], settings: Mapping[str, Any],
                versions: Mapping[str, str], timings: Mapping[str, float],
+               claim_of: Callable[[Mapping[str, Check]], StabilityClaim],
                trained_on: Mapping[str, Any] | None = None) -> "Certificate":
-        """The certificate of checks just run (each check's seconds go to ``timings``);
-        ``trained_on`` (``matches_model``, ``differs_from_model``, ``model_spec``): how ``system``
-        compares with the one the model was trained on, added to the system record."""
+        """The certificate of checks just run (each check's seconds go to ``timings``), with the
+        stability claim ``claim_of(checks)`` (as in :meth:`from_json`); ``trained_on``
+        (``matches_model``, ``differs_from_model``, ``model_spec``): how ``system`` compares with
+        the one the model was trained on, added to the system record."""
         timings = {k: round(v, 3) for k, v in {**timings, **{f"check.{n}": c.seconds for n, c in checks.items()}}.items()}
         return cls(required=tuple(required), system={**system_record(system), **(trained_on or {})}, model=model,
-                   dataset=dataset,
-                   checks=checks, settings=settings, versions=versions, timings=timings)
+                   dataset=dataset, checks=checks, settings=settings, versions=versions, claim=claim_of(checks),
+                   timings=timings)
 
     @classmethod
-    def from_json(cls, document: Any) -> "Certificate":
-        """A certificate from its JSON document (raises :class:`CertificateError`, one line)."""
+    def from_json(cls, document: Any, *, claim_of: Callable[[Mapping[str, Check]], StabilityClaim]) -> "Certificate":
+        """A certificate from its JSON document (raises :class:`CertificateError`, one line).
+
+        ``claim_of(checks)`` gives the stability claim of its checks (``verify.checks.claim_of``,
+        from the registered checks): a document that records another claim is refused.
+        """
         validate(document)
         timings = dict(document["timings"])
         versions = timings.pop("versions")
         checks = checks_from_json(document)
-        asked = {k: v for k, v in (document.get("thresholds") or {}).items() if k in NO_THRESHOLDS}
+        claim = claim_of(checks)
+        if claim.to_json() != document["claim"]:
+            raise CertificateError(f"not a valid certificate: its claim {document['claim'].get('level')!r} is not the "
+                                   f"one its checks give ({claim.level.value!r})")
+        asked = {k: v for k, v in document["thresholds"].items() if k in NO_THRESHOLDS}
         certificate = cls(required=tuple(document["required"]), system=document["system"], model=document["model"],
                           dataset=document["dataset"], checks=checks, settings=document["settings"],
-                          versions=versions, timings=timings, thresholds=asked)
-        if certificate.claim.to_json() != document["claim"]:
-            raise CertificateError(f"not a valid certificate: its claim {document['claim'].get('level')!r} is not the "
-                                   f"one its checks give ({certificate.claim.level.value!r})")
+                          versions=versions, claim=claim, timings=timings, thresholds=asked)
         if certificate.verdict.value != document["verdict"]:
             raise CertificateError(f"not a valid certificate: verdict {document['verdict']!r} is not the one its "
                                    f"required checks and thresholds give ({certificate.verdict.value!r})")
         written = certificate.to_json()
         for key in ("exit_code", "thresholds"):
-            if key in document and document[key] != written[key]:
+            if document[key] != written[key]:
                 raise CertificateError(f"not a valid certificate: its {key} is not the one its checks and "
                                        "thresholds give")
         return certificate
@@ -187,8 +198,9 @@ class Certificate:
                                          "accept_assumptions": accept_assumptions})
 
     @classmethod
-    def read(cls, path: str | Path) -> "Certificate":
-        """Read ``certificate.json`` (raises :class:`InputError`, one line)."""
+    def read(cls, path: str | Path, *, claim_of: Callable[[Mapping[str, Check]], StabilityClaim]) -> "Certificate":
+        """Read ``certificate.json`` (raises :class:`InputError`, one line); ``claim_of`` as in
+        :meth:`from_json`."""
         try:
             document = json.loads(Path(path).read_text(encoding="utf-8"))
         except OSError as exc:
@@ -197,7 +209,7 @@ class Certificate:
             raise InputError(f"{path} is not a certificate JSON file (expected the certificate .json that "
                              "coils-verify writes)") from None
         try:
-            return cls.from_json(document)
+            return cls.from_json(document, claim_of=claim_of)
         except CertificateError as exc:
             raise InputError(f"{path}: {exc}") from None
 
@@ -211,11 +223,6 @@ class Certificate:
     def verdict(self) -> Verdict:
         """:attr:`verdict_of_checks`, or ``fail`` where a threshold is not met (exit code 1)."""
         return Verdict.FAIL if self.exit_code() == ExitCode.FAIL else self.verdict_of_checks
-
-    @property
-    def claim(self) -> StabilityClaim:
-        """The strongest stability claim the checks prove (:mod:`verify.certificate._claim`)."""
-        return stability_claim(self.checks)
 
     def _asked(self, accept_assumptions: bool | None, min_area: float | None,
                require_claim: ClaimLevel | str | None) -> dict[str, Any]:

@@ -1,8 +1,9 @@
 """Inline SVG figures of the HTML report (:mod:`verify.report._html`).
 
 The certificate holds the numbers; the pictures need a little more: V on a grid, the simulated
-basin and a few trajectories of the true closed loop. :func:`build_figures` computes those from
-the model and the system and returns ``{name: svg}`` for :func:`verify.report._html.render_report`.
+basin and a few trajectories of the true closed loop, computed from the model and the system.
+:func:`verify.report._presentation.build_figures` draws every figure of a report with these
+functions and returns ``{name: svg}`` for :func:`verify.report._html.render_report`.
 The state-space figures are drawn in X's plane for two states, and on each default 2-D slice
 through the origin (:mod:`verify.report._slices`) for three or more.
 
@@ -20,7 +21,7 @@ import copy
 import io
 import math
 import re
-from typing import Any
+from typing import Any, Mapping
 
 import matplotlib
 import numpy as np
@@ -38,7 +39,7 @@ from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify import checks as registry
 from verify.certificate import Certificate, number, said
-from verify.checks._grid import BASIN_GRID, BASIN_SECONDS, simulate_convergence
+from verify.checks._grid import simulate_convergence
 from verify.report._slices import Slice, default_slices
 
 PASS, FAIL, AMBER = "#1a7f37", "#cf222e", "#e08a00"
@@ -220,10 +221,22 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
     """Certified sublevel set of ``check``, its failing and unknown cells, excluded ball,
     simulated basin and true trajectories over V's level lines, on the slice of ``inputs``
     (the cells whose boxes contain it; trajectories from it, projected onto it)."""
-    certificate, system, plane, basin, paths = (inputs.certificate, inputs.system, inputs.plane, inputs.basin,
-                                                inputs.paths)
     figure = _figure(6.6, 5.6)
     ax = figure.subplots()
+    handles = _portrait_levels(ax, inputs, check) + _portrait_cells(ax, inputs, check)
+    radius = inputs.certificate.value(check, "excluded_radius")
+    if radius:
+        handles.append(_excluded_ball(ax, radius))
+    handles += _portrait_simulations(ax, inputs.basin, inputs.paths)
+    _frame(ax, inputs.system, inputs.slice, title)
+    figure.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=7.5, frameon=False)
+    return figure
+
+
+def _portrait_levels(ax, inputs: FigureInputs, check: str) -> list:
+    """V's level lines, the set certified by ``check``, beside a data check's set those certified
+    from f's formula, and the sampled level; their legend entries."""
+    certificate, plane = inputs.certificate, inputs.plane
     _v_lines(ax, plane)
     level = certificate.value(check, registry.definition(check).region.level_term)
     handles = [Line2D([], [], color="#8c959f", lw=0.6, label="level lines of V")]
@@ -246,12 +259,20 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
                        linestyles="dotted", zorder=4)
             handles.append(Line2D([], [], color=PASS, lw=0.9, ls="dotted",
                                   label=f"sampled level {said(sampled, 'estimate')} (estimate)"))
+    return handles
+
+
+def _portrait_cells(ax, inputs: FigureInputs, check: str) -> list:
+    """The failing and unknown cells ``check`` lists that meet the slice, and where it wants
+    data; their legend entries (with how many cells there are)."""
+    certificate = inputs.certificate
     failing, failing_listed, _ = _cells(certificate, check, "failing_cells", inputs.slice)
     unknown, unknown_listed, unknown_drawn = _cells(certificate, check, "unknown_cells", inputs.slice)
     _rectangles(ax, failing, FAIL, 0.75)
     _rectangles(ax, unknown, AMBER, 0.6)
     details = certificate.checks[check].details
     counts = details.get("cells") or {}
+    handles = []
     if failing_listed:
         label = _shown("decrease refuted", len(failing), counts.get("fail", failing_listed))
         handles.append(Patch(color=FAIL, alpha=0.75, label=label))
@@ -260,13 +281,22 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
         handles.append(Patch(color=AMBER, alpha=0.6, label=_shown("inconclusive", len(unknown), total)))
     wanted = details.get("data_wanted_at") or []
     if wanted:  # the centres of the listed unknown cells, in their order: those of the cells drawn
-        points = inputs.slice.project(np.asarray(wanted, dtype=float)[:, :system.state_dim][unknown_drawn])
+        points = inputs.slice.project(np.asarray(wanted, dtype=float)[:, :inputs.system.state_dim][unknown_drawn])
         ax.scatter(points[:, 0], points[:, 1], marker="x", s=10, color="#6639ba", linewidths=0.7, zorder=5)
         handles.append(Line2D([], [], ls="none", marker="x", color="#6639ba", label="data wanted at (x, u*(x))"))
-    radius = certificate.value(check, "excluded_radius")
-    if radius:
-        ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=5))
-        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {said(radius, 'exact')}"))
+    return handles
+
+
+def _excluded_ball(ax, radius: float, zorder: int = 5) -> Patch:
+    """The excluded ball ``||x|| <= radius``, drawn; its legend entry."""
+    ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=zorder))
+    return Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {said(radius, 'exact')}")
+
+
+def _portrait_simulations(ax, basin: tuple | None, paths: np.ndarray | None) -> list:
+    """The simulated basin (hatched, its boundary dashed) and the true trajectories (estimates);
+    their legend entries."""
+    handles = []
     if basin is not None:
         xs, ys, converged = basin
         if converged.any():
@@ -284,9 +314,7 @@ def region_portrait(inputs: FigureInputs, check: str, title: str) -> Figure:
                     markersize=3.5, zorder=6)
         handles.append(Line2D([], [], color="black", lw=1.0, marker="o", markersize=3.5,
                               label=f"{paths.shape[1]} true trajectories (simulated)"))
-    _frame(ax, system, inputs.slice, title)
-    figure.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=7.5, frameon=False)
-    return figure
+    return handles
 
 
 def ellipse_section(p: np.ndarray, rho: float, centre: np.ndarray, cut: Slice) -> tuple[np.ndarray, float, np.ndarray]:
@@ -339,8 +367,7 @@ def stability_figure(inputs: FigureInputs, check: str = "stability") -> Figure |
     handles = [Patch(facecolor=SET_FILL, alpha=0.35, edgecolor=PASS,
                      label=f"E = {{(x - x_e)^T P (x - x_e) <= {said(rho, 'exact')}}} (certified)")]
     if radius:
-        ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6, zorder=2))
-        handles.append(Patch(facecolor=EXCLUDED, alpha=0.6, label=f"excluded ball ||x|| <= {said(radius, 'exact')}"))
+        handles.append(_excluded_ball(ax, radius, zorder=2))
     if _simulates(system) and radius:
         angles = np.linspace(0.0, 2 * np.pi, STABILITY_STARTS, endpoint=False)
         starts = cut.embed(radius * np.cos(angles), radius * np.sin(angles))
@@ -362,9 +389,10 @@ def _shown(label: str, drawn: int, total: Any) -> str:
     return f"{label}: {total} cell{'' if total == 1 else 's'}" + (f" ({drawn} drawn)" if drawn < total else "")
 
 
-def lyapunov_figure(certificate: Certificate, system: System, cut: Slice, plane: _Plane) -> Figure:
+def lyapunov_figure(certificate: Certificate, system: System, cut: Slice, plane: _Plane,
+                    styles: Mapping[str, str]) -> Figure:
     """Filled contours of V on the slice ``cut`` (V on it: ``plane``) with the certified level
-    of every region check."""
+    of every region check, in its line style (``styles``, by check name)."""
     figure = _figure(6.2, 5.0)
     ax = figure.subplots()
     top = float(plane.values.max())
@@ -373,7 +401,7 @@ def lyapunov_figure(certificate: Certificate, system: System, cut: Slice, plane:
     ax.contour(plane.xs, plane.ys, plane.values.T, levels=levels, colors="#57606a", linewidths=0.35, zorder=2)
     handles = []
     for found in registry.region_checks():
-        check, style = found.name, found.region.line_style
+        check, style = found.name, styles[found.name]
         level = certificate.value(check, found.region.level_term)
         if level is not None and math.isfinite(level) and plane.component(level).any():
             ax.contour(plane.xs, plane.ys, plane.component(level).T.astype(float), levels=[0.5], colors=[PASS],
@@ -434,54 +462,6 @@ def training_figure(loss_history) -> Figure | None:
     return figure
 
 
-# --- entry point ------------------------------------------------------------------------------
-def build_figures(certificate: Certificate, model: CoILSModel, system: System | None = None, *,
-                  grid: int = 201, basin_grid: int = BASIN_GRID, basin_t_final: float = BASIN_SECONDS,
-                  trajectories: int = 5, trajectory_t_final: float = 20.0,
-                  loss_history=None) -> dict[str, str]:
-    """Every figure of the report that applies, as inline SVG strings keyed by name.
-
-    The figure of each check in the certificate that has one (:class:`~verify.checks.Figure`),
-    ``lyapunov`` and ``training`` (if ``loss_history`` is given: the model file's per-epoch
-    losses). Planar figures (``lyapunov`` and the checks' ``planar`` ones) are drawn on every
-    default slice of X (:func:`verify.report._slices.default_slices`), keyed by
-    :meth:`~verify.report._slices.Slice.key`: for two states X's plane under the figure's own
-    name, from three states on one figure per slice. Simulations need a system with dynamics.
-    The simulated basin is simulated as in :func:`verify.checks._grid.simulated_basin`
-    (``basin_t_final`` as there) from a ``basin_grid`` x ``basin_grid`` grid of the slice.
-    """
-    system = model.system if system is None else system
-    figures: dict[str, str] = {}
-    losses = training_figure(loss_history)
-    if losses is not None:
-        figures["training"] = svg_text(losses, "training")
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny batches, thousands of calls: one thread is much faster
-    try:
-        with torch.no_grad():
-            model64 = copy.deepcopy(model).double().eval()
-            options = (grid, basin_grid, basin_t_final, trajectories, trajectory_t_final)
-            per_slice = [FigureInputs(certificate, model64, system, *options, cut=cut)
-                         for cut in default_slices(system.state_names, system.state_dim)]
-            for inputs in per_slice:
-                key = inputs.slice.key("lyapunov")
-                figures[key] = svg_text(lyapunov_figure(certificate, system, inputs.slice, inputs.plane), key)
-            for name in certificate.checks:
-                found = registry.definition(name)
-                if found is None or found.figure is None:
-                    continue
-                figure_name = found.figure.name
-                targets = ([(inputs.slice.key(figure_name), inputs) for inputs in per_slice] if found.figure.planar
-                           else [(figure_name, FigureInputs(certificate, model64, system, *options))])
-                for key, inputs in targets:
-                    drawn = found.figure.draw(inputs)
-                    if drawn is not None:
-                        figures[key] = svg_text(drawn, key)
-    finally:
-        torch.set_num_threads(previous)
-    return figures
-
-
 def _area_words(certificate: Certificate) -> str:
     parts = []
     for found in registry.region_checks():
@@ -516,8 +496,7 @@ def refinement_figure(before: tuple[Certificate, CoILSModel], after: tuple[Certi
             _rectangles(ax, _cells(certificate, check, "unknown_cells", cut)[0], AMBER, 0.6)
         radius = certificate.value(check, "excluded_radius") if shown is not None else None
         if radius:
-            ax.add_patch(Circle((0.0, 0.0), radius, facecolor=EXCLUDED, edgecolor="black", lw=0.5, alpha=0.6,
-                                zorder=5))
+            _excluded_ball(ax, radius)
         _frame(ax, system, cut, f"{word}: {_area_words(certificate)}")
     handles = [Patch(facecolor=SET_FILL, alpha=0.5, edgecolor=SET_FILL, label=f"certified {{V <= c}} ({check or 'none'})"),
                Patch(color=FAIL, alpha=0.75, label="decrease refuted"), Patch(color=AMBER, alpha=0.6, label="inconclusive"),
