@@ -112,13 +112,14 @@ def _rules(certificate: Certificate):
         (r"at level " + NUM + r" <= ", lambda p: get("grid.inner_level") is not None and p <= get("grid.inner_level")),
         (NUM + r" \(an upper bound of V on the excluded ball\)", equal("grid.inner_level")),
         (r"\b(\d+) cells\b", lambda p: p == int(p) >= 0),  # counts of cells: exact integers
+        (r"eigenvalues " + NUM + ", an estimate", lambda p: abs(p - get("stability.spectral_abscissa")) <= 5e-4 * abs(p)),
         (r"about " + NUM + " times", lambda p: p > 0),  # a ratio of two recorded values, said to be approximate
         (r"would be " + NUM + r" \(an estimate\)", lambda p: p > 0),
     ]
 
 
 #: Digits that are names, not numbers.
-_NAMES = re.compile(r"Theorem \d|W\(x\(0\)\)|r\^2|r²|x_e,i|g_[fuV]|L_f\*?|\bN_r\b|eps_\w+|\(1 \+ L_u\^2\)"
+_NAMES = re.compile(r"Theorem \d|W\(x\(0\)\)|\^2|²|x_e,i|g_[fuV]|L_f\*?|\bN_r\b|eps_\w+|\(1 \+ L_u\^2\)"
                     r"|\(0(?:, u\*\(0\))?\) = 0"  # V(0) = 0 and f_hat(0, u*(0)) = 0: zero by construction
                     r"|[<>]=? 0(?![.\d])")  # the sign conditions: Vdot < 0
 
