@@ -62,6 +62,7 @@ def test_no_file_under_reports_names_a_folder_of_the_machine_that_wrote_it():
     assert not offenders, offenders
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SYSTEMS)
 def test_region_claims_survive_dense_sampling_and_simulation(name):
     certificate, model = _bundled(name)

@@ -130,6 +130,7 @@ def test_bad_grid_is_an_input_error(model, vdp, kwargs):
         figures.vector_fields(model, vdp, **kwargs)
 
 
+@pytest.mark.slow
 def test_save_all_writes_non_uniform_pngs(model, vdp, tmp_path):
     paths = figures.save_all(model, vdp, tmp_path / "out", seed=2, grid=21, n=N, t_final=T_FINAL)
     assert [p.name for p in paths] == list(figures.FILE_NAMES)
@@ -150,6 +151,7 @@ def model_file(tmp_path_factory, model):
     return path
 
 
+@pytest.mark.slow
 def test_cli_writes_the_figures_and_prints_their_paths(model_file, tmp_path, capsys):
     out = tmp_path / "figs"
     assert main([str(model_file), "--system", "vanderpol", "-o", str(out), "--seed", "1"]) == 0

@@ -90,6 +90,7 @@ def test_trained_model_still_satisfies_theorem1(trained):
     assert torch.all((lhs + model.config.alpha * ev.V)[holds] <= 1e-5 * scale[holds])
 
 
+@pytest.mark.slow
 def test_training_is_reproducible():
     small = sample_dataset(SYSTEM, 600, seed=1)
     config = TrainConfig(epochs=2, batch_size=100, lr=1e-2, n_samples=600, seed=3)
@@ -164,6 +165,7 @@ def _fit_twice(monkeypatch, compile_function, data, config):
     return results
 
 
+@pytest.mark.slow
 def test_failed_compilation_warns_and_trains_eagerly(monkeypatch, data):
     """A compiler that fails on the probe step: a warning, then exactly the eager run."""
     def failing_compile(function, **options):

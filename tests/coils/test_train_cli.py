@@ -18,6 +18,7 @@ def _one_line_error(capsys, code: int) -> str:
     return err
 
 
+@pytest.mark.slow
 def test_no_compile_is_recorded_and_the_model_is_written(tmp_path, capsys):
     out, saved = tmp_path / "m.pt", tmp_path / "d.npz"
     assert main(["--epochs", "0", "--no-compile", "-o", str(out), "--save-data", str(saved), *TINY]) == 0

@@ -540,6 +540,7 @@ def test_certificate_path_in_a_missing_directory(capsys, vdp_model, tmp_path):
     assert_usage_error(code, err, "no")
 
 
+@pytest.mark.slow
 def test_checks_on_a_dask_cluster_give_the_single_process_certificate(vdp_model):
     """workers=2 runs every check as a task on a local Dask cluster of two worker processes, each
     rebuilding the model from its payload; the certificate (timings aside, checks in the order

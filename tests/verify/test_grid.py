@@ -374,6 +374,7 @@ def test_a_spent_time_budget_is_inconclusive_and_skips_the_simulation():
         assert term.value is None and "not simulated" in term.method, name
 
 
+@pytest.mark.slow
 def test_a_spent_cell_budget_is_never_a_pass():
     """The closed-form saddle certifies with the default budget; with a budget smaller than the
     partition needs, the region proven so far is reported (a lower bound), but the check is

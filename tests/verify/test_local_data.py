@@ -260,6 +260,7 @@ def test_a_per_box_bound_that_is_not_a_bound_is_refused(decay, decay_data):
         local_data_check(model, spec, system, decay_data["dense"](20), LOCAL)
 
 
+@pytest.mark.slow
 def test_the_local_data_figure_shows_the_grid_checks_set_beside_the_datas(decay, decay_data):
     from verify import certify
     from verify.report._figures import FigureInputs, region_portrait

@@ -126,6 +126,7 @@ def linear3_system(folder) -> coils.System:
     return coils.get_system(f"{folder / 'linear3.py'}:LINEAR3")
 
 
+@pytest.mark.slow
 def test_cells_classified_chunk_by_chunk_give_the_same_partition(tmp_path):
     """With the all-zero model, Vdot = -||x||^2 on LINEAR3: the refinement goes on toward the
     inscribed ball's level (0.5), round after round."""
@@ -184,6 +185,7 @@ def test_a_lost_chunk_ends_the_refinement_with_the_clusters_error_never_a_partit
     assert lost("grid", raised.value).status == "inconclusive"
 
 
+@pytest.mark.slow
 def test_coarse_cells_around_the_excluded_ball_are_refined_before_the_check_gives_up(tmp_path):
     """From two cells per side the cells at the origin are X's octants: V on them reaches 1.5,
     above the sampled level 0.5, though V on the ball is 0.00125. They are split (they are wider

@@ -60,6 +60,7 @@ def _without_timings(certificate: dict) -> dict:
     return {k: v for k, v in certificate.items() if k != "timings"}
 
 
+@pytest.mark.slow
 def test_every_round_certificate_is_reproduced_by_verifying_its_model(tiny_model, tmp_path):
     model, certificate, _ = tiny_model
     result = refine(str(model), tmp_path / "out", certificate_path=str(certificate), required=["local_data"],
@@ -87,6 +88,7 @@ def test_every_round_certificate_is_reproduced_by_verifying_its_model(tiny_model
     assert again["checks"]["local_data"]["terms"] == reported["checks"]["local_data"]["terms"]
 
 
+@pytest.mark.slow
 def test_a_refined_model_can_be_refined_again(tiny_model, tmp_path):
     model, certificate, _ = tiny_model
     first = refine(str(model), tmp_path / "first", certificate_path=str(certificate), required=["local_data"],
@@ -263,6 +265,7 @@ def _forged_grid_pass(certificate, tmp_path):
     return forged
 
 
+@pytest.mark.slow
 def test_once_the_grid_check_passes_a_round_reshapes_v_on_closed_loop_samples(tiny_model, tmp_path):
     """Given a certificate whose grid check passes, the round fine-tunes g_V alone, and half its
     samples have u = u*(x) exactly (the closed-loop samples V is reshaped on): half of those
@@ -304,6 +307,7 @@ def test_states_around_origin_are_log_uniform_in_radius_and_inside_x():
     assert all(np.mean(np.sign(states[:, i]) > 0) == pytest.approx(0.5, abs=0.02) for i in range(2))
 
 
+@pytest.mark.slow
 def test_a_fine_tuning_round_that_leaves_the_grid_failing_is_followed_by_a_reshaping_round(tiny_model, tmp_path):
     model, certificate, _ = tiny_model
     failed = json.loads(open(certificate).read())
