@@ -1,7 +1,8 @@
 """``coils-check CERTIFICATE.json``: replay a certificate's proofs independently of the prover.
 
-The grid proof is always replayed; where the certificate's claim is asymptotic, the stability
-proof too, and the claim is "replayed whole" only when both are. Exit codes: 0 the claim is
+The grid proof is always replayed; where the certificate's claim is asymptotic, or the claim, the
+required checks or a passed stability check name the stability check, the stability proof too,
+and the claim is "replayed whole" only when both are; a claim level it does not know is refused. Exit codes: 0 the claim is
 replayed; 1 it is not (one line on stdout: which proof, and what failed); 2 usage or input error.
 """
 from __future__ import annotations
@@ -15,6 +16,9 @@ from tqdm import tqdm
 
 from checker._replay import replay
 from checker._stability import replay_stability
+
+#: The rungs of the claim ladder a certificate may state.
+CLAIM_LEVELS = ("asymptotic", "practical", "none")
 from coils.commandline import OneLineArgumentParser, run_command
 from coils.errors import InputError
 from coils.systems import get_system
@@ -59,7 +63,11 @@ def _run(args: argparse.Namespace) -> int:
     if model is None or not model.is_file():
         raise InputError(f"model file {model} not found; pass --model")
     system = _system(certificate, args.system)
-    asymptotic = (certificate.get("claim") or {}).get("level") == "asymptotic"
+    claim = certificate.get("claim") if isinstance(certificate.get("claim"), dict) else {}
+    if claim.get("level") not in CLAIM_LEVELS:
+        print(f"not replayed: the certificate's claim level {claim.get('level')!r} is none of {', '.join(CLAIM_LEVELS)}")
+        return 1
+    asymptotic = _rests_on_stability(certificate, claim)
     with tqdm(desc="coils-check", unit="box", disable=args.quiet or None, file=sys.stderr) as bar:
         grid = replay(path, model, system, lambda boxes: bar.update(boxes - bar.n))
         if not grid.accepted:
@@ -74,8 +82,17 @@ def _run(args: argparse.Namespace) -> int:
         print("not replayed: the stability proof: " + "; ".join(stability.failures))
         return 1
     print(f"replayed the stability proof ({stability.boxes} boxes of the shell evaluated): {stability.claim}")
-    print("replayed whole: the certificate's asymptotic claim (the grid and the stability proof)")
+    print(f"replayed whole: the certificate's {claim['level']} claim (the grid and the stability proof)")
     return 0
+
+
+def _rests_on_stability(certificate: dict, claim: dict) -> bool:
+    """Whether the stability proof must be replayed: the claim is asymptotic, or it or the
+    certificate's required checks name the stability check, or that check says it passed (a
+    certificate cannot skip the replay by how it labels its claim)."""
+    stability = ((certificate.get("checks") or {}).get("stability") or {})
+    named = [*(claim.get("checks") or []), *(certificate.get("required") or [])]
+    return claim.get("level") == "asymptotic" or "stability" in named or stability.get("status") == "pass"
 
 
 def main(argv: list[str] | None = None) -> int:

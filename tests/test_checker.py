@@ -139,10 +139,30 @@ def test_the_checker_replays_an_asymptotic_claim_whole(proven, tmp_path, capsys,
     assert lines[0].startswith("replayed the grid proof (") and lines[1].startswith("replayed the stability proof")
     assert lines[2].startswith("replayed whole: the certificate's asymptotic claim")
     document = json.loads((folder / "certificate.json").read_text())
-    document["claim"]["level"] = "practical"
+    del document["checks"]["stability"]  # a practical claim without a stability check: the grid proof alone
+    document["claim"].update(level="practical", checks=["grid"])
+    document["required"] = ["grid"]
     (folder / "certificate.json").write_text(json.dumps(document))
     assert _cli.main([str(folder / "certificate.json"), "--quiet"]) == 0
     assert capsys.readouterr().out.splitlines()[1:] == []
+
+
+@pytest.mark.parametrize("level", ["asymptotic ", "reach", "practical"])
+def test_a_relabelled_claim_does_not_skip_the_stability_replay(proven, tmp_path, capsys, monkeypatch, level):
+    """A forger who labels an asymptotic certificate's claim otherwise (a trailing space, an
+    unknown rung, or "practical" while its stability check still passes) and breaks the stability
+    proof is refused: the level must be a known rung, and a passed stability check is replayed."""
+    from checker import _cli
+
+    folder = _copy(proven, tmp_path)
+    _forge(folder, lambda proof: proof["ellipsoid"].update(level=proof["ellipsoid"]["level"] * 10))
+    document = json.loads((folder / "certificate.json").read_text())
+    document["claim"]["level"] = level
+    (folder / "certificate.json").write_text(json.dumps(document))
+    monkeypatch.setattr(_cli, "_system", lambda certificate, named: proven[1])
+    assert _cli.main([str(folder / "certificate.json"), "--quiet"]) == 1
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last.startswith("not replayed: "), last
 
 
 def test_checker_arithmetic_encloses_exact_values():
