@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from verify.arithmetic._interval import Interval, round_down, round_up
+from verify.bounds._data_terms import in_xu
 from verify.bounds._lipschitz import true_lipschitz_on_boxes
 from verify.certificate._numbers import said
 from verify.certificate._result import Term
@@ -109,8 +110,7 @@ def stated_bounds_check(system, lf: Term, x: np.ndarray, u: np.ndarray, xdot: np
                         labels_assumed: bool) -> tuple[Term, str | None]:
     """The term ``L_f_data_lower`` from the samples inside X x U, and why the stated bounds of
     f's rate of change (a stated L_f, a stated ``local_lipschitz``) contradict the data, or None."""
-    inside = (np.all((x >= system.x_lb) & (x <= system.x_ub), axis=1)
-              & np.all(np.abs(u) <= np.asarray(system.u_lim), axis=1))
+    inside = in_xu(system, x, u)
     quotients = difference_quotients(np.hstack([x, u])[inside], xdot[inside], mismatch)
     stated = lf.value if lf.kind == "assumption" else None
     per_box = true_lipschitz_on_boxes(system) if system.rhs is None else None  # the stated one, checked

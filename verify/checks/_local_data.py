@@ -35,7 +35,7 @@ from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_inside
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.bounds._lipschitz import true_system_lipschitz
 from verify.bounds._quotients import stated_bounds_check
-from verify.bounds._data_terms import label_check
+from verify.bounds._data_terms import in_xu, label_check
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Region, register
@@ -111,8 +111,7 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         why = "no bound of L_f" if lf.value is None else "the bang-bang controller is discontinuous"
         return Check(NAME, "inconclusive", {"L_f": lf}, f"local data check not applicable: {why}",
                      {}, time.perf_counter() - start)
-    inside = (np.all((data.x >= system.x_lb) & (data.x <= system.x_ub), axis=1)
-              & np.all(np.abs(data.u) <= np.asarray(system.u_lim), axis=1))
+    inside = in_xu(system, data.x, data.u)
     points = np.hstack([data.x, data.u])[inside]
     labels = label_check(system, data.x[inside], data.u[inside], data.xdot[inside])
     data_lower, contradicted = stated_bounds_check(system, lf, data.x, data.u, data.xdot, labels.mismatch,
