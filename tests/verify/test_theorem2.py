@@ -293,6 +293,34 @@ def test_untrained_model_fails_with_consistent_terms(random_check, vanderpol_mod
         assert term.kind in KINDS and isinstance(term.method, str) and term.method
 
 
+def test_a_condition_that_fails_even_with_sampled_values_leaves_the_bounds_unrefined(random_check, vanderpol_model):
+    """The untrained model's condition fails at every radius with the sampled values, which are below any
+    bound (the condition is monotone in each term): M_r and L_f* stay on their initial grids, still upper
+    bounds of their samples, and no floor is computed; its fail says so."""
+    r, check = random_check
+    system, _, spec = vanderpol_model
+    t = {k: v.value for k, v in check.terms.items()}
+    assert check.details["bounds_refined"] is False and check.status == "fail"
+    assert check.details["partitions"]["M_r"]["boxes"] == 16 ** 2  # the initial grid of gradient_norm_partition
+    assert "initial grid only" in check.terms["M_r"].method and "initial grid only" in check.terms["L_f_star"].method
+    assert t["M_r"] >= t["M_r_sampled"] and t["L_f_star"] >= t["L_f_star_sampled"]
+    assert t["grad_V_norm_min"] is None and "not computed" in check.terms["grad_V_norm_min"].method
+    sampled = [check.terms[name] for name in ("L_f_sampled", "L_f_star_sampled", "delta_grid", "e", "M_r_sampled")]
+    # the sampled M_r and L_f* outside N_r are at most their values outside a smaller ball: at radii up to r
+    # this condition is at least as optimistic as the one the check evaluated, and it fails too
+    radii = [row["r"] for row in check.details["radii"] if row["r"] <= r]
+    assert len(radii) >= 2 and not any(condition(*sampled, spec.alpha, spec.eps_pd, x).holds for x in radii)
+
+
+def test_a_condition_that_could_hold_refines_its_bounds(closed_form_checks):
+    """Where the sampled values satisfy the condition, M_r and L_f* are refined and the floor is checked."""
+    for name in ("dense", "sparse"):
+        check = closed_form_checks[name]
+        assert check.details["bounds_refined"] is True, name
+        assert check.terms["grad_V_norm_min"].kind == "lower_bound", name
+        assert "initial grid only" not in check.terms["M_r"].method
+
+
 def test_radii_rows_are_monotone(random_check):
     """Larger r: M_r over a smaller region (not larger), L_f* over a smaller region, larger RHS."""
     _, check = random_check

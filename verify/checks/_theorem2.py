@@ -1,6 +1,7 @@
 """The ``theorem2`` check: every term of Theorem 2 with its kind and method, and r_star (docs/design.md section 6)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Callable
@@ -22,6 +23,8 @@ from verify.bounds._condition import candidate_radii, condition
 
 Stage = Callable[[str], None]
 NAME = "theorem2"
+#: How a bound left on its initial grid says so (see :func:`theorem2_check`).
+NOT_REFINED = "; initial grid only: the condition fails at every radius even with sampled values"
 TERMS = {
     "r": "radius of the excluded ball N_r",
     "L_f": "Lipschitz constant of the true f on X × U",
@@ -70,21 +73,42 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                                                    labels.assumed)
     err = data_error(round_up(sample_error_bounds(spec, data.x, data.u, data.xdot) + labels.mismatch), data.x, data.u)
     radii = candidate_radii(r, system.half_width, settings.r_candidates)
-    stage("M_r (gradient bound)")
-    gradients = gradient_norm_partition(spec, system, float(radii[0]), settings, deadline)
     delta_value = 0.0 if delta.value is None else delta.value
-    stage("L_f* (projected model)")
-    lfs = projected_model_lipschitz(spec, system, max(r - delta_value, 0.0), settings, deadline)
+    optimistic_delta = density.grid_max if density else delta
 
-    def terms_at(radius: float) -> tuple[Term, Term]:
+    def partitions(budgets):
+        stage("M_r (gradient bound)")
+        gradients = gradient_norm_partition(spec, system, float(radii[0]), budgets, deadline)
+        stage("L_f* (projected model)")
+        return gradients, projected_model_lipschitz(spec, system, max(r - delta_value, 0.0), budgets, deadline)
+
+    def terms_at(radius: float, sampled: bool = False) -> tuple[Term, Term]:
+        """M_r and L_f* outside N_radius: their bounds, or (``sampled``) their sampled values."""
         mask = meets_outside_ball(gradients.lo, gradients.hi, n, radius)
-        m_r = Term(gradients.upper_bound(mask), "upper_bound",
-                   f"max of ||gradV|| enclosures over {int(mask.sum())} boxes meeting X minus N_r (order-2 jets)")
+        m_r = (Term(gradients.lower_estimate(mask), "estimate", "largest ||gradV|| sampled at box centres") if sampled
+               else Term(gradients.upper_bound(mask), "upper_bound",
+                         f"max of ||gradV|| enclosures over {int(mask.sum())} boxes meeting X minus N_r (order-2 jets)"
+                         + refinement))
         if lfs.partition is None:
-            return m_r, lfs.bound
+            return m_r, lfs.sampled if sampled else lfs.bound
         inner = max(radius - delta_value, 0.0)
         fmask = meets_outside_ball(lfs.partition.lo, lfs.partition.hi, n, inner)
-        return m_r, Term(lfs.partition.upper_bound(fmask), lfs.bound.kind, lfs.bound.method)
+        if sampled:
+            return m_r, _or(Term(lfs.partition.lower_estimate(fmask), "estimate", "sampled"), lfs.bound)
+        return m_r, Term(lfs.partition.upper_bound(fmask), lfs.bound.kind, lfs.bound.method + refinement)
+
+    def optimistic_at(radius: float, m_r: Term, lfs_r: Term):
+        """The condition with sampled values where there are: none of them is above its bound."""
+        return condition(_or(lf.sampled, lf.bound), lfs_r, optimistic_delta, err.e, m_r, spec.alpha, spec.eps_pd,
+                         radius)
+
+    # The bounds' initial grids first. The condition is monotone in every term, so where it fails at every
+    # radius even with the sampled values (below any bound), no refinement of M_r or L_f* can establish it.
+    gradients, lfs = partitions(initial_grids_only(settings))
+    refinement = NOT_REFINED
+    if any(optimistic_at(float(radius), *terms_at(float(radius), sampled=True)).holds for radius in radii):
+        gradients, lfs = partitions(settings)
+        refinement = ""
 
     rows = []
     for radius in radii:
@@ -93,13 +117,14 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
         rows.append((float(radius), result, m_r, lfs_r))
     at_r = next(row for row in rows if row[0] == r)
     _, result, m_r, lfs_r = at_r
-    stage("eps_proj floor precondition")
-    floor = gradient_floor(spec, system, r, settings, deadline)
+    if not refinement:
+        stage("eps_proj floor precondition")
+    floor = gradient_floor(spec, system, r, settings, deadline) if not refinement else None
 
     def floor_proven(radius: float) -> bool:
         """Theorem 1's floor precondition on X minus N_radius (the region shrinks as radius grows)."""
         if radius >= r:
-            return floor.status == "pass"
+            return floor is not None and floor.status == "pass"
         return gradient_floor(spec, system, radius, settings, deadline).status == "pass"
 
     proven = [row[0] for row in rows if row[1].holds and row[1].sound and floor_proven(row[0])]
@@ -122,12 +147,11 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
         "ratio": Term(result.ratio, "estimate" if not result.sound else "upper_bound", "lhs / rhs"),
         "r_star": r_star,
     }
-    optimistic = condition(_or(lf.sampled, lf.bound), _or(lfs.sampled, lfs_r),
-                           density.grid_max if density else delta, err.e, _or(gradient_sampled, m_r),
-                           spec.alpha, spec.eps_pd, r)
+    optimistic = optimistic_at(r, _or(gradient_sampled, m_r), _or(lfs.sampled, lfs_r))
     spent = any(p is not None and not p.converged for p in (lf.partition, lfs.partition, gradients))
     status, summary = _status(result, optimistic, floor, spent, r, labels, contradicted)
-    terms["grad_V_norm_min"] = floor.lower
+    terms["grad_V_norm_min"] = floor.lower if floor is not None else Term(
+        None, "estimate", "not computed: the condition fails at every radius even with sampled values")
     terms["lhs_with_sampled_values"] = Term(optimistic.lhs.value, "estimate",
                                             "LHS with sampled L_f, L_f*, delta: no bound can be below this")
     details = {
@@ -135,6 +159,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                    "M_r": row[2].value, "L_f_star": row[3].value} for row in rows],
         "worst_density_state": list(density.worst_state) if density else None,
         "worst_error_sample": list(err.worst_sample),
+        "bounds_refined": not refinement,
         "partitions": {"L_f": _partition_info(lf.partition), "L_f_star": _partition_info(lfs.partition),
                        "M_r": _partition_info(gradients)},
     }
@@ -157,18 +182,19 @@ def _status(result, optimistic, floor, budget_spent: bool, r: float, labels,
     if result.missing:
         return "inconclusive", f"a term of Theorem 2 is unavailable: {result.lhs.method}"
     r_said = said(r, "exact")
-    if floor.status == "fail":
+    if floor is not None and floor.status == "fail":
         return "fail", (f"Theorem 2 does not apply at r = {r_said}: ||gradV||^2 < eps_proj somewhere outside N_r, "
                         "so the projection does not guarantee the decrease there")
     gap = (f"LHS {said(result.lhs.value, result.lhs.kind)} vs RHS {said(result.rhs.value, result.rhs.kind)}, "
            f"ratio {said(result.ratio, result.lhs.kind)}")
     proven = (f"the true Vdot < 0 on X outside the ball ||x|| <= {r_said}, so every true trajectory that stays "
               "in X reaches that ball")
-    if result.holds and (result.sound or result.assumed) and floor.status == "pass" and (
+    floor_pass = floor is not None and floor.status == "pass"
+    if result.holds and (result.sound or result.assumed) and floor_pass and (
             labels.assumed or not result.sound):
         return "pass_under_assumptions", (f"Theorem 2's condition holds at r = {r_said} ({gap}) under the stated "
                                           f"assumptions: if they hold, {proven}")
-    if result.holds and result.sound and floor.status == "pass":
+    if result.holds and result.sound and floor_pass:
         return "pass", f"Theorem 2's condition holds at r = {r_said} ({gap}): {proven}"
     if result.holds:
         why = "estimated terms" if not (result.sound or result.assumed) else "an unproven eps_proj floor precondition"
@@ -177,6 +203,11 @@ def _status(result, optimistic, floor, budget_spent: bool, r: float, labels,
         return "inconclusive", (f"not established at r = {r_said} ({gap}); a bound did not converge within its "
                                 "budget and tighter bounds could still satisfy the condition")
     return "fail", f"Theorem 2's condition is not established at r = {r_said}: {gap}"
+
+
+def initial_grids_only(settings):
+    """``settings`` with the box budgets of M_r and L_f* spent by their initial grids."""
+    return dataclasses.replace(settings, max_boxes=1, fstar_max_boxes=1)
 
 
 def _or(preferred: Term, fallback: Term) -> Term:
