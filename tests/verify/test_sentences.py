@@ -115,6 +115,7 @@ def _rules(certificate: Certificate):
         (r"eigenvalues " + NUM + ", an estimate", lambda p: abs(p - get("stability.spectral_abscissa")) <= 5e-4 * abs(p)),
         (r"about " + NUM + " times", lambda p: p > 0),  # a ratio of two recorded values, said to be approximate
         (r"would be " + NUM + r" \(an estimate\)", lambda p: p > 0),
+        (r"LHS about " + NUM + " at r", lambda p: abs(p - get("theorem2.lhs_with_sampled_values")) <= 5e-4 * abs(p)),
     ]
 
 

@@ -312,6 +312,17 @@ def test_a_condition_that_fails_even_with_sampled_values_leaves_the_bounds_unref
     assert len(radii) >= 2 and not any(condition(*sampled, spec.alpha, spec.eps_pd, x).holds for x in radii)
 
 
+def test_always_refining_the_hopeless_condition_gives_the_same_verdict(random_check, vanderpol_model):
+    """The baseline of bench/theorem2.py: refined bounds and the floor, and still the same fail."""
+    r, check = random_check
+    system, _, spec = vanderpol_model
+    always = theorem2_check(spec, system, coils.sample_dataset(system, 1500, 0), r, SMALL, always_refine=True)
+    assert always.details["bounds_refined"] is True and always.status == check.status == "fail"
+    assert always.terms["grad_V_norm_min"].kind == "lower_bound"
+    assert always.details["partitions"]["M_r"]["boxes"] > check.details["partitions"]["M_r"]["boxes"]
+    assert "no sound bound can establish it" in check.summary and "initial grids" not in always.summary
+
+
 def test_a_condition_that_could_hold_refines_its_bounds(closed_form_checks):
     """Where the sampled values satisfy the condition, M_r and L_f* are refined and the floor is checked."""
     for name in ("dense", "sparse"):

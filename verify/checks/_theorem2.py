@@ -51,8 +51,13 @@ TERMS = {
 
 
 def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
-                   settings, deadline: float | None = None, stage: Stage = lambda name: None) -> Check:
-    """Evaluate Theorem 2's condition at ``r`` and find r_star (docs/design.md section 6)."""
+                   settings, deadline: float | None = None, stage: Stage = lambda name: None,
+                   always_refine: bool = False) -> Check:
+    """Evaluate Theorem 2's condition at ``r`` and find r_star (docs/design.md section 6).
+
+    M_r and L_f* are refined, and the floor checked, only where the condition could still hold
+    with the sampled values (docs/checks.md); ``always_refine`` refines them whatever the sampled
+    values say (the baseline of ``bench/theorem2.py``)."""
     start = time.perf_counter()
     n = system.state_dim
     stage("L_f (true system)")
@@ -106,7 +111,8 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     # radius even with the sampled values (below any bound), no refinement of M_r or L_f* can establish it.
     gradients, lfs = partitions(initial_grids_only(settings))
     refinement = NOT_REFINED
-    if any(optimistic_at(float(radius), *terms_at(float(radius), sampled=True)).holds for radius in radii):
+    if always_refine or any(optimistic_at(float(radius), *terms_at(float(radius), sampled=True)).holds
+                            for radius in radii):
         gradients, lfs = partitions(settings)
         refinement = ""
 
@@ -149,7 +155,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     }
     optimistic = optimistic_at(r, _or(gradient_sampled, m_r), _or(lfs.sampled, lfs_r))
     spent = any(p is not None and not p.converged for p in (lf.partition, lfs.partition, gradients))
-    status, summary = _status(result, optimistic, floor, spent, r, labels, contradicted)
+    status, summary = _status(result, optimistic, floor, spent, r, labels, contradicted, refined=not refinement)
     terms["grad_V_norm_min"] = floor.lower if floor is not None else Term(
         None, "estimate", "not computed: the condition fails at every radius even with sampled values")
     terms["lhs_with_sampled_values"] = Term(optimistic.lhs.value, "estimate",
@@ -167,13 +173,14 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
 
 
 def _status(result, optimistic, floor, budget_spent: bool, r: float, labels,
-            contradicted: str | None) -> tuple[str, str]:
+            contradicted: str | None, refined: bool = True) -> tuple[str, str]:
     """pass only on a sound proof with Theorem 1's floor precondition proven (pass under
     assumptions where it rests on a stated L_f or on labels taken as exact); fail when the labels
     disagree with f's formula or the data contradict a stated bound of f's rate of change
     (``contradicted``: why), or the condition fails even with the sampled (optimistic) values
     or every bound converged; inconclusive when a term is missing or a spent budget leaves the
-    question open."""
+    question open; ``refined`` false: M_r and L_f* were left coarse because the condition fails
+    at every radius even with the sampled values."""
     if not labels.consistent:
         return "fail", (f"the data labels differ from the formula of f by up to {said(labels.term.value, labels.term.kind)}, beyond "
                         "rounding: they are not samples of this system")
@@ -202,6 +209,10 @@ def _status(result, optimistic, floor, budget_spent: bool, r: float, labels,
     if budget_spent and optimistic.holds:
         return "inconclusive", (f"not established at r = {r_said} ({gap}); a bound did not converge within its "
                                 "budget and tighter bounds could still satisfy the condition")
+    if not refined:
+        return "fail", (f"Theorem 2's condition is not established at r = {r_said}: it fails at every radius tried even "
+                        f"with the sampled values (LHS about {said(optimistic.lhs.value, 'estimate')} at r, an estimate), "
+                        f"so no sound bound can establish it (M_r and L_f* left on their initial grids: {gap})")
     return "fail", f"Theorem 2's condition is not established at r = {r_said}: {gap}"
 
 
@@ -234,7 +245,15 @@ def _claims(certificate, check: Check) -> Claims:
     value = lambda name: certificate.value(NAME, name)
     lhs, rhs, ratio, r, e = value("lhs"), value("rhs"), value("ratio"), value("r"), value("e")
     lines = []
-    if ratio is not None and lhs is not None and rhs is not None and math.isfinite(ratio) and ratio >= 1:
+    optimistic = value("lhs_with_sampled_values")
+    if check.details.get("bounds_refined") is False and optimistic is not None and rhs and rhs > 0:
+        lines.append(f"Theorem 2's condition (L_f + L_f*) δ + e < α eps_pd r² / M_r is not established at "
+                     f"r = {said(r, 'exact')}, and no sound bound can establish it at any radius tried: it fails at every "
+                     "one even with the sampled values of L_f, L_f*, δ and M_r, which are below any bound. So M_r and "
+                     f"L_f* were left on their initial grids, and the computed LHS = {said(lhs, 'upper_bound')} and "
+                     f"RHS = {said(rhs, 'lower_bound')} are sound but loose. Nothing is proven here about true "
+                     "trajectories reaching N_r.")
+    elif ratio is not None and lhs is not None and rhs is not None and math.isfinite(ratio) and ratio >= 1:
         lines.append(f"Theorem 2's condition (L_f + L_f*) δ + e < α eps_pd r² / M_r is not established at "
                      f"r = {said(r, 'exact')}: the computed LHS = {said(lhs, 'upper_bound')} is "
                      f"{said(ratio, 'upper_bound')} times the computed RHS = {said(rhs, 'lower_bound')}. Nothing is proven here about true trajectories "
@@ -251,7 +270,6 @@ def _claims(certificate, check: Check) -> Claims:
                      f"{said(e / rhs, 'estimate')} times the right-hand side, and still about "
                      f"{said(e / best_rhs, 'estimate')} times it with M_r at its sampled value: no tighter bound of "
                      "L_f, L_f*, δ or M_r can close the gap at this r; only a more accurate model can.")
-    optimistic = value("lhs_with_sampled_values")
     if optimistic is not None and rhs and rhs > 0 and optimistic > rhs:
         lines.append(f"Even with the sampled (optimistic) values of L_f, L_f* and δ the left-hand side would be "
                      f"{said(optimistic, 'estimate')} (an estimate), about {said(optimistic / rhs, 'estimate')} times "
