@@ -30,4 +30,15 @@ from verify.checks import (
     register as register,
     registered as registered,
 )
-from verify.report import render_html as render_html, render_report as render_report, write_report as write_report
+
+#: The report's API, imported on first use (it imports matplotlib, about a second that a
+#: coils-verify run without a report does not spend).
+_REPORT_API = ("render_html", "render_report", "write_report")
+
+
+def __getattr__(name: str):
+    if name in _REPORT_API:
+        from verify import report
+
+        return getattr(report, name)
+    raise AttributeError(f"module 'verify' has no attribute {name!r}")

@@ -41,6 +41,11 @@ SCHEDULER_HTTP = {"dashboard_address": ":0"}
 #: Seconds to wait for the scheduler given by its address.
 CONNECT_SECONDS = 30
 
+#: Usual seconds of checks (the sum of their registered costs) from which a local cluster pays
+#: for its start: its worker processes import torch and rebuild the system, 2-4 s on 2 cores
+#: before the first check runs. Cheaper sets (the model and stability checks: 5 s) run here.
+LOCAL_CLUSTER_PAYS_FROM = 10.0
+
 #: The checks that a fresh process knows (registered when :mod:`verify.checks` is imported):
 #: only these may run on a worker.
 IMPORTED_CHECKS = registry.names()
@@ -59,10 +64,14 @@ def rebuildable(system: System) -> bool:
 
 def remote_checks(checks: Sequence[str], system: System, workers: int, scheduler: str | None) -> list[str]:
     """The checks that run on the cluster, longest first: none with one worker and no scheduler
-    address, nor where a fresh process cannot rebuild the system; else every imported check."""
+    address, nor where a fresh process cannot rebuild the system, nor (without a scheduler) where
+    the checks' usual seconds sum to less than :data:`LOCAL_CLUSTER_PAYS_FROM`; else every
+    imported check."""
     if (workers < 2 and scheduler is None) or not rebuildable(system):
         return []
     remote = [name for name in checks if name in IMPORTED_CHECKS]
+    if scheduler is None and sum(registry.definition(name).cost for name in remote) < LOCAL_CLUSTER_PAYS_FROM:
+        return []
     return sorted(remote, key=lambda name: -registry.definition(name).cost)
 
 

@@ -17,7 +17,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import qmc
 
 from coils.closed_loop import regular_grid
 from coils.systems import System
@@ -78,6 +77,8 @@ def estimate_points(system: System, k: int, seed: int) -> EstimatePoints:
     if n < QUASI_RANDOM_FROM:
         points, axes = regular_grid(system, k)
         return EstimatePoints(points, axes, f"{k}^{n}")
+    from scipy.stats import qmc  # here: importing scipy.stats costs about a second at every start
+
     count = quasi_random_count(k)
     unit = qmc.Sobol(d=n, scramble=True, seed=seed).random_base2(int(math.log2(count)))
     points = qmc.scale(unit, system.x_lb, system.x_ub)

@@ -569,6 +569,8 @@ def test_a_cluster_runs_the_longest_checks_first_and_only_what_a_fresh_process_r
     assert remote_checks(["grid"], system, 1, "tcp://127.0.0.1:1") == ["grid"]  # a scheduler given: its workers
     variant = dataclasses.replace(system, params={"mu": 2.0})  # the bundled spec would rebuild another system
     assert remote_checks(checks, variant, 2, None) == []
+    assert remote_checks(["model", "stability"], system, 2, None) == []  # 5 s of checks: a cluster's start does not pay
+    assert remote_checks(["model", "stability"], system, 2, "tcp://127.0.0.1:1") == ["stability", "model"]
 
 
 def test_a_local_cluster_beside_another_says_nothing_of_a_port_in_use():

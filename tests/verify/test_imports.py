@@ -113,3 +113,17 @@ def test_nothing_imports_the_facade():
 ])
 def test_cycles_are_found(edges, expected):
     assert cycles(edges) == expected
+
+
+def test_coils_verify_starts_without_the_report_or_scipy_stats():
+    """matplotlib (the report) and scipy.stats (Sobol points) cost about a second each at every
+    start: coils-verify imports them only when a report is asked for or a check samples."""
+    import subprocess
+    import sys
+
+    code = ("import sys, verify.commands._verify, verify; "
+            "print(sorted(m for m in ('matplotlib', 'scipy.stats') if m in sys.modules)); "
+            "verify.render_html; print('matplotlib' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[2])
+    assert done.stdout.split("\n")[:2] == ["[]", "True"], done.stderr

@@ -17,7 +17,6 @@ from verify._certify import certify_file
 from verify._settings import VerifySettings
 from verify.certificate import (Certificate, ClaimLevel, ExitCode, Verdict, guard_certificate_path,
                                 is_certificate_file, said, stale_attachments)
-from verify.report import check_output_path, report_from_model_file
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -158,7 +157,9 @@ def _exit_line(certificate: Certificate, code: int, path: Path) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     path = _output_path(args)
-    if args.report:
+    if args.report:  # the report (matplotlib) is imported only for it: a run without one starts sooner
+        from verify.report import check_output_path, report_from_model_file
+
         check_output_path(args.report, args.force, reserved=[path])
     settings = VerifySettings(r=args.r, lipsdp_solver=args.lipsdp_solver, time_budget=args.time_budget,
                               seed=args.seed, excluded_fraction=args.excluded_fraction)
