@@ -12,7 +12,8 @@ from tqdm import tqdm
 from coils.checkpoint import check_writable, save_checkpoint
 from coils.closed_loop import closed_loop_summary
 from coils.config import ModelConfig, TrainConfig
-from coils.data import Dataset, check_dataset_writable, load_dataset, sample_dataset, save_dataset
+from coils.data import (Dataset, check_dataset_writable, labels_beyond_rounding, load_dataset, sample_dataset,
+                        save_dataset)
 from coils.commandline import OneLineArgumentParser, run_command
 from coils.errors import InputError
 from coils.simulate import convergence_fraction
@@ -54,6 +55,10 @@ def _file_record(path: str | Path, output: Path, data: Dataset) -> dict:
 def _dataset(args: argparse.Namespace, system: System, config: TrainConfig) -> tuple[Dataset, dict]:
     if args.data:
         data = load_dataset(args.data, system)
+        mismatch = labels_beyond_rounding(data, system)
+        if mismatch:
+            print(f"coils-train: warning: {mismatch}; training goes on, and coils-verify's data checks will fail "
+                  "(pass --system for the system that produced the data)", file=sys.stderr)
         return data, _file_record(args.data, Path(args.output), data)
     if not system.has_component_form and system.torch_f is None:
         raise InputError(f"system {system.name} has no dynamics to sample; pass --data")

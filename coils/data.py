@@ -89,6 +89,37 @@ def label(system: System, x: np.ndarray, u: np.ndarray, source: str) -> Dataset:
     return Dataset(x, u, xdot.numpy(), source)
 
 
+#: A label's disagreement with f's formula still taken for rounding, relative to 1 + max ||xdot||
+#: (the verifier fails its data checks beyond it: the labels are not samples of the system).
+LABEL_TOLERANCE = 1e-9
+
+
+def label_mismatch(dataset: Dataset, system: System) -> tuple[float, int] | None:
+    """The largest ``||xdot_i - f(x_i, u_i)||`` over the data with f evaluated from the system in
+    float64 (an estimate; the verifier bounds it), and its sample's index; None where the system
+    has no formula to compare with."""
+    if system.rhs is None:
+        return None
+    again = label(system, np.array(dataset.x, np.float64), np.array(dataset.u, np.float64), dataset.source).xdot
+    gaps = np.linalg.norm(np.asarray(dataset.xdot, np.float64) - again, axis=1)
+    worst = int(np.argmax(gaps)) if len(gaps) else 0
+    return (float(gaps[worst]) if len(gaps) else 0.0), worst
+
+
+def labels_beyond_rounding(dataset: Dataset, system: System) -> str | None:
+    """Why the data's labels are not values of the system's formula, or None (they are, within
+    :data:`LABEL_TOLERANCE`, or the system has no formula)."""
+    found = label_mismatch(dataset, system)
+    if found is None:
+        return None
+    worst, index = found
+    scale = float(np.linalg.norm(dataset.xdot, axis=1).max(initial=0.0))
+    if worst <= LABEL_TOLERANCE * (1 + scale):
+        return None
+    return (f"the labels differ from system {system.name}'s formula by up to {worst:.4g} (sample {index}): they are "
+            "not samples of this system")
+
+
 def validate(dataset: Dataset, system: System) -> Dataset:
     """Check shapes, finiteness and dimensions against ``system``; raise InputError otherwise."""
     x, u, xdot = dataset.x, dataset.u, dataset.xdot

@@ -68,7 +68,12 @@ class System:
         admit sound interval bounds of f in ``verify``.
     torch_f : callable, optional
         Batched ``f(x, u) -> xdot`` on tensors, for user systems that cannot be written in
-        component form. Such systems get sampled estimates only, never a sound pass.
+        component form. The verifier then has no bound of f from a formula: the checks that
+        need one (``theorem2``, ``local_data``) rest on the stated ``lipschitz_bound`` or
+        ``local_lipschitz`` and on the data's labels taken as exact values of f, and pass only
+        under these named assumptions (``pass_under_assumptions``: exit code 3, or 0 with
+        ``--accept-assumptions``), never with a plain pass; the checks that bound the true f
+        itself (``grid``, ``stability``) are inconclusive.
     params : mapping
         Physical parameters, recorded in certificates.
     default_alpha : float

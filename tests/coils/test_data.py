@@ -300,3 +300,21 @@ def test_the_first_nonfinite_row_says_rows_count_from_0(tmp_path):
     _write_csv(tmp_path / "n.csv", ["x0", "x1", "u0", "xdot0", "xdot1"], table)
     message = _expect_one_line_error(tmp_path / "n.csv", VDP, "row 5, counting data rows from 0")
     assert "line 7 of the CSV file" in message  # after the header, 1-based
+
+
+def test_labels_beyond_rounding_of_the_formula_are_named():
+    import coils
+    from coils.data import Dataset, label_mismatch, labels_beyond_rounding
+
+    system = coils.get_system("vanderpol")
+    data = coils.sample_dataset(system, 200, 0)
+    assert labels_beyond_rounding(data, system) is None and label_mismatch(data, system)[0] <= 1e-12
+    shifted = data.xdot.copy()
+    shifted[17] += (0.0, 0.5)
+    why = labels_beyond_rounding(Dataset(data.x, data.u, shifted, "shifted"), system)
+    assert why.startswith("the labels differ from system vanderpol's formula by up to 0.5 (sample 17)")
+    rounded = Dataset(data.x, data.u, data.xdot * (1 + 1e-13), "rounded")  # rounding, not another plant
+    assert labels_beyond_rounding(rounded, system) is None
+    black_box = coils.System(name="bb", formula="xdot = -x", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
+                             torch_f=lambda x, u: -x)
+    assert label_mismatch(data, black_box) is None  # no formula to compare with

@@ -73,3 +73,23 @@ def test_bad_arguments_are_one_line(tmp_path, capsys, monkeypatch, argv):
         code = exit_.code
     _one_line_error(capsys, code)
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_labels_that_are_not_the_systems_say_so_and_training_goes_on(tmp_path, capsys):
+    """Another plant's data (Van der Pol's states and inputs, labels scaled by 1.1) given for
+    Van der Pol: one warning line naming the mismatch, and the model is still written."""
+    import coils
+
+    system = coils.get_system("vanderpol")
+    data = coils.sample_dataset(system, 300, 0)
+    path = tmp_path / "other.npz"
+    np.savez(path, x=data.x, u=data.u, xdot=1.1 * data.xdot)
+    out = tmp_path / "m.pt"
+    assert main(["--data", str(path), "--epochs", "0", "--no-compile", "-o", str(out), *TINY]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("coils-train: warning: the labels differ from system vanderpol's formula")
+    assert out.exists()
+    np.savez(path, x=data.x, u=data.u, xdot=data.xdot)  # its own labels: no warning
+    assert main(["--data", str(path), "--epochs", "0", "--no-compile", "-o", str(out), *TINY]) == 0
+    assert "warning" not in capsys.readouterr().err

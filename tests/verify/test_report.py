@@ -160,6 +160,19 @@ def test_plain_words_proven_and_not_proven(page):
     assert "Theorem 2" not in proven
 
 
+def test_assumptions_are_said_in_plain_words_and_only_stated_values_are_called_stated():
+    """A torch-function system's stated L_f is named by what it is and its value; the labels taken as
+    exact values of f have no value and nobody stated them: the sentence says what is taken for granted."""
+    from verify.report._html import _assumption
+
+    stated = _assumption("theorem2", "L_f", Term(4.548, "assumption", "stated by the user's system file"))
+    assert stated.startswith("Lipschitz constant of the true f on X × U (L_f) = 4.548, not proven (stated by the user")
+    labels = _assumption("theorem2", "label_mismatch", Term(None, "assumption", "data labels taken as exact values of "
+                                                        "f: the system has no formula to check them against"))
+    assert labels.startswith("Data labels taken as exact values of f: the system has no formula")
+    assert "n/a" not in labels and "stated" not in labels and "label_mismatch" not in labels
+
+
 def test_system_model_dataset_settings_shown(certificate, page):
     text = text_of(page)
     assert " ".join(certificate["system"]["formula"].split()) in text

@@ -95,12 +95,24 @@ def test_true_system_lipschitz_is_exact_for_a_linear_system(decay):
     assert result.partition.converged
 
 
+def test_a_simulator_autograd_cannot_follow_is_not_sampled():
+    from verify.bounds._lipschitz import sampled_jacobian_norm
+
+    through_numpy = lambda x, u: torch.as_tensor(-x.numpy())  # .numpy() of a tensor that needs grad raises
+    system = coils.System(name="numpy-bb", formula="xdot = -x", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
+                          torch_f=through_numpy, lipschitz_bound=1.0)
+    sampled = sampled_jacobian_norm(system, 100, 0)
+    assert sampled.value is None and "not differentiable by autograd" in sampled.method
+
+
 def test_true_system_lipschitz_without_a_component_form():
     kwargs = dict(name="blackbox", formula="xdot = -x", x_lb=(-1,), x_ub=(1,), u_lim=(1.0,), torch_f=lambda x, u: -x)
     stated = true_system_lipschitz(coils.System(**kwargs, lipschitz_bound=2.5), SMALL)
     assert stated.bound.kind == "assumption" and stated.bound.value == 2.5
+    assert stated.sampled.value == pytest.approx(1.0, abs=1e-12) and stated.sampled.kind == "estimate"
     unknown = true_system_lipschitz(coils.System(**kwargs), SMALL)
     assert unknown.bound.value is None and unknown.bound.kind == "estimate"
+    assert unknown.sampled.value == pytest.approx(1.0, abs=1e-12)  # sampled even where nothing is stated
 
 
 def test_controller_lipschitz_boxes_bound_the_jacobian(random_model):
@@ -364,6 +376,7 @@ def test_black_box_system_with_a_stated_bound_passes_only_under_assumptions(deca
                           torch_f=lambda x, u: -x, lipschitz_bound=1.0)
     check = theorem2_check(spec, system, decay_data["dense"](), 0.9, closed_form_settings)
     assert check.terms["L_f"].kind == "assumption"
+    assert check.terms["L_f_sampled"].value == pytest.approx(1.0, abs=1e-12)  # torch_f's Jacobian, by autograd
     assert check.status == "pass_under_assumptions" and check.terms["lhs"].value < check.terms["rhs"].value
     assert check.terms["label_mismatch"].kind == "assumption" and check.terms["r_star"].value is None
     assert verify.ExitCode.of(check.status) == 3 and verify.ExitCode.of(check.status, accept_assumptions=True) == 0

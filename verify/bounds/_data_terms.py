@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
+from coils.data import LABEL_TOLERANCE
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Interval, round_up
@@ -116,8 +117,6 @@ def sample_error_bounds(spec: ModelSpec, x: np.ndarray, u: np.ndarray, xdot: np.
     return bounds
 
 
-#: A label's disagreement with f's formula still taken for rounding, relative to 1 + max ||xdot||.
-LABEL_TOLERANCE = 1e-9
 
 
 @dataclass(frozen=True)

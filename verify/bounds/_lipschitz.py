@@ -85,17 +85,43 @@ def _true_dynamics_of(system: System) -> JacobianFn:
 
 
 def true_system_lipschitz(system: System, settings, deadline=None, progress=None) -> LipschitzResult:
-    """L_f on X x U: sound for systems in component form, else the user's assumption or an estimate."""
+    """L_f on X x U: sound for systems in component form, else the user's assumption or an estimate.
+
+    Without a component form, the largest Jacobian norm of ``torch_f`` at random points of X x U
+    (:func:`sampled_jacobian_norm`) stands beside the stated bound: an estimate from below, so a
+    stated L_f under it is visibly wrong."""
     if system.rhs is None:
+        sampled = sampled_jacobian_norm(system, settings.samples, settings.seed)
         if system.lipschitz_bound is not None:
             return LipschitzResult(Term(system.lipschitz_bound, "assumption", "stated by the user's system file"),
-                                   Term(None, "estimate", "not sampled"), None)
+                                   sampled, None)
         return LipschitzResult(Term(None, "estimate", "no component form and no stated bound: L_f unknown"),
-                               Term(None, "estimate", "not sampled"), None)
+                               sampled, None)
     lo, hi = xu_box(system)
     partition = _jacobian_norm_max(_true_dynamics_of(system), lo, hi, order=1, settings=settings, deadline=deadline,
                                    progress=progress)
     return _result(partition, None, "the true f over X x U")
+
+
+def sampled_jacobian_norm(system: System, count: int, seed: int) -> Term:
+    """The largest spectral norm of the Jacobian of ``system.torch_f`` in (x, u), by autograd in
+    float64, at ``count`` uniform random points of X x U (seeded): an estimate, below L_f."""
+    import torch
+
+    if system.torch_f is None:
+        return Term(None, "estimate", "not sampled: the system has no function of f to differentiate")
+    lo, hi = xu_box(system)
+    points = np.random.default_rng(seed).uniform(lo, hi, size=(count, len(lo)))
+    z = torch.tensor(points, dtype=torch.float64, requires_grad=True)
+    n = system.state_dim
+    try:
+        xdot = system.torch_f(z[:, :n], z[:, n:])
+        rows = [torch.autograd.grad(xdot[:, i].sum(), z, retain_graph=i < n - 1)[0] for i in range(n)]
+    except (RuntimeError, TypeError, ValueError) as exc:  # e.g. a simulator that autograd cannot follow
+        return Term(None, "estimate", f"not sampled: torch_f is not differentiable by autograd ({type(exc).__name__})")
+    norms = torch.linalg.matrix_norm(torch.stack(rows, dim=1), ord=2)  # samples are independent: row i of each
+    return Term(float(norms.max()), "estimate",
+                f"largest Jacobian norm of torch_f by autograd at {count} random points of X x U (seed {seed})")
 
 
 def true_lipschitz_on_boxes(system: System):

@@ -85,9 +85,20 @@ def _claims(certificate: Certificate) -> tuple[list[str], list[str], list[str]]:
                               f"its result is not interpreted): {check.summary}.".replace("..", "."))
         for term_name, term in check.terms.items():
             if term.kind == "assumption":
-                assumed.append(f"{term_name} = {said(term.value, term.kind)} is stated by the user, not proven "
-                               f"({term.method}); every conclusion that uses it depends on it.")
+                assumed.append(_assumption(name, term_name, term))
     return proven, not_proven, list(dict.fromkeys(assumed))
+
+
+def _assumption(check: str, term_name: str, term) -> str:
+    """An assumption in words: what it is (the term's label), and who made it: a value the user
+    stated (a Lipschitz bound), or, without a value, what the toolkit takes for granted where the
+    system gives it nothing to check against (the data's labels as exact values of f)."""
+    if term.value is None:
+        return f"{term.method[:1].upper()}{term.method[1:]} (not checked); every conclusion that uses it depends on it."
+    what = registry.label(check, term_name)
+    named = f"{what[:1].upper()}{what[1:]} ({term_name})" if what else term_name
+    return (f"{named} = {said(term.value, term.kind)}, not proven ({term.method}); every "
+            "conclusion that uses it depends on it.")
 
 
 def _flat(mapping: Any, prefix: str = "") -> list[tuple[str, str]]:
