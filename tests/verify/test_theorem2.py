@@ -335,6 +335,43 @@ def test_always_refining_the_hopeless_condition_gives_the_same_verdict(random_ch
     assert "no sound bound can establish it" in check.summary and "initial grids" not in always.summary
 
 
+def _tent_model(system, centre: float):
+    """The zero model (alpha 2, eps_pd 0.5, V = ||x||^2 / 2 on 1-D X) with a steep tent added to g_V
+    at ``centre``: gradV about 430 in (centre - 0.008, centre + 0.008), exactly x elsewhere."""
+    model = coils.CoILSModel(system, coils.ModelConfig(alpha=2.0, eps_pd=0.5, hidden_f=(8, 8), hidden_u=(8, 8),
+                                                       hidden_v=(8, 8)))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.zero_()
+        first, second, last = model.g_v.linears
+        first.weight[:3, 0] = 100.0
+        first.bias[:3] = torch.tensor([-100.0 * (centre - 0.008), -100.0 * centre, -100.0 * (centre + 0.008)])
+        second.weight[0, :3] = torch.tensor([1.0, -2.0, 1.0])
+        last.weight[0, 0] = 0.5
+    return model.double()
+
+
+def test_a_sample_inside_the_excluded_ball_of_a_larger_radius_does_not_hide_a_proof():
+    """Found by a skeptic's review: M_r's initial grid is built for the smallest radius, and its box centred
+    at 0.9375, where gradV peaks, meets X outside N_0.99 while its centre lies inside. Taken as a sample of
+    M_r at r = 0.99 it made the condition fail 'even with sampled values', and the check failed without
+    refining, where refining proves it. Samples are now taken only at centres inside each radius' region."""
+    def rhs(x, u, m, p):
+        return [-x[0] + 0 * u[0]]
+
+    system = coils.System(name="decay1", formula="xdot = -x", x_lb=(-1,), x_ub=(1,), u_lim=(1.0,), rhs=rhs)
+    spec = model_spec(_tent_model(system, 0.94))
+    x = np.linspace(-1, 1, 2001)[:, None]
+    x = x[(np.abs(x[:, 0]) >= 0.0317) & ~((x[:, 0] > 0.925) & (x[:, 0] < 0.955))]  # no data on the tent
+    data = coils.data.Dataset(x, np.zeros((len(x), 1)), -x)
+    settings = VerifySettings(density_cells=128, max_boxes=2000, fstar_max_boxes=512, samples=500, r_candidates=4)
+    default = theorem2_check(spec, system, data, 0.99, settings)
+    always = theorem2_check(spec, system, data, 0.99, settings, always_refine=True)
+    assert always.status == "pass" and always.terms["r_star"].value == 0.99
+    assert default.status == always.status and default.terms["r_star"].value == always.terms["r_star"].value
+    assert default.terms["M_r_sampled"].value <= 1.0  # gradV = x at |x| >= 0.99: no sample from the tent
+
+
 def test_a_condition_that_could_hold_refines_its_bounds(closed_form_checks):
     """Where the sampled values satisfy the condition, M_r and L_f* are refined and the floor is checked."""
     for name in ("dense", "sparse"):

@@ -49,6 +49,13 @@ class Partition:
         values = self.upper if mask is None else self.upper[mask]
         return float(values.max()) if values.size else 0.0
 
+    def lower_estimate_outside_ball(self, n: int, radius: float) -> float:
+        """Largest value sampled at the centres of the boxes whose centre (its first n coordinates,
+        x) lies in ``{||x|| >= radius}``: values of the function in X minus N_radius, so never above
+        its supremum there, whatever region the partition was refined for."""
+        centre = 0.5 * (self.lo[:, :n] + self.hi[:, :n])
+        return self.lower_estimate(np.sqrt((centre**2).sum(1)) >= radius)
+
     def lower_estimate(self, mask: np.ndarray | None = None) -> float:
         """Largest value sampled at the centres of the selected boxes that lie in the region
         of interest (a lower estimate of the supremum there)."""

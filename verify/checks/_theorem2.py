@@ -23,8 +23,9 @@ from verify.bounds._condition import candidate_radii, condition
 
 Stage = Callable[[str], None]
 NAME = "theorem2"
-#: How a bound left on its initial grid says so (see :func:`theorem2_check`).
-NOT_REFINED = "; initial grid only: the condition fails at every radius even with sampled values"
+#: Why M_r and L_f* were left on their initial grids (see :func:`theorem2_check`).
+HOPELESS = "the condition fails at every radius even with sampled values"
+UNAVAILABLE = "a term of the condition is unavailable"
 TERMS = {
     "r": "radius of the excluded ball N_r",
     "L_f": "Lipschitz constant of the true f on X × U",
@@ -90,31 +91,33 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     def terms_at(radius: float, sampled: bool = False) -> tuple[Term, Term]:
         """M_r and L_f* outside N_radius: their bounds, or (``sampled``) their sampled values."""
         mask = meets_outside_ball(gradients.lo, gradients.hi, n, radius)
-        m_r = (Term(gradients.lower_estimate(mask), "estimate", "largest ||gradV|| sampled at box centres") if sampled
+        m_r = (Term(gradients.lower_estimate_outside_ball(n, radius), "estimate", "sampled") if sampled
                else Term(gradients.upper_bound(mask), "upper_bound",
                          f"max of ||gradV|| enclosures over {int(mask.sum())} boxes meeting X minus N_r (order-2 jets)"
                          + refinement))
         if lfs.partition is None:
             return m_r, lfs.sampled if sampled else lfs.bound
         inner = max(radius - delta_value, 0.0)
-        fmask = meets_outside_ball(lfs.partition.lo, lfs.partition.hi, n, inner)
         if sampled:
-            return m_r, _or(Term(lfs.partition.lower_estimate(fmask), "estimate", "sampled"), lfs.bound)
+            return m_r, Term(lfs.partition.lower_estimate_outside_ball(n, inner), "estimate", "sampled")
+        fmask = meets_outside_ball(lfs.partition.lo, lfs.partition.hi, n, inner)
         return m_r, Term(lfs.partition.upper_bound(fmask), lfs.bound.kind, lfs.bound.method + refinement)
 
     def optimistic_at(radius: float, m_r: Term, lfs_r: Term):
-        """The condition with sampled values where there are: none of them is above its bound."""
+        """The condition with sampled values where there are: none is above the supremum its bound bounds."""
         return condition(_or(lf.sampled, lf.bound), lfs_r, optimistic_delta, err.e, m_r, spec.alpha, spec.eps_pd,
                          radius)
 
     # The bounds' initial grids first. The condition is monotone in every term, so where it fails at every
-    # radius even with the sampled values (below any bound), no refinement of M_r or L_f* can establish it.
+    # radius even with the sampled values (values in the region at each radius, so never above the suprema that
+    # the bounds bound), no refinement of M_r or L_f* can establish it.
     gradients, lfs = partitions(initial_grids_only(settings))
-    refinement = NOT_REFINED
-    if always_refine or any(optimistic_at(float(radius), *terms_at(float(radius), sampled=True)).holds
-                            for radius in radii):
+    optimistic_rows = [optimistic_at(float(radius), *terms_at(float(radius), sampled=True)) for radius in radii]
+    left_coarse = "" if always_refine or any(row.holds for row in optimistic_rows) else (
+        UNAVAILABLE if any(row.missing for row in optimistic_rows) else HOPELESS)
+    refinement = f"; initial grid only: {left_coarse}" if left_coarse else ""
+    if not left_coarse:
         gradients, lfs = partitions(settings)
-        refinement = ""
 
     rows = []
     for radius in radii:
@@ -123,9 +126,9 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
         rows.append((float(radius), result, m_r, lfs_r))
     at_r = next(row for row in rows if row[0] == r)
     _, result, m_r, lfs_r = at_r
-    if not refinement:
+    if not left_coarse:
         stage("eps_proj floor precondition")
-    floor = gradient_floor(spec, system, r, settings, deadline) if not refinement else None
+    floor = gradient_floor(spec, system, r, settings, deadline) if not left_coarse else None
 
     def floor_proven(radius: float) -> bool:
         """Theorem 1's floor precondition on X minus N_radius (the region shrinks as radius grows)."""
@@ -138,8 +141,8 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                   f"smallest of {len(radii)} log-spaced radii up to the half-width of X where the condition "
                   "and the eps_proj floor precondition hold"
                   + ("" if proven else " (none)"))
-    gradient_sampled = Term(gradients.lower_estimate(meets_outside_ball(gradients.lo, gradients.hi, n, r)),
-                            "estimate", "largest ||gradV|| sampled at box centres outside N_r")
+    gradient_sampled = Term(gradients.lower_estimate_outside_ball(n, r), "estimate",
+                            "largest ||gradV|| sampled at box centres outside N_r")
     terms = {
         "r": Term(r, "exact", "radius checked"),
         "L_f": lf.bound, "L_f_sampled": lf.sampled, "L_f_data_lower": data_lower,
@@ -155,9 +158,8 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     }
     optimistic = optimistic_at(r, _or(gradient_sampled, m_r), _or(lfs.sampled, lfs_r))
     spent = any(p is not None and not p.converged for p in (lf.partition, lfs.partition, gradients))
-    status, summary = _status(result, optimistic, floor, spent, r, labels, contradicted, refined=not refinement)
-    terms["grad_V_norm_min"] = floor.lower if floor is not None else Term(
-        None, "estimate", "not computed: the condition fails at every radius even with sampled values")
+    status, summary = _status(result, optimistic, floor, spent, r, labels, contradicted, refined=not left_coarse)
+    terms["grad_V_norm_min"] = floor.lower if floor is not None else Term(None, "estimate", f"not computed: {left_coarse}")
     terms["lhs_with_sampled_values"] = Term(optimistic.lhs.value, "estimate",
                                             "LHS with sampled L_f, L_f*, delta: no bound can be below this")
     details = {
@@ -165,7 +167,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                    "M_r": row[2].value, "L_f_star": row[3].value} for row in rows],
         "worst_density_state": list(density.worst_state) if density else None,
         "worst_error_sample": list(err.worst_sample),
-        "bounds_refined": not refinement,
+        "bounds_refined": not left_coarse,
         "partitions": {"L_f": _partition_info(lf.partition), "L_f_star": _partition_info(lfs.partition),
                        "M_r": _partition_info(gradients)},
     }
@@ -246,13 +248,15 @@ def _claims(certificate, check: Check) -> Claims:
     lhs, rhs, ratio, r, e = value("lhs"), value("rhs"), value("ratio"), value("r"), value("e")
     lines = []
     optimistic = value("lhs_with_sampled_values")
-    if check.details.get("bounds_refined") is False and optimistic is not None and rhs and rhs > 0:
+    if (check.details.get("bounds_refined") is False and check.status == Verdict.FAIL and optimistic is not None
+            and rhs and rhs > 0):
         lines.append(f"Theorem 2's condition (L_f + L_f*) δ + e < α eps_pd r² / M_r is not established at "
                      f"r = {said(r, 'exact')}, and no sound bound can establish it at any radius tried: it fails at every "
-                     "one even with the sampled values of L_f, L_f*, δ and M_r, which are below any bound. So M_r and "
-                     f"L_f* were left on their initial grids, and the computed LHS = {said(lhs, 'upper_bound')} and "
-                     f"RHS = {said(rhs, 'lower_bound')} are sound but loose. Nothing is proven here about true "
-                     "trajectories reaching N_r.")
+                     "one even with the sampled values of L_f, L_f*, δ and M_r, values of these functions in the region, "
+                     "never above the suprema that the bounds bound. So M_r and L_f* were left on their initial grids, "
+                     f"and the computed LHS = {said(lhs, 'upper_bound')} and RHS = {said(rhs, 'lower_bound')} are "
+                     "sound but not refined, so possibly loose. Nothing is proven here about true trajectories "
+                     "reaching N_r.")
     elif ratio is not None and lhs is not None and rhs is not None and math.isfinite(ratio) and ratio >= 1:
         lines.append(f"Theorem 2's condition (L_f + L_f*) δ + e < α eps_pd r² / M_r is not established at "
                      f"r = {said(r, 'exact')}: the computed LHS = {said(lhs, 'upper_bound')} is "
