@@ -16,12 +16,12 @@ from tqdm import tqdm
 
 from checker._replay import replay
 from checker._stability import replay_stability
-
-#: The rungs of the claim ladder a certificate may state.
-CLAIM_LEVELS = ("asymptotic", "practical", "none")
 from coils.commandline import OneLineArgumentParser, run_command
 from coils.errors import InputError
 from coils.systems import get_system
+
+#: The rungs of the claim ladder a certificate may state.
+CLAIM_LEVELS = ("asymptotic", "practical", "none")
 
 
 def _parser() -> argparse.ArgumentParser:

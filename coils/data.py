@@ -106,6 +106,12 @@ def label_mismatch(dataset: Dataset, system: System) -> tuple[float, int] | None
     return (float(gaps[worst]) if len(gaps) else 0.0), worst
 
 
+def within_rounding(mismatch: float, xdot: np.ndarray) -> bool:
+    """Whether a labels' largest disagreement with f's formula is rounding: at most
+    :data:`LABEL_TOLERANCE` (1 + max ||xdot||)."""
+    return mismatch <= LABEL_TOLERANCE * (1 + float(np.linalg.norm(xdot, axis=1).max(initial=0.0)))
+
+
 def labels_beyond_rounding(dataset: Dataset, system: System) -> str | None:
     """Why the data's labels are not values of the system's formula, or None (they are, within
     :data:`LABEL_TOLERANCE`, or the system has no formula)."""
@@ -113,8 +119,7 @@ def labels_beyond_rounding(dataset: Dataset, system: System) -> str | None:
     if found is None:
         return None
     worst, index = found
-    scale = float(np.linalg.norm(dataset.xdot, axis=1).max(initial=0.0))
-    if worst <= LABEL_TOLERANCE * (1 + scale):
+    if within_rounding(worst, dataset.xdot):
         return None
     return (f"the labels differ from system {system.name}'s formula by up to {worst:.4g} (sample {index}): they are "
             "not samples of this system")

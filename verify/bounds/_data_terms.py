@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from coils.data import LABEL_TOLERANCE
+from coils.data import LABEL_TOLERANCE, within_rounding
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Interval, round_up
@@ -117,8 +117,6 @@ def sample_error_bounds(spec: ModelSpec, x: np.ndarray, u: np.ndarray, xdot: np.
     return bounds
 
 
-
-
 @dataclass(frozen=True)
 class LabelCheck:
     """Whether the data labels are values of the system's f.
@@ -153,8 +151,7 @@ def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: i
         jx, ju = enc.split_variables(points, points, x.shape[1], order=1, centred=False)
         gap = Interval(np.asarray(xdot[part], np.float64)) - enc.true_dynamics(system, jx, ju).val
         worst = max(worst, float(round_up(np.sqrt(gap.square().sum(axis=1).hi)).max(initial=0.0)))
-    scale = float(np.linalg.norm(xdot, axis=1).max(initial=0.0))
-    consistent = worst <= LABEL_TOLERANCE * (1 + scale)
+    consistent = within_rounding(worst, xdot)
     return LabelCheck(Term(worst, "upper_bound", f"largest ||xdot - f(x, u)|| over the {len(x)} samples, f enclosed "
                            f"by interval arithmetic from its formula (within rounding: <= {LABEL_TOLERANCE:g} "
                            "(1 + max ||xdot||)); added to every sample's error bound"),

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+import torch
 
 from coils.errors import InputError
 from coils.systems import System
@@ -106,8 +107,6 @@ def true_system_lipschitz(system: System, settings, deadline=None, progress=None
 def sampled_jacobian_norm(system: System, count: int, seed: int) -> Term:
     """The largest spectral norm of the Jacobian of ``system.torch_f`` in (x, u), by autograd in
     float64, at ``count`` uniform random points of X x U (seeded): an estimate, below L_f."""
-    import torch
-
     if system.torch_f is None:
         return Term(None, "estimate", "not sampled: the system has no function of f to differentiate")
     lo, hi = xu_box(system)
