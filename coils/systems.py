@@ -70,7 +70,8 @@ class System:
         Batched ``f(x, u) -> xdot`` on tensors, for user systems that cannot be written in
         component form. The verifier then has no bound of f from a formula: the checks that
         need one (``theorem2``, ``local_data``) rest on the stated ``lipschitz_bound`` or
-        ``local_lipschitz`` and on the data's labels taken as exact values of f, and pass only
+        ``local_lipschitz`` and on the data's labels taken as exact values of f (or within the
+        stated ``label_noise`` of them), and pass only
         under these named assumptions (``pass_under_assumptions``: exit code 3, or 0 with
         ``--accept-assumptions``), never with a plain pass; the checks that bound the true f
         itself (``grid``, ``stability``) are inconclusive.
@@ -85,6 +86,15 @@ class System:
         boxes of (x, u), ``local_lipschitz(lo, hi) -> (B,)`` for corners ``(B, n + m)``, used by
         the local-data check (never above ``lipschitz_bound``, which it needs too); an
         *assumption*, like ``lipschitz_bound``.
+    label_noise : float or callable, optional
+        A stated bound of the data labels' error ``||xdot_i - f(y_i, v_i)||`` (measurement
+        noise): one float for every sample, or ``label_noise(x, u) -> (B,)`` one bound per sample
+        (numpy arrays ``(B, n)``, ``(B, m)``). Where f has no formula it is an *assumption*, added
+        to every sample's error bound by the checks that use the data (``theorem2``,
+        ``local_data``) and named in their claims; without it the labels are taken as exact values
+        of f. Where f has a formula the labels are checked against it: they may differ from it
+        by up to this bound (without it, by rounding only), and the checks use the difference
+        they find, not the stated bound.
     spec : mapping
         How to find this system again (stored in checkpoints).
     state_names : tuple of str
@@ -105,6 +115,7 @@ class System:
     default_alpha: float = 1.0
     lipschitz_bound: float | None = None
     local_lipschitz: Callable[[Any, Any], Any] | None = None
+    label_noise: float | Callable[[Any, Any], Any] | None = None
     spec: Mapping[str, str] = field(default_factory=dict)
     state_names: tuple[str, ...] = ()
     valid_lb: tuple[float, ...] | None = None
@@ -122,6 +133,9 @@ class System:
             raise InputError(f"system {self.name!r}: every x_lb must be below x_ub")
         if not self.u_lim or any(not (v > 0 and math.isfinite(v)) for v in self.u_lim):
             raise InputError(f"system {self.name!r}: u_lim must be positive and finite")
+        if not (self.label_noise is None or callable(self.label_noise)
+                or (isinstance(self.label_noise, (int, float)) and 0 <= self.label_noise < math.inf)):
+            raise InputError(f"system {self.name!r}: label_noise must be a finite bound >= 0 or a function of (x, u)")
 
     @property
     def state_dim(self) -> int:

@@ -1,14 +1,14 @@
 """Upper bounds of the true Vdot over boxes from samples of f: the bound of the ``local_data`` check.
 
-For x in a cell C and a sample (y_i, v_i) with measured xdot_i = f(y_i, v_i) (up to the labels'
-error m), two bounds hold; the check takes, per cell, the least over its k nearest samples and
-both bounds.
+For x in a cell C and a sample (y_i, v_i) with measured xdot_i = f(y_i, v_i) (up to the label's
+error m_i: its mismatch with f's formula, or the stated label noise), two bounds hold; the check
+takes, per cell, the least over its k nearest samples and both bounds.
 
 **Lipschitz bound** (any system; L_f stated by the user or derived from f's formula). With
 z = (x, u*(x)) and z_i = (y_i, v_i),
 
     Vdot(x) = gradV(x)^T xdot_i + gradV(x)^T (f(z) - f(z_i)) + gradV(x)^T (f(z_i) - xdot_i)
-            <= max_C gradV^T xdot_i + max_C ||gradV|| (L_f(H_i) max_z ||z - z_i|| + m),
+            <= max_C gradV^T xdot_i + max_C ||gradV|| (L_f(H_i) max_z ||z - z_i|| + m_i),
 
 L_f(H_i) a bound of the Jacobian of f on the hull H_i of the graph box C x u*(C) and z_i: the
 interval Jacobian of f's formula there where it has one, else the global L_f.
@@ -19,7 +19,7 @@ theorem (Clarke's, for the non-smooth u*) F(x) - F(y_i) lies in J_F(H_i) (x - y_
 interval Jacobian of F on the hull H_i of C and y_i. Hence
 
     Vdot(x) <= max_C gradV^T xdot_i + max [gradV(C)^T J_F(H_i) (C - y_i)]
-               + max_C ||gradV|| (L_u(y_i) ||u*(y_i) - v_i|| + m),
+               + max_C ||gradV|| (L_u(y_i) ||u*(y_i) - v_i|| + m_i),
 
 L_u(y_i) a bound of f's Jacobian on the segment from (y_i, v_i) to (y_i, u*(y_i)). This keeps
 the directions: where the controller stabilises, gradV^T J_F is far smaller than ||gradV|| L_f
@@ -90,9 +90,10 @@ class DataDecreaseBound:
     """
 
     def __init__(self, spec: ModelSpec, system: System, points: np.ndarray, xdot: np.ndarray, lf: float,
-                 k: int, mismatch: float = 0.0) -> None:
+                 k: int, mismatch=0.0) -> None:
         self.spec, self.system, self.points, self.xdot, self.k = spec, system, points, xdot, k
-        self.lf, self.mismatch = float(round_up(lf)), float(mismatch)
+        self.lf = float(round_up(lf))
+        self.mismatch = np.broadcast_to(np.asarray(mismatch, dtype=np.float64), (len(points),))  # per sample
         self.tree = cKDTree(points)
         self.local_lf = true_lipschitz_on_boxes(system)
         self.off_loop = OffLoopBounds(spec, system, points, self.lf) if system.rhs is not None else None
@@ -107,7 +108,7 @@ class DataDecreaseBound:
         return "the data and the stated L_f alone"
 
     def _lipschitz(self, grad, u: Interval, x_lo, x_hi, index) -> np.ndarray:
-        """max ||gradV|| (L_f(H_j) max ||z - z_j|| + m) per box and sample (B, k)."""
+        """max ||gradV|| (L_f(H_j) max ||z - z_j|| + m_j) per box and sample (B, k)."""
         z_lo, z_hi = np.hstack([x_lo, u.lo]), np.hstack([x_hi, u.hi])
         samples = self.points[index]
         true_lf = self.lf
@@ -115,11 +116,11 @@ class DataDecreaseBound:
             hull_lo = np.minimum(z_lo[:, None, :], samples).reshape(-1, samples.shape[-1])
             hull_hi = np.maximum(z_hi[:, None, :], samples).reshape(-1, samples.shape[-1])
             true_lf = np.minimum(self.lf, self.local_lf(hull_lo, hull_hi)).reshape(index.shape)
-        reach = round_up(round_up(true_lf * _farthest(z_lo, z_hi, samples)) + self.mismatch)
+        reach = round_up(round_up(true_lf * _farthest(z_lo, z_hi, samples)) + self.mismatch[index])
         return round_up(_norm_bound(grad)[:, None] * reach)
 
     def _closed_loop(self, grad, x_lo, x_hi, index) -> np.ndarray:
-        """max gradV(C)^T J_F(H_j) (C - y_j) + max ||gradV|| (off-loop_j + m) per box and sample (B, k)."""
+        """max gradV(C)^T J_F(H_j) (C - y_j) + max ||gradV|| (off-loop_j + m_j) per box and sample (B, k)."""
         n = self.system.state_dim
         y = self.points[index][..., :n]                                        # (B, k, n)
         hull_lo = np.minimum(x_lo[:, None, :], y).reshape(-1, n)
@@ -131,7 +132,7 @@ class DataDecreaseBound:
         moved = (jacobian * Interval(step.lo[..., None, :], step.hi[..., None, :])).sum(-1)  # (B, k, n)
         g = Interval.concatenate(list(grad), axis=1)                            # (B, n)
         along = (Interval(g.lo[:, None, :], g.hi[:, None, :]) * moved).sum(-1)  # (B, k)
-        rest = round_up(round_up(self.off_loop[index]) + self.mismatch)
+        rest = round_up(round_up(self.off_loop[index]) + self.mismatch[index])
         return round_up(along.hi + round_up(_norm_bound(grad)[:, None] * rest))
 
     def _bound(self, along, grad, u: Interval, x_lo, x_hi, index) -> np.ndarray:

@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from coils.data import LABEL_TOLERANCE, within_rounding
+from coils.errors import InputError
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Interval, round_up
@@ -119,16 +120,18 @@ def sample_error_bounds(spec: ModelSpec, x: np.ndarray, u: np.ndarray, xdot: np.
 
 @dataclass(frozen=True)
 class LabelCheck:
-    """Whether the data labels are values of the system's f.
+    """Whether the data labels are values of the system's f, and by how much they may differ.
 
     ``term`` is the largest ``||xdot_i - f(x_i, u_i)||`` (an upper bound, f enclosed in interval
-    arithmetic at each sample) where f has a formula, else the named assumption that the labels
-    are exact values of f. ``mismatch`` is added to every sample's error bound, so the data
-    terms stay sound whatever the labels' rounding; ``consistent`` says it is within rounding.
+    arithmetic at each sample) where f has a formula; else the named assumption that the labels
+    are exact values of f, or within the system's stated ``label_noise`` of them. ``mismatch``
+    (one bound per sample) is added to each sample's error bound, so the data terms stay sound
+    whatever the labels' rounding or noise; ``consistent`` says the labels are within rounding
+    of the formula (within the stated ``label_noise`` plus rounding, where one is stated).
     """
 
     term: Term
-    mismatch: float
+    mismatch: np.ndarray
     consistent: bool
     assumed: bool
 
@@ -139,23 +142,57 @@ def in_xu(system, x: np.ndarray, u: np.ndarray) -> np.ndarray:
             & np.all(np.abs(u) <= np.asarray(system.u_lim), axis=1))
 
 
+def stated_noise(system, x: np.ndarray, u: np.ndarray) -> np.ndarray | None:
+    """The system's stated ``label_noise`` per sample (B,), or None where it states none; a
+    function's values are checked to be finite and >= 0."""
+    noise = system.label_noise
+    if noise is None:
+        return None
+    values = np.asarray(noise(x, u) if callable(noise) else np.full(len(x), float(noise)), dtype=np.float64)
+    if values.shape != (len(x),) or not np.all(np.isfinite(values) & (values >= 0)):
+        raise InputError("the system's label_noise(x, u) must return one finite bound >= 0 per sample")
+    return values
+
+
 def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: int = ERROR_BOUND_BATCH) -> LabelCheck:
     """Check the labels against f's formula where there is one (:class:`LabelCheck`)."""
+    noise = stated_noise(system, x, u)
     if system.rhs is None:
-        return LabelCheck(Term(None, "assumption", "data labels taken as exact values of f: the system has no "
-                                                   "formula to check them against"), 0.0, True, True)
-    worst = 0.0
+        if noise is None:
+            return LabelCheck(Term(None, "assumption", "data labels taken as exact values of f: the system has no "
+                                                       "formula to check them against"), np.zeros(len(x)), True, True)
+        return LabelCheck(Term(float(noise.max(initial=0.0)), "assumption",
+                               f"stated bound of the labels' error ||xdot - f(x, u)|| (label_noise), largest over the "
+                               f"{len(x)} samples; not checked (f has no formula); added to each sample's error bound"),
+                          noise, True, True)
+    gaps = np.empty(len(x))
     for start in range(0, len(x), batch):
         part = slice(start, start + batch)
         points = np.hstack([x[part], u[part]])
         jx, ju = enc.split_variables(points, points, x.shape[1], order=1, centred=False)
         gap = Interval(np.asarray(xdot[part], np.float64)) - enc.true_dynamics(system, jx, ju).val
-        worst = max(worst, float(round_up(np.sqrt(gap.square().sum(axis=1).hi)).max(initial=0.0)))
-    consistent = within_rounding(worst, xdot)
+        gaps[part] = round_up(np.sqrt(gap.square().sum(axis=1).hi))
+    worst = float(gaps.max(initial=0.0))
+    beyond = worst if noise is None else float(np.maximum(gaps - noise, 0.0).max(initial=0.0))
+    allowed = "" if noise is None else " plus the stated label_noise"
     return LabelCheck(Term(worst, "upper_bound", f"largest ||xdot - f(x, u)|| over the {len(x)} samples, f enclosed "
                            f"by interval arithmetic from its formula (within rounding: <= {LABEL_TOLERANCE:g} "
-                           "(1 + max ||xdot||)); added to every sample's error bound"),
-                      worst, consistent, False)
+                           f"(1 + max ||xdot||){allowed}); added to every sample's error bound"),
+                      np.full(len(x), worst), within_rounding(beyond, xdot), False)
+
+
+def stated_assumptions(system, lf: Term, labels: LabelCheck) -> list[str]:
+    """The stated assumptions a data check rests on, in words with their values (empty: none)."""
+    words = []
+    if lf.kind == "assumption":
+        words.append(f"L_f <= {said(lf.value, 'assumption')} on X x U (lipschitz_bound)")
+    if system.rhs is None and system.local_lipschitz is not None:
+        words.append("the stated per-box bounds of f's Lipschitz constant (local_lipschitz)")
+    if labels.assumed:
+        words.append("the labels exact values of f" if labels.term.value is None else
+                     f"every label within its stated error bound of f, at most {said(labels.term.value, 'assumption')} "
+                     "(label_noise)")
+    return words
 
 
 @dataclass(frozen=True)

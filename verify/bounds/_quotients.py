@@ -1,8 +1,9 @@
 """Lower bounds of f's Lipschitz constants that the data prove, against the bounds a user states.
 
-For two samples ``z_i = (y_i, v_i)``, ``z_j`` whose labels differ from f by at most ``m`` (the
-labels' mismatch with f's formula, or 0 where the labels are taken as exact values of f),
-``||xdot_i - xdot_j|| - 2 m <= ||f(z_i) - f(z_j)|| <= L ||z_i - z_j||`` for every Lipschitz
+For two samples ``z_i = (y_i, v_i)``, ``z_j`` whose labels differ from f by at most ``m_i``, ``m_j``
+(the labels' mismatch with f's formula; where f has none, the stated ``label_noise``, or 0 where
+the labels are taken as exact values of f),
+``||xdot_i - xdot_j|| - m_i - m_j <= ||f(z_i) - f(z_j)|| <= L ||z_i - z_j||`` for every Lipschitz
 constant L of f on a convex set holding both. So each difference quotient is a lower bound of
 L_f on X x U, and of a stated per-box bound on every box that holds both samples. A stated bound
 below one is contradicted by the data (or the labels are not values of f): a check that rests on
@@ -47,12 +48,14 @@ class Quotients:
         return int(np.argmax(self.lower)) if len(self.lower) else None
 
 
-def difference_quotients(points: np.ndarray, xdot: np.ndarray, mismatch: float = 0.0,
+def difference_quotients(points: np.ndarray, xdot: np.ndarray, mismatch=0.0,
                          neighbours: int = NEIGHBOURS) -> Quotients:
-    """``(||xdot_i - xdot_j|| - 2 mismatch) / ||z_i - z_j||`` over each sample's nearest
-    neighbours in ``points`` (rows z = (x, u)), numerator rounded down and denominator rounded
-    up (interval arithmetic), so each quotient is a lower bound (module docstring)."""
+    """``(||xdot_i - xdot_j|| - m_i - m_j) / ||z_i - z_j||`` over each sample's nearest
+    neighbours in ``points`` (rows z = (x, u)), ``mismatch`` the labels' error bounds (one for
+    all, or one per sample), numerator rounded down and denominator rounded up (interval
+    arithmetic), so each quotient is a lower bound (module docstring)."""
     z, labels = np.asarray(points, dtype=np.float64), np.asarray(xdot, dtype=np.float64)
+    error = round_up(np.broadcast_to(np.asarray(mismatch, dtype=np.float64), (len(z),)))
     k = min(neighbours + 1, len(z))
     if k < 2:
         empty = np.zeros(0, dtype=np.int64)
@@ -66,7 +69,8 @@ def difference_quotients(points: np.ndarray, xdot: np.ndarray, mismatch: float =
     i, j = i[apart], j[apart]
     gap = (Interval(labels[i]) - Interval(labels[j])).square().sum(axis=1).sqrt()
     distance = (Interval(z[i]) - Interval(z[j])).square().sum(axis=1).sqrt()
-    numerator = np.maximum(round_down(gap.lo - 2.0 * round_up(mismatch)), 0.0)
+    both = np.where(error[i] == error[j], 2.0 * error[i], round_up(error[i] + error[j]))  # doubling is exact
+    numerator = np.maximum(round_down(gap.lo - both), 0.0)
     lower = np.maximum(round_down(numerator / distance.hi), 0.0)
     return Quotients(i, j, np.minimum(z[i], z[j]), np.maximum(z[i], z[j]), lower)
 
@@ -75,8 +79,9 @@ def data_lower_term(quotients: Quotients, labels_assumed: bool) -> Term:
     """The largest quotient as the term ``L_f_data_lower``."""
     where = quotients.largest
     value = None if where is None else float(quotients.lower[where])
-    basis = ("the labels taken as exact values of f (an assumption: f has no formula)" if labels_assumed
-             else "less twice the labels' mismatch with f's formula")
+    basis = ("less the two labels' stated error bounds (label_noise, where stated; else the labels taken as exact "
+             "values of f), an assumption: f has no formula" if labels_assumed
+             else "less the two labels' mismatch with f's formula")
     return Term(value, "lower_bound", f"largest difference quotient ||xdot_i - xdot_j|| / ||z_i - z_j|| over "
                 f"{len(quotients.lower)} pairs of nearest samples in (x, u), rounded down, {basis}")
 
@@ -106,13 +111,17 @@ def contradiction(quotients: Quotients, rows: np.ndarray, stated_global: float |
     return None
 
 
-def stated_bounds_check(system, lf: Term, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, mismatch: float,
-                        labels_assumed: bool) -> tuple[Term, str | None]:
-    """The term ``L_f_data_lower`` from the samples inside X x U, and why the stated bounds of
-    f's rate of change (a stated L_f, a stated ``local_lipschitz``) contradict the data, or None."""
+def stated_bounds_check(system, lf: Term, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, mismatch,
+                        labels_assumed: bool, rows: np.ndarray | None = None) -> tuple[Term, str | None]:
+    """The term ``L_f_data_lower`` from the samples inside X x U (``mismatch``: the labels'
+    error bounds, one for all or one per sample; ``rows``: the samples' rows in the data file, default their
+    order), and why the stated bounds of f's rate of change (a stated L_f, a stated
+    ``local_lipschitz``) contradict the data, or None."""
     inside = in_xu(system, x, u)
-    quotients = difference_quotients(np.hstack([x, u])[inside], xdot[inside], mismatch)
+    rows = np.arange(len(x)) if rows is None else np.asarray(rows)
+    error = np.broadcast_to(np.asarray(mismatch, dtype=np.float64), (len(x),))
+    quotients = difference_quotients(np.hstack([x, u])[inside], xdot[inside], error[inside])
     stated = lf.value if lf.kind == "assumption" else None
     per_box = true_lipschitz_on_boxes(system) if system.rhs is None else None  # the stated one, checked
     return (data_lower_term(quotients, labels_assumed),
-            contradiction(quotients, np.flatnonzero(inside), stated, per_box))
+            contradiction(quotients, rows[inside], stated, per_box))

@@ -35,7 +35,7 @@ from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_inside
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.bounds._lipschitz import true_system_lipschitz
 from verify.bounds._quotients import stated_bounds_check
-from verify.bounds._data_terms import in_xu, label_check
+from verify.bounds._data_terms import in_xu, label_check, stated_assumptions
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Region, register
@@ -51,7 +51,8 @@ TERMS = {
     "level": "certified level c of {V ≤ c}, from the data",
     "certified_area_fraction_lower": "share of X covered by cells wholly inside the certified set",
     "excluded_radius": "radius of the excluded ball around the origin, chosen by the check",
-    "label_mismatch": "largest ‖xdot − f(x, u)‖ over the data: the labels checked against f's formula",
+    "label_mismatch": "largest ‖xdot − f(x, u)‖ over the data: checked against f's formula, or "
+                      "stated (label_noise) where f has none",
     "samples_used": "samples inside X × U",
 }
 
@@ -114,8 +115,8 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     inside = in_xu(system, data.x, data.u)
     points = np.hstack([data.x, data.u])[inside]
     labels = label_check(system, data.x[inside], data.u[inside], data.xdot[inside])
-    data_lower, contradicted = stated_bounds_check(system, lf, data.x, data.u, data.xdot, labels.mismatch,
-                                                   labels.assumed)
+    data_lower, contradicted = stated_bounds_check(system, lf, data.x[inside], data.u[inside], data.xdot[inside],
+                                                   labels.mismatch, labels.assumed, rows=np.flatnonzero(inside))
     if contradicted:
         return Check(NAME, "fail", {"L_f": lf, "L_f_data_lower": data_lower, "label_mismatch": labels.term},
                      f"the stated assumptions do not hold for these data: {contradicted}", {},
@@ -152,8 +153,8 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     if certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
         status, summary = "inconclusive", f"cell budget spent before every cell was decided; proven so far: {claim}"
     elif certified:
-        assumed = [name for name, term in (("L_f", lf), ("label_mismatch", labels.term)) if term.kind == "assumption"]
-        status, summary = ("pass_under_assumptions", f"if the stated assumptions ({', '.join(assumed)}) hold: {claim}") \
+        assumed = stated_assumptions(system, lf, labels)
+        status, summary = ("pass_under_assumptions", f"if the stated assumptions hold ({'; '.join(assumed)}): {claim}") \
             if assumed else ("pass", claim)
     else:  # the data refute nothing: more samples where they are wanted may still certify
         status = "inconclusive"

@@ -9,7 +9,7 @@ from typing import Callable
 from coils.data import Dataset
 from coils.systems import System
 from verify.arithmetic._interval import round_up
-from verify.bounds._data_terms import data_density, data_error, label_check, sample_error_bounds
+from verify.bounds._data_terms import data_density, data_error, label_check, sample_error_bounds, stated_assumptions
 from verify.bounds._enclosures import controller_bounds
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._gradient import gradient_floor, gradient_norm_partition
@@ -39,7 +39,8 @@ TERMS = {
     "delta_grid": "largest distance at the grid centres",
     "e": "max over the data of ‖f(y, v) − f*(y, v)‖ (not an MSE)",
     "e_p99": "99th percentile of the data error",
-    "label_mismatch": "largest ‖xdot − f(x, u)‖ over the data: the labels checked against f's formula",
+    "label_mismatch": "largest ‖xdot − f(x, u)‖ over the data: checked against f's formula, or "
+                      "stated (label_noise) where f has none",
     "M_r": "sup of ‖∇V‖ over X \\ N_r",
     "M_r_sampled": "largest sampled ‖∇V‖ outside N_r",
     "lhs": "left-hand side (L_f + L_f*) δ + e",
@@ -158,7 +159,8 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     }
     optimistic = optimistic_at(r, _or(gradient_sampled, m_r), _or(lfs.sampled, lfs_r))
     spent = any(p is not None and not p.converged for p in (lf.partition, lfs.partition, gradients))
-    status, summary = _status(result, optimistic, floor, spent, r, labels, contradicted, refined=not left_coarse)
+    status, summary = _status(result, optimistic, floor, spent, r, labels, contradicted, refined=not left_coarse,
+                              assumed=stated_assumptions(system, lf.bound, labels))
     terms["grad_V_norm_min"] = floor.lower if floor is not None else Term(None, "estimate", f"not computed: {left_coarse}")
     terms["lhs_with_sampled_values"] = Term(optimistic.lhs.value, "estimate",
                                             "LHS with sampled L_f, L_f*, delta: no bound can be below this")
@@ -175,14 +177,14 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
 
 
 def _status(result, optimistic, floor, budget_spent: bool, r: float, labels,
-            contradicted: str | None, refined: bool = True) -> tuple[str, str]:
+            contradicted: str | None, refined: bool = True, assumed: tuple[str, ...] = ()) -> tuple[str, str]:
     """pass only on a sound proof with Theorem 1's floor precondition proven (pass under
     assumptions where it rests on a stated L_f or on labels taken as exact); fail when the labels
     disagree with f's formula or the data contradict a stated bound of f's rate of change
     (``contradicted``: why), or the condition fails even with the sampled (optimistic) values
     or every bound converged; inconclusive when a term is missing or a spent budget leaves the
     question open; ``refined`` false: M_r and L_f* were left coarse because the condition fails
-    at every radius even with the sampled values."""
+    at every radius even with the sampled values; ``assumed``: the stated assumptions in words."""
     if not labels.consistent:
         return "fail", (f"the data labels differ from the formula of f by up to {said(labels.term.value, labels.term.kind)}, beyond "
                         "rounding: they are not samples of this system")
@@ -202,7 +204,7 @@ def _status(result, optimistic, floor, budget_spent: bool, r: float, labels,
     if result.holds and (result.sound or result.assumed) and floor_pass and (
             labels.assumed or not result.sound):
         return "pass_under_assumptions", (f"Theorem 2's condition holds at r = {r_said} ({gap}) under the stated "
-                                          f"assumptions: if they hold, {proven}")
+                                          f"assumptions ({'; '.join(assumed)}): if they hold, {proven}")
     if result.holds and result.sound and floor_pass:
         return "pass", f"Theorem 2's condition holds at r = {r_said} ({gap}): {proven}"
     if result.holds:
