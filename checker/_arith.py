@@ -19,18 +19,31 @@ _U = 2.0**-53
 _TINY = 2.0**-1000  # absolute slack: dwarfs every subnormal rounding error, below anything that matters
 
 
-def _down(x, ulps: int = 1):
+_SIGN = np.int64(-(2**63))
+_MAGNITUDE = np.int64(2**63 - 1)
+_INF_KEY = np.float64(np.inf).view(np.int64)
+
+
+def _step(x, ulps: int):
+    """``x`` moved by ``ulps`` floats (up for ulps > 0), the same as ``ulps`` calls of
+    ``np.nextafter`` (saturating at +-inf; -0 and +0 are one float), in one pass for ulps > 1:
+    float64 bit patterns, read as signed integers with the negative ones reflected, are ordered
+    like the floats they encode and consecutive for consecutive floats (the sign bit and the
+    magnitude: a negative float's key is minus its magnitude)."""
     x = np.asarray(x, dtype=np.float64)
-    for _ in range(ulps):
-        x = np.nextafter(x, -np.inf)
-    return x
+    if abs(ulps) == 1:
+        return np.nextafter(x, np.inf if ulps > 0 else -np.inf)
+    bits = x.copy().view(np.int64)  # a copy is contiguous, and keeps a 0-d shape
+    key = np.clip(np.where(bits < 0, -(bits & _MAGNITUDE), bits) + ulps, -_INF_KEY, _INF_KEY)
+    return np.where(key < 0, (-key) | _SIGN, key).view(np.float64)
+
+
+def _down(x, ulps: int = 1):
+    return _step(x, -ulps)
 
 
 def _up(x, ulps: int = 1):
-    x = np.asarray(x, dtype=np.float64)
-    for _ in range(ulps):
-        x = np.nextafter(x, np.inf)
-    return x
+    return _step(x, ulps)
 
 
 class I:

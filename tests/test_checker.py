@@ -165,6 +165,27 @@ def test_a_relabelled_claim_does_not_skip_the_stability_replay(proven, tmp_path,
     assert last.startswith("not replayed: "), last
 
 
+@pytest.mark.parametrize("ulps", [1, 2, 3, 8])
+def test_a_widening_by_several_ulps_is_that_many_steps_of_nextafter(ulps):
+    """The one-pass widening (bit patterns as ordered integers) moves every float, zeros,
+    subnormals, the largest floats and infinities included, exactly as ``ulps`` calls of
+    ``np.nextafter`` do, in both directions and for a 0-d input."""
+    from checker._arith import _down, _up
+    rng = np.random.default_rng(ulps)
+    x = rng.standard_normal(20_000) * np.exp(rng.uniform(-745, 709, 20_000))
+    tiny, big = 5e-324, np.finfo(np.float64).max
+    x = np.concatenate([x, [0.0, -0.0, tiny, -tiny, 3 * tiny, -3 * tiny, 2.0**-1022, -2.0**-1022, big, -big,
+                            np.inf, -np.inf, 1.0, -1.0]])
+    for widen, towards in ((_up, np.inf), (_down, -np.inf)):
+        expected = x
+        with np.errstate(over="ignore"):  # the largest float steps to inf
+            for _ in range(ulps):
+                expected = np.nextafter(expected, towards)
+            widened = widen(x, ulps)
+        np.testing.assert_array_equal(widened, expected)
+        assert np.shape(widen(np.float64(1.0), ulps)) == () and widen(1.0, ulps) == expected[-2]
+
+
 def test_checker_arithmetic_encloses_exact_values():
     """The checker's own primitives against mpmath at 200 bits (no slack beyond rounding)."""
     import mpmath
