@@ -190,12 +190,53 @@ def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny
     result = refine(str(model), tmp_path / "out", data=str(data_path), certificate_path=str(certificate),
                     required=["local_data"], settings=replace(ONE_ROUND, measure=True), verify_settings=FAST,
                     log=lambda line: None)
+    with open(result["data_needed"]) as handle:
+        assert handle.readline().strip() == "x0,x1,u0"  # a dataset's columns, xdot to be added
     rows = np.loadtxt(result["data_needed"], delimiter=",", skiprows=1)
     assert rows.shape == (ONE_ROUND.samples_per_round, 3)
     cells = guiding_cells(Certificate.read(certificate, claim_of=registry.claim_of), ["local_data"])
     inside = np.all((rows[None, :, :2] >= cells[:, None, :2]) & (rows[None, :, :2] <= cells[:, None, 2:]), -1)
     assert inside.any(0).all()
+    with torch.no_grad():
+        value = load_checkpoint(str(model)).model.double().V(torch.as_tensor(rows[:, :2])).numpy()
+    assert np.all(np.diff(value) >= 0)  # lowest V first: what can raise the level comes first
     assert len(result["rounds"]) == 1 and not (tmp_path / "out" / "round_1" / "model.pt").exists()
+
+
+def test_measurements_added_with_measured_are_the_next_rounds_data_and_the_loop_goes_on(tiny_model, tmp_path,
+                                                                                         monkeypatch):
+    """The lab's loop without a simulator: the states to measure, measured (here by the formula,
+    standing in for the plant, before f is taken away) and written with their xdot columns, are
+    the first round's samples with --measured; that round's model file carries them, the round is
+    verified, and the second round writes the next states to measure. f is never called."""
+    model, certificate, _ = tiny_model
+    system = coils.get_system("vanderpol")
+    data_path = tmp_path / "data.npz"
+    save_dataset(data_path, sample_dataset(system, 2000, 0))
+    first = refine(str(model), tmp_path / "first", data=str(data_path), certificate_path=str(certificate),
+                   required=["local_data"],
+                   settings=replace(ONE_ROUND, data_only=True, measure=True), verify_settings=FAST, log=lambda line: None)
+    needed = np.loadtxt(first["data_needed"], delimiter=",", skiprows=1)
+    measured = coils.data.label(system, needed[:, :2], needed[:, 2:], "the plant")
+    path = tmp_path / "measured.csv"
+    header = open(first["data_needed"]).readline().strip() + ",xdot0,xdot1"
+    np.savetxt(path, np.hstack([measured.x, measured.u, measured.xdot]), delimiter=",", header=header, comments="")
+
+    def no_simulator(self, x, u):
+        raise AssertionError("a refinement from measurements called the system's f")
+
+    monkeypatch.setattr(coils.System, "f", no_simulator)
+    again = refine(str(model), tmp_path / "again", data=str(data_path), measured=str(path),
+                   certificate_path=str(certificate),
+                   required=["local_data"], settings=replace(ONE_ROUND, rounds=2, data_only=True, measure=True),
+                   verify_settings=FAST, log=lambda line: None)
+    ingest = again["rounds"][1]
+    assert ingest["samples_added"] == len(needed) and ingest["samples_total"] == 2000 + len(needed)
+    round_model = load_checkpoint(str(tmp_path / "again" / ingest["model"]))
+    recorded = load_dataset(tmp_path / "again" / "round_1" / "added.npz", system)
+    np.testing.assert_array_equal(recorded.xdot, measured.xdot)
+    assert round_model.dataset["n"] == 2000 + len(needed)
+    assert again["data_needed"] is not None and again["data_needed"].endswith("round_2/needed_states.csv")
 
 
 def test_a_data_only_round_keeps_the_model_and_adds_samples_on_the_closed_loop(tiny_model, tmp_path):

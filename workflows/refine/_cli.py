@@ -59,6 +59,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--measure", action="store_true",
                    help="never call the system's f: write the states and inputs where data is needed to "
                         "OUT/round_1/needed_states.csv and stop")
+    p.add_argument("--measured", metavar="FILE",
+                   help="a data file of your measurements (.csv with columns x*, u*, xdot*, or .npz): the first "
+                        "round adds them to the model's data and verifies (with --measure, the next round writes "
+                        "the states to measure next)")
     p.add_argument("--quiet", action="store_true", help="no per-round output")
     return p
 
@@ -73,7 +77,8 @@ def _run(args: argparse.Namespace) -> int:
         required = default_required(load_checkpoint(args.model, args.system).model.system.has_component_form,
                                     args.data_only)
     quiet = args.quiet
-    result = refine(args.model, out, system=args.system, data=args.data, certificate_path=args.certificate,
+    result = refine(args.model, out, system=args.system, data=args.data, measured=args.measured,
+                    certificate_path=args.certificate,
                     required=required, settings=settings, verify_settings=VerifySettings(),
                     log=(lambda line: None) if quiet else print,
                     progress=(lambda *a: contextlib.nullcontext(lambda: None)) if quiet else _bar,

@@ -1,15 +1,16 @@
 """Record the rounds: what each printed and scored, and the files a refinement leaves."""
 from __future__ import annotations
 
+import copy
 import io
 import json
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import torch
 
 from coils.files import write_text_atomic
-from coils.systems import System
 from verify import checks as registry
 from verify.certificate import Certificate, Verdict, combine_status, json_safe, said
 
@@ -49,11 +50,18 @@ def describe(index: int, summary: dict, added: int, total: int, seconds: float) 
     return ", ".join(parts)
 
 
-def write_needed_states(path: Path, states: np.ndarray, controls: np.ndarray, system: System) -> None:
-    """The states and controls where a user must measure xdot (``--measure``), as CSV."""
-    names = [*system.state_names, *(f"u{i + 1}" for i in range(system.control_dim))]
+def write_needed_states(path: Path, states: np.ndarray, controls: np.ndarray, model) -> None:
+    """The states and controls where a user must measure xdot (``--measure``), as CSV headed
+    like a dataset (``x0, ..., u0, ...``: with the measured ``xdot0, ...`` columns added, the file
+    is one ``--measured`` and ``--data`` read), rows by the model's V, lowest first: a level is
+    capped by the open cell of lowest V, so the first rows are those that can raise it first."""
+    n, m = states.shape[1], controls.shape[1]
+    with torch.no_grad():
+        value = copy.deepcopy(model).double().V(torch.as_tensor(states, dtype=torch.float64)).numpy()
+    order = np.argsort(value, kind="stable")
     buffer = io.StringIO()
-    np.savetxt(buffer, np.hstack([states, controls]), delimiter=",", header=",".join(names), comments="")
+    np.savetxt(buffer, np.hstack([states, controls])[order], delimiter=",", comments="",
+               header=",".join([*(f"x{i}" for i in range(n)), *(f"u{i}" for i in range(m))]))
     write_text_atomic(path, buffer.getvalue())
 
 

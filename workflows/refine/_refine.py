@@ -45,7 +45,10 @@ left open and at log-uniform radii around the excluded ball), until it passes wi
 longer capped by cells that need data, or a budget is spent; each round's model file is the
 same model with the data so far. With ``measure`` (a
 system known only through measurements) the system's f is never called: the first round writes
-the states and controls where data is needed (``round_1/needed_states.csv``) and stops.
+the states and controls where data is needed (``round_1/needed_states.csv``, headed like a
+dataset, lowest V first) and stops. The user measures xdot there and refines again with
+``measured`` (the file with the xdot columns added): its samples are the first round's, the
+round's model file records them, and with ``measure`` the second round writes the next states.
 """
 from __future__ import annotations
 
@@ -128,10 +131,11 @@ class _Rounds:
     best: dict
     closed_loop: Dataset | None = None  # samples with u = u*(x) of the current controller, for reshaping V
     previous_fine_tuned: bool = False
+    measured: Dataset | None = None  # the user's measurements, added by the first round instead of new samples
 
 
 def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, data: str | None = None,
-           certificate_path: str | None = None, required: Sequence[str] | None = None,
+           measured: str | None = None, certificate_path: str | None = None, required: Sequence[str] | None = None,
            settings: RefineSettings = RefineSettings(), verify_settings: VerifySettings = VerifySettings(),
            log: Callable[[str], None] = print, progress: Progress = no_progress,
            show_progress: bool = False) -> dict:
@@ -139,7 +143,9 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     whose ``verdict`` is that of the best round's model verified in this run (never taken from the
     certificate given).
 
-    ``required`` defaults to every guiding check. ``log`` receives one line per round;
+    ``measured``: a data file of the user's measurements (x, u, xdot) that the first round adds
+    to the data instead of sampling (then, with ``measure``, the next round writes the states to
+    measure next). ``required`` defaults to every guiding check. ``log`` receives one line per round;
     ``progress`` makes the fine-tuning and reshaping progress bars; ``show_progress`` shows
     verification's.
     """
@@ -149,6 +155,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         raise InputError(f"{out_dir} exists and is not an empty directory; refinement never overwrites")
     required = list(guiding_checks() if required is None else required)
     checkpoint = load_checkpoint(model_path, system)
+    measurements = None if measured is None else load_dataset(measured, checkpoint.model.system)
     source_dir = Path(model_path).resolve().parent  # base_record's relative paths start here
     dataset, base_record, added = _data_sources(checkpoint, source_dir, data)
     verify = lambda path, data=None: certify_file(path, system=system, data=data, settings=verify_settings,
@@ -165,7 +172,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     result = {"source_model": history[0]["model"], "required": required, "settings": asdict(settings),
               "verify_settings": asdict(verify_settings), "rounds": history, "best_round": 0,
               "data_needed": None}
-    if settings.rounds == 0 or finished(certificate, required, settings):
+    if settings.rounds == 0 or (measurements is None and finished(certificate, required, settings)):
         result["verdict"] = _own_verdict(certificate, certificate_path, lambda: verify(model_path, data), required)
         return result
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -179,7 +186,7 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         train_config=replace(checkpoint.train_config or TrainConfig(), warm_start_steps=0, epochs=settings.epochs,
                              lr=settings.lr),
         rng=np.random.default_rng(settings.seed), source_dir=source_dir, base_record=base_record, verify=verify,
-        here=here, progress=progress, dataset=dataset, added=added,
+        here=here, progress=progress, dataset=dataset, added=added, measured=measurements,
         best={"score": score(certificate, required), "model": checkpoint.model, "certificate": certificate,
               "path": history[0]["model"], "metrics": dict(checkpoint.metrics)})
     for index in range(1, settings.rounds + 1):
@@ -206,15 +213,19 @@ def _round(rounds: _Rounds, index: int, round_dir: Path, result: dict, log: Call
     round_dir.mkdir()
     plan = plan_round(rounds.best["certificate"], rounds.required, rounds.previous_fine_tuned, rounds.settings)
     rounds.previous_fine_tuned = plan.fine_tune
-    states, controls = _collect(rounds, plan)
-    if rounds.settings.measure:
-        path = round_dir / "needed_states.csv"
-        write_needed_states(path, states, controls, rounds.system)
-        log(f"the states where data is needed are in {path}; measure xdot there, add the samples "
-            "to the data and refine again with --data")
-        result["data_needed"] = str(path)
-        return False
-    new = label(rounds.system, states, controls, f"refine(round={index})")
+    if rounds.measured is not None:  # the user's measurements stand in for the round's samples
+        new, rounds.measured = rounds.measured, None
+        states, controls = new.x, new.u
+    else:
+        states, controls = _collect(rounds, plan)
+        if rounds.settings.measure:
+            path = round_dir / "needed_states.csv"
+            write_needed_states(path, states, controls, rounds.best["model"])
+            log(f"the states where data is needed are in {path}; measure xdot there (columns xdot0, ...), then "
+                "add them with --measured FILE, refining the best model so far")
+            result["data_needed"] = str(path)
+            return False
+        new = label(rounds.system, states, controls, f"refine(round={index})")
     rounds.added = new if rounds.added is None else rounds.added.concat(new)
     rounds.dataset = rounds.dataset.concat(new)
     save_dataset(round_dir / "added.npz", rounds.added)
