@@ -94,14 +94,48 @@ def label(system: System, x: np.ndarray, u: np.ndarray, source: str) -> Dataset:
 LABEL_TOLERANCE = 1e-9
 
 
-def label_mismatch(dataset: Dataset, system: System) -> tuple[float, int] | None:
-    """The largest ``||xdot_i - f(x_i, u_i)||`` over the data with f evaluated from the system in
-    float64 (an estimate; the verifier bounds it), and its sample's index; None where the system
-    has no formula to compare with."""
+def stated_label_noise(system: System, x: np.ndarray, u: np.ndarray) -> np.ndarray | None:
+    """The system's stated ``label_noise`` at the samples ``(x, u)`` as float64 (B,), never below
+    the values given (a conversion that rounded down is moved up one float), or None where it
+    states none. A function must return one finite real bound >= 0 per sample (numbers, a numpy
+    array or a torch tensor); anything else is refused."""
+    noise = system.label_noise
+    if noise is None:
+        return None
+    if not callable(noise):  # a real number (System checks it); Python compares int and float exactly
+        value = float(noise)
+        return np.full(len(x), float(np.nextafter(value, np.inf)) if value < noise else value)
+    raw = noise(x, u)
+    if isinstance(raw, torch.Tensor):
+        raw = raw.detach().cpu()
+        raw = (raw.double() if raw.is_floating_point() else raw).numpy()  # float16/32 widen exactly
+    raw = np.asarray(raw)
+    if raw.dtype.kind not in "iuf" or raw.shape != (len(x),):
+        raise InputError("the system's label_noise(x, u) must return one finite real bound >= 0 per sample")
+    with np.errstate(over="ignore"):
+        values = raw.astype(np.float64)
+    rounded_down = (values < raw) if raw.dtype.kind == "f" else (np.abs(raw) > 2**53)  # integers: maybe inexact
+    values = np.where(rounded_down, np.nextafter(values, np.inf), values)
+    if not np.all(np.isfinite(values) & (values >= 0)):
+        raise InputError("the system's label_noise(x, u) must return one finite real bound >= 0 per sample")
+    return values
+
+
+def label_gaps(dataset: Dataset, system: System) -> np.ndarray | None:
+    """``||xdot_i - f(x_i, u_i)||`` per sample with f evaluated from the system's formula in
+    float64 (estimates; the verifier bounds them), or None where it has no formula."""
     if system.rhs is None:
         return None
     again = label(system, np.array(dataset.x, np.float64), np.array(dataset.u, np.float64), dataset.source).xdot
-    gaps = np.linalg.norm(np.asarray(dataset.xdot, np.float64) - again, axis=1)
+    return np.linalg.norm(np.asarray(dataset.xdot, np.float64) - again, axis=1)
+
+
+def label_mismatch(dataset: Dataset, system: System) -> tuple[float, int] | None:
+    """The largest of :func:`label_gaps` and its sample's index; None where the system has no
+    formula to compare with."""
+    gaps = label_gaps(dataset, system)
+    if gaps is None:
+        return None
     worst = int(np.argmax(gaps)) if len(gaps) else 0
     return (float(gaps[worst]) if len(gaps) else 0.0), worst
 
@@ -114,15 +148,18 @@ def within_rounding(mismatch: float, xdot: np.ndarray) -> bool:
 
 def labels_beyond_rounding(dataset: Dataset, system: System) -> str | None:
     """Why the data's labels are not values of the system's formula, or None (they are, within
-    :data:`LABEL_TOLERANCE`, or the system has no formula)."""
-    found = label_mismatch(dataset, system)
-    if found is None:
+    :data:`LABEL_TOLERANCE` and the system's stated ``label_noise``, or the system has no formula)."""
+    gaps = label_gaps(dataset, system)
+    if gaps is None or not len(gaps):
         return None
-    worst, index = found
-    if within_rounding(worst, dataset.xdot):
+    noise = stated_label_noise(system, dataset.x, dataset.u)
+    beyond = gaps if noise is None else np.maximum(gaps - noise, 0.0)
+    index = int(np.argmax(beyond))
+    if within_rounding(float(beyond[index]), dataset.xdot):
         return None
-    return (f"the labels differ from system {system.name}'s formula by up to {worst:.4g} (sample {index}): they are "
-            "not samples of this system")
+    allowed = "" if noise is None else f", {beyond[index]:.4g} beyond its stated label_noise"
+    return (f"the labels differ from system {system.name}'s formula by up to {gaps.max():.4g} (sample {index}"
+            f"{allowed}): they are not samples of this system")
 
 
 def validate(dataset: Dataset, system: System) -> Dataset:

@@ -88,8 +88,9 @@ class System:
         *assumption*, like ``lipschitz_bound``.
     label_noise : float or callable, optional
         A stated bound of the data labels' error ``||xdot_i - f(y_i, v_i)||`` (measurement
-        noise): one float for every sample, or ``label_noise(x, u) -> (B,)`` one bound per sample
-        (numpy arrays ``(B, n)``, ``(B, m)``). Where f has no formula it is an *assumption*, added
+        noise): one number for every sample, or ``label_noise(x, u) -> (B,)`` one bound per sample
+        (numpy arrays ``(B, n)``, ``(B, m)``; it is called with the samples a check uses, so it
+        must depend on the sample, not on its row). Where f has no formula it is an *assumption*, added
         to every sample's error bound by the checks that use the data (``theorem2``,
         ``local_data``) and named in their claims; without it the labels are taken as exact values
         of f. Where f has a formula the labels are checked against it: they may differ from it
@@ -133,8 +134,7 @@ class System:
             raise InputError(f"system {self.name!r}: every x_lb must be below x_ub")
         if not self.u_lim or any(not (v > 0 and math.isfinite(v)) for v in self.u_lim):
             raise InputError(f"system {self.name!r}: u_lim must be positive and finite")
-        if not (self.label_noise is None or callable(self.label_noise)
-                or (isinstance(self.label_noise, (int, float)) and 0 <= self.label_noise < math.inf)):
+        if not (self.label_noise is None or callable(self.label_noise) or _finite_bound(self.label_noise)):
             raise InputError(f"system {self.name!r}: label_noise must be a finite bound >= 0 or a function of (x, u)")
 
     @property
@@ -175,6 +175,16 @@ class System:
         """``x_lb``, ``x_ub`` and ``u_lim`` as tensors."""
         return (torch.tensor(self.x_lb, dtype=dtype), torch.tensor(self.x_ub, dtype=dtype),
                 torch.tensor(self.u_lim, dtype=dtype))
+
+
+def _finite_bound(value) -> bool:
+    """Whether ``value`` is a real number (not a bool) >= 0 that is finite as a float64."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return value >= 0 and math.isfinite(float(value))
+    except OverflowError:
+        return False
 
 
 def _vanderpol_rhs(x, u, m, p):

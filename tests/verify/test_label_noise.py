@@ -8,13 +8,14 @@ summary, and labels whose noise would fake a decrease near a repelling core prov
 from __future__ import annotations
 
 from dataclasses import replace
+from fractions import Fraction
 
 import numpy as np
 import pytest
 import torch
 
 import coils
-from coils.data import Dataset
+from coils.data import Dataset, labels_beyond_rounding, stated_label_noise
 from coils.errors import InputError
 from coils.simulate import rollout, true_closed_loop
 from conftest import grid_data
@@ -23,6 +24,7 @@ from verify.bounds._data_decrease import DataDecreaseBound
 from verify.bounds._data_terms import label_check
 from verify.bounds._quotients import difference_quotients
 from verify.checks._grid import region_mask, true_decrease_samples
+from verify.certificate._certificate import system_record
 from verify.checks._local_data import local_data_check
 
 LOCAL = VerifySettings(local_initial=16, local_max_cells=6000, max_boxes=800, excluded_fraction=0.2)
@@ -137,14 +139,49 @@ def test_per_sample_noise_bounds_enter_the_quotients_pair_by_pair():
     assert quotients.lower[0] <= (0.2 - 0.06) / 0.1
 
 
-@pytest.mark.parametrize("noise", [-0.1, float("nan"), float("inf"), "0.1"])
+@pytest.mark.parametrize("noise", [-0.1, float("nan"), float("inf"), "0.1", True, 2**1024])
 def test_a_label_noise_that_is_not_a_bound_is_refused(noise):
     with pytest.raises(InputError, match="label_noise"):
         _data_only(lambda x, u: -x, label_noise=noise)
 
 
-def test_a_label_noise_function_must_give_one_finite_bound_per_sample(decay):
+@pytest.mark.parametrize("bad", [lambda x, u: np.full(len(x), -1.0), lambda x, u: np.zeros(3),
+                                 lambda x, u: np.full(len(x), np.nan), lambda x, u: np.full(len(x), 1e308) * 10,
+                                 lambda x, u: np.full(len(x), True), lambda x, u: np.full(len(x), 0.1 + 0j),
+                                 lambda x, u: np.array([Fraction(1, 10)] * len(x)), lambda x, u: ["0.1"] * len(x)],
+                         ids=["negative", "shape", "nan", "overflow", "bool", "complex", "fraction", "strings"])
+def test_a_label_noise_function_must_give_one_finite_real_bound_per_sample(bad):
     x, u = np.zeros((4, 2)), np.zeros((4, 1))
-    for bad in (lambda x, u: np.full(len(x), -1.0), lambda x, u: np.zeros(3), lambda x, u: np.full(len(x), np.nan)):
-        with pytest.raises(InputError, match="label_noise"):
-            label_check(_data_only(lambda x, u: -x, label_noise=bad), x, u, np.zeros((4, 2)))
+    with pytest.raises(InputError, match="label_noise"):
+        label_check(_data_only(lambda x, u: -x, label_noise=bad), x, u, np.zeros((4, 2)))
+
+
+LONG_TENTH = np.longdouble(3) / 10  # 0.3 in 64 bits of mantissa: between two float64s
+
+
+@pytest.mark.parametrize("stated, exact", [
+    (2**53 + 1, Fraction(2**53 + 1)),
+    (lambda x, u: np.full(len(x), LONG_TENTH), Fraction(*LONG_TENTH.as_integer_ratio())),
+    (lambda x, u: torch.full((len(x),), 0.1, requires_grad=True), Fraction(float(np.float32(0.1))))],
+    ids=["large int", "long double", "float32 tensor"])
+def test_a_stated_bound_is_never_read_below_its_value(stated, exact):
+    """A conversion to float64 that rounds down is moved up one float: the bound used is never
+    below the one stated, and at most one float above it (a float32 tensor widens exactly)."""
+    x, u = np.zeros((3, 2)), np.zeros((3, 1))
+    for value in stated_label_noise(_data_only(lambda x, u: -x, label_noise=stated), x, u):
+        assert Fraction(float(value)) >= exact > Fraction(float(np.nextafter(value, -np.inf)))
+
+
+def test_the_stated_noise_is_recorded_and_coils_train_accepts_labels_within_it():
+    """The certificate's system record carries a stated label_noise, and coils-train's label
+    warning allows it as the verifier does."""
+    system = coils.get_system("vanderpol")
+    rng = np.random.default_rng(3)
+    x = rng.uniform(system.x_lb, system.x_ub, (200, 2))
+    data = coils.data.label(system, x, np.zeros((200, 1)), "test")
+    noisy = Dataset(data.x, data.u, data.xdot + 1e-3 * _unit(rng, x.shape))
+    assert labels_beyond_rounding(noisy, system) is not None
+    assert labels_beyond_rounding(noisy, replace(system, label_noise=1e-3)) is None
+    assert "beyond its stated label_noise" in labels_beyond_rounding(noisy, replace(system, label_noise=5e-4))
+    assert system_record(replace(system, label_noise=1e-3))["stated_label_noise"] == 1e-3
+    assert "stated_label_noise" not in system_record(system)

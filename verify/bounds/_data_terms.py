@@ -16,8 +16,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from coils.data import LABEL_TOLERANCE, within_rounding
-from coils.errors import InputError
+from coils.data import LABEL_TOLERANCE, stated_label_noise, within_rounding
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Interval, round_up
@@ -142,21 +141,9 @@ def in_xu(system, x: np.ndarray, u: np.ndarray) -> np.ndarray:
             & np.all(np.abs(u) <= np.asarray(system.u_lim), axis=1))
 
 
-def stated_noise(system, x: np.ndarray, u: np.ndarray) -> np.ndarray | None:
-    """The system's stated ``label_noise`` per sample (B,), or None where it states none; a
-    function's values are checked to be finite and >= 0."""
-    noise = system.label_noise
-    if noise is None:
-        return None
-    values = np.asarray(noise(x, u) if callable(noise) else np.full(len(x), float(noise)), dtype=np.float64)
-    if values.shape != (len(x),) or not np.all(np.isfinite(values) & (values >= 0)):
-        raise InputError("the system's label_noise(x, u) must return one finite bound >= 0 per sample")
-    return values
-
-
 def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: int = ERROR_BOUND_BATCH) -> LabelCheck:
     """Check the labels against f's formula where there is one (:class:`LabelCheck`)."""
-    noise = stated_noise(system, x, u)
+    noise = stated_label_noise(system, x, u)
     if system.rhs is None:
         if noise is None:
             return LabelCheck(Term(None, "assumption", "data labels taken as exact values of f: the system has no "
@@ -181,12 +168,13 @@ def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: i
                       np.full(len(x), worst), within_rounding(beyond, xdot), False)
 
 
-def stated_assumptions(system, lf: Term, labels: LabelCheck) -> list[str]:
-    """The stated assumptions a data check rests on, in words with their values (empty: none)."""
+def stated_assumptions(system, lf: Term, labels: LabelCheck, per_box: bool = True) -> list[str]:
+    """The stated assumptions a data check rests on, in words with their values (empty: none);
+    ``per_box``: whether the check uses a stated ``local_lipschitz``."""
     words = []
     if lf.kind == "assumption":
         words.append(f"L_f <= {said(lf.value, 'assumption')} on X x U (lipschitz_bound)")
-    if system.rhs is None and system.local_lipschitz is not None:
+    if per_box and system.rhs is None and system.local_lipschitz is not None:
         words.append("the stated per-box bounds of f's Lipschitz constant (local_lipschitz)")
     if labels.assumed:
         words.append("the labels exact values of f" if labels.term.value is None else
@@ -205,14 +193,15 @@ class DataErrorResult:
     worst_sample: tuple[float, ...]
 
 
-def data_error(bounds: np.ndarray, x: np.ndarray, u: np.ndarray) -> DataErrorResult:
-    """``e = max_i ||xdot_i - f*(y_i, v_i)||`` (Theorem 2) from sound upper bounds at the samples
-    (:func:`sample_error_bounds`)."""
+def data_error(bounds: np.ndarray, x: np.ndarray, u: np.ndarray, plus: str = "") -> DataErrorResult:
+    """``e = max_i ||f(y_i, v_i) - f*(y_i, v_i)||`` (Theorem 2) from sound upper bounds at the
+    samples (:func:`sample_error_bounds` plus each label's error bound; ``plus`` says how that
+    was found where it is not exact)."""
     worst = int(np.argmax(bounds))
     return DataErrorResult(
         e=Term(float(bounds[worst]), "upper_bound",
                f"maximum over the {len(bounds)} samples of ||xdot - f*(x, u)||, f* enclosed by interval "
-               "arithmetic at each sample"),
+               f"arithmetic at each sample{plus}"),
         p99=Term(float(np.quantile(bounds, 0.99)), "estimate",
                  "99th percentile of the samples' errors (for scale; not the theorem's e)"),
         worst_index=worst, worst_sample=tuple(float(v) for v in np.concatenate([x[worst], u[worst]])))

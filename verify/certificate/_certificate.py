@@ -373,10 +373,14 @@ def guard_certificate_path(path: str | Path, force: bool = False, reserved: Sequ
 
 
 def system_record(system: System) -> dict[str, Any]:
-    """Name, exact formula, parameters and domain of the system the certificate is about."""
+    """Name, exact formula, parameters and domain of the system the certificate is about, and
+    what its user states (a stated ``label_noise`` only where there is one)."""
+    noise = system.label_noise
+    stated_noise = {} if noise is None else {
+        "stated_label_noise": "a function of (x, u), one bound per sample" if callable(noise) else float(noise)}
     return {"name": system.name, "formula": system.formula, "parameters": dict(system.params),
             "x_lb": list(system.x_lb), "x_ub": list(system.x_ub), "u_lim": list(system.u_lim),
             "state_names": list(system.state_names), "spec": dict(system.spec),
             "sound_bounds_of_f": system.has_component_form,
             "stated_lipschitz_bound": system.lipschitz_bound,
-            "stated_local_lipschitz": system.local_lipschitz is not None}
+            "stated_local_lipschitz": system.local_lipschitz is not None, **stated_noise}

@@ -78,7 +78,8 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     labels = label_check(system, data.x, data.u, data.xdot)
     data_lower, contradicted = stated_bounds_check(system, lf.bound, data.x, data.u, data.xdot, labels.mismatch,
                                                    labels.assumed)
-    err = data_error(round_up(sample_error_bounds(spec, data.x, data.u, data.xdot) + labels.mismatch), data.x, data.u)
+    err = data_error(round_up(sample_error_bounds(spec, data.x, data.u, data.xdot) + labels.mismatch), data.x, data.u,
+                     ", plus each label's error bound (label_mismatch, an assumption)" if labels.assumed else "")
     radii = candidate_radii(r, system.half_width, settings.r_candidates)
     delta_value = 0.0 if delta.value is None else delta.value
     optimistic_delta = density.grid_max if density else delta
@@ -160,7 +161,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     optimistic = optimistic_at(r, _or(gradient_sampled, m_r), _or(lfs.sampled, lfs_r))
     spent = any(p is not None and not p.converged for p in (lf.partition, lfs.partition, gradients))
     status, summary = _status(result, optimistic, floor, spent, r, labels, contradicted, refined=not left_coarse,
-                              assumed=stated_assumptions(system, lf.bound, labels))
+                              assumed=stated_assumptions(system, lf.bound, labels, per_box=False))
     terms["grad_V_norm_min"] = floor.lower if floor is not None else Term(None, "estimate", f"not computed: {left_coarse}")
     terms["lhs_with_sampled_values"] = Term(optimistic.lhs.value, "estimate",
                                             "LHS with sampled L_f, L_f*, delta: no bound can be below this")
