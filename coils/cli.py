@@ -60,7 +60,7 @@ def _dataset(args: argparse.Namespace, system: System, config: TrainConfig) -> t
             print(f"coils-train: warning: {mismatch}; training goes on, and coils-verify's data checks will fail "
                   "(pass --system for the system that produced the data)", file=sys.stderr)
         return data, _file_record(args.data, Path(args.output), data)
-    if not system.has_component_form and system.torch_f is None:
+    if not system.simulates:
         raise InputError(f"system {system.name} has no dynamics to sample; pass --data")
     data = sample_dataset(system, config.n_samples, config.seed)
     return data, {"kind": "sampled", "seed": config.seed, "n": len(data), "digest": data.digest}
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         result = train(system, data, model_config, config, progress)
     metrics = {**result.metrics, "train_seconds": time.perf_counter() - start,
                "loss_history": list(result.loss_history)}
-    if system.has_component_form or system.torch_f is not None:
+    if system.simulates:
         metrics["true_convergence_fraction"] = convergence_fraction(system, result.model, seed=config.seed)
     save_checkpoint(output, result.model, train_config=config, dataset=data_record, metrics=metrics)
     v = metrics["validation"]

@@ -37,8 +37,9 @@ def regular_grid(system: System, k: int) -> tuple[np.ndarray, list[np.ndarray]]:
 @torch.no_grad()
 def closed_loop_metrics(model: CoILSModel, excluded_fraction: float = EXCLUDED_FRACTION) -> dict:
     """Estimates, in float64 on a regular grid of X, of how well the model fits the true system
-    along its own closed loop (every ``coils.System`` has an f: bundled, or the user's rhs or
-    torch_f):
+    along its own closed loop (where the system has an f to evaluate: bundled, or the user's rhs
+    or torch_f; for a system known only through its data ``residual`` and
+    ``true_vdot_nonneg_fraction`` are None):
 
     * ``projection_active_fraction``: share of grid points where
       ``gradV^T f_hat(x, u*(x)) + alpha V(x) > 0`` (the projection of eq. (8) changes f_hat);
@@ -52,19 +53,24 @@ def closed_loop_metrics(model: CoILSModel, excluded_fraction: float = EXCLUDED_F
     k = max(2, int(np.floor(GRID_POINTS ** (1.0 / system.state_dim) + 1e-9)))
     x = torch.as_tensor(regular_grid(system, k)[0])
     closed = model64.evaluate(x)  # V, gradV, u*, f_hat and f* along u = u*(x), in one pass
-    f_true = system.f(x, closed.u_star)
-    residual = (f_true - closed.f_star).norm(dim=-1).numpy()
-    outside = x.norm(dim=-1) > excluded_fraction * system.half_width
-    vdot = (closed.grad_V * f_true).sum(-1)
-    return {"grid_points": int(len(x)), "projection_active_fraction": float(closed.projection_active.double().mean()),
-            "residual": {"max": float(residual.max()), "p99": float(np.quantile(residual, 0.99))},
-            "true_vdot_nonneg_fraction": float((vdot[outside] >= 0).double().mean()),
-            "excluded_radius": excluded_fraction * system.half_width}
+    metrics = {"grid_points": int(len(x)), "projection_active_fraction": float(closed.projection_active.double().mean()),
+               "residual": None, "true_vdot_nonneg_fraction": None, "excluded_radius": excluded_fraction * system.half_width}
+    if system.simulates:
+        f_true = system.f(x, closed.u_star)
+        residual = (f_true - closed.f_star).norm(dim=-1).numpy()
+        outside = x.norm(dim=-1) > excluded_fraction * system.half_width
+        vdot = (closed.grad_V * f_true).sum(-1)
+        metrics["residual"] = {"max": float(residual.max()), "p99": float(np.quantile(residual, 0.99))}
+        metrics["true_vdot_nonneg_fraction"] = float((vdot[outside] >= 0).double().mean())
+    return metrics
 
 
 def closed_loop_summary(metrics: dict) -> str:
     """One line for the training output: the metrics of :func:`closed_loop_metrics` in words."""
     residual = metrics["residual"]
+    if residual is None:
+        return (f"closed loop (grid of X): projection active on {100 * metrics['projection_active_fraction']:.1f}%; "
+                "the true closed loop is not evaluated (the system is known only through its data)")
     return (f"closed loop (grid of X): residual ||f - f*||(x, u*(x)) max {residual['max']:.4g}, "
             f"p99 {residual['p99']:.4g}; projection active on {100 * metrics['projection_active_fraction']:.1f}%; "
             f"true Vdot >= 0 on {100 * metrics['true_vdot_nonneg_fraction']:.2f}% outside "

@@ -74,7 +74,7 @@ def uniform_states(system: System, n: int, rng: np.random.Generator) -> np.ndarr
 
 def sample_dataset(system: System, n: int, seed: int) -> Dataset:
     """N tuples uniform over X x U, labelled by the true f in float64 (paper Section V)."""
-    if system.torch_f is None and system.rhs is None:
+    if not system.simulates:
         raise InputError(f"system {system.name!r} has no dynamics to sample")
     rng = np.random.default_rng(seed)
     x = uniform_states(system, n, rng)

@@ -74,7 +74,10 @@ class System:
         stated ``label_noise`` of them), and pass only
         under these named assumptions (``pass_under_assumptions``: exit code 3, or 0 with
         ``--accept-assumptions``), never with a plain pass; the checks that bound the true f
-        itself (``grid``, ``stability``) are inconclusive.
+        itself (``grid``, ``stability``) are inconclusive. With neither ``rhs`` nor
+        ``torch_f`` the system is known only through its data (X, U, the stated bounds and a
+        data file): it trains on the data and is verified as a torch-function system is, except
+        that nothing is simulated or sampled (``f`` refuses to be evaluated).
     params : mapping
         Physical parameters, recorded in certificates.
     default_alpha : float
@@ -126,8 +129,8 @@ class System:
         object.__setattr__(self, "x_lb", tuple(float(v) for v in self.x_lb))
         object.__setattr__(self, "x_ub", tuple(float(v) for v in self.x_ub))
         object.__setattr__(self, "u_lim", tuple(float(v) for v in self.u_lim))
-        if (self.rhs is None) == (self.torch_f is None):
-            raise InputError(f"system {self.name!r} must define exactly one of rhs or torch_f")
+        if self.rhs is not None and self.torch_f is not None:
+            raise InputError(f"system {self.name!r} must define at most one of rhs or torch_f")
         if len(self.x_lb) != len(self.x_ub) or not self.x_lb:
             raise InputError(f"system {self.name!r}: x_lb and x_ub must have the same nonzero length")
         if any(lo >= hi for lo, hi in zip(self.x_lb, self.x_ub)):
@@ -163,8 +166,17 @@ class System:
         """Largest half-width of X (the unit of the radii of the excluded balls)."""
         return max((hi - lo) / 2 for lo, hi in zip(self.x_lb, self.x_ub))
 
+    @property
+    def simulates(self) -> bool:
+        """Whether f can be evaluated (``rhs`` or ``torch_f``); a system with neither is known only
+        through its data."""
+        return self.rhs is not None or self.torch_f is not None
+
     def f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Batched true dynamics: ``x`` (B, n), ``u`` (B, m) -> ``xdot`` (B, n), same dtype."""
+        if not self.simulates:
+            raise InputError(f"system {self.name!r} has no f to evaluate (no rhs, no torch_f): it is known only "
+                             "through its data")
         if self.torch_f is not None:
             return self.torch_f(x, u)
         xs = list(x.unbind(-1))

@@ -34,7 +34,7 @@ def _recorded_dataset(record: dict, system, model_dir: Path) -> tuple[Dataset, d
     """The dataset a model file's record describes (relative paths are relative to the model file)."""
     kind = record.get("kind")
     if kind == "sampled":
-        if not (system.has_component_form or system.torch_f is not None):
+        if not system.simulates:
             raise InputError("the model's dataset was sampled from a system without dynamics; pass --data")
         return (sample_dataset(system, int(record["n"]), int(record["seed"])),
                 {"kind": "sampled", "seed": int(record["seed"]), "regenerated": True})

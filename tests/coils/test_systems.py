@@ -206,8 +206,7 @@ def test_file_raising_on_import(write_system_file):
 
 def test_invalid_system_definitions_raise():
     rhs = lambda x, u, m, p: [x[0]]
-    with pytest.raises(InputError):
-        System(name="a", formula="", x_lb=(0,), x_ub=(1,), u_lim=(1,))  # no dynamics
+    assert not System(name="a", formula="", x_lb=(0,), x_ub=(1,), u_lim=(1,)).simulates  # data only: allowed
     with pytest.raises(InputError):
         System(name="b", formula="", x_lb=(0,), x_ub=(1,), u_lim=(1,), rhs=rhs,
                torch_f=lambda x, u: x)  # both forms

@@ -219,15 +219,17 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
 def _estimate_only(model64: CoILSModel, system: System, spec: ModelSpec, settings, excluded: float, stage,
                    start: float) -> Check:
     """The inconclusive check where its argument is not sound (f without a component form, or a
-    discontinuous controller): only the sampled level, an estimate."""
+    discontinuous controller): only the sampled level, an estimate (none where f cannot be
+    evaluated at all)."""
     why = ("the system has no component form, so f has no sound bounds" if system.rhs is None
            else "the bang-bang controller is discontinuous")
     stage("grid (estimate only)")
-    level = sampled_level(model64, system, excluded, seed=settings.seed)
-    return Check(NAME, "inconclusive", {
-        "level": Term(None, "estimate", f"not certified: {why}"),
-        "sampled_level": Term(level, "estimate", "dense sampling of the true Vdot (not a proof)")},
-        f"grid check not sound here: {why}; only a sampled estimate is reported", {}, time.perf_counter() - start)
+    sampled = (Term(sampled_level(model64, system, excluded, seed=settings.seed), "estimate",
+                    "dense sampling of the true Vdot (not a proof)") if system.simulates
+               else Term(None, "estimate", "not sampled: the system is known only through its data"))
+    reported = "only a sampled estimate is reported" if system.simulates else "f cannot be evaluated, so nothing is sampled"
+    return Check(NAME, "inconclusive", {"level": Term(None, "estimate", f"not certified: {why}"), "sampled_level": sampled},
+                 f"grid check not sound here: {why}; {reported}", {}, time.perf_counter() - start)
 
 
 def _simulate(model64: CoILSModel, system: System, settings, level: float, certified: bool) -> _Simulated:

@@ -130,10 +130,6 @@ def _trajectories(model64: CoILSModel, system: System, cut: Slice, n: int, t_fin
     return cut.project(result.x)
 
 
-def _simulates(system: System) -> bool:
-    return system.rhs is not None or system.torch_f is not None
-
-
 # --- drawing ----------------------------------------------------------------------------------
 def _rectangles(ax, cells: np.ndarray, colour: str, alpha: float) -> None:
     for lo0, lo1, hi0, hi1 in cells:
@@ -194,7 +190,7 @@ class FigureInputs:
         return self._plane
 
     def _simulate(self) -> None:
-        if self._simulated or not _simulates(self.system):
+        if self._simulated or not self.system.simulates:
             return
         self._simulated = True
         _, basin_grid, basin_t_final, trajectories, trajectory_t_final = self._options
@@ -368,7 +364,7 @@ def stability_figure(inputs: FigureInputs, check: str = "stability") -> Figure |
                      label=f"E = {{(x - x_e)^T P (x - x_e) <= {said(rho, 'exact')}}} (certified)")]
     if radius:
         handles.append(_excluded_ball(ax, radius, zorder=2))
-    if _simulates(system) and radius:
+    if system.simulates and radius:
         angles = np.linspace(0.0, 2 * np.pi, STABILITY_STARTS, endpoint=False)
         starts = cut.embed(radius * np.cos(angles), radius * np.sin(angles))
         paths = cut.project(rollout(true_closed_loop(system, inputs.model64), starts, STABILITY_SECONDS, dt=0.01).x)
