@@ -264,13 +264,29 @@ def _read_csv(path: Path) -> Dataset:
                             "component (xdot0, xdot1, ...)" if "xdot" in missing else ""))
     if not all(groups.values()) or sum(map(len, groups.values())) != len(header):
         raise InputError(f"{path}: header must name columns x*, u*, xdot* only, got {','.join(header)}")
+    short = next((k for k, row in enumerate(rows[1:], start=2) if len(row) != len(header)), None)
+    if short is not None:
+        raise InputError(f"{path}: line {short} has {len(rows[short - 1])} values, the header {len(header)}")
     try:
         table = np.array([[float(v) for v in row] for row in rows[1:]], dtype=np.float64)
     except ValueError as exc:
         raise InputError(f"{path}: non-numeric value ({exc})") from None
-    if table.ndim != 2 or table.shape[1] != len(header):
-        raise InputError(f"{path}: every row needs {len(header)} values")
-    return Dataset(table[:, groups["x"]], table[:, groups["u"]], table[:, groups["xdot"]], str(path))
+    order = {name: _numbered(path, name, [header[i] for i in columns], columns) for name, columns in groups.items()}
+    return Dataset(table[:, order["x"]], table[:, order["u"]], table[:, order["xdot"]], str(path))
+
+
+def _numbered(path: Path, prefix: str, names: list[str], columns: list[int]) -> list[int]:
+    """The columns of one group in the order their names number them (``x1, x0`` read as x0, x1),
+    where every name is the prefix and a number; the numbers must then run on without gap or
+    repeat, from 0 or 1. Names that are not all numbered are taken in the header's order."""
+    suffixes = [name[len(prefix):] for name in names]
+    if not all(s.isdigit() for s in suffixes):
+        return columns
+    numbers = [int(s) for s in suffixes]
+    if sorted(numbers) not in (list(range(len(numbers))), list(range(1, len(numbers) + 1))):
+        raise InputError(f"{path}: columns {prefix}* must be numbered 0, 1, ... without gap or repeat, got "
+                         f"{','.join(names)}")
+    return [column for _, column in sorted(zip(numbers, columns))]
 
 
 def load_dataset(path: str | Path, system: System) -> Dataset:

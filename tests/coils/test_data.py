@@ -216,7 +216,21 @@ def test_bad_csv_layout(tmp_path, text):
 
 def test_ragged_csv(tmp_path):
     (tmp_path / "r.csv").write_text("x0,x1,u0,xdot0,xdot1\n1,2,3,4,5\n1,2,3\n")
-    _expect_one_line_error(tmp_path / "r.csv")
+    message = _expect_one_line_error(tmp_path / "r.csv")
+    assert "line 3 has 3 values" in message
+
+
+def test_numbered_csv_columns_are_read_by_their_numbers(tmp_path):
+    """Columns named x1, x0 (a spreadsheet's reordering) are read as x0, x1, not in header order;
+    numbers with a gap or a repeat are refused; unnumbered names keep the header's order."""
+    (tmp_path / "o.csv").write_text("xdot1,x1,u0,x0,xdot0\n5,2,3,1,4\n9,7,8,6,0\n")
+    data = load_dataset(tmp_path / "o.csv", get_system("vanderpol"))
+    np.testing.assert_array_equal(data.x, [[1.0, 2.0], [6.0, 7.0]])
+    np.testing.assert_array_equal(data.xdot, [[4.0, 5.0], [0.0, 9.0]])
+    (tmp_path / "g.csv").write_text("x0,x2,u0,xdot0,xdot1\n1,2,3,4,5\n")
+    assert "without gap or repeat" in _expect_one_line_error(tmp_path / "g.csv")
+    (tmp_path / "n.csv").write_text("x_b,x_a,u,xdot_b,xdot_a\n1,2,3,4,5\n6,7,8,9,0\n")
+    np.testing.assert_array_equal(load_dataset(tmp_path / "n.csv", get_system("vanderpol")).x, [[1.0, 2.0], [6.0, 7.0]])
 
 
 def test_binary_csv(tmp_path):

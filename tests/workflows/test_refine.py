@@ -14,6 +14,7 @@ import coils
 from coils.checkpoint import load_checkpoint, save_checkpoint
 from coils.config import ModelConfig, TrainConfig
 from coils.data import load_dataset, sample_dataset, save_dataset
+from coils.errors import InputError
 from coils.train import train
 from workflows.refine import _cli as refine_cli
 from coils.files import file_sha256
@@ -190,9 +191,10 @@ def test_data_only_writes_the_states_where_data_is_needed_and_never_calls_f(tiny
     result = refine(str(model), tmp_path / "out", data=str(data_path), certificate_path=str(certificate),
                     required=["local_data"], settings=replace(ONE_ROUND, measure=True), verify_settings=FAST,
                     log=lambda line: None)
-    with open(result["data_needed"]) as handle:
+    needed = tmp_path / "out" / result["data_needed"]  # refine.json names files relative to OUT
+    with open(needed) as handle:
         assert handle.readline().strip() == "x0,x1,u0"  # a dataset's columns, xdot to be added
-    rows = np.loadtxt(result["data_needed"], delimiter=",", skiprows=1)
+    rows = np.loadtxt(needed, delimiter=",", skiprows=1)
     assert rows.shape == (ONE_ROUND.samples_per_round, 3)
     cells = guiding_cells(Certificate.read(certificate, claim_of=registry.claim_of), ["local_data"])
     inside = np.all((rows[None, :, :2] >= cells[:, None, :2]) & (rows[None, :, :2] <= cells[:, None, 2:]), -1)
@@ -216,10 +218,11 @@ def test_measurements_added_with_measured_are_the_next_rounds_data_and_the_loop_
     first = refine(str(model), tmp_path / "first", data=str(data_path), certificate_path=str(certificate),
                    required=["local_data"],
                    settings=replace(ONE_ROUND, data_only=True, measure=True), verify_settings=FAST, log=lambda line: None)
-    needed = np.loadtxt(first["data_needed"], delimiter=",", skiprows=1)
+    needed_path = tmp_path / "first" / first["data_needed"]
+    needed = np.loadtxt(needed_path, delimiter=",", skiprows=1)
     measured = coils.data.label(system, needed[:, :2], needed[:, 2:], "the plant")
     path = tmp_path / "measured.csv"
-    header = open(first["data_needed"]).readline().strip() + ",xdot0,xdot1"
+    header = open(needed_path).readline().strip() + ",xdot0,xdot1"
     np.savetxt(path, np.hstack([measured.x, measured.u, measured.xdot]), delimiter=",", header=header, comments="")
 
     def no_simulator(self, x, u):
@@ -237,6 +240,30 @@ def test_measurements_added_with_measured_are_the_next_rounds_data_and_the_loop_
     np.testing.assert_array_equal(recorded.xdot, measured.xdot)
     assert round_model.dataset["n"] == 2000 + len(needed)
     assert again["data_needed"] is not None and again["data_needed"].endswith("round_2/needed_states.csv")
+    assert again["best_round"] == 1  # same weights, more data: the model to continue from
+    asked_again = np.loadtxt(tmp_path / "again" / again["data_needed"], delimiter=",", skiprows=1)
+    repeated = {tuple(row) for row in asked_again} & {tuple(row) for row in needed}
+    assert len(repeated) < len(asked_again) / 2  # the draws around the origin are new ones
+
+
+def test_refinement_refuses_what_it_could_not_finish_before_writing_anything(tiny_model, tmp_path):
+    """A system known only through its data without --measure (its f would be needed to label new
+    samples), and --measured without --data-only or with zero rounds: one-line errors, no output."""
+    model, certificate, _ = tiny_model
+    measured_only = tmp_path / "plant.py"
+    measured_only.write_text("import coils\nPLANT = coils.System(name='plant', formula='unknown', x_lb=(-1.3, -1.3), "
+                             "x_ub=(1.3, 1.3), u_lim=(5.0,), lipschitz_bound=5.0)\n")
+    data_path = tmp_path / "data.npz"
+    save_dataset(data_path, sample_dataset(coils.get_system("vanderpol"), 500, 0))
+    attempts = [dict(system=f"{measured_only}:PLANT", settings=replace(ONE_ROUND, data_only=True)),
+                dict(measured=str(data_path), settings=ONE_ROUND),
+                dict(measured=str(data_path), settings=replace(ONE_ROUND, data_only=True, rounds=0))]
+    for number, attempt in enumerate(attempts):
+        out = tmp_path / f"out{number}"
+        with pytest.raises(InputError, match="--measure"):
+            refine(str(model), out, data=str(data_path), certificate_path=str(certificate), required=["local_data"],
+                   verify_settings=FAST, log=lambda line: None, **attempt)
+        assert not out.exists()
 
 
 def test_a_data_only_round_keeps_the_model_and_adds_samples_on_the_closed_loop(tiny_model, tmp_path):
@@ -406,3 +433,15 @@ def test_a_comma_separated_require_gets_the_syntax_hint(tiny_model, tmp_path, ca
     assert refine_cli.main([str(model), "--require", "grid,local_data", "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--require grid local_data" in err[0]
+
+
+def test_measurements_outside_x_times_u_are_counted_in_a_warning(tmp_path):
+    """They stay in the data (nothing is dropped silently) but no check uses them: one line says
+    how many, and the first one's row."""
+    from workflows.refine._refine import _measurements
+    path = tmp_path / "measured.csv"
+    path.write_text("x0,x1,u0,xdot0,xdot1\n0.1,0.2,0.0,1,1\n0.1,0.2,9.0,1,1\n5.0,0.0,0.0,1,1\n")
+    lines = []
+    measured = _measurements(str(path), coils.get_system("vanderpol"), lines.append)
+    assert len(measured) == 3 and len(lines) == 1
+    assert "2 of the 3 measurements" in lines[0] and "row 1 of the data" in lines[0]

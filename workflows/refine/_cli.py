@@ -86,7 +86,8 @@ def _run(args: argparse.Namespace) -> int:
     best = result["rounds"][result["best_round"]]
     if not quiet:
         if result["data_needed"]:
-            written = f"; the states to measure are in {result['data_needed']} (the record in {out / 'refine.json'})"
+            written = (f"; the states to measure are in {os.path.normpath(out / result['data_needed'])} (the record in "
+                       f"{out / 'refine.json'}); continue from this model with --measured FILE")
         elif len(result["rounds"]) > 1:
             written = f"; rounds in {out}"
         elif (out / "refine.json").is_file():

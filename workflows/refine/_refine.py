@@ -59,6 +59,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from coils.checkpoint import load_checkpoint, rebase_dataset_record, save_checkpoint
 from coils.config import TrainConfig
@@ -75,6 +76,18 @@ from workflows.refine._collect import collect, collect_for_local_data, whole_dom
 from workflows.refine._plan import RefineSettings, finished, guiding_cells, guiding_checks, plan_round
 from workflows.refine._record import describe, round_summary, score, verdict_over, write_needed_states, write_record
 from workflows.refine._update import Progress, no_progress, update
+
+
+def _measurements(path: str, system: System, log: Callable[[str], None]) -> Dataset:
+    """The user's measurements (``--measured``), saying in one line how many lie outside X x U
+    (kept in the data, but no check uses them)."""
+    measured = load_dataset(path, system)
+    outside = np.flatnonzero(~(np.all((measured.x >= system.x_lb) & (measured.x <= system.x_ub), axis=1)
+                               & np.all(np.abs(measured.u) <= np.asarray(system.u_lim), axis=1)))
+    if len(outside):
+        log(f"warning: {len(outside)} of the {len(measured)} measurements in {path} lie outside X x U (the first: "
+            f"row {outside[0]} of the data, counted from 0); no check uses them")
+    return measured
 
 
 def _input_certificate(certificate_path: str, model_path: str, required: Sequence[str]) -> Certificate:
@@ -155,7 +168,14 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         raise InputError(f"{out_dir} exists and is not an empty directory; refinement never overwrites")
     required = list(guiding_checks() if required is None else required)
     checkpoint = load_checkpoint(model_path, system)
-    measurements = None if measured is None else load_dataset(measured, checkpoint.model.system)
+    model_system = checkpoint.model.system
+    if not (model_system.simulates or settings.measure):
+        raise InputError(f"system {model_system.name} is known only through its data: refine with --measure (the "
+                         "states to measure are written) and --measured FILE (your measurements)")
+    if measured is not None and not (settings.data_only and settings.rounds > 0):
+        raise InputError("--measured needs --data-only and at least one round: measurements are added to the data, "
+                         "the model is kept")
+    measurements = None if measured is None else _measurements(measured, model_system, log)
     source_dir = Path(model_path).resolve().parent  # base_record's relative paths start here
     dataset, base_record, added = _data_sources(checkpoint, source_dir, data)
     verify = lambda path, data=None: certify_file(path, system=system, data=data, settings=verify_settings,
@@ -179,13 +199,14 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
     if certificate_path is None:  # keep the certificate computed for the input model too
         (out_dir / "round_0").mkdir()
         history[0]["certificate"] = here(certificate.write(out_dir / "round_0" / "certificate.json"))
-    model_system = checkpoint.model.system
     rounds = _Rounds(
         settings=settings, required=required, system=model_system,
         excluded_radius=verify_settings.excluded_fraction * model_system.half_width,
         train_config=replace(checkpoint.train_config or TrainConfig(), warm_start_steps=0, epochs=settings.epochs,
                              lr=settings.lr),
-        rng=np.random.default_rng(settings.seed), source_dir=source_dir, base_record=base_record, verify=verify,
+        rng=np.random.default_rng([settings.seed, len(dataset) + (0 if measurements is None else len(measurements))]),
+        source_dir=source_dir, base_record=base_record,
+        verify=verify,
         here=here, progress=progress, dataset=dataset, added=added, measured=measurements,
         best={"score": score(certificate, required), "model": checkpoint.model, "certificate": certificate,
               "path": history[0]["model"], "metrics": dict(checkpoint.metrics)})
@@ -223,7 +244,7 @@ def _round(rounds: _Rounds, index: int, round_dir: Path, result: dict, log: Call
             write_needed_states(path, states, controls, rounds.best["model"])
             log(f"the states where data is needed are in {path}; measure xdot there (columns xdot0, ...), then "
                 "add them with --measured FILE, refining the best model so far")
-            result["data_needed"] = str(path)
+            result["data_needed"] = rounds.here(path)
             return False
         new = label(rounds.system, states, controls, f"refine(round={index})")
     rounds.added = new if rounds.added is None else rounds.added.concat(new)
@@ -239,7 +260,9 @@ def _round(rounds: _Rounds, index: int, round_dir: Path, result: dict, log: Call
               **round_summary(certificate, rounds.required)}
     result["rounds"].append(record)
     log(describe(index, record, len(states), len(rounds.dataset), record["seconds"]))
-    if score(certificate, rounds.required) > rounds.best["score"]:
+    kept = rounds.settings.data_only  # same weights, more data: a tie goes to the later round, planned from next
+    if score(certificate, rounds.required) > rounds.best["score"] or (
+            kept and score(certificate, rounds.required) >= rounds.best["score"]):
         rounds.best = {"score": score(certificate, rounds.required), "model": model, "certificate": certificate,
                        "path": record["model"], "metrics": metrics}
         result["best_round"] = index
@@ -248,12 +271,18 @@ def _round(rounds: _Rounds, index: int, round_dir: Path, result: dict, log: Call
 
 def _collect(rounds: _Rounds, plan) -> tuple[np.ndarray, np.ndarray]:
     """The states and controls of a round, in the cells the best certificate left failing or open
-    (all of X where a failed check listed none)."""
+    (all of X where a failed check listed none); for the local-data check, none at a state the
+    data hold already. The generator is seeded by the seed and the number of samples at the
+    start, so that a loop continued from a round's model draws new states."""
     cells = guiding_cells(rounds.best["certificate"], rounds.required)
     if not len(cells):  # a failed check listed no cell: sample all of X
         cells = whole_domain(rounds.system)
     if rounds.settings.data_only:
-        return collect_for_local_data(cells, rounds.best["model"], rounds.excluded_radius, rounds.settings, rounds.rng)
+        states, controls = collect_for_local_data(cells, rounds.best["model"], rounds.excluded_radius, rounds.settings,
+                                                  rounds.rng)
+        distance, _ = cKDTree(rounds.dataset.x).query(states)
+        new = distance > 0  # a state sampled (or measured) already, on the same closed loop, adds nothing
+        return states[new], controls[new]
     return collect(plan, cells, rounds.best["model"], rounds.excluded_radius, rounds.settings, rounds.rng)
 
 
