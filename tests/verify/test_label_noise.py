@@ -146,7 +146,7 @@ def test_a_label_noise_that_is_not_a_bound_is_refused(noise):
 
 
 @pytest.mark.parametrize("bad", [lambda x, u: np.full(len(x), -1.0), lambda x, u: np.zeros(3),
-                                 lambda x, u: np.full(len(x), np.nan), lambda x, u: np.full(len(x), 1e308) * 10,
+                                 lambda x, u: np.full(len(x), np.nan), lambda x, u: np.full(len(x), np.longdouble(1e308) * 10),
                                  lambda x, u: np.full(len(x), True), lambda x, u: np.full(len(x), 0.1 + 0j),
                                  lambda x, u: np.array([Fraction(1, 10)] * len(x)), lambda x, u: ["0.1"] * len(x)],
                          ids=["negative", "shape", "nan", "overflow", "bool", "complex", "fraction", "strings"])
