@@ -81,7 +81,7 @@ def data_lower_term(quotients: Quotients, labels_assumed: bool) -> Term:
     value = None if where is None else float(quotients.lower[where])
     basis = ("less the two labels' stated error bounds (label_noise, where stated; else the labels taken as exact "
              "values of f), an assumption: f has no formula" if labels_assumed
-             else "less the two labels' mismatch with f's formula")
+             else "less twice the labels' mismatch with f's formula")
     return Term(value, "lower_bound", f"largest difference quotient ||xdot_i - xdot_j|| / ||z_i - z_j|| over "
                 f"{len(quotients.lower)} pairs of nearest samples in (x, u), rounded down, {basis}")
 
