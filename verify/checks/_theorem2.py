@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 from coils.data import Dataset
 from coils.systems import System
@@ -178,7 +178,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
 
 
 def _status(result, optimistic, floor, budget_spent: bool, r: float, labels,
-            contradicted: str | None, refined: bool = True, assumed: tuple[str, ...] = ()) -> tuple[str, str]:
+            contradicted: str | None, refined: bool = True, assumed: Sequence[str] = ()) -> tuple[str, str]:
     """pass only on a sound proof with Theorem 1's floor precondition proven (pass under
     assumptions where it rests on a stated L_f or on labels taken as exact); fail when the labels
     disagree with f's formula or the data contradict a stated bound of f's rate of change

@@ -70,6 +70,7 @@ from coils.systems import System
 from verify import certify_file
 from verify import checks as registry
 from verify._certify import resolve_dataset
+from verify.bounds._data_terms import in_xu
 from verify._settings import VerifySettings
 from verify.certificate import Certificate
 from workflows.refine._collect import collect, collect_for_local_data, whole_domain
@@ -82,8 +83,7 @@ def _measurements(path: str, system: System, log: Callable[[str], None]) -> Data
     """The user's measurements (``--measured``), saying in one line how many lie outside X x U
     (kept in the data, but no check uses them)."""
     measured = load_dataset(path, system)
-    outside = np.flatnonzero(~(np.all((measured.x >= system.x_lb) & (measured.x <= system.x_ub), axis=1)
-                               & np.all(np.abs(measured.u) <= np.asarray(system.u_lim), axis=1)))
+    outside = np.flatnonzero(~in_xu(system, measured.x, measured.u))
     if len(outside):
         log(f"warning: {len(outside)} of the {len(measured)} measurements in {path} lie outside X x U (the first: "
             f"row {outside[0]} of the data, counted from 0); no check uses them")
@@ -205,9 +205,8 @@ def refine(model_path: str, out_dir: str | Path, *, system: str | None = None, d
         train_config=replace(checkpoint.train_config or TrainConfig(), warm_start_steps=0, epochs=settings.epochs,
                              lr=settings.lr),
         rng=np.random.default_rng([settings.seed, len(dataset) + (0 if measurements is None else len(measurements))]),
-        source_dir=source_dir, base_record=base_record,
-        verify=verify,
-        here=here, progress=progress, dataset=dataset, added=added, measured=measurements,
+        source_dir=source_dir, base_record=base_record, verify=verify, here=here, progress=progress,
+        dataset=dataset, added=added, measured=measurements,
         best={"score": score(certificate, required), "model": checkpoint.model, "certificate": certificate,
               "path": history[0]["model"], "metrics": dict(checkpoint.metrics)})
     for index in range(1, settings.rounds + 1):
@@ -260,10 +259,10 @@ def _round(rounds: _Rounds, index: int, round_dir: Path, result: dict, log: Call
               **round_summary(certificate, rounds.required)}
     result["rounds"].append(record)
     log(describe(index, record, len(states), len(rounds.dataset), record["seconds"]))
-    kept = rounds.settings.data_only  # same weights, more data: a tie goes to the later round, planned from next
-    if score(certificate, rounds.required) > rounds.best["score"] or (
-            kept and score(certificate, rounds.required) >= rounds.best["score"]):
-        rounds.best = {"score": score(certificate, rounds.required), "model": model, "certificate": certificate,
+    round_score = score(certificate, rounds.required)
+    # data only: same weights, more data, so a tie goes to the later round (the next is planned from it)
+    if round_score > rounds.best["score"] or (rounds.settings.data_only and round_score == rounds.best["score"]):
+        rounds.best = {"score": round_score, "model": model, "certificate": certificate,
                        "path": record["model"], "metrics": metrics}
         result["best_round"] = index
     return not finished(certificate, rounds.required, rounds.settings)
