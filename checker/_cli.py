@@ -1,9 +1,12 @@
 """``coils-check CERTIFICATE.json``: replay a certificate's proofs independently of the prover.
 
-The grid proof is always replayed; where the certificate's claim is asymptotic, or the claim, the
-required checks or a passed stability check name the stability check, the stability proof too,
-and the claim is "replayed whole" only when both are; a claim level it does not know is refused. Exit codes: 0 the claim is
-replayed; 1 it is not (one line on stdout: which proof, and what failed); 2 usage or input error.
+The proof of the region check the claim rests on is replayed: the grid proof, or the local-data
+proof where the claim rests on the ``local_data`` check (from the data and the stated bounds);
+where the certificate's claim is asymptotic, or the claim, the required checks or a passed
+stability check name the stability check, the grid and the stability proof, and the claim is
+"replayed whole" only when both are; a claim level it does not know is refused. Exit codes: 0
+the claim is replayed; 1 it is not (one line on stdout: which proof, and what failed); 2 usage
+or input error.
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from checker._data import replay_local_data
 from checker._replay import replay
 from checker._stability import replay_stability
 from coils.commandline import OneLineArgumentParser, run_command
@@ -25,14 +29,16 @@ CLAIM_LEVELS = ("asymptotic", "practical", "none")
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = OneLineArgumentParser(prog="coils-check", description="Replay the grid proof (and, for an asymptotic claim, the "
-                              "stability proof) written beside a certificate, in an arithmetic of its own, "
-                              "trusting none of the prover's bounds.",
+    p = OneLineArgumentParser(prog="coils-check", description="Replay the proof of the region check a certificate's claim "
+                              "rests on (grid or local_data; for an asymptotic claim the stability proof too), "
+                              "written beside it, in an arithmetic of its own, trusting none of the prover's bounds.",
                               epilog="exit codes: 0 replayed, 1 not replayed, 2 usage or input error")
     p.add_argument("certificate", help="certificate.json written by coils-verify (its proof files beside it)")
     p.add_argument("--model", help="the model file (default: the file the certificate names, beside it)")
     p.add_argument("--system", help="the system, where the certificate's is a Python file (never imported "
                                     "from the certificate's record)")
+    p.add_argument("--data", help="the data of a local-data proof (default: the dataset the model file records); "
+                                  "its digest must be the certificate's")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -68,14 +74,19 @@ def _run(args: argparse.Namespace) -> int:
         print(f"not replayed: the certificate's claim level {claim.get('level')!r} is none of {', '.join(CLAIM_LEVELS)}")
         return 1
     asymptotic = _rests_on_stability(certificate, claim)
+    from_data = "local_data" in (claim.get("checks") or []) and not asymptotic
     with tqdm(desc="coils-check", unit="box", disable=args.quiet or None, file=sys.stderr) as bar:
-        grid = replay(path, model, system, lambda boxes: bar.update(boxes - bar.n))
-        if not grid.accepted:
-            print("not replayed: the grid proof: " + "; ".join(grid.failures))
+        if from_data:
+            region, word = replay_local_data(path, model, system, args.data, lambda boxes: bar.update(boxes - bar.n)), \
+                "local-data"
+        else:
+            region, word = replay(path, model, system, lambda boxes: bar.update(boxes - bar.n)), "grid"
+        if not region.accepted:
+            print(f"not replayed: the {word} proof: " + "; ".join(region.failures))
             return 1
-        stability = replay_stability(path, model, system, lambda boxes: bar.update(grid.boxes + boxes - bar.n)) \
+        stability = replay_stability(path, model, system, lambda boxes: bar.update(region.boxes + boxes - bar.n)) \
             if asymptotic else None
-    print(f"replayed the grid proof ({grid.cells} cells, {grid.boxes} boxes evaluated): {grid.claim}")
+    print(f"replayed the {word} proof ({region.cells} cells, {region.boxes} boxes evaluated): {region.claim}")
     if stability is None:
         return 0
     if not stability.accepted:

@@ -53,30 +53,39 @@ def _sha256(path: Path) -> str:
 
 
 def _system_record(system) -> dict:
+    """What the certificate records of the system and the checker compares: its formula, domain
+    and what its user states (the bounds a local-data proof rests on)."""
+    noise = system.label_noise
     return {"formula": system.formula, "parameters": dict(system.params), "x_lb": list(system.x_lb),
-            "x_ub": list(system.x_ub), "u_lim": list(system.u_lim)}
+            "x_ub": list(system.x_ub), "u_lim": list(system.u_lim),
+            "stated_lipschitz_bound": system.lipschitz_bound,
+            "stated_local_lipschitz": system.local_lipschitz is not None,
+            "stated_label_noise": None if noise is None else
+            "a function of (x, u), one bound per sample" if callable(noise) else float(noise)}
 
 
-def load_inputs(certificate_path: Path, model_path: Path, system) -> tuple[dict, Model]:
-    """The certificate and the model, the model file and the system checked against its records."""
+def load_inputs(certificate_path: Path, model_path: Path, system) -> tuple[dict, Model, dict]:
+    """The certificate, the model and the model file's payload; the model file and the system
+    checked against the certificate's records."""
     certificate = json.loads(certificate_path.read_text())
     if _sha256(model_path) != certificate["model"].get("sha256"):
         raise Rejected(f"{model_path.name} is not the model file of the certificate (SHA-256 differs)")
-    recorded = {key: certificate["system"].get(key) for key in ("formula", "parameters", "x_lb", "x_ub", "u_lim")}
     given = _system_record(system)
+    recorded = {key: certificate["system"].get(key) for key in given}
     if recorded != given:
         differ = list(dict.fromkeys({"x_lb": "X", "x_ub": "X"}.get(key, key) for key in recorded
                                     if recorded[key] != given[key]))
         raise Rejected(f"the system is not the one the certificate is about (what differs: {', '.join(differ)})")
     payload = torch.load(io.BytesIO(model_path.read_bytes()), map_location="cpu", weights_only=True)
-    return certificate, Model.from_payload(payload)
+    return certificate, Model.from_payload(payload), payload
 
 
-def proof_bytes(certificate: dict, certificate_path: Path, check: str, suffix: str) -> bytes:
-    """The proof file ``NAME.CHECK.SUFFIX`` beside the certificate, of the passed check ``check``
-    whose details hash it (SHA-256)."""
+def proof_bytes(certificate: dict, certificate_path: Path, check: str, suffix: str,
+                passed: tuple[str, ...] = ("pass",)) -> bytes:
+    """The proof file ``NAME.CHECK.SUFFIX`` beside the certificate, of the check ``check`` passed
+    (its status one of ``passed``), whose details hash it (SHA-256)."""
     found = (certificate.get("checks") or {}).get(check)
-    if not found or found.get("status") != "pass":
+    if not found or found.get("status") not in passed:
         raise Rejected(f"the certificate holds no passed {check} check: there is no claim to replay")
     path = certificate_path.with_name(f"{certificate_path.stem}.{check}.{suffix}")
     if not path.is_file():
@@ -113,26 +122,33 @@ def inside_ball(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
     return np.sqrt((far**2).sum(1)) * (1 + 1e-12) < radius
 
 
-def _decided(model: Model, system, lo, hi, level, radius, x_lb, x_ub) -> np.ndarray:
-    """Boxes on which (3)-(5) of the module docstring hold, by the checker's enclosures.
+def region_decided(value, vdot_lo: np.ndarray, vdot_hi: np.ndarray, lo, hi, level, radius, x_lb, x_ub) -> np.ndarray:
+    """Boxes on which (3)-(5) of the module docstring hold, from enclosures of V (``value``) and
+    bounds of the true Vdot (``vdot_lo`` <= Vdot <= ``vdot_hi``; -inf where only an upper bound
+    is known) over them.
 
     Raises :class:`Rejected` where the enclosures refute the claim: V <= c throughout a box that
     touches the boundary of X, or Vdot >= 0 throughout a box outside the ball where V <= c.
     """
-    value, vdot = model.true_decrease(system, lo, hi)
     meets, inside = meets_ball(lo, hi, radius), inside_ball(lo, hi, radius)
     boundary = np.any((lo <= x_lb) | (hi >= x_ub), axis=1)
     above = value.lo > level
     below = value.hi <= level
-    refuted = (boundary & below) | (~meets & below & (vdot.lo >= 0))
+    refuted = (boundary & below) | (~meets & below & (vdot_lo >= 0))
     if refuted.any():
         k = int(np.argmax(refuted))
         raise Rejected(f"refuted on the box {lo[k].tolist()} - {hi[k].tolist()}: "
                        + ("V <= c on the boundary of X" if boundary[k] and below[k] else "Vdot >= 0 where V <= c"))
     ok = ~meets | (value.hi < level)
-    ok &= inside | above | (vdot.hi < 0)
+    ok &= inside | above | (vdot_hi < 0)
     ok &= ~boundary | above
     return ok
+
+
+def _decided(model: Model, system, lo, hi, level, radius, x_lb, x_ub) -> np.ndarray:
+    """:func:`region_decided` with V and the true Vdot enclosed from the model and f's formula."""
+    value, vdot = model.true_decrease(system, lo, hi)
+    return region_decided(value, vdot.lo, vdot.hi, lo, hi, level, radius, x_lb, x_ub)
 
 
 def split(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -145,24 +161,27 @@ def split(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return new_lo, new_hi
 
 
-def settle(lo: np.ndarray, hi: np.ndarray, decided, result: Replay, progress) -> None:
-    """Decide every box with ``decided(lo, hi) -> bool array`` (which raises :class:`Rejected`
+def settle(lo: np.ndarray, hi: np.ndarray, decided, result: Replay, progress, tags: np.ndarray | None = None) -> None:
+    """Decide every box with ``decided(lo, hi, tags) -> bool array`` (which raises :class:`Rejected`
     where the claim is refuted), splitting the undecided ones in 2^n, up to the budget (else
-    :class:`Rejected`). A box whose enclosure meets a pole or loses its meaning is undecided."""
+    :class:`Rejected`); each part keeps its box's tag (``tags``, one per box, or None). A box whose
+    enclosure meets a pole or loses its meaning is undecided."""
     n, depth = lo.shape[1], 0
+    tags = np.zeros(len(lo), dtype=np.int64) if tags is None else np.asarray(tags)
     while len(lo):
-        open_lo, open_hi = [], []
+        open_lo, open_hi, open_tags = [], [], []
         for start in range(0, len(lo), _BATCH):
-            a, b = lo[start:start + _BATCH], hi[start:start + _BATCH]
+            a, b, t = lo[start:start + _BATCH], hi[start:start + _BATCH], tags[start:start + _BATCH]
             try:
-                ok = decided(a, b)
+                ok = decided(a, b, t)
             except ArithmeticError:
                 ok = np.zeros(len(a), dtype=bool)
             open_lo.append(a[~ok])
             open_hi.append(b[~ok])
+            open_tags.append(t[~ok])
             result.boxes += len(a)
             progress(result.boxes)
-        lo, hi = np.concatenate(open_lo), np.concatenate(open_hi)
+        lo, hi, tags = np.concatenate(open_lo), np.concatenate(open_hi), np.concatenate(open_tags)
         depth += 1
         if len(lo) and (depth > MAX_DEPTH or result.boxes + len(lo) * 2**n > MAX_BOXES):
             centre = 0.5 * (lo[0] + hi[0])
@@ -170,30 +189,51 @@ def settle(lo: np.ndarray, hi: np.ndarray, decided, result: Replay, progress) ->
                            f"halvings spent), the first around {centre.tolist()}")
         if len(lo):
             lo, hi = split(lo, hi)
+            tags = np.repeat(tags, 2**n)
+
+
+def region_proof(certificate: dict, certificate_path: Path, check: str, system,
+                 passed: tuple[str, ...] = ("pass",)) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """The cells of the region check ``check``'s proof file (``NAME.CHECK.proof.npy``), tested to
+    tile X, its rows, and the level and excluded radius of its certificate entry (the ball
+    tested to lie strictly inside X): ``(lo, hi, rows, level, radius)``."""
+    proof = proof_bytes(certificate, certificate_path, check, "proof.npy", passed)
+    try:
+        rows = np.load(io.BytesIO(proof), allow_pickle=False)
+    except (ValueError, OSError, EOFError):
+        raise Rejected(f"the {check} proof file is not a float array") from None
+    terms = certificate["checks"][check]["terms"]
+    level, radius = float(terms["level"]["value"]), float(terms["excluded_radius"]["value"])
+    x_lb, x_ub = np.asarray(system.x_lb, dtype=np.float64), np.asarray(system.x_ub, dtype=np.float64)
+    n = len(x_lb)
+    if not (np.all(x_lb < -radius) and np.all(x_ub > radius)):
+        raise Rejected("the excluded ball is not strictly inside X")
+    if rows.ndim != 2 or rows.shape[1] < 2 * n or rows.dtype != np.float64:
+        raise Rejected(f"the {check} proof file does not hold {2 * n} float corners per cell")
+    lo, hi = np.ascontiguousarray(rows[:, :n]), np.ascontiguousarray(rows[:, n:2 * n])
+    why = covers(lo, hi, x_lb, x_ub)
+    if why:
+        raise Rejected(why)
+    return lo, hi, rows, level, radius
+
+
+def region_claim(level: float, radius: float) -> str:
+    """The claim a replayed region proof establishes, in the checker's words."""
+    return (f"every true trajectory starting in {{V <= {level!r}}} (the component of the origin) stays "
+            f"in it and reaches the ball ||x|| <= {radius!r}")
 
 
 def replay(certificate_path: str | Path, model_path: str | Path, system, progress=lambda boxes: None) -> Replay:
     """Replay the grid proof beside ``certificate_path`` (module docstring)."""
     result = Replay()
     try:
-        certificate, model = load_inputs(Path(certificate_path), Path(model_path), system)
-        proof = proof_bytes(certificate, Path(certificate_path), "grid", "proof.npy")
-        cells = np.load(io.BytesIO(proof), allow_pickle=False)
-        terms = certificate["checks"]["grid"]["terms"]
-        level, radius = float(terms["level"]["value"]), float(terms["excluded_radius"]["value"])
+        certificate, model, _ = load_inputs(Path(certificate_path), Path(model_path), system)
+        lo, hi, _, level, radius = region_proof(certificate, Path(certificate_path), "grid", system)
         x_lb, x_ub = np.asarray(system.x_lb, dtype=np.float64), np.asarray(system.x_ub, dtype=np.float64)
-        n = len(x_lb)
-        if not (np.all(x_lb < -radius) and np.all(x_ub > radius)):
-            raise Rejected("the excluded ball is not strictly inside X")
-        lo, hi = np.ascontiguousarray(cells[:, :n]), np.ascontiguousarray(cells[:, n:2 * n])
         result.cells = len(lo)
-        why = covers(lo, hi, x_lb, x_ub)
-        if why:
-            raise Rejected(why)
-        settle(lo, hi, lambda a, b: _decided(model, system, a, b, level, radius, x_lb, x_ub), result, progress)
+        settle(lo, hi, lambda a, b, _: _decided(model, system, a, b, level, radius, x_lb, x_ub), result, progress)
     except Rejected as exc:
         result.failures.append(str(exc))
         return result
-    result.claim = (f"every true trajectory starting in {{V <= {level!r}}} (the component of the origin) stays "
-                    f"in it and reaches the ball ||x|| <= {radius!r}")
+    result.claim = region_claim(level, radius)
     return result

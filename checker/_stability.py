@@ -148,7 +148,7 @@ def _shell(model: Model, system, inner: float, outer: float, result: Replay, pro
     index = np.array(np.meshgrid(*[np.arange(SHELL_SPLITS)] * n, indexing="ij")).reshape(n, -1).T
     lo, hi = edges[index], edges[index + 1]
 
-    def decided(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def decided(a: np.ndarray, b: np.ndarray, _) -> np.ndarray:
         vdot = model.true_decrease(system, a, b)[1]
         within = inside_ball(a, b, outer) & ~meets_ball(a, b, inner)
         if np.any(within & (vdot.lo >= 0)):
@@ -221,7 +221,7 @@ def replay_stability(certificate_path: str | Path, model_path: str | Path, syste
     """Replay the stability proof beside ``certificate_path`` (module docstring)."""
     result = Replay()
     try:
-        certificate, model = load_inputs(Path(certificate_path), Path(model_path), system)
+        certificate, model, _ = load_inputs(Path(certificate_path), Path(model_path), system)
         proof = json.loads(proof_bytes(certificate, Path(certificate_path), "stability", "proof.json"))
         grid = (certificate.get("checks") or {}).get("grid") or {}
         if grid.get("status") != "pass":

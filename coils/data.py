@@ -301,3 +301,24 @@ def load_dataset(path: str | Path, system: System) -> Dataset:
     else:
         raise InputError(f"dataset {path} must be .npz or .csv")
     return validate(dataset, system)
+
+
+def recorded_dataset(record: dict, system: System, model_dir: Path) -> tuple[Dataset, dict]:
+    """The dataset a model file's record describes (relative paths are relative to the model file,
+    in the folder ``model_dir``), and where it came from."""
+    kind = record.get("kind")
+    if kind == "sampled":
+        if not system.simulates:
+            raise InputError("the model's dataset was sampled from a system without dynamics; pass --data")
+        return (sample_dataset(system, int(record["n"]), int(record["seed"])),
+                {"kind": "sampled", "seed": int(record["seed"]), "regenerated": True})
+    if kind == "file":
+        path = model_dir / record.get("path", "")
+        if not path.is_file():
+            raise InputError(f"the model's dataset {path} is missing; pass --data")
+        return load_dataset(path, system), {"kind": "file", "path": record.get("path", "")}
+    if kind == "refined":  # coils-refine: the original data plus the samples it added
+        base, base_source = recorded_dataset(dict(record.get("base") or {}), system, model_dir)
+        added, added_source = recorded_dataset({"kind": "file", "path": record.get("added", "")}, system, model_dir)
+        return base.concat(added), {"kind": "refined", "base": base_source, "added": added_source["path"]}
+    raise InputError("the model file records no dataset; pass --data")

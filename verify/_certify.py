@@ -21,7 +21,7 @@ from tqdm import tqdm
 import coils
 from coils.checkpoint import (Checkpoint, library_versions, load_checkpoint, model_from_payload, model_payload,
                               system_differences)
-from coils.data import Dataset, load_dataset, sample_dataset, validate
+from coils.data import Dataset, load_dataset, recorded_dataset, validate
 from coils.errors import InputError
 from coils.systems import System, get_system
 from verify import _cluster
@@ -29,26 +29,6 @@ from verify import checks as registry
 from verify._execution import context_for, run_checks, weights_sha256
 from verify._settings import VerifySettings
 from verify.certificate import Certificate, Check, system_record
-
-def _recorded_dataset(record: dict, system, model_dir: Path) -> tuple[Dataset, dict]:
-    """The dataset a model file's record describes (relative paths are relative to the model file)."""
-    kind = record.get("kind")
-    if kind == "sampled":
-        if not system.simulates:
-            raise InputError("the model's dataset was sampled from a system without dynamics; pass --data")
-        return (sample_dataset(system, int(record["n"]), int(record["seed"])),
-                {"kind": "sampled", "seed": int(record["seed"]), "regenerated": True})
-    if kind == "file":
-        path = model_dir / record.get("path", "")
-        if not path.is_file():
-            raise InputError(f"the model's dataset {path} is missing; pass --data")
-        return load_dataset(path, system), {"kind": "file", "path": record.get("path", "")}
-    if kind == "refined":  # coils-refine: the original data plus the samples it added
-        base, base_source = _recorded_dataset(dict(record.get("base") or {}), system, model_dir)
-        added, added_source = _recorded_dataset({"kind": "file", "path": record.get("added", "")}, system, model_dir)
-        return base.concat(added), {"kind": "refined", "base": base_source, "added": added_source["path"]}
-    raise InputError("the model file records no dataset; pass --data")
-
 
 def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, dict]:
     """The dataset to verify against: ``data`` if given, else the one the checkpoint records."""
@@ -58,7 +38,7 @@ def resolve_dataset(checkpoint: Checkpoint, data: str | None) -> tuple[Dataset, 
         dataset = load_dataset(data, system)
         source = {"kind": "file", "path": str(data)}
     else:
-        dataset, source = _recorded_dataset(recorded, system, Path(checkpoint.path).resolve().parent)
+        dataset, source = recorded_dataset(recorded, system, Path(checkpoint.path).resolve().parent)
     validate(dataset, system)
     matches = recorded.get("digest") == dataset.digest
     if data is None and not matches:

@@ -273,3 +273,21 @@ def test_the_local_data_figure_shows_the_grid_checks_set_beside_the_datas(decay,
     grid_level = certificate.value("grid", "level")
     assert grid_level is not None and f"set certified by grid (V <= {grid_level!r})" in legend("local_data")
     assert not any("set certified by" in text for text in legend("grid"))
+
+
+def test_the_proving_sample_is_the_least_bound_and_ties_go_to_the_lower_row(decay, decay_data):
+    """Per box, the chosen sample's bound is the least of the k nearest (to 10 bits); a sample
+    stored twice is chosen by its first row, whichever the KD-tree returns first."""
+    system, _, spec = decay
+    data = decay_data["dense"](20)
+    points = np.vstack([np.hstack([data.x, data.u])] * 2)                 # every sample twice
+    bound = DataDecreaseBound(spec, system, points, np.vstack([data.xdot] * 2), 1.0, 6)
+    lo = np.random.default_rng(1).uniform(-0.9, 0.8, (200, 2))
+    hi = lo + 0.05
+    chosen = bound.proving_samples(lo, hi)
+    assert np.all(chosen < len(data.x))
+    _, each, _, index, _ = bound._evaluate(lo, hi)
+    least = each.min(1)
+    own = each[np.arange(len(lo)), np.argmax(index == chosen[:, None], axis=1)]
+    assert np.all(own <= least + 1e-3 * np.abs(least))
+    np.testing.assert_array_equal(bound(lo, hi)[1].hi[:, 0], least)

@@ -23,6 +23,7 @@ stays in {V <= max_B V}.
 """
 from __future__ import annotations
 
+import hashlib
 import io
 import time
 from dataclasses import dataclass
@@ -447,18 +448,34 @@ STATE_NAMES = {DECREASE: "decrease", FAIL: "fail", UNKNOWN: "unknown", EXCLUDED:
 PROOF_BOUND_BITS = 10
 
 
-def proof_file(cells: GridCells) -> bytes:
+def proof_file(cells: GridCells, samples: np.ndarray | None = None) -> bytes:
     """Every cell as a row ``[*lo, *hi, state, v_lo, v_hi, vdot_hi]`` of a float64 ``.npy`` file
-    (deterministic bytes: no pickle, no timestamp): the proof that an independent checker
-    replays without trusting any of its bounds. The corners are exact; the prover's bounds are
-    rounded outward to :data:`PROOF_BOUND_BITS` bits (:func:`rounded_outward`)."""
-    bounds = [rounded_outward(cells.v_lo, PROOF_BOUND_BITS, up=False),
-              rounded_outward(cells.v_hi, PROOF_BOUND_BITS, up=True),
-              rounded_outward(cells.vdot_hi, PROOF_BOUND_BITS, up=True)]
-    rows = np.hstack([cells.lo, cells.hi, np.stack([cells.state.astype(np.float64), *bounds], axis=1)])
+    (deterministic bytes: no pickle, no timestamp), and with ``samples`` (one dataset row per cell,
+    -1 for none) a last column ``sample``: the proof that an independent checker replays
+    without trusting any of its bounds. The corners are exact; the prover's bounds are rounded
+    outward to :data:`PROOF_BOUND_BITS` bits (:func:`rounded_outward`)."""
+    columns = [cells.state.astype(np.float64),
+               rounded_outward(cells.v_lo, PROOF_BOUND_BITS, up=False),
+               rounded_outward(cells.v_hi, PROOF_BOUND_BITS, up=True),
+               rounded_outward(cells.vdot_hi, PROOF_BOUND_BITS, up=True)]
+    if samples is not None:
+        columns.append(np.asarray(samples, dtype=np.float64))
+    rows = np.hstack([cells.lo, cells.hi, np.stack(columns, axis=1)])
     buffer = io.BytesIO()
     np.save(buffer, np.ascontiguousarray(rows, dtype="<f8"), allow_pickle=False)
     return buffer.getvalue()
+
+
+def proof_record(check: str, suffix: str, proof: bytes, cells: GridCells, extra_columns: tuple[str, ...] = ()) -> dict:
+    """The certificate's record of a region check's proof file (:func:`proof_file`): where it
+    lies, its SHA-256, its cells, columns and state codes, and how to replay it."""
+    n = cells.lo.shape[1]
+    return {"file": f"CERTIFICATE.{check}.{suffix} (beside CERTIFICATE.json)",
+            "sha256": hashlib.sha256(proof).hexdigest(), "cells": len(cells.lo),
+            "columns": [*(f"lo_{i}" for i in range(n)), *(f"hi_{i}" for i in range(n)), *PROOF_COLUMNS,
+                        *extra_columns],
+            "states": {name: float(code) for code, name in STATE_NAMES.items()},
+            "replay": "coils-check CERTIFICATE.json"}
 
 
 def listed_cells(cells: GridCells, mask: np.ndarray) -> list[list[float]]:

@@ -40,6 +40,8 @@ from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Interval, round_down, round_up
 from verify.bounds import _enclosures as enc
 from verify.bounds._lipschitz import true_lipschitz_on_boxes
+from verify.bounds._cells import PROOF_BOUND_BITS
+from verify.certificate._numbers import rounded_outward
 
 
 def _norm_bound(parts) -> np.ndarray:
@@ -135,16 +137,18 @@ class DataDecreaseBound:
         rest = round_up(round_up(self.off_loop[index]) + self.mismatch[index])
         return round_up(along.hi + round_up(_norm_bound(grad)[:, None] * rest))
 
-    def _bound(self, along, grad, u: Interval, x_lo, x_hi, index) -> np.ndarray:
-        """min over the samples and the two bounds (module docstring), per box (B,)."""
+    def _bounds(self, along, grad, u: Interval, x_lo, x_hi, index) -> np.ndarray:
+        """The bound (module docstring) per box and sample (B, k)."""
         value = np.stack([a.hi[:, 0] for a in along], 1)                        # max gradV^T xdot_j
         if self.off_loop is None:
             spread = self._lipschitz(grad, u, x_lo, x_hi, index)
         else:
             spread = self._closed_loop(grad, x_lo, x_hi, index)
-        return round_up(value + spread).min(1)
+        return round_up(value + spread)
 
-    def __call__(self, lo: np.ndarray, hi: np.ndarray):
+    def _evaluate(self, lo: np.ndarray, hi: np.ndarray):
+        """V over the boxes (B, 1), the bound over each box and at its centre per sample (B, k),
+        the samples' indices and the distance to the nearest (B, k), (B,)."""
         n = self.spec.state_dim
         x2 = enc.variables(lo, hi, 2)
         v2 = enc.lyapunov(self.spec, x2)
@@ -160,9 +164,25 @@ class DataDecreaseBound:
             for i in range(1, n):
                 term = term + grad[i] * rates[:, j, i:i + 1]
             along.append(term)
-        box = self._bound([a.val for a in along], [g.val for g in grad], u.val, lo, hi, index)
-        at_centre = self._bound([a.centre.val for a in along], [g.centre.val for g in grad], u.centre.val,
-                                centre, centre, index)
-        no_sample_inside = distance[:, 0] > 0.5 * np.sqrt(((hi - lo) ** 2).sum(1))
+        box = self._bounds([a.val for a in along], [g.val for g in grad], u.val, lo, hi, index)
+        at_centre = self._bounds([a.centre.val for a in along], [g.centre.val for g in grad], u.centre.val,
+                                 centre, centre, index)
+        return v2.val, box, at_centre, index, distance[:, 0]
+
+    def __call__(self, lo: np.ndarray, hi: np.ndarray):
+        value, box, at_centre, _, nearest = self._evaluate(lo, hi)
+        box, at_centre = box.min(1), at_centre.min(1)
+        no_sample_inside = nearest > 0.5 * np.sqrt(((hi - lo) ** 2).sum(1))
         at_centre = np.where(no_sample_inside, at_centre, -np.inf)
-        return v2.val, Interval(np.full_like(box, -np.inf), box)[:, None], Interval(at_centre)[:, None]
+        return value, Interval(np.full_like(box, -np.inf), box)[:, None], Interval(at_centre)[:, None]
+
+    def proving_samples(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Per box, the index (into ``points``) of a sample whose bound is the least over the box,
+        chosen so that every CPU chooses the same one: the least bound rounded up to
+        :data:`verify.bounds._cells.PROOF_BOUND_BITS` significant bits (a bound's last bits differ between CPUs),
+        ties broken by the lower index. Its own bound is at most that rounded value, so where the
+        box's bound is negative, the chosen sample's is too."""
+        _, box, _, index, _ = self._evaluate(lo, hi)
+        key = rounded_outward(box, PROOF_BOUND_BITS, up=True)
+        best = np.lexsort((index, key), axis=1)[:, 0]
+        return index[np.arange(len(index)), best]

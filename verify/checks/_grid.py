@@ -2,7 +2,6 @@
 simulated basin of the true closed loop, side by side."""
 from __future__ import annotations
 
-import hashlib
 import time
 from dataclasses import dataclass
 
@@ -19,7 +18,7 @@ from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._partition import share_lower
 from verify._cell_pool import cell_pool
-from verify.bounds._cells import PROOF_COLUMNS, STATE_NAMES, proof_file, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
+from verify.bounds._cells import proof_file, proof_record, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Region, register
@@ -212,7 +211,7 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
              f"about {said(terms['certified_area_fraction'].value, 'estimate', percent=True)} of X) stays in it and "
              f"reaches the ball ||x|| <= {said(excluded, 'exact')}")
     status, summary = _verdict(cells, region, certified, target, simulated.diverged, claim)
-    details, proof = _details(cells, system, claim if status == "pass" else None)
+    details, proof = _details(cells, claim if status == "pass" else None)
     return Check(NAME, status, terms, summary, details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
 
 
@@ -303,7 +302,7 @@ def _verdict(cells, region, certified: bool, target: float, diverged: int | None
                     "(an upper bound of V on the excluded ball)")
 
 
-def _details(cells, system: System, claim: str | None) -> tuple[dict, bytes]:
+def _details(cells, claim: str | None) -> tuple[dict, bytes]:
     """The details (cell counts, the listed failing and open cells, the claim of a pass, the
     proof file's record) and the proof file's bytes."""
     counts = {name: int((cells.state == code).sum())
@@ -316,12 +315,7 @@ def _details(cells, system: System, claim: str | None) -> tuple[dict, bytes]:
         "claim": claim,
     }
     proof = proof_file(cells)
-    details["proof"] = {"file": f"CERTIFICATE.{NAME}.{PROOF_SUFFIX} (beside CERTIFICATE.json)",
-                        "sha256": hashlib.sha256(proof).hexdigest(), "cells": len(cells.lo),
-                        "columns": [*(f"lo_{i}" for i in range(system.state_dim)),
-                                    *(f"hi_{i}" for i in range(system.state_dim)), *PROOF_COLUMNS],
-                        "states": {name: float(code) for code, name in STATE_NAMES.items()},
-                        "replay": "coils-check CERTIFICATE.json"}
+    details["proof"] = proof_record(NAME, PROOF_SUFFIX, proof, cells)
     return details, proof
 
 

@@ -31,7 +31,7 @@ from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._partition import share_lower, volume_lower
 from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_inside_box, certified_region,
-                                  check_cells, listed_cells)
+                                  check_cells, listed_cells, proof_file, proof_record)
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.bounds._lipschitz import true_system_lipschitz
 from verify.bounds._quotients import stated_bounds_check
@@ -55,6 +55,10 @@ TERMS = {
                       "stated (label_noise) where f has none",
     "samples_used": "samples inside X × U",
 }
+#: The proof file's suffix: ``NAME.local_data.proof.npy`` beside the certificate ``NAME.json``.
+PROOF_SUFFIX = "proof.npy"
+#: Cells per evaluation when the proving samples are chosen.
+PROOF_BATCH = 4096
 
 
 def radius_factors(settings) -> list[float]:
@@ -175,7 +179,22 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
         "data_wanted_at": np.hstack([wanted, wanted_u]).tolist(),
         "unknown_cells": listed.tolist(),
     }
+    if status in ("pass", "pass_under_assumptions"):
+        proof = proof_file(cells, _proving_rows(cells, enclose, np.flatnonzero(inside)))
+        details["proof"] = proof_record(NAME, PROOF_SUFFIX, proof, cells, ("sample",))
+        return Check(NAME, status, terms, summary, details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
     return Check(NAME, status, terms, summary, details, time.perf_counter() - start)
+
+
+def _proving_rows(cells, enclose: DataDecreaseBound, rows: np.ndarray) -> np.ndarray:
+    """Per cell, the dataset row of the sample that proves its decrease (-1 where it is not a
+    decrease cell): the proof file's ``sample`` column, which ``coils-check`` replays."""
+    samples = np.full(len(cells.lo), -1, dtype=np.int64)
+    decrease = np.flatnonzero(cells.state == DECREASE)
+    for start in range(0, len(decrease), PROOF_BATCH):
+        part = decrease[start:start + PROOF_BATCH]
+        samples[part] = rows[enclose.proving_samples(cells.lo[part], cells.hi[part])]
+    return samples
 
 
 def _limit(limiting: str) -> str:
