@@ -17,6 +17,9 @@ capped by a cell the data cannot prove even at its centre (listed as needing dat
 below it is decided, or the budget is spent; the smallest radius with a certified region is kept. The
 region is then built exactly as in the ``grid`` check. Only a bound of f's rate of change is
 needed (no formula of f); the formula, where known, gives it on each hull and checks the labels.
+A pass writes a proof file, the cells and the dataset row of the sample that proves each
+decrease cell, which ``coils-check`` replays from the data and the stated bounds alone
+(:mod:`checker._data`).
 """
 from __future__ import annotations
 
