@@ -74,7 +74,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"not replayed: the certificate's claim level {claim.get('level')!r} is none of {', '.join(CLAIM_LEVELS)}")
         return 1
     asymptotic = _rests_on_stability(certificate, claim)
-    from_data = "local_data" in (claim.get("checks") or []) and not asymptotic
+    regions = [name for name in claim.get("checks") or [] if name in ("grid", "local_data")]
+    from_data = regions[:1] == ["local_data"] and not asymptotic
     with tqdm(desc="coils-check", unit="box", disable=args.quiet or None, file=sys.stderr) as bar:
         if from_data:
             region, word = replay_local_data(path, model, system, args.data, lambda boxes: bar.update(boxes - bar.n)), \

@@ -158,6 +158,6 @@ def replay_local_data(certificate_path: str | Path, model_path: str | Path, syst
     except Rejected as exc:
         result.failures.append(str(exc))
         return result
-    assumed = certificate["checks"][CHECK].get("status") == "pass_under_assumptions"
+    assumed = system.rhs is None  # what the replay rested on, not what the certificate says
     result.claim = ("if the stated assumptions hold, " if assumed else "") + region_claim(level, radius)
     return result

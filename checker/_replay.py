@@ -53,11 +53,12 @@ def _sha256(path: Path) -> str:
 
 
 def _system_record(system) -> dict:
-    """What the certificate records of the system and the checker compares: its formula, domain
-    and what its user states (the bounds a local-data proof rests on)."""
+    """What the certificate records of the system and the checker compares: its formula text and
+    whether f is given by one, its domain, and what its user states (the bounds a local-data
+    proof rests on)."""
     noise = system.label_noise
     return {"formula": system.formula, "parameters": dict(system.params), "x_lb": list(system.x_lb),
-            "x_ub": list(system.x_ub), "u_lim": list(system.u_lim),
+            "x_ub": list(system.x_ub), "u_lim": list(system.u_lim), "sound_bounds_of_f": system.rhs is not None,
             "stated_lipschitz_bound": system.lipschitz_bound,
             "stated_local_lipschitz": system.local_lipschitz is not None,
             "stated_label_noise": None if noise is None else
@@ -77,7 +78,11 @@ def load_inputs(certificate_path: Path, model_path: Path, system) -> tuple[dict,
                                     if recorded[key] != given[key]))
         raise Rejected(f"the system is not the one the certificate is about (what differs: {', '.join(differ)})")
     payload = torch.load(io.BytesIO(model_path.read_bytes()), map_location="cpu", weights_only=True)
-    return certificate, Model.from_payload(payload), payload
+    model = Model.from_payload(payload)
+    if model.u_lim.shape != (len(system.u_lim),) or not np.array_equal(model.u_lim, np.asarray(system.u_lim, dtype=np.float64)):
+        raise Rejected(f"the model's controller is saturated at {model.u_lim.tolist()}, not at the system's u_lim "
+                       f"{list(system.u_lim)}: u* may leave U, where nothing is known of f")
+    return certificate, model, payload
 
 
 def proof_bytes(certificate: dict, certificate_path: Path, check: str, suffix: str,
@@ -228,6 +233,8 @@ def replay(certificate_path: str | Path, model_path: str | Path, system, progres
     result = Replay()
     try:
         certificate, model, _ = load_inputs(Path(certificate_path), Path(model_path), system)
+        if system.rhs is None:
+            raise Rejected("the grid proof bounds the true Vdot from f's formula, and the system has none")
         lo, hi, _, level, radius = region_proof(certificate, Path(certificate_path), "grid", system)
         x_lb, x_ub = np.asarray(system.x_lb, dtype=np.float64), np.asarray(system.x_ub, dtype=np.float64)
         result.cells = len(lo)

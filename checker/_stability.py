@@ -222,6 +222,8 @@ def replay_stability(certificate_path: str | Path, model_path: str | Path, syste
     result = Replay()
     try:
         certificate, model, _ = load_inputs(Path(certificate_path), Path(model_path), system)
+        if system.rhs is None:
+            raise Rejected("the stability proof encloses the true closed loop from f's formula, and the system has none")
         proof = json.loads(proof_bytes(certificate, Path(certificate_path), "stability", "proof.json"))
         grid = (certificate.get("checks") or {}).get("grid") or {}
         if grid.get("status") != "pass":

@@ -137,6 +137,8 @@ class System:
             raise InputError(f"system {self.name!r}: every x_lb must be below x_ub")
         if not self.u_lim or any(not (v > 0 and math.isfinite(v)) for v in self.u_lim):
             raise InputError(f"system {self.name!r}: u_lim must be positive and finite")
+        if not (self.lipschitz_bound is None or _finite_bound(self.lipschitz_bound)):
+            raise InputError(f"system {self.name!r}: lipschitz_bound must be a finite bound >= 0")
         if not (self.label_noise is None or callable(self.label_noise) or _finite_bound(self.label_noise)):
             raise InputError(f"system {self.name!r}: label_noise must be a finite bound >= 0 or a function of (x, u)")
 

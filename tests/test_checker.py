@@ -471,8 +471,8 @@ def _hand_made_certificate(folder: Path, system: coils.System, lo: np.ndarray, h
             "terms": {"level": {"value": level}, "excluded_radius": {"value": radius}}}
     document = {"model": {"sha256": sha256("model.pt")}, "checks": {"grid": grid},
                 "system": {"formula": system.formula, "parameters": dict(system.params), "x_lb": list(system.x_lb),
-                           "x_ub": list(system.x_ub), "u_lim": list(system.u_lim), "stated_lipschitz_bound": None,
-                           "stated_local_lipschitz": False}}
+                           "x_ub": list(system.x_ub), "u_lim": list(system.u_lim), "sound_bounds_of_f": True,
+                           "stated_lipschitz_bound": None, "stated_local_lipschitz": False}}
     (folder / "certificate.json").write_text(json.dumps(document))
     return folder / "certificate.json"
 

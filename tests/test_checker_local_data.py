@@ -172,6 +172,42 @@ def test_a_lowered_stated_bound_is_not_the_users_assumption(proven, tmp_path):
     assert not result.accepted and "stated_lipschitz_bound" in result.failures[0]
 
 
+def test_a_controller_saturated_beyond_u_is_rejected(proven, tmp_path):
+    """The model file's u_lim raised to 2 (U is [-1, 1]) and re-hashed: u* could leave U, where the
+    stated L_f says nothing of f, so the replay refuses the model before any arithmetic."""
+    folder = _copy(proven, tmp_path)
+    payload = torch.load(folder / "model.pt", weights_only=True)
+    payload["u_lim"] = [2.0]
+    torch.save(payload, folder / "model.pt")
+    path = folder / "certificate.json"
+    document = json.loads(path.read_text())
+    document["model"]["sha256"] = hashlib.sha256((folder / "model.pt").read_bytes()).hexdigest()
+    path.write_text(json.dumps(document))
+    result = _replay(folder)
+    assert not result.accepted and "not at the system's u_lim" in result.failures[0]
+
+
+def test_the_words_say_what_the_replay_rested_on(proven, tmp_path):
+    """A data-only certificate relabelled a plain pass is still replayed with its condition; a
+    system with f's formula is not the system of a certificate whose f had none."""
+    folder = _copy(proven, tmp_path)
+    path = folder / "certificate.json"
+    document = json.loads(path.read_text())
+    document["checks"]["local_data"]["status"] = "pass"
+    path.write_text(json.dumps(document))
+    result = _replay(folder)
+    assert result.accepted and result.claim.startswith("if the stated assumptions hold")
+    with_formula = dataclasses.replace(_system(folder), torch_f=None, rhs=lambda x, u, m, p: [-x[0] + 0 * u[0], -x[1]])
+    result = _replay(folder, system=with_formula)
+    assert not result.accepted and "sound_bounds_of_f" in result.failures[0]
+
+
+@pytest.mark.parametrize("bound", [-1.0, 10**400, float("inf"), True, "1"])
+def test_a_stated_lipschitz_bound_must_be_a_finite_bound(bound):
+    with pytest.raises(coils.errors.InputError, match="lipschitz_bound must be a finite bound"):
+        coils.System(name="s", formula="?", x_lb=(-1,), x_ub=(1,), u_lim=(1.0,), lipschitz_bound=bound)
+
+
 def test_other_data_are_rejected(proven, tmp_path):
     folder = _copy(proven, tmp_path)
     data = np.load(folder / "data.npz")

@@ -99,6 +99,7 @@ class DataDecreaseBound:
         self.tree = cKDTree(points)
         self.local_lf = true_lipschitz_on_boxes(system)
         self.off_loop = OffLoopBounds(spec, system, points, self.lf) if system.rhs is not None else None
+        self._chosen: dict[bytes, int] = {}  # a box's corners -> the sample of its least bound
 
     @property
     def basis(self) -> str:
@@ -170,19 +171,29 @@ class DataDecreaseBound:
         return v2.val, box, at_centre, index, distance[:, 0]
 
     def __call__(self, lo: np.ndarray, hi: np.ndarray):
-        value, box, at_centre, _, nearest = self._evaluate(lo, hi)
+        value, box, at_centre, index, nearest = self._evaluate(lo, hi)
+        self._chosen.update(zip(map(bytes, np.hstack([lo, hi])), _least(box, index)))
         box, at_centre = box.min(1), at_centre.min(1)
         no_sample_inside = nearest > 0.5 * np.sqrt(((hi - lo) ** 2).sum(1))
         at_centre = np.where(no_sample_inside, at_centre, -np.inf)
         return value, Interval(np.full_like(box, -np.inf), box)[:, None], Interval(at_centre)[:, None]
 
     def proving_samples(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Per box, the index (into ``points``) of a sample whose bound is the least over the box,
-        chosen so that every CPU chooses the same one: the least bound rounded up to
-        :data:`verify.bounds._cells.PROOF_BOUND_BITS` significant bits (a bound's last bits differ between CPUs),
-        ties broken by the lower index. Its own bound is at most that rounded value, so where the
-        box's bound is negative, the chosen sample's is too."""
-        _, box, _, index, _ = self._evaluate(lo, hi)
-        key = rounded_outward(box, PROOF_BOUND_BITS, up=True)
-        best = np.lexsort((index, key), axis=1)[:, 0]
-        return index[np.arange(len(index)), best]
+        """Per box, the index (into ``points``) of the sample whose bound is the least over the
+        box (:func:`_least`), as chosen when the box was evaluated (else evaluated now)."""
+        keys = list(map(bytes, np.hstack([lo, hi])))
+        missing = [k for k, key in enumerate(keys) if key not in self._chosen]
+        if missing:
+            self(lo[missing], hi[missing])
+        return np.array([self._chosen[key] for key in keys], dtype=np.int64)
+
+
+def _least(bounds: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """Per box, the sample of the least bound (B, k) -> (B,), chosen so that every CPU chooses
+    the same one: the least bound rounded up to :data:`verify.bounds._cells.PROOF_BOUND_BITS`
+    significant bits (a bound's last bits differ between CPUs), ties broken by the lower index.
+    Its own bound is at most that rounded value, so where the box's bound is negative, the
+    chosen sample's is too."""
+    key = rounded_outward(bounds, PROOF_BOUND_BITS, up=True)
+    best = np.lexsort((index, key), axis=1)[:, 0]
+    return index[np.arange(len(index)), best]
