@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from coils.train import train
 from workflows.refine import _cli as refine_cli
 from coils.files import file_sha256
 from verify import checks as registry
-from verify.certificate import Certificate
+from verify.certificate import Certificate, Verdict
 from workflows.refine import RefineSettings, refine
 from workflows.refine._collect import closed_loop_controls, grid_in_cells, states_around_origin, states_in_cells
 from workflows.refine._plan import default_required, finished, guiding_cells
@@ -445,3 +446,15 @@ def test_measurements_outside_x_times_u_are_counted_in_a_warning(tmp_path):
     measured = _measurements(str(path), coils.get_system("vanderpol"), lines.append)
     assert len(measured) == 3 and len(lines) == 1
     assert "2 of the 3 measurements" in lines[0] and "row 1 of the data" in lines[0]
+
+
+@pytest.mark.parametrize("status, capped, done", [
+    ("pass", False, True), ("pass_under_assumptions", False, True), ("pass_under_assumptions", True, False),
+    ("inconclusive", False, False), ("fail", False, False)])
+def test_data_only_refinement_stops_at_a_pass_under_the_stated_assumptions(status, capped, done):
+    """A system without f's formula can pass only under its stated assumptions, which no sample
+    removes: the data-only loop stops there (it asked for states forever before), unless the
+    level is still capped by cells that need data."""
+    check = SimpleNamespace(status=Verdict(status), details={"level_capped_by_data": capped})
+    certificate = SimpleNamespace(checks={"local_data": check})
+    assert finished(certificate, ["local_data"], RefineSettings(data_only=True)) is done

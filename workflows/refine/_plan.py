@@ -57,9 +57,11 @@ def guiding_cells(certificate: Certificate, required: Sequence[str]) -> np.ndarr
 
 
 def finished(certificate: Certificate, required: Sequence[str], settings: RefineSettings) -> bool:
-    """Whether refinement stops: every required check passes, and with ``data_only`` none of
-    their levels is capped by cells that need data (more samples would still enlarge the set)."""
-    if combine_status(certificate.checks[name].status for name in required) != Verdict.PASS:
+    """Whether refinement stops: every required check passes (outright, or under the system's
+    stated assumptions, which no sample can remove), and with ``data_only`` none of their levels
+    is capped by cells that need data (more samples would still enlarge the set)."""
+    if combine_status(certificate.checks[name].status for name in required) not in (
+            Verdict.PASS, Verdict.PASS_UNDER_ASSUMPTIONS):
         return False
     return not settings.data_only or not any(certificate.checks[name].details.get("level_capped_by_data")
                                              for name in required)
