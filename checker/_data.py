@@ -86,9 +86,12 @@ class DataBound:
         z_lo, z_hi = np.hstack([lo, u.lo]), np.hstack([hi, u.hi])
         sample = np.hstack([self.data.x[rows], self.data.u[rows]])
         slope = np.full(len(lo), float(np.nextafter(float(self.system.lipschitz_bound), np.inf)))
-        if self.system.local_lipschitz is not None:
-            local = np.asarray(self.system.local_lipschitz(np.minimum(z_lo, sample), np.maximum(z_hi, sample)),
-                               dtype=np.float64).reshape(-1)
+        if self.system.local_lipschitz is not None:  # on the hull within X x U, where the segments lie
+            box_lo = np.concatenate([self.system.x_lb, -np.asarray(self.system.u_lim)])
+            box_hi = np.concatenate([self.system.x_ub, self.system.u_lim])
+            hull_lo = np.clip(np.minimum(z_lo, sample), box_lo, box_hi)
+            hull_hi = np.clip(np.maximum(z_hi, sample), box_lo, box_hi)
+            local = np.asarray(self.system.local_lipschitz(hull_lo, hull_hi), dtype=np.float64).reshape(-1)
             if local.shape != slope.shape or not np.all(np.isfinite(local) & (local >= 0)):
                 raise InputError("the system's local_lipschitz(lo, hi) must return one finite bound >= 0 per box")
             slope = np.minimum(slope, local)

@@ -207,8 +207,11 @@ def region_proof(certificate: dict, certificate_path: Path, check: str, system,
         rows = np.load(io.BytesIO(proof), allow_pickle=False)
     except (ValueError, OSError, EOFError):
         raise Rejected(f"the {check} proof file is not a float array") from None
-    terms = certificate["checks"][check]["terms"]
-    level, radius = float(terms["level"]["value"]), float(terms["excluded_radius"]["value"])
+    terms = certificate["checks"][check].get("terms") or {}
+    try:
+        level, radius = float(terms["level"]["value"]), float(terms["excluded_radius"]["value"])
+    except (KeyError, TypeError, ValueError):
+        raise Rejected(f"the certificate's {check} level or excluded radius is not a number") from None
     x_lb, x_ub = np.asarray(system.x_lb, dtype=np.float64), np.asarray(system.x_ub, dtype=np.float64)
     n = len(x_lb)
     if not (np.all(x_lb < -radius) and np.all(x_ub > radius)):

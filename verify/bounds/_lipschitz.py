@@ -130,15 +130,18 @@ def true_lipschitz_on_boxes(system: System):
     Near the origin it is far below the global L_f (the bicycle's 1 / (1 - d_e)^2 peaks at the
     edge of X)."""
     if system.rhs is None:
-        return None if system.local_lipschitz is None else _checked(system.local_lipschitz)
+        return None if system.local_lipschitz is None else _checked(system.local_lipschitz, *xu_box(system))
     jacobian = _true_dynamics_of(system)
     return lambda lo, hi: interval_spectral_norm_bound(jacobian(enc.variables(lo, hi, 1, centred=False)).grad)
 
 
-def _checked(stated):
-    """The user's per-box bound, refused (one clear error) where it is not one finite bound >= 0 per box."""
+def _checked(stated, box_lo: np.ndarray, box_hi: np.ndarray):
+    """The user's per-box bound, asked on each box's part within X x U (``box_lo``, ``box_hi``:
+    the stated bound is about X x U, where the segments between samples and cells lie; an
+    enclosure of u* may overhang U by a rounding), and refused (one clear error) where it is not
+    one finite bound >= 0 per box."""
     def bound(lo, hi):
-        values = np.asarray(stated(lo, hi), dtype=np.float64).reshape(-1)
+        values = np.asarray(stated(np.clip(lo, box_lo, box_hi), np.clip(hi, box_lo, box_hi)), dtype=np.float64).reshape(-1)
         if values.shape != (len(lo),) or not np.all(np.isfinite(values) & (values >= 0)):
             raise InputError("the system's local_lipschitz(lo, hi) must return one finite bound >= 0 per box")
         return values
