@@ -1,10 +1,11 @@
 """``coils-check CERTIFICATE.json``: replay a certificate's proofs independently of the prover.
 
-The proof of the region check the claim rests on is replayed: the grid proof, or the local-data
-proof where the claim rests on the ``local_data`` check (from the data and the stated bounds);
-where the certificate's claim is asymptotic, or the claim, the required checks or a passed
-stability check name the stability check, the grid and the stability proof, and the claim is
-"replayed whole" only when both are; a claim level it does not know is refused. Exit codes: 0
+The proof of the region check the claim rests on is replayed: the local-data proof where the
+claim rests on the ``local_data`` check (from the data and, where f has no formula, the stated
+bounds; its claim is practical: an asymptotic one resting on it is refused), else the grid proof;
+where the grid-based claim is asymptotic, or the claim, the required checks or a passed
+stability check name the stability check, the stability proof too, and the claim is "replayed
+whole" only when both are; a claim level it does not know is refused. Exit codes: 0
 the claim is replayed; 1 it is not (one line on stdout: which proof, and what failed); 2 usage
 or input error.
 """
@@ -73,9 +74,13 @@ def _run(args: argparse.Namespace) -> int:
     if claim.get("level") not in CLAIM_LEVELS:
         print(f"not replayed: the certificate's claim level {claim.get('level')!r} is none of {', '.join(CLAIM_LEVELS)}")
         return 1
-    asymptotic = _rests_on_stability(certificate, claim)
     regions = [name for name in claim.get("checks") or [] if name in ("grid", "local_data")]
-    from_data = regions[:1] == ["local_data"] and not asymptotic
+    from_data = regions[:1] == ["local_data"]
+    if from_data and claim.get("level") == "asymptotic":
+        print("not replayed: the certificate's asymptotic claim rests on the local_data check, whose ball no "
+              "stability proof continues (only the grid check's)")
+        return 1
+    asymptotic = not from_data and _rests_on_stability(certificate, claim)
     with tqdm(desc="coils-check", unit="box", disable=args.quiet or None, file=sys.stderr) as bar:
         if from_data:
             region, word = replay_local_data(path, model, system, args.data, lambda boxes: bar.update(boxes - bar.n)), \

@@ -39,6 +39,12 @@ CHECK = "local_data"
 PASSED = ("pass", "pass_under_assumptions")
 
 
+def _inside_xu(system, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Which samples (x, u) lie in X x U."""
+    x_lb, x_ub, u_lim = (np.asarray(v, dtype=np.float64) for v in (system.x_lb, system.x_ub, system.u_lim))
+    return np.all((x >= x_lb) & (x <= x_ub), axis=1) & np.all(np.abs(u) <= u_lim, axis=1)
+
+
 def _norm_upper(parts: I) -> np.ndarray:
     """Upper bounds of the Euclidean norms of interval rows (B, d)."""
     return sqrt(I(parts.square().sum(axis=1).hi)).hi
@@ -59,8 +65,11 @@ class DataBound:
     def __init__(self, model: Model, system, data: Dataset) -> None:
         self.model, self.system, self.data = model, system, data
         self.n = len(system.x_lb)
-        noise = stated_label_noise(system, data.x, data.u) if system.rhs is None else None
-        self.noise = np.zeros(len(data)) if noise is None else noise
+        self.noise = np.zeros(len(data))  # the stated label noise, asked at the samples inside X x U (as the prover)
+        inside = _inside_xu(system, data.x, data.u)
+        noise = stated_label_noise(system, data.x[inside], data.u[inside]) if system.rhs is None else None
+        if noise is not None:
+            self.noise[inside] = noise
         if system.rhs is None and system.lipschitz_bound is None:
             raise Rejected("the system has neither a formula of f nor a stated L_f: no local-data bound holds")
 
@@ -130,8 +139,7 @@ def _samples(rows: np.ndarray, n: int, data: Dataset, system) -> np.ndarray:
         raise Rejected("the local-data proof names a sample that is not a row of the data")
     samples = column.astype(np.int64)
     used = samples[samples >= 0]
-    x_lb, x_ub, u_lim = (np.asarray(v, dtype=np.float64) for v in (system.x_lb, system.x_ub, system.u_lim))
-    inside = np.all((data.x[used] >= x_lb) & (data.x[used] <= x_ub), axis=1) & np.all(np.abs(data.u[used]) <= u_lim, axis=1)
+    inside = _inside_xu(system, data.x[used], data.u[used])
     if not inside.all():
         raise Rejected(f"the local-data proof uses the sample of row {int(used[~inside][0])}, outside X x U")
     return samples

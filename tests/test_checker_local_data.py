@@ -202,6 +202,54 @@ def test_the_words_say_what_the_replay_rested_on(proven, tmp_path):
     assert not result.accepted and "sound_bounds_of_f" in result.failures[0]
 
 
+def test_the_cli_replays_the_proof_the_claim_rests_on_whatever_else_passed(proven, tmp_path, capsys):
+    """A passed stability check beside a claim resting on local_data does not turn the replay to
+    the grid proof; an asymptotic claim resting on local_data (no stability proof continues its
+    ball) is refused."""
+    folder = _copy(proven, tmp_path)
+    path = folder / "certificate.json"
+    document = json.loads(path.read_text())
+    document["checks"]["stability"] = {"status": "pass"}
+    document["required"] = ["local_data", "stability"]
+    path.write_text(json.dumps(document))
+    argv = [str(path), "--system", f"{folder / 'decay.py'}:DECAY", "--quiet"]
+    assert check_main(argv) == 0 and capsys.readouterr().out.startswith("replayed the local-data proof (")
+    document["claim"]["level"] = "asymptotic"
+    path.write_text(json.dumps(document))
+    assert check_main(argv) == 1 and "rests on the local_data check" in capsys.readouterr().out
+
+
+NOISY_SOURCE = """
+    import numpy as np
+    from coils import System
+
+    def noise(x, u):  # stated on X x U only
+        return np.where(np.all(np.abs(x) <= 1, axis=1), 0.01, np.nan)
+
+    DECAY = System(name="decay", formula="xdot = -x", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
+                   torch_f=lambda x, u: -x + 0 * u, lipschitz_bound=1.0, label_noise=noise)
+"""
+
+
+def test_a_label_noise_stated_on_x_times_u_only_is_asked_there_only(tmp_path):
+    """Samples outside X x U are used by no check, so a noise bound stated on X x U alone (NaN
+    beyond) is never asked there, by the prover or the checker."""
+    (tmp_path / "decay.py").write_text(textwrap.dedent(NOISY_SOURCE))
+    system = coils.get_system(f"{tmp_path / 'decay.py'}:DECAY")
+    inside = grid_data(system, 40)
+    data = Dataset(np.vstack([inside.x, [[1.5, 0.0]]]), np.vstack([inside.u, [[0.0]]]),
+                   np.vstack([inside.xdot, [[-1.5, 0.0]]]))
+    save_dataset(tmp_path / "data.npz", data)
+    coils.save_checkpoint(tmp_path / "model.pt", zero_model(system), train_config=None,
+                          dataset={"kind": "file", "path": "data.npz"}, metrics={})
+    certificate = verify.certify_file(tmp_path / "model.pt", system=system, data=str(tmp_path / "data.npz"),
+                                      checks=["local_data"], settings=SETTINGS, workers=1)
+    assert certificate.checks["local_data"].status == "pass_under_assumptions"
+    certificate.write(tmp_path / "certificate.json")
+    result = replay_local_data(tmp_path / "certificate.json", tmp_path / "model.pt", system)
+    assert result.accepted, result.failures
+
+
 @pytest.mark.parametrize("bound", [-1.0, 10**400, float("inf"), True, "1"])
 def test_a_stated_lipschitz_bound_must_be_a_finite_bound(bound):
     with pytest.raises(coils.errors.InputError, match="lipschitz_bound must be a finite bound"):

@@ -192,8 +192,8 @@ def _least(bounds: np.ndarray, index: np.ndarray) -> np.ndarray:
     """Per box, the sample of the least bound (B, k) -> (B,), chosen so that every CPU chooses
     the same one: the least bound rounded up to :data:`verify.bounds._cells.PROOF_BOUND_BITS`
     significant bits (a bound's last bits differ between CPUs), ties broken by the lower index.
-    Its own bound is at most that rounded value, so where the box's bound is negative, the
-    chosen sample's is too."""
+    Its own bound is at most that rounded value, so where the box's bound is negative (and not
+    subnormal, which rounds to -0), the chosen sample's is too."""
     key = rounded_outward(bounds, PROOF_BOUND_BITS, up=True)
     best = np.lexsort((index, key), axis=1)[:, 0]
     return index[np.arange(len(index)), best]

@@ -2,7 +2,7 @@
 
 Exit codes as for ``coils-verify``: 0 the best round passes every required check, 1 it fails
 one, 2 usage or input error, 3 inconclusive (budget spent, or data needed that only the user
-can measure).
+can measure) or passed only under the system's stated assumptions (the last line says which).
 """
 from __future__ import annotations
 
