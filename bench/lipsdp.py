@@ -170,7 +170,7 @@ def trained_networks(label: str, path: Path):
 
     import coils
     from verify.arithmetic._extract import model_spec
-    from verify.bounds._lipschitz import xu_box
+    from coils.systems import xu_box
 
     torch.set_num_threads(min(_THREADS, torch.get_num_threads()))
     model = coils.load_model(path)
@@ -263,7 +263,7 @@ def measure(net: Network, args, run_clarabel: bool, skip_note: str, rng) -> dict
 def fstar_sampled_random(spec, system, inner: float, n: int, rng) -> float:
     """Largest ||J_{f*}|| over n random points of {||x|| >= inner} x U (an estimate)."""
     from verify.bounds import _enclosures as enc
-    from verify.bounds._lipschitz import xu_box
+    from coils.systems import xu_box
 
     lo, hi = xu_box(system)
     k = spec.state_dim

@@ -34,15 +34,10 @@ from checker._model import Model
 from checker._replay import Rejected, Replay, load_inputs, region_claim, region_decided, region_proof, settle
 from coils.data import Dataset, load_dataset, recorded_dataset, stated_label_noise
 from coils.errors import InputError
+from coils.systems import in_xu, xu_box
 
 CHECK = "local_data"
 PASSED = ("pass", "pass_under_assumptions")
-
-
-def _inside_xu(system, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Which samples (x, u) lie in X x U."""
-    x_lb, x_ub, u_lim = (np.asarray(v, dtype=np.float64) for v in (system.x_lb, system.x_ub, system.u_lim))
-    return np.all((x >= x_lb) & (x <= x_ub), axis=1) & np.all(np.abs(u) <= u_lim, axis=1)
 
 
 def _norm_upper(parts: I) -> np.ndarray:
@@ -66,7 +61,7 @@ class DataBound:
         self.model, self.system, self.data = model, system, data
         self.n = len(system.x_lb)
         self.noise = np.zeros(len(data))  # the stated label noise, asked at the samples inside X x U (as the prover)
-        inside = _inside_xu(system, data.x, data.u)
+        inside = in_xu(system, data.x, data.u)
         noise = stated_label_noise(system, data.x[inside], data.u[inside]) if system.rhs is None else None
         if noise is not None:
             self.noise[inside] = noise
@@ -96,8 +91,7 @@ class DataBound:
         sample = np.hstack([self.data.x[rows], self.data.u[rows]])
         slope = np.full(len(lo), float(np.nextafter(float(self.system.lipschitz_bound), np.inf)))
         if self.system.local_lipschitz is not None:  # on the hull within X x U, where the segments lie
-            box_lo = np.concatenate([self.system.x_lb, -np.asarray(self.system.u_lim)])
-            box_hi = np.concatenate([self.system.x_ub, self.system.u_lim])
+            box_lo, box_hi = xu_box(self.system)
             hull_lo = np.clip(np.minimum(z_lo, sample), box_lo, box_hi)
             hull_hi = np.clip(np.maximum(z_hi, sample), box_lo, box_hi)
             local = np.asarray(self.system.local_lipschitz(hull_lo, hull_hi), dtype=np.float64).reshape(-1)
@@ -139,7 +133,7 @@ def _samples(rows: np.ndarray, n: int, data: Dataset, system) -> np.ndarray:
         raise Rejected("the local-data proof names a sample that is not a row of the data")
     samples = column.astype(np.int64)
     used = samples[samples >= 0]
-    inside = _inside_xu(system, data.x[used], data.u[used])
+    inside = in_xu(system, data.x[used], data.u[used])
     if not inside.all():
         raise Rejected(f"the local-data proof uses the sample of row {int(used[~inside][0])}, outside X x U")
     return samples

@@ -23,6 +23,7 @@ import torch
 
 from checker import _tiling
 from checker._model import Model
+from coils.systems import label_noise_record
 
 #: Boxes the checker may evaluate in all, and how often one cell may be halved per dimension.
 MAX_BOXES = 4_000_000
@@ -56,13 +57,11 @@ def _system_record(system) -> dict:
     """What the certificate records of the system and the checker compares: its formula text and
     whether f is given by one, its domain, and what its user states (the bounds a local-data
     proof rests on)."""
-    noise = system.label_noise
     return {"formula": system.formula, "parameters": dict(system.params), "x_lb": list(system.x_lb),
             "x_ub": list(system.x_ub), "u_lim": list(system.u_lim), "sound_bounds_of_f": system.rhs is not None,
             "stated_lipschitz_bound": system.lipschitz_bound,
             "stated_local_lipschitz": system.local_lipschitz is not None,
-            "stated_label_noise": None if noise is None else
-            "a function of (x, u), one bound per sample" if callable(noise) else float(noise)}
+            "stated_label_noise": label_noise_record(system)}
 
 
 def load_inputs(certificate_path: Path, model_path: Path, system) -> tuple[dict, Model, dict]:

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+import numpy as np
 import torch
 
 from coils.errors import InputError
@@ -189,6 +190,26 @@ class System:
         """``x_lb``, ``x_ub`` and ``u_lim`` as tensors."""
         return (torch.tensor(self.x_lb, dtype=dtype), torch.tensor(self.x_ub, dtype=dtype),
                 torch.tensor(self.u_lim, dtype=dtype))
+
+
+def xu_box(system: System) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of X x U."""
+    return (np.concatenate([system.x_lb, -np.asarray(system.u_lim)]),
+            np.concatenate([system.x_ub, system.u_lim]))
+
+
+def in_xu(system: System, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Which samples ``(x, u)`` lie in X x U (the region every data term and stated bound is about)."""
+    return (np.all((x >= system.x_lb) & (x <= system.x_ub), axis=1)
+            & np.all(np.abs(u) <= np.asarray(system.u_lim), axis=1))
+
+
+def label_noise_record(system: System) -> str | float | None:
+    """How a certificate records the system's stated ``label_noise`` (None: none stated)."""
+    noise = system.label_noise
+    if noise is None:
+        return None
+    return "a function of (x, u), one bound per sample" if callable(noise) else float(noise)
 
 
 def _finite_bound(value) -> bool:

@@ -20,7 +20,8 @@ import coils
 from coils.data import Dataset
 from coils.errors import InputError
 from verify.arithmetic._extract import model_spec
-from verify.bounds._lipschitz import true_lipschitz_on_boxes, true_system_lipschitz, xu_box
+from coils.systems import xu_box
+from verify.bounds._lipschitz import true_lipschitz_on_boxes, true_system_lipschitz
 from verify.bounds._cells import EXCLUDED, check_cells
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.checks._local_data import local_data_check

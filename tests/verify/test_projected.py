@@ -26,7 +26,7 @@ from autograd_reference import value_and_jacobian
 from verify.arithmetic._extract import model_spec
 from verify.bounds import _enclosures as enc
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound, taylor_jacobian_norm_bound
-from verify.bounds._lipschitz import xu_box
+from coils.systems import xu_box
 from verify.bounds._projected import correction_jacobian, projected_jacobian_bound, projected_jacobian_norm
 
 KINDS = ("inactive", "straddling", "active")

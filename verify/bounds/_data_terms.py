@@ -135,12 +135,6 @@ class LabelCheck:
     assumed: bool
 
 
-def in_xu(system, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Which samples ``(x, u)`` lie in X x U (the region every data term and stated bound is about)."""
-    return (np.all((x >= system.x_lb) & (x <= system.x_ub), axis=1)
-            & np.all(np.abs(u) <= np.asarray(system.u_lim), axis=1))
-
-
 def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: int = ERROR_BOUND_BATCH) -> LabelCheck:
     """Check the labels against f's formula where there is one (:class:`LabelCheck`)."""
     noise = stated_label_noise(system, x, u)

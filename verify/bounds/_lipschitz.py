@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from coils.errors import InputError
-from coils.systems import System
+from coils.systems import System, xu_box
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
@@ -66,12 +66,6 @@ def _result(partition: Partition, mask, what: str, how: str = _JETS_METHOD) -> L
                            Term(partition.lower_estimate(mask), "estimate",
                                 "largest Jacobian norm sampled at box centres (a lower estimate)"),
                            partition)
-
-
-def xu_box(system: System) -> tuple[np.ndarray, np.ndarray]:
-    """Corners of X x U."""
-    return (np.concatenate([system.x_lb, -np.asarray(system.u_lim)]),
-            np.concatenate([system.x_ub, system.u_lim]))
 
 
 def _true_dynamics_of(system: System) -> JacobianFn:

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from verify.arithmetic._interval import Interval, round_down, round_up
-from verify.bounds._data_terms import in_xu
+from coils.systems import in_xu
 from verify.bounds._lipschitz import true_lipschitz_on_boxes
 from verify.certificate._numbers import said
 from verify.certificate._result import Term

@@ -32,7 +32,7 @@ import jsonschema
 
 from coils.errors import InputError
 from coils.files import guard_output, write_atomic, write_text_atomic
-from coils.systems import System
+from coils.systems import System, label_noise_record
 from verify.certificate._claim import ClaimLevel, StabilityClaim
 from verify.certificate._numbers import json_safe, number, said
 from verify.certificate._result import Check, ExitCode, Term, Verdict, combine_status
@@ -375,9 +375,8 @@ def guard_certificate_path(path: str | Path, force: bool = False, reserved: Sequ
 def system_record(system: System) -> dict[str, Any]:
     """Name, exact formula, parameters and domain of the system the certificate is about, and
     what its user states (a stated ``label_noise`` only where there is one)."""
-    noise = system.label_noise
-    stated_noise = {} if noise is None else {
-        "stated_label_noise": "a function of (x, u), one bound per sample" if callable(noise) else float(noise)}
+    noise = label_noise_record(system)
+    stated_noise = {} if noise is None else {"stated_label_noise": noise}
     return {"name": system.name, "formula": system.formula, "parameters": dict(system.params),
             "x_lb": list(system.x_lb), "x_ub": list(system.x_ub), "u_lim": list(system.u_lim),
             "state_names": list(system.state_names), "spec": dict(system.spec),

@@ -30,7 +30,7 @@ import torch
 
 from coils.data import Dataset
 from coils.model import CoILSModel
-from coils.systems import System
+from coils.systems import System, in_xu
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._partition import share_lower, volume_lower
 from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_inside_box, certified_region,
@@ -38,7 +38,7 @@ from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_inside
 from verify.bounds._data_decrease import DataDecreaseBound
 from verify.bounds._lipschitz import true_system_lipschitz
 from verify.bounds._quotients import stated_bounds_check
-from verify.bounds._data_terms import in_xu, label_check, stated_assumptions
+from verify.bounds._data_terms import label_check, stated_assumptions
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Region, register
@@ -60,8 +60,6 @@ TERMS = {
 }
 #: The proof file's suffix: ``NAME.local_data.proof.npy`` beside the certificate ``NAME.json``.
 PROOF_SUFFIX = "proof.npy"
-#: Cells per evaluation when the proving samples are chosen.
-PROOF_BATCH = 4096
 
 
 def radius_factors(settings) -> list[float]:
@@ -193,10 +191,8 @@ def _proving_rows(cells, enclose: DataDecreaseBound, rows: np.ndarray) -> np.nda
     """Per cell, the dataset row of the sample that proves its decrease (-1 where it is not a
     decrease cell): the proof file's ``sample`` column, which ``coils-check`` replays."""
     samples = np.full(len(cells.lo), -1, dtype=np.int64)
-    decrease = np.flatnonzero(cells.state == DECREASE)
-    for start in range(0, len(decrease), PROOF_BATCH):
-        part = decrease[start:start + PROOF_BATCH]
-        samples[part] = rows[enclose.proving_samples(cells.lo[part], cells.hi[part])]
+    decrease = cells.state == DECREASE
+    samples[decrease] = rows[enclose.proving_samples(cells.lo[decrease], cells.hi[decrease])]
     return samples
 
 

@@ -16,7 +16,7 @@ from coils.systems import System
 from verify.bounds._domain_lipschitz import domain_lipschitz_bound
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._lipsdp import lipsdp_bound, spectral_product_bound
-from verify.bounds._lipschitz import xu_box
+from coils.systems import xu_box
 from verify.certificate._result import Check, Term, Verdict
 from verify.checks._registry import CheckContext, CheckDefinition, Claims, register
 

@@ -70,7 +70,7 @@ from coils.systems import System
 from verify import certify_file
 from verify import checks as registry
 from verify._certify import resolve_dataset
-from verify.bounds._data_terms import in_xu
+from coils.systems import in_xu
 from verify._settings import VerifySettings
 from verify.certificate import Certificate
 from workflows.refine._collect import collect, collect_for_local_data, whole_domain
