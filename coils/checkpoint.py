@@ -231,10 +231,11 @@ def rebase_dataset_record(record: Mapping[str, Any], source_dir: Path, target_di
     return record
 
 
-def copy_checkpoint(source: str | Path, target: str | Path) -> list[Path]:
+def copy_checkpoint(source: str | Path, target: str | Path, carry: bool = True) -> list[Path]:
     """Copy a model file to ``target`` with the dataset files beside it (those in its folder or
-    below, keeping their relative names); the dataset record names every other file from the
-    new place. Returns the dataset files copied (never over a file that is not a dataset)."""
+    below, keeping their relative names; none with ``carry=False``); the dataset record names
+    every other file from the new place. Returns the dataset files copied (never over a file
+    that is not a dataset)."""
     from coils.data import copy_dataset_file
 
     source, target = Path(source), Path(target)
@@ -242,7 +243,8 @@ def copy_checkpoint(source: str | Path, target: str | Path) -> list[Path]:
     del payload["sha256"]  # a property of the file's bytes, not part of its payload
     check_writable(target)
     carried: list[str] = []
-    payload["dataset"] = rebase_dataset_record(payload.get("dataset") or {}, source.parent, target.parent, carried)
+    payload["dataset"] = rebase_dataset_record(payload.get("dataset") or {}, source.parent, target.parent,
+                                               carried if carry else None)
     copied = []
     for name in carried:
         copied.append(copy_dataset_file(source.parent / name, target.parent / name))

@@ -140,10 +140,15 @@ def label_mismatch(dataset: Dataset, system: System) -> tuple[float, int] | None
     return (float(gaps[worst]) if len(gaps) else 0.0), worst
 
 
-def within_rounding(mismatch: float, xdot: np.ndarray) -> bool:
-    """Whether a labels' largest disagreement with f's formula is rounding: at most
+def rounding_allowance(xdot: np.ndarray) -> float:
+    """How far a label may lie from f's value by the rounding of whatever computed it:
     :data:`LABEL_TOLERANCE` (1 + max ||xdot||)."""
-    return mismatch <= LABEL_TOLERANCE * (1 + float(np.linalg.norm(xdot, axis=1).max(initial=0.0)))
+    return LABEL_TOLERANCE * (1 + float(np.linalg.norm(xdot, axis=1).max(initial=0.0)))
+
+
+def within_rounding(mismatch: float, xdot: np.ndarray) -> bool:
+    """Whether a labels' largest disagreement with f's formula is rounding (:func:`rounding_allowance`)."""
+    return mismatch <= rounding_allowance(xdot)
 
 
 def labels_beyond_rounding(dataset: Dataset, system: System) -> str | None:

@@ -6,6 +6,8 @@ with the before/after comparison (docs/design.md section 2, "report browsing").
     python scripts/regenerate_reports.py --quick    # 2 epochs on 20000 samples, 1 round, for development
     python scripts/regenerate_reports.py --verify-only  # re-verify the models already there
     python scripts/regenerate_reports.py --add-data     # the data-only stage on them, then re-verify
+    python scripts/regenerate_reports.py --data-only    # only the data-only stage and certificates
+    python scripts/regenerate_reports.py --data-only --verify-only  # re-verify the data-only models
     python scripts/regenerate_reports.py --index-only
 
 For each system NAME this runs, from the repository root,
@@ -17,13 +19,20 @@ For each system NAME this runs, from the repository root,
         -o build/refine/NAME
     coils-refine reports/NAME/model.pt --data-only -o build/refine/NAME-data
     coils-verify reports/NAME/model.pt --json reports/NAME/certificate.json --report reports/NAME/report.html
+    coils-refine reports/NAME/model.pt --system docs/examples/data_only.py:NAME --data-only \
+        -o build/refine/NAME-data-only
+    coils-verify reports/NAME/data_only/model.pt --system docs/examples/data_only.py:NAME \
+        --checks local_data --json reports/NAME/data_only/certificate.json --report reports/NAME/data_only/report.html
 
 (as ``python -m coils.cli``, ``python -m verify.commands._verify`` and ``python -m workflows.refine._cli``, so an
 uninstalled checkout works too; every seed is 0), where reports/NAME/model.pt and
 added.npz are copied from the best refinement round, then from the best data-only round (:func:`coils.checkpoint.copy_checkpoint`; the
 training data is kept as reports/NAME/data.npz, so that verification never regenerates it: a
 regeneration is not bitwise stable across CPUs) (every round stays in build/refine/NAME, which is not committed), then
-renders reports/index.html from the certificates. The systems of ``TRAINED_ONLY`` are only
+renders reports/index.html from the certificates. For the systems of ``DATA_ONLY`` the last two
+commands give the data-only certificate: the same weights, their data with closed-loop samples added
+where the local-data check needs them under a system known only as a torch function and a stated
+L_f (docs/examples/data_only.py), in reports/NAME/data_only/. The systems of ``TRAINED_ONLY`` are only
 trained and verified, in reports/NAME/. A verdict of fail or inconclusive is a result,
 not an error; a usage or input error (exit code 2) stops the script.
 """
@@ -53,6 +62,11 @@ SYSTEMS = ("vanderpol", "pendulum", "bicycle", "unicycle", "cartpole")
 #: closed loop is unstable at the origin (its certificate says so), which refinement rounds of
 #: a four-state grid check (up to an hour each on two cores) would not be expected to repair.
 TRAINED_ONLY = ("cartpole",)
+#: The systems with a data-only certificate, and their object in :data:`DATA_ONLY_FILE`.
+DATA_ONLY = {"vanderpol": "VANDERPOL", "pendulum": "PENDULUM", "bicycle": "BICYCLE"}
+DATA_ONLY_FILE = "docs/examples/data_only.py"
+#: The data-only stage's rounds: the pendulum's data reach their share in about four (bench/RESULTS.md).
+DATA_ONLY_REFINE = ["--rounds", "6", "--budget-minutes", "40"]
 QUICK = ["--epochs", "2", "--n-samples", "20000"]
 QUICK_REFINE = ["--rounds", "1", "--samples", "2000", "--epochs", "1"]
 VERDICTS = {0: "pass", 1: "fail", 3: "inconclusive"}
@@ -72,8 +86,8 @@ def _run(command: list, log: Path | None = None) -> int:
     return done.returncode
 
 
-def _verify(model: Path, folder: Path, name: str, checks: list[str] | None, quiet: bool) -> None:
-    command = [sys.executable, "-m", "verify.commands._verify", model, "--system", name, "--json",
+def _verify(model: Path, folder: Path, system: str, checks: list[str] | None, quiet: bool) -> None:
+    command = [sys.executable, "-m", "verify.commands._verify", model, "--system", system, "--json",
                folder / "certificate.json", "--report", folder / "report.html"]
     code = _run(command + (["--checks", *checks] if checks else []) + (["--quiet"] if quiet else []))
     if code not in VERDICTS:
@@ -141,9 +155,39 @@ def add_data(name: str, out: Path, scratch: Path) -> None:
     (folder / "data_refine.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
+def data_only(name: str, out: Path, scratch: Path, quiet: bool, refine: bool = True) -> None:
+    """The data-only certificate of reports/NAME/model.pt (module docstring): with ``refine``,
+    ``coils-refine --data-only`` under the system of :data:`DATA_ONLY_FILE` and the best round's
+    model file (same weights, the data so far) copied to reports/NAME/data_only/ (the model
+    itself where no round was needed); then ``local_data`` verified there."""
+    system = f"{DATA_ONLY_FILE}:{DATA_ONLY[name]}"
+    folder, target, rounds = out / name, out / name / "data_only", scratch / f"{name}-data-only"
+    if refine:
+        if rounds.exists():
+            shutil.rmtree(rounds)
+        target.mkdir(parents=True, exist_ok=True)
+        command = [sys.executable, "-m", "workflows.refine._cli", folder / "model.pt", "--system", system,
+                   "--data-only", *DATA_ONLY_REFINE, "-o", rounds]
+        code = _run(command, target / "refine.log")
+        if code not in VERDICTS:
+            raise SystemExit(f"regenerate_reports: coils-refine --data-only failed for {name} (exit code {code})")
+        for stale in ("model.pt", "data.npz", "added.npz", "refine.json"):
+            (target / stale).unlink(missing_ok=True)
+        summary = json.loads((rounds / "refine.json").read_text()) if (rounds / "refine.json").is_file() else None
+        best = summary["rounds"][summary["best_round"]] if summary else {"round": 0}
+        if best["round"]:  # the round's samples move with the model
+            copy_checkpoint(rounds / best["model"], target / "model.pt")
+        else:  # no round was needed: the model's own data files, named from data_only/
+            copy_checkpoint(folder / "model.pt", target / "model.pt", carry=False)
+        if summary:
+            (target / "refine.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _verify(target / "model.pt", target, system, ["local_data"], quiet)
+
+
 def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
     """reports/index.html from every NAME/certificate.json found under ``out`` (with the trained
-    model's NAME/trained/certificate.json and the before/after figure where it exists)."""
+    model's NAME/trained/certificate.json and the before/after figure where it exists, and the
+    data-only NAME/data_only/certificate.json beside it)."""
     from coils.checkpoint import load_checkpoint
     from verify.report import refinement_figure, svg_text
 
@@ -169,6 +213,11 @@ def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
                 entry["refinement"] = {"rounds": len(refine["rounds"]) - 1, "best round": refine["best_round"],
                                        "samples added": best["samples_total"] - refine["rounds"][0]["samples_total"],
                                        "wall time (s)": round(refine.get("seconds", 0.0))}
+        data_only = out / name / "data_only" / "certificate.json"
+        if data_only.is_file():
+            entry["data_only"] = {"certificate": Certificate.read(data_only, claim_of=registry.claim_of),
+                                  "report": f"{name}/data_only/report.html",
+                                  "certificate_file": f"{name}/data_only/certificate.json"}
         entries.append(entry)
     index = check_output_path(out / "index.html", force, mark=INDEX_MARK)
     write_text_atomic(index, render_index(entries))
@@ -188,20 +237,31 @@ def main(argv: list[str] | None = None) -> int:
                         help="keep the trained and refined models, only re-verify them (after a change of the checks)")
     parser.add_argument("--add-data", action="store_true",
                         help="keep the models, run the data-only stage on the refined ones, then re-verify")
+    parser.add_argument("--data-only", action="store_true",
+                        help="keep the models, only run the data-only stage and verify its certificates "
+                             "(with --verify-only: only re-verify the data-only models)")
     parser.add_argument("--index-only", action="store_true", help="only re-render index.html from the certificates")
     parser.add_argument("--force", action="store_true", help="overwrite an index.html that is not a CoILS index")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
+    made = lambda name: (args.out / name / "data_only" / "model.pt").is_file()  # a data-only model exists
     for name in [] if args.index_only else args.systems:
-        if args.verify_only or args.add_data:
+        if args.data_only:
+            if name in DATA_ONLY:
+                data_only(name, args.out, args.scratch, args.quiet, refine=not args.verify_only or not made(name))
+        elif args.verify_only or args.add_data:
             if args.add_data and name not in TRAINED_ONLY:
                 add_data(name, args.out, args.scratch)
             for folder in ([] if name in TRAINED_ONLY else [args.out / name / "trained"]) + [args.out / name]:
                 _verify(folder / "model.pt", folder, name, args.checks, args.quiet)
+            if name in DATA_ONLY:
+                data_only(name, args.out, args.scratch, args.quiet, refine=args.add_data or not made(name))
         else:
             regenerate_system(name, args.out, args.scratch, args.quick, args.checks, args.quiet)
+            if name in DATA_ONLY:
+                data_only(name, args.out, args.scratch, args.quiet)
     try:
         write_index(args.out, list(SYSTEMS), args.force)
     except (InputError, ValueError, OSError) as exc:

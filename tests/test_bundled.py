@@ -28,6 +28,9 @@ from verify.checks._grid import region_mask, true_decrease_samples
 ROOT = Path(__file__).resolve().parents[1]
 REPORTS = ROOT / "reports"
 SYSTEMS = sorted(path.parent.name for path in REPORTS.glob("*/certificate.json"))
+#: The data-only certificates (scripts/regenerate_reports.py): each model's data under a system
+#: known only as a torch function and a stated Lipschitz bound, certified by local_data alone.
+DATA_ONLY = sorted(path.parent.relative_to(REPORTS).as_posix() for path in REPORTS.glob("*/data_only/certificate.json"))
 MACHINE_PATH = re.compile(r"(?<![\w.:/])/(?:tmp|root|home|work|usr|Users|var)/")
 
 
@@ -40,6 +43,85 @@ def _bundled(name: str, where: str = ".") -> tuple[Certificate, coils.CoILSModel
 def test_there_are_bundled_systems():
     assert {"vanderpol", "pendulum", "bicycle", "unicycle", "cartpole"} <= set(SYSTEMS)
     assert all((REPORTS / name / "trained" / "certificate.json").is_file() for name in ("vanderpol", "unicycle"))
+    assert DATA_ONLY == ["bicycle/data_only", "pendulum/data_only", "vanderpol/data_only"]
+
+
+def _system_argument(folder: str) -> str:
+    """``--system`` for a bundled certificate's folder: the bundled name, or FILE:OBJECT of the
+    system file its certificate records (relative to the certificate)."""
+    spec = json.loads((REPORTS / folder / "certificate.json").read_text())["system"]["spec"]
+    if spec["kind"] == "bundled":
+        return spec["name"]
+    return f"{os.path.relpath((REPORTS / folder / spec['path']).resolve(), ROOT)}:{spec['object']}"
+
+
+def test_the_readmes_data_only_command_is_the_one_that_reproduces_its_certificate():
+    """The README's data-only example is run, as written, by the recomputation below (which adds
+    only --json, --quiet and another CPU's kernels)."""
+    lines = [line for line in (ROOT / "README.md").read_text().splitlines() if "data_only.py:" in line]
+    assert len(lines) == 1 and lines[0].startswith("coils-verify ")
+    argv = lines[0].split()
+    folder = Path(argv[1]).parent.relative_to("reports").as_posix()
+    assert folder in DATA_ONLY
+    assert argv[2:] == ["--system", _system_argument(folder), *_checks_argument(folder)]
+
+
+def test_the_data_only_systems_are_the_bundled_ones_and_their_stated_bounds_hold():
+    """docs/examples/data_only.py: each torch function is the bundled formula, and each stated
+    bound is above the Jacobian norms sampled by autograd (at random points and X x U's
+    corners, where these systems' norms peak; the per-box bound on random boxes and points)."""
+    import importlib.util
+    import itertools
+
+    spec = importlib.util.spec_from_file_location("data_only", ROOT / "docs" / "examples" / "data_only.py")
+    examples = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(examples)
+    rng = np.random.default_rng(0)
+    for name, twin in (("vanderpol", examples.VANDERPOL), ("pendulum", examples.PENDULUM),
+                       ("bicycle", examples.BICYCLE)):
+        bundled = coils.get_system(name)
+        lo = np.array([*bundled.x_lb, *(-np.asarray(bundled.u_lim))])
+        hi = np.array([*bundled.x_ub, *bundled.u_lim])
+        corners = np.array(list(itertools.product(*zip(lo, hi))))
+        z = torch.tensor(np.vstack([rng.uniform(lo, hi, (20000, len(lo))), corners]), requires_grad=True)
+        n = bundled.state_dim
+        xdot = twin.f(z[:, :n], z[:, n:])
+        assert torch.equal(xdot, bundled.f(z[:, :n], z[:, n:]))
+        jacobian = torch.stack([torch.autograd.grad(xdot[:, i].sum(), z, retain_graph=True)[0] for i in range(n)], 1)
+        norms = torch.linalg.matrix_norm(jacobian, ord=2).detach().numpy()
+        assert norms.max() <= twin.lipschitz_bound, name
+        if twin.local_lipschitz is not None:
+            points = z.detach().numpy()
+            assert np.all(norms <= twin.local_lipschitz(points, points)), name
+            centre, half = rng.uniform(lo, hi, (2000, len(lo))), rng.uniform(0, 0.2, (2000, len(lo))) * (hi - lo)
+            box_lo, box_hi = np.maximum(lo, centre - half), np.minimum(hi, centre + half)
+            inside = torch.tensor(rng.uniform(box_lo, box_hi), requires_grad=True)
+            inner = twin.f(inside[:, :n], inside[:, n:])
+            rows = [torch.autograd.grad(inner[:, i].sum(), inside, retain_graph=True)[0] for i in range(n)]
+            inner_norms = torch.linalg.matrix_norm(torch.stack(rows, 1), ord=2).detach().numpy()
+            assert np.all(inner_norms <= twin.local_lipschitz(box_lo, box_hi)), name
+
+
+def _checks_argument(folder: str) -> list[str]:
+    """``--checks`` of a bundled certificate's recomputation: those of a data-only one, else none
+    (every check that applies, as the bundled certificates were verified)."""
+    return ["--checks", "local_data"] if folder in DATA_ONLY else []
+
+
+def test_a_data_only_certificate_rests_on_a_stated_bound_and_the_data_alone():
+    """A data-only model has its bundled model's weights, more data, and a system without formula."""
+    for folder in DATA_ONLY:
+        document = json.loads((REPORTS / folder / "certificate.json").read_text())
+        name = folder.split("/")[0]
+        assert list(document["checks"]) == ["local_data"] and not document["system"]["sound_bounds_of_f"]
+        assert document["checks"]["local_data"]["status"] == "pass_under_assumptions"
+        assert document["system"]["stated_lipschitz_bound"] is not None
+        assert ":" in _system_argument(folder) and _system_argument(name) == name
+        bundled = coils.load_model(REPORTS / name / "model.pt", name)
+        data_only = coils.load_model(REPORTS / folder / "model.pt", name)
+        weights, same = bundled.state_dict(), data_only.state_dict()
+        assert list(weights) == list(same) and all(torch.equal(weights[key], same[key]) for key in weights)
+        assert document["dataset"]["n"] >= json.loads((REPORTS / name / "certificate.json").read_text())["dataset"]["n"]
 
 
 @pytest.mark.parametrize("folder", sorted(path.parent.relative_to(REPORTS).as_posix()
@@ -63,15 +145,16 @@ def test_no_file_under_reports_names_a_folder_of_the_machine_that_wrote_it():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", SYSTEMS)
+@pytest.mark.parametrize("name", SYSTEMS + DATA_ONLY)
 def test_region_claims_survive_dense_sampling_and_simulation(name):
-    certificate, model = _bundled(name)
+    """Also the data-only claims, under their stated bound (which the bundled formula satisfies)."""
+    certificate, model = _bundled(*name.split("/"))
     model64 = model.double()
     system = model.system
     tested = 0
     for found in registry.region_checks():
         check = certificate.checks.get(found.name)
-        if check is None or check.status != "pass":
+        if check is None or check.status not in ("pass", "pass_under_assumptions"):
             continue
         level = certificate.value(found.name, found.region.level_term)
         radius = certificate.value(found.name, "excluded_radius")
@@ -86,7 +169,7 @@ def test_region_claims_survive_dense_sampling_and_simulation(name):
             peak = np.max([model64.V(torch.as_tensor(x)).numpy() for x in paths.x], axis=0)
         assert (peak <= level * (1 + 1e-9)).all(), f"{found.name}: a simulated trajectory leaves {{V <= c}}"
         tested += 1
-    assert tested or certificate.verdict != "pass"
+    assert tested or (certificate.verdict != "pass" and name not in DATA_ONLY)
 
 
 #: What another x86-64 CPU changes: numpy's SIMD kernels (tanh, exp, sin, ...), OpenBLAS's dot
@@ -106,7 +189,7 @@ def _gate() -> dict[str, list[str]]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", SYSTEMS)
+@pytest.mark.parametrize("name", SYSTEMS + DATA_ONLY)
 def test_bundled_certificate_is_reproduced_by_coils_verify_with_another_cpus_kernels(name, tmp_path):
     """The one recomputation of each bundled certificate in CI: a fresh coils-verify of the
     bundled model under :data:`OTHER_CPU` gives its certificate.json (timings aside) and its proof
@@ -116,10 +199,14 @@ def test_bundled_certificate_is_reproduced_by_coils_verify_with_another_cpus_ker
     out = tmp_path / "certificate.json"
     environment = {**os.environ, **OTHER_CPU}
     code = subprocess.run([sys.executable, "-m", "verify.commands._verify", f"reports/{name}/model.pt", "--system",
-                           name, "--json", str(out), "--quiet"], cwd=ROOT, env=environment, timeout=1800).returncode
+                           _system_argument(name), *_checks_argument(name), "--json", str(out), "--quiet"], cwd=ROOT,
+                          env=environment, timeout=1800).returncode
     again, shipped = json.loads(out.read_text()), json.loads((REPORTS / name / "certificate.json").read_text())
-    for document in (again, shipped):
+    for document, folder in ((again, tmp_path), (shipped, REPORTS / name)):
         document.pop("timings")
+        for spec in (document["system"]["spec"], document["system"].get("model_spec") or {}):
+            if "path" in spec:  # a system file, named relative to the certificate
+                spec["path"] = str((folder / spec["path"]).resolve())
     assert again == shipped
     proofs = sorted(p.name for p in tmp_path.glob("certificate.*.proof.*"))
     assert proofs == sorted(p.name for p in (REPORTS / name).glob("certificate.*.proof.*"))

@@ -10,6 +10,7 @@ import hashlib
 import io
 import json
 import shutil
+import subprocess
 import sys
 from fractions import Fraction
 from pathlib import Path
@@ -22,6 +23,7 @@ import coils
 import verify
 import verify.checks._grid as grid_check_module
 from checker import _tiling, replay
+from test_bundled import _gate as gated_checks  # reports/gate.txt: the gated models and their checks
 from checker._arith import I, matmul, sin, tanh
 from checker._model import Model
 from checker._replay import covers
@@ -623,17 +625,15 @@ def test_the_checker_jets_enclose_the_closed_loop_jacobian(proven):
 
 
 @pytest.mark.slow
-def test_a_bundled_planar_certificate_replays_whole(tmp_path, capsys):
-    """The Van der Pol model's certificate (grid and stability), written by coils-verify, replays with exit 0."""
-    from checker._cli import main
-    from verify.commands._verify import main as verify_main
-
-    bundled = Path(__file__).parents[1] / "reports" / "vanderpol" / "model.pt"
-    shutil.copy(bundled, tmp_path / "model.pt")
-    verify_main([str(tmp_path / "model.pt"), "--system", "vanderpol", "--checks", "grid", "stability",
-                 "--json", str(tmp_path / "certificate.json")])
-    assert main([str(tmp_path / "certificate.json"), "--quiet"]) == 0
-    assert capsys.readouterr().out.splitlines()[-1].startswith("replayed whole")
+@pytest.mark.parametrize("name", sorted(gated_checks()))
+def test_every_gated_bundled_certificate_is_replayed_whole(name):
+    """CI's gate on the checker: each gated bundled certificate (just recomputed byte for byte by
+    tests/test_bundled.py) is replayed by coils-check, as a user runs it, with exit 0 and its
+    asymptotic claim replayed whole (the grid and the stability proof)."""
+    done = subprocess.run([sys.executable, "-m", "checker._cli", f"reports/{name}/certificate.json", "--quiet"],
+                          cwd=Path(__file__).parents[1], capture_output=True, text=True, timeout=1800)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.stdout.splitlines()[-1].startswith("replayed whole"), done.stdout
 
 
 # --- what a first user met (issue 27, item 8) ----------------------------------------------------

@@ -64,10 +64,12 @@ class VerifySettings:
     local_neighbours, local_initial, local_max_cells : int
         Samples used per cell, initial cells per dimension (from three state dimensions on fewer,
         at most ``local_initial^2`` cells: :func:`verify._sampling.cells_per_dim`) and cell
-        budget of the local-data check.
+        budget of the local-data check for two states (:meth:`local_cells`).
         A spent cell budget ends the check inconclusive, never passed; the share of X where
-        decrease is proven is a lower bound at any budget. With 40,000 cells the bundled models
-        certify within 8,000-23,000 cells in 6-20 s (measured: bench/RESULTS.md).
+        decrease is proven is a lower bound at any budget. The bundled models certify from their
+        data and f's formula within 8,000-23,000 cells; from their data and a stated L_f alone
+        the pendulum's certificate took 66,184 (40,000 had left it at 28.5% of X, the budget
+        spent, where 100,000 certify 41.4% from the same data: measured, bench/RESULTS.md).
     local_radius_factors : tuple of float
         Excluded radii the local-data check tries, in units of ``excluded_fraction``
         half-widths, smallest first whatever their order here: it keeps the smallest that
@@ -92,7 +94,7 @@ class VerifySettings:
     grid_max_cells: int = 100_000
     local_neighbours: int = 4
     local_initial: int = 32
-    local_max_cells: int = 40_000
+    local_max_cells: int = 100_000
     local_radius_factors: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
     time_budget: float = 900.0
     seed: int = 0
@@ -107,6 +109,13 @@ class VerifySettings:
         bench/cells.py), at most :data:`GRID_CELLS_MOST` or ``grid_max_cells`` if larger."""
         scaled = self.grid_max_cells * 10 ** max(dims - 2, 0)
         return max(min(scaled, GRID_CELLS_MOST), self.grid_max_cells)
+
+    def local_cells(self, dims: int) -> int:
+        """The local-data check's cell budget for ``dims`` states: ``local_max_cells`` for one or
+        two, two fifths as many for each further state, about the same seconds (a cell of three
+        states cost about 2.2 times one of two: the bundled unicycle's 107,670 cells took 302 s,
+        the data-only pendulum's 46,368 took 58 s, both at load about 2; bench/RESULTS.md)."""
+        return max(1, round(self.local_max_cells * 0.4 ** max(dims - 2, 0)))
 
     def seconds(self, dims: int) -> float:
         """The run's time budget for ``dims`` states: ``time_budget`` for one or two, twice as

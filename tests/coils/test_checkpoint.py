@@ -273,3 +273,26 @@ def test_files_from_before_the_compile_setting_record_eager_training(saved):
     del payload["train_config"]["compile"]
     torch.save(payload, path)
     assert load_checkpoint(path).train_config == TrainConfig(epochs=3, seed=9, compile=False)
+
+
+@pytest.mark.parametrize("carry", [True, False])
+def test_a_copied_model_file_names_the_same_data(tmp_path, make_model, carry):
+    """copy_checkpoint: the copy's dataset record reads the same samples from its new folder;
+    the data files beside the source move with it, or (``carry=False``) stay and are named from there."""
+    from coils.checkpoint import copy_checkpoint
+    from coils.data import recorded_dataset, sample_dataset, save_dataset
+
+    system = get_system("pendulum")
+    model = make_model("pendulum", 5, alpha=5.0)
+    base, added = sample_dataset(system, 50, 0), sample_dataset(system, 20, 1)
+    save_dataset(tmp_path / "data.npz", base)
+    save_dataset(tmp_path / "added.npz", added)
+    record = {"kind": "refined", "base": {"kind": "file", "path": "data.npz"}, "added": "added.npz", "n": 70}
+    save_checkpoint(tmp_path / "model.pt", model, train_config=None, dataset=record, metrics=METRICS)
+    (tmp_path / "copy").mkdir()
+    copied = copy_checkpoint(tmp_path / "model.pt", tmp_path / "copy" / "model.pt", carry=carry)
+    assert sorted(p.name for p in copied) == (["added.npz", "data.npz"] if carry else [])
+    assert sorted(p.name for p in (tmp_path / "copy").iterdir()) == sorted(["model.pt"] + [p.name for p in copied])
+    again = load_checkpoint(tmp_path / "copy" / "model.pt")
+    data, _ = recorded_dataset(dict(again.dataset), system, tmp_path / "copy")
+    assert np.array_equal(data.x, base.concat(added).x) and np.array_equal(data.xdot, base.concat(added).xdot)

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import torch
 from hypothesis import given, settings as hypothesis_settings, strategies as st
 
 import coils
@@ -35,6 +36,18 @@ def test_quotients_of_a_linear_map_are_never_above_its_norm_and_come_close(seed,
     norm = np.linalg.norm(a, 2)
     assert difference_quotients(z, z @ a.T + noise, mismatch).lower.max(initial=0.0) <= norm
     assert difference_quotients(z, z @ a.T).lower.max() >= 0.98 * norm
+
+
+def test_samples_with_the_same_label_give_a_quotient_of_zero():
+    """Distinct samples whose labels are equal (f flat between them, or one input's effect lost in
+    rounding): the rounding terms of the labels' distance used to reach below 0 and crash the
+    check; the quotient is 0, a lower bound of any L_f."""
+    z = np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.1 + 1e-9], [1.0, 1.0, 0.0]])
+    xdot = np.array([[1e-200, 2.0], [1e-200, 2.0], [3.0, 4.0]])
+    quotients = difference_quotients(z, xdot)
+    same = (quotients.i == 0) & (quotients.j == 1)
+    assert same.sum() == 1 and quotients.lower[same][0] == 0.0
+    assert quotients.lower.max() > 0
 
 
 def _data_only(**stated) -> coils.System:
@@ -85,3 +98,105 @@ def test_samples_outside_x_or_u_are_not_compared():
     data = Dataset(x, np.zeros((4, 1)), np.array([[-0.1, -0.1], [-0.1, -0.11], [0.0, 0.0], [5.0, 5.0]]))
     term, why = stated_bounds_check(system, Term(1.0, "assumption", "stated"), data.x, data.u, data.xdot, 0.0, True)
     assert why is None and term.value <= 1.0
+
+
+def _steep(x, u):
+    """-x plus a step of height 4 and slope 40 across x0 = 0.13: L_f is about 39 there, 1 elsewhere."""
+    return torch.stack([-x[:, 0] + 2 * torch.tanh(20 * (x[:, 0] - 0.13)), -x[:, 1]], 1)
+
+
+def test_a_stated_bound_below_torch_fs_own_jacobian_fails_where_the_data_cannot_tell(decay, decay_data):
+    """4 x 4 samples, none near the step, prove L_f >= 8 at most; a stated L_f of 10 passes
+    them, but torch_f's Jacobian sampled by autograd reaches about 39: refused, globally and per
+    box (a per-box bound of 10 near the step), naming both numbers; a true bound is not."""
+    _, model, spec = decay
+    sparse = decay_data["sparse"]()
+    with torch.no_grad():
+        data = Dataset(sparse.x, sparse.u, _steep(torch.tensor(sparse.x), torch.tensor(sparse.u)).numpy(), "steep")
+    settings = replace(LOCAL, samples=2000)
+    steep = lambda **stated: coils.System(name="steep", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
+                                         torch_f=_steep, **stated)
+    low = local_data_check(model, spec, steep(lipschitz_bound=10.0), data, settings)
+    assert low.status == "fail" and "the stated L_f = 10 is below 38.9" in low.summary, low.summary
+    assert "largest Jacobian norm of torch_f by autograd" in low.summary
+    assert low.terms["L_f_data_lower"].value < 10
+    ten_near_step = lambda lo, hi: np.where(np.abs(lo[:, 0] - 0.13) < 0.1, 10.0, 41.0)
+    per_box = local_data_check(model, spec, steep(lipschitz_bound=41.0, local_lipschitz=ten_near_step), data, settings)
+    assert per_box.status == "fail" and "the stated per-box bound 10 on a box" in per_box.summary, per_box.summary
+    assert local_data_check(model, spec, steep(lipschitz_bound=41.0), data, settings).status != "fail"
+
+
+def test_labels_that_are_not_torch_fs_values_fail(decay, decay_data):
+    """A torch-function system whose data are another plant's (f = -x labelled, torch_f = +x with
+    a true stated L_f): the labels are compared with torch_f in float64 and refused; within a
+    stated label_noise that covers the difference they are accepted (as noise)."""
+    _, model, spec = decay
+    data = decay_data["dense"](40)
+    other = coils.System(name="growth", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
+                         torch_f=lambda x, u: x, lipschitz_bound=1.0)
+    check = local_data_check(model, spec, other, data, LOCAL)
+    assert check.status == "fail" and "differ from the system's torch_f" in check.summary, check.summary
+    assert theorem2_check(spec, other, data, 0.9, CLOSED_FORM_SETTINGS).status == "fail"
+    shifted = Dataset(data.x, data.u, data.xdot + 1e-4, "shifted")
+    assert local_data_check(model, spec, _data_only(lipschitz_bound=1.0), shifted, LOCAL).status == "fail"
+    noisy = local_data_check(model, spec, _data_only(lipschitz_bound=1.0, label_noise=2e-4), shifted, LOCAL)
+    assert noisy.status != "fail", noisy.summary
+
+
+def test_two_labels_at_one_point_further_apart_than_their_errors_fail():
+    """Samples at the same (x, u) whose labels differ by more than their stated errors allow fit
+    no f at all: the check fails whatever bound is stated; within the errors they are accepted."""
+    from verify.bounds._quotients import stated_bounds_check
+    from verify.certificate import Term
+
+    z = np.array([[0.2, 0.2, 0.0], [0.2, 0.2, 0.0], [0.5, 0.5, 0.0]])
+    xdot = np.array([[0.0, 0.0], [0.3, 0.0], [-0.5, -0.5]])
+    bound = Term(100.0, "assumption", "stated")
+    for noise, refused in ((0.1, True), (0.2, False)):
+        data_lower, why = stated_bounds_check(_data_only(lipschitz_bound=100.0, label_noise=noise), bound, z[:, :2],
+                                              z[:, 2:], xdot, noise, True)
+        assert (why is not None and "same (x, u)" in why) == refused, why
+        assert np.isfinite(data_lower.value)
+
+
+def test_labels_a_few_ulps_apart_at_points_one_ulp_apart_refute_no_true_bound():
+    """Found by refinement on the bicycle: two samples one ulp apart, labelled by f in float64,
+    differ by 8 ulps of 16.9, a 'quotient' of 128 against a true per-box bound of 113. Labels
+    taken as f's values keep their rounding in the comparison, so no true bound is refused."""
+    from verify.bounds._quotients import stated_bounds_check
+    from verify.certificate import Term
+
+    point = np.array([0.2, 0.2, 0.5])
+    z = np.array([point, np.nextafter(point, 1.0), [0.6, 0.6, 0.5]])
+    xdot = np.array([[-1.6, -16.88106894], [-1.6, -16.88106894 + 8 * np.spacing(16.88)], [-1.2, -16.5]])
+    _, why = stated_bounds_check(_data_only(lipschitz_bound=2.0), Term(2.0, "assumption", "stated"), z[:, :2],
+                                 z[:, 2:], xdot, 0.0, True)
+    assert why is None, why
+
+
+def test_a_torch_f_that_cannot_be_compared_leaves_the_labels_an_assumption_and_never_crashes():
+    """torch_f in float32 (an error in float64), returning numpy, another shape, or NaN gradients:
+    the labels are not compared (still the named assumption), the Jacobian is sampled where it
+    is finite, and nothing raises; a float32 torch_f whose labels are its own is not refused."""
+    from verify.bounds._data_terms import label_check
+    from verify.bounds._lipschitz import sampled_jacobian_norm
+
+    x = np.random.default_rng(0).uniform(-1, 1, (50, 2))
+    u = np.zeros((50, 1))
+    linear = torch.nn.Linear(2, 2)
+    kinked = lambda x, u: torch.stack([torch.where(x[:, 0] > 0, torch.sqrt(x[:, 0].clamp(min=0)), 0 * x[:, 0]),
+                                       -x[:, 1]], 1)
+    for f in (lambda x, u: linear(x), lambda x, u: (-x).numpy(), lambda x, u: -x.T, kinked,
+              lambda x, u: (0.1 * x.float()).double()):
+        system = coils.System(name="odd", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,), torch_f=f,
+                              lipschitz_bound=10.0)
+        with torch.no_grad():
+            try:
+                labels = np.asarray(f(torch.tensor(x), torch.tensor(u)), dtype=np.float64).reshape(50, 2)
+            except (RuntimeError, ValueError):
+                labels = -x
+        check = label_check(system, x, u, labels)
+        assert check.consistent and check.assumed, check.refusal
+        sampled_jacobian_norm(system, 200, 0)  # a Term, whatever torch_f does
+    assert np.isfinite(sampled_jacobian_norm(coils.System(name="kinked", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1),
+                                                          u_lim=(1.0,), torch_f=kinked), 200, 0).value)

@@ -104,9 +104,9 @@ def render(document: dict, figures: dict | None = None) -> str:
 
 
 def render_index(entries) -> str:
+    read = lambda other: dict(other, certificate=Certificate.from_json(other["certificate"], claim_of=registry.claim_of))
     entries = [dict(e, certificate=Certificate.from_json(e["certificate"], claim_of=registry.claim_of),
-                    **({"before": dict(e["before"], certificate=Certificate.from_json(e["before"]["certificate"], claim_of=registry.claim_of))}
-                       if e.get("before") else {})) for e in entries]
+                    **{key: read(e[key]) for key in ("before", "data_only") if e.get(key)}) for e in entries]
     return report.render_index(entries)
 
 
@@ -435,6 +435,38 @@ def test_index_lists_every_system(certificate):
     assert "4.549" in text and "1.942" in text and "0.2688" in text and "25.0%" in text
     assert text.count("FAIL") >= 2
     assert "http://" not in page and "https://" not in page
+
+
+def _with_local_data(document: dict, status: str, bound: str, share: float, samples: int) -> dict:
+    """``document`` with a local_data check of that status, basis, certified share and samples."""
+    check = {"status": status, "summary": "from the data", "details": {"bound": bound},
+             "terms": {"certified_area_fraction_lower": {"value": share, "kind": "lower_bound", "method": "cells"},
+                       "excluded_radius": {"value": 0.065, "kind": "exact", "method": "chosen"},
+                       "samples_used": {"value": samples, "kind": "exact", "method": "counted"}}}
+    from verify.certificate._certificate import checks_from_json
+
+    document = dict(document, checks={**document["checks"], "local_data": check})
+    return dict(document, claim=registry.claim_of(checks_from_json(document)).to_json())
+
+
+def test_index_shows_the_data_only_share_beside_the_formulas():
+    """Item 7 of the data-only work: per system, local_data from f's formula and from a stated
+    bound alone, each with its share (a lower bound, rounded down) and samples, and both links."""
+    real = json.loads((DATA / "vanderpol_certificate.json").read_text())
+    formula = _with_local_data(real, "pass", "the data and the interval Jacobian of f's formula", 0.8315, 200000)
+    alone = _with_local_data(real, "pass_under_assumptions", "the data and the stated L_f alone", 0.41456, 289855)
+    page = render_index([{"name": "vanderpol", "certificate": formula, "report": "vanderpol/report.html",
+                          "data_only": {"certificate": alone, "report": "vanderpol/data_only/report.html",
+                                        "certificate_file": "vanderpol/data_only/certificate.json"}},
+                         {"name": "pendulum", "certificate": formula, "report": "pendulum/report.html"}])
+    table = text_of(page.split('id="from-data-table"')[1].split("</table>")[0])
+    assert "interval Jacobian of f's formula" in table and "stated L_f alone" in table
+    assert "83.1%" in table and "41.4%" in table and "41.5%" not in table  # lower bounds rounded down
+    assert "289855" in table and "200000" in table
+    assert 'href="vanderpol/data_only/report.html"' in page and 'href="vanderpol/data_only/certificate.json"' in page
+    assert "pendulum" not in table  # no data-only certificate: no row
+    assert 'id="from-data-table"' not in render_index([{"name": "pendulum", "certificate": formula,
+                                                        "report": "pendulum/report.html"}])
 
 
 def test_regeneration_script_writes_the_index(certificate, tmp_path, capsys):

@@ -402,6 +402,14 @@ def sqrt(x: Interval) -> Interval:
     return Interval._raw(np.maximum(round_down(np.sqrt(x.lo)), 0.0), round_up(np.sqrt(x.hi)))
 
 
+def euclidean_norm(x: Interval, axis: int = -1) -> Interval:
+    """Enclosure of ``||x||_2`` along ``axis``: the root of the enclosed sum of squares, whose
+    lower end is clipped at 0 first (the rounding terms of the sum may take it below 0 where every
+    square is 0 or tiny; a sum of squares never is)."""
+    squares = x.square().sum(axis=axis)
+    return sqrt(Interval._raw(np.maximum(squares.lo, 0.0), squares.hi))
+
+
 def tanh(x: Interval) -> Interval:
     """Enclosure of ``tanh`` (increasing, range [-1, 1])."""
     return Interval._raw(np.maximum(_lib_lo(np.tanh(x.lo)), -1.0), np.minimum(_lib_hi(np.tanh(x.hi)), 1.0))

@@ -14,9 +14,11 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
 
 from coils.data import LABEL_TOLERANCE, stated_label_noise, within_rounding
+from coils.systems import in_xu
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Interval, round_up
@@ -133,19 +135,63 @@ class LabelCheck:
     mismatch: np.ndarray
     consistent: bool
     assumed: bool
+    #: Why the labels are not samples of this system (where not ``consistent``): the sentence of a failed check.
+    refusal: str = ""
+
+
+#: How far a label may lie from ``torch_f``'s value before it is refused, relative to 1 + ||xdot_i||:
+#: a black-box function's own precision is unknown (one that computes in float32 rounds at 1e-7).
+TORCH_F_TOLERANCE = 1e-6
+
+
+def _torch_f_gaps(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray) -> np.ndarray | None:
+    """``||xdot_i - torch_f(x_i, u_i)||`` per sample inside X x U, torch_f evaluated in float64
+    (0 outside X x U and where torch_f's value is not finite: not compared); None where there is
+    no torch_f or it cannot be evaluated on these samples (an error, or values of another shape)."""
+    if system.torch_f is None:
+        return None
+    inside = in_xu(system, x, u)
+    gaps = np.zeros(len(x))
+    if not inside.any():
+        return gaps
+    try:
+        with torch.no_grad():
+            values = system.torch_f(torch.tensor(x[inside], dtype=torch.float64),
+                                    torch.tensor(u[inside], dtype=torch.float64))
+        values = np.asarray(values.numpy() if isinstance(values, torch.Tensor) else values, dtype=np.float64)
+    except (RuntimeError, TypeError, ValueError, AttributeError):
+        return None
+    if values.shape != xdot[inside].shape:
+        return None
+    found = np.linalg.norm(np.asarray(xdot[inside], np.float64) - values, axis=1)
+    gaps[inside] = np.where(np.isfinite(found), found, 0.0)
+    return gaps
 
 
 def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: int = ERROR_BOUND_BATCH) -> LabelCheck:
-    """Check the labels against f's formula where there is one (:class:`LabelCheck`)."""
+    """Check the labels against f's formula where there is one, else against ``torch_f`` where
+    there is one (in float64: beyond :data:`coils.data.LABEL_TOLERANCE` relative rounding, plus
+    the stated label_noise, the labels are not of this f); :class:`LabelCheck`."""
     noise = stated_label_noise(system, x, u)
     if system.rhs is None:
+        gaps = _torch_f_gaps(system, x, u, xdot)
+        allowed = TORCH_F_TOLERANCE * (1 + np.linalg.norm(xdot, axis=1)) + (0.0 if noise is None else noise)
+        excess = np.zeros(0) if gaps is None else gaps - allowed
+        consistent = not np.any(excess > 0)
+        refusal = "" if consistent else (
+            f"the data labels differ from the system's torch_f (evaluated in float64, inside X x U) by up to "
+            f"{float(gaps[np.argmax(excess)]):.6g} at a sample, {float(excess.max()):.6g} more than "
+            + ("" if noise is None else "its stated label_noise plus ")
+            + f"{TORCH_F_TOLERANCE:g} (1 + ||xdot||) for torch_f's own rounding: they are not samples of this system "
+            "(a torch_f that computes in low precision, or a noisy plant, needs label_noise)")
         if noise is None:
             return LabelCheck(Term(None, "assumption", "data labels taken as exact values of f: the system has no "
-                                                       "formula to check them against"), np.zeros(len(x)), True, True)
+                                                       "formula to check them against"), np.zeros(len(x)), consistent,
+                              True, refusal)
         return LabelCheck(Term(float(noise.max(initial=0.0)), "assumption",
                                f"stated bound of the labels' error ||xdot - f(x, u)|| (label_noise), largest over the "
                                f"{len(x)} samples; not checked (f has no formula); added to each sample's error bound"),
-                          noise, True, True)
+                          noise, consistent, True, refusal)
     gaps = np.empty(len(x))
     for start in range(0, len(x), batch):
         part = slice(start, start + batch)
@@ -156,10 +202,12 @@ def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: i
     worst = float(gaps.max(initial=0.0))
     beyond = worst if noise is None else float(np.maximum(gaps - noise, 0.0).max(initial=0.0))
     allowed = "" if noise is None else " plus the stated label_noise"
-    return LabelCheck(Term(worst, "upper_bound", f"largest ||xdot - f(x, u)|| over the {len(x)} samples, f enclosed "
-                           f"by interval arithmetic from its formula (within rounding: <= {LABEL_TOLERANCE:g} "
-                           f"(1 + max ||xdot||){allowed}); added to every sample's error bound"),
-                      np.full(len(x), worst), within_rounding(beyond, xdot), False)
+    term = Term(worst, "upper_bound", f"largest ||xdot - f(x, u)|| over the {len(x)} samples, f enclosed "
+                f"by interval arithmetic from its formula (within rounding: <= {LABEL_TOLERANCE:g} "
+                f"(1 + max ||xdot||){allowed}); added to every sample's error bound")
+    return LabelCheck(term, np.full(len(x), worst), within_rounding(beyond, xdot), False,
+                      f"the data labels differ from the formula of f by up to {said(term.value, term.kind)}, beyond "
+                      "rounding: they are not samples of this system")
 
 
 def stated_assumptions(system, lf: Term, labels: LabelCheck, per_box: bool = True) -> list[str]:

@@ -98,22 +98,41 @@ def true_system_lipschitz(system: System, settings, deadline=None, progress=None
     return _result(partition, None, "the true f over X x U")
 
 
-def sampled_jacobian_norm(system: System, count: int, seed: int) -> Term:
-    """The largest spectral norm of the Jacobian of ``system.torch_f`` in (x, u), by autograd in
-    float64, at ``count`` uniform random points of X x U (seeded): an estimate, below L_f."""
-    if system.torch_f is None:
-        return Term(None, "estimate", "not sampled: the system has no function of f to differentiate")
+def sample_points(system: System, count: int, seed: int) -> np.ndarray:
+    """``count`` uniform random points of X x U (seeded)."""
     lo, hi = xu_box(system)
-    points = np.random.default_rng(seed).uniform(lo, hi, size=(count, len(lo)))
+    return np.random.default_rng(seed).uniform(lo, hi, size=(count, len(lo)))
+
+
+def jacobian_norms(system: System, points: np.ndarray) -> np.ndarray | str:
+    """The spectral norm of the Jacobian of ``system.torch_f`` in (x, u) at each of ``points``
+    (B, n + m), by autograd in float64; or why there is none (no torch_f, or one autograd
+    cannot follow)."""
+    if system.torch_f is None:
+        return "the system has no function of f to differentiate"
     z = torch.tensor(points, dtype=torch.float64, requires_grad=True)
     n = system.state_dim
     try:
         xdot = system.torch_f(z[:, :n], z[:, n:])
         rows = [torch.autograd.grad(xdot[:, i].sum(), z, retain_graph=i < n - 1)[0] for i in range(n)]
-    except (RuntimeError, TypeError, ValueError) as exc:  # e.g. a simulator that autograd cannot follow
-        return Term(None, "estimate", f"not sampled: torch_f is not differentiable by autograd ({type(exc).__name__})")
-    norms = torch.linalg.matrix_norm(torch.stack(rows, dim=1), ord=2)  # samples are independent: row i of each
-    return Term(float(norms.max()), "estimate",
+        jacobian = torch.stack(rows, dim=1)  # samples are independent: row i of each
+    except (RuntimeError, TypeError, ValueError, AttributeError, IndexError) as exc:  # e.g. autograd cannot follow
+        return f"torch_f is not differentiable by autograd ({type(exc).__name__})"
+    finite = torch.isfinite(jacobian).all(dim=(1, 2))
+    norms = torch.full((len(points),), float("nan"), dtype=torch.float64)
+    norms[finite] = torch.linalg.matrix_norm(jacobian[finite], ord=2)
+    if not finite.any():
+        return "torch_f's Jacobian by autograd is not finite at any point"
+    return norms.numpy()  # NaN where the Jacobian is not finite: no estimate there
+
+
+def sampled_jacobian_norm(system: System, count: int, seed: int) -> Term:
+    """The largest spectral norm of the Jacobian of ``system.torch_f`` in (x, u), by autograd in
+    float64, at ``count`` uniform random points of X x U (seeded): an estimate, below L_f."""
+    norms = jacobian_norms(system, sample_points(system, count, seed))
+    if isinstance(norms, str):
+        return Term(None, "estimate", f"not sampled: {norms}")
+    return Term(float(np.nanmax(norms)), "estimate",
                 f"largest Jacobian norm of torch_f by autograd at {count} random points of X x U (seed {seed})")
 
 

@@ -20,9 +20,10 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from verify.arithmetic._interval import Interval, round_down, round_up
-from coils.systems import in_xu
-from verify.bounds._lipschitz import true_lipschitz_on_boxes
+from verify.arithmetic._interval import Interval, euclidean_norm, round_down, round_up
+from coils.systems import in_xu, xu_box
+from coils.data import LABEL_TOLERANCE, rounding_allowance
+from verify.bounds._lipschitz import jacobian_norms, sample_points, true_lipschitz_on_boxes
 from verify.certificate._numbers import said
 from verify.certificate._result import Term
 
@@ -65,25 +66,27 @@ def difference_quotients(points: np.ndarray, xdot: np.ndarray, mismatch=0.0,
     j = index[:, 1:].reshape(-1)
     pairs = np.unique(np.sort(np.stack([i, j], axis=1), axis=1), axis=0)
     i, j = pairs[:, 0], pairs[:, 1]
-    apart = np.any(z[i] != z[j], axis=1)
-    i, j = i[apart], j[apart]
-    gap = (Interval(labels[i]) - Interval(labels[j])).square().sum(axis=1).sqrt()
-    distance = (Interval(z[i]) - Interval(z[j])).square().sum(axis=1).sqrt()
+    gap = euclidean_norm(Interval(labels[i]) - Interval(labels[j]), axis=1)
+    distance = euclidean_norm(Interval(z[i]) - Interval(z[j]), axis=1)
     both = np.where(error[i] == error[j], 2.0 * error[i], round_up(error[i] + error[j]))  # doubling is exact
     numerator = np.maximum(round_down(gap.lo - both), 0.0)
-    lower = np.maximum(round_down(numerator / distance.hi), 0.0)
+    apart = np.any(z[i] != z[j], axis=1)  # at the same (x, u), labels further apart than their errors fit no f
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lower = np.where(apart, np.maximum(round_down(numerator / distance.hi), 0.0),
+                         np.where(numerator > 0, np.inf, 0.0))
     return Quotients(i, j, np.minimum(z[i], z[j]), np.maximum(z[i], z[j]), lower)
 
 
 def data_lower_term(quotients: Quotients, labels_assumed: bool) -> Term:
     """The largest quotient as the term ``L_f_data_lower``."""
-    where = quotients.largest
-    value = None if where is None else float(quotients.lower[where])
+    distinct = quotients.lower[np.any(quotients.lo != quotients.hi, axis=1)]  # pairs at one point: no quotient
+    value = float(distinct.max()) if len(distinct) else None
     basis = ("less the two labels' stated error bounds (label_noise, where stated; else the labels taken as exact "
-             "values of f), an assumption: f has no formula" if labels_assumed
+             f"values of f) and their rounding ({LABEL_TOLERANCE:g} (1 + max ||xdot||) each), an assumption: f has "
+             "no formula" if labels_assumed
              else "less twice the labels' mismatch with f's formula")
     return Term(value, "lower_bound", f"largest difference quotient ||xdot_i - xdot_j|| / ||z_i - z_j|| over "
-                f"{len(quotients.lower)} pairs of nearest samples in (x, u), rounded down, {basis}")
+                f"{len(distinct)} pairs of nearest samples in (x, u), rounded down, {basis}")
 
 
 def contradiction(quotients: Quotients, rows: np.ndarray, stated_global: float | None,
@@ -96,6 +99,9 @@ def contradiction(quotients: Quotients, rows: np.ndarray, stated_global: float |
     if where is None:
         return None
     samples = lambda k: f"rows {rows[quotients.i[k]]} and {rows[quotients.j[k]]} of the data, counted from 0"
+    if np.isinf(quotients.lower[where]):
+        return (f"two samples ({samples(where)}) lie at the same (x, u) with labels further apart than their errors "
+                "allow: no f takes both values, whatever its Lipschitz constant")
     if stated_global is not None and stated_global < quotients.lower[where]:
         return (f"the stated L_f = {said(stated_global, 'assumption')} is below "
                 f"{said(float(quotients.lower[where]), 'lower_bound')}, a lower bound of L_f that the data prove "
@@ -111,17 +117,60 @@ def contradiction(quotients: Quotients, rows: np.ndarray, stated_global: float |
     return None
 
 
+#: How far above a stated bound torch_f's Jacobian norm at a point must be to refute it, relative:
+#: the Jacobian's rounding (a torch_f that computes in float32 rounds at 1e-7).
+JACOBIAN_TOLERANCE = 1e-6
+
+
+def sampled_contradiction(system, stated_global: float | None, count: int, seed: int) -> str | None:
+    """Why the stated bounds of f's rate of change are below what ``torch_f`` itself shows, or
+    None: the largest Jacobian norm of torch_f by autograd at the points of
+    :func:`verify.bounds._lipschitz.sample_points` ``(system, count, seed)`` is above the stated
+    L_f, or the norm at one of them above the stated per-box bound on a small box around it, by
+    more than :data:`JACOBIAN_TOLERANCE` relative. f's Lipschitz constant on a convex set around a
+    point is at least its Jacobian norm there (points where it is not finite are skipped)."""
+    if system.torch_f is None or count < 1 or (stated_global is None and system.local_lipschitz is None):
+        return None
+    points = sample_points(system, count, seed)
+    norms = jacobian_norms(system, points)
+    if isinstance(norms, str):
+        return None
+    known = np.isfinite(norms)
+    points, norms = points[known], norms[known]
+    tolerance = 1.0 + JACOBIAN_TOLERANCE
+    where = f"by autograd at {count} random points of X x U (seed {seed}), an estimate of L_f from below"
+    if stated_global is not None and norms.max() > stated_global * tolerance:
+        return (f"the stated L_f = {said(stated_global, 'assumption')} is below {float(norms.max()):.9g}, "
+                f"the largest Jacobian norm of torch_f {where}")
+    per_box = true_lipschitz_on_boxes(system)
+    if per_box is not None:
+        lo, hi = xu_box(system)
+        step = 1e-6 * (hi - lo)
+        stated = per_box(np.maximum(points - step, lo), np.minimum(points + step, hi))
+        over = np.flatnonzero(norms > stated * tolerance)
+        if len(over):
+            k = over[np.argmax(norms[over] - stated[over])]
+            return (f"the stated per-box bound {said(float(stated[k]), 'assumption')} on a box of 1e-6 of X x U's widths "
+                    f"around the point {np.array2string(points[k], precision=4)} is below {float(norms[k]):.9g}, "
+                    f"the Jacobian norm of torch_f there {where}")
+    return None
+
+
 def stated_bounds_check(system, lf: Term, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, mismatch,
-                        labels_assumed: bool, rows: np.ndarray | None = None) -> tuple[Term, str | None]:
+                        labels_assumed: bool, rows: np.ndarray | None = None,
+                        samples: tuple[int, int] = (0, 0)) -> tuple[Term, str | None]:
     """The term ``L_f_data_lower`` from the samples inside X x U (``mismatch``: the labels'
     error bounds, one for all or one per sample; ``rows``: the samples' rows in the data file, default their
     order), and why the stated bounds of f's rate of change (a stated L_f, a stated
-    ``local_lipschitz``) contradict the data, or None."""
+    ``local_lipschitz``) contradict the data, or else ``torch_f``'s Jacobian at ``samples``
+    = (count, seed) random points (:func:`sampled_contradiction`), or None."""
     inside = in_xu(system, x, u)
     rows = np.arange(len(x)) if rows is None else np.asarray(rows)
     error = np.broadcast_to(np.asarray(mismatch, dtype=np.float64), (len(x),))
+    if labels_assumed:  # a label taken as f's value is still its rounding: two a few ulps apart refute nothing
+        error = round_up(error + rounding_allowance(xdot))
     quotients = difference_quotients(np.hstack([x, u])[inside], xdot[inside], error[inside])
     stated = lf.value if lf.kind == "assumption" else None
     per_box = true_lipschitz_on_boxes(system) if system.rhs is None else None  # the stated one, checked
     return (data_lower_term(quotients, labels_assumed),
-            contradiction(quotients, rows[inside], stated, per_box))
+            contradiction(quotients, rows[inside], stated, per_box) or sampled_contradiction(system, stated, *samples))

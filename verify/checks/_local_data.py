@@ -96,7 +96,7 @@ def certify_from_data(spec: ModelSpec, system: System, enclose, settings, deadli
         if not ball_inside_box(system.x_lb, system.x_ub, radius):
             break
         cells = check_cells(spec, system, radius, target_level=np.inf, initial=settings.local_initial,
-                            max_cells=settings.local_max_cells, deadline=deadline, enclosure=enclose,
+                            max_cells=settings.local_cells(system.state_dim), deadline=deadline, enclosure=enclose,
                             start=cells, stop_when_capped=True)
         region, tried = certified_region(cells, radius), tried + 1
         if region.level > region.inner_level and np.isfinite(region.level):
@@ -121,7 +121,8 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     points = np.hstack([data.x, data.u])[inside]
     labels = label_check(system, data.x[inside], data.u[inside], data.xdot[inside])
     data_lower, contradicted = stated_bounds_check(system, lf, data.x[inside], data.u[inside], data.xdot[inside],
-                                                   labels.mismatch, labels.assumed, rows=np.flatnonzero(inside))
+                                                   labels.mismatch, labels.assumed, rows=np.flatnonzero(inside),
+                                                   samples=(settings.samples, settings.seed))
     if contradicted:
         return Check(NAME, "fail", {"L_f": lf, "L_f_data_lower": data_lower, "label_mismatch": labels.term},
                      f"the stated assumptions do not hold for these data: {contradicted}", {},
@@ -169,13 +170,12 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
                    f"loop (x, u*(x)) in the {int(need_data.sum())} cells the data cannot prove would raise "
                    f"the level{spent}")
     if not labels.consistent:
-        status, summary = "fail", (f"the data labels differ from the formula of f by up to {said(labels.term.value, labels.term.kind)}, "
-                                   "beyond rounding: they are not samples of this system")
+        status, summary = "fail", labels.refusal
     details = {
         "cells": {"decrease": int(decrease.sum()), "unknown": int((cells.state == UNKNOWN).sum()),
                   "need_data": int(need_data.sum()), "excluded": int((cells.state == EXCLUDED).sum())},
         "cells_evaluated": int(cells.cells_evaluated),
-        "level_capped_by_data": region.limiting == "failing cell",
+        "level_capped_by_data": region.limiting in ("failing cell", "unproven cell"),
         "bound": enclose.basis,
         "data_wanted_at": np.hstack([wanted, wanted_u]).tolist(),
         "unknown_cells": listed.tolist(),

@@ -77,7 +77,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
     stage("e (data error)")
     labels = label_check(system, data.x, data.u, data.xdot)
     data_lower, contradicted = stated_bounds_check(system, lf.bound, data.x, data.u, data.xdot, labels.mismatch,
-                                                   labels.assumed)
+                                                   labels.assumed, samples=(settings.samples, settings.seed))
     err = data_error(round_up(sample_error_bounds(spec, data.x, data.u, data.xdot) + labels.mismatch), data.x, data.u,
                      ", plus each label's error bound (label_mismatch, an assumption)" if labels.assumed else "")
     radii = candidate_radii(r, system.half_width, settings.r_candidates)
@@ -187,8 +187,7 @@ def _status(result, optimistic, floor, budget_spent: bool, r: float, labels,
     question open; ``refined`` false: M_r and L_f* were left coarse because the condition fails
     at every radius even with the sampled values; ``assumed``: the stated assumptions in words."""
     if not labels.consistent:
-        return "fail", (f"the data labels differ from the formula of f by up to {said(labels.term.value, labels.term.kind)}, beyond "
-                        "rounding: they are not samples of this system")
+        return "fail", labels.refusal
     if contradicted:
         return "fail", f"the stated assumptions do not hold for these data: {contradicted}"
     if result.missing:

@@ -291,15 +291,36 @@ def index_row(name: str, certificate: Certificate, report: str, certificate_file
             "samples": show(certificate.dataset.get("n")), "sha256": str(certificate.model.get("sha256") or "")[:12]}
 
 
+def local_data_row(certificate: Certificate, report: str, certificate_file: str | None = None) -> dict | None:
+    """What a certificate's ``local_data`` check certified, for the index's table of what the data
+    alone prove (None where the check did not run): its status, what it knew of f besides the
+    data, the certified share of X (lower bound), the excluded radius and the samples used."""
+    check = certificate.checks.get("local_data")
+    if check is None:
+        return None
+    value = lambda term, **options: said(check.terms[term].value, check.terms[term].kind, **options) \
+        if term in check.terms and check.terms[term].value is not None else "n/a"
+    return {"status": check.status.value, "basis": check.details.get("bound", ""),
+            "share": value("certified_area_fraction_lower", percent=True), "radius": value("excluded_radius"),
+            "samples": value("samples_used"), "report": report, "certificate_file": certificate_file}
+
+
 def render_index(entries: Iterable[Mapping[str, Any]], title: str = "CoILS certificate reports") -> str:
     """``reports/index.html``: one row per system (verdict, key numbers, links).
 
     Each entry has ``name``, ``certificate`` (a :class:`Certificate`), ``report`` (relative link)
     and optionally ``certificate_file`` (relative link to the JSON); an entry refined by
     coils-refine also has ``before`` (the same keys for the trained model), ``refinement``
-    (samples, rounds, seconds) and ``figure`` (inline SVG of :func:`verify.report.refinement_figure`).
+    (samples, rounds, seconds) and ``figure`` (inline SVG of :func:`verify.report.refinement_figure`);
+    an entry with ``data_only`` (the same keys as ``before``: the certificate of the model's data
+    under a system known only as a torch function and stated bounds) gets its ``local_data``
+    result beside the one from f's formula (:func:`local_data_row`).
     """
     entries = list(entries)
+    from_data = [{"name": e["name"], "rows": [
+        local_data_row(e["certificate"], e["report"], e.get("certificate_file")),
+        local_data_row(e["data_only"]["certificate"], e["data_only"]["report"], e["data_only"].get("certificate_file"))]}
+        for e in entries if e.get("data_only")]
     rows = [index_row(e["name"], e["certificate"], e["report"], e.get("certificate_file")) for e in entries]
     refinements = [{"name": e["name"], "after": row,
                     "before": index_row(e["name"], e["before"]["certificate"], e["before"]["report"],
@@ -312,7 +333,7 @@ def render_index(entries: Iterable[Mapping[str, Any]], title: str = "CoILS certi
     refinement_columns.append({"key": "residual_max", "header": "max closed-loop residual"})
     return _environment().get_template("index.html.j2").render(
         rows=rows, refinements=refinements, title=title, columns=columns, refinement_columns=refinement_columns,
-        INDEX_MARK=Markup(INDEX_MARK))
+        from_data=[entry for entry in from_data if all(entry["rows"])], INDEX_MARK=Markup(INDEX_MARK))
 
 
 # --- files ------------------------------------------------------------------------------------
