@@ -125,7 +125,18 @@ def save_checkpoint(path: str | Path, model: CoILSModel, *, train_config: TrainC
     check_writable(path)
     payload = {**model_payload(model), "train_config": None if train_config is None else plain(asdict(train_config)),
                "dataset": plain(dataset), "metrics": plain(metrics), "versions": library_versions()}
+    payload["system"] = rebase_system_record(payload["system"], Path.cwd(), path.parent)
     write_atomic(path, lambda handle: torch.save(payload, handle))
+
+
+def rebase_system_record(record: Any, source_dir: Path, target_dir: Path) -> Any:
+    """A model file's system record with a user's system file named relative to ``target_dir``
+    (the folder of the model file that records it; a relative path is read from ``source_dir``),
+    so that a model file and the system file beside it can move together, as its data do."""
+    if not (isinstance(record, Mapping) and record.get("kind") == "file" and record.get("path")):
+        return record
+    full = (Path(source_dir) / str(record["path"])).resolve()
+    return {**record, "path": os.path.relpath(full, Path(target_dir).resolve())}
 
 
 def _read(path: Path) -> dict:
@@ -171,6 +182,8 @@ def load_checkpoint(path: str | Path, system: System | str | None = None) -> Che
     path = Path(path)
     payload = _read(path)
     recorded = payload["system"]
+    if isinstance(recorded, Mapping) and recorded.get("kind") == "file" and recorded.get("path"):
+        recorded = {**recorded, "path": str((path.parent / str(recorded["path"])).resolve())}  # relative: to the file
     if system is None and isinstance(recorded, Mapping) and recorded.get("kind") == "file":
         raise InputError(f"{path} was trained on the system of the file {recorded.get('path')} (object "
                          f"{recorded.get('object')}); loading a model file never runs code: name the system "
@@ -233,8 +246,8 @@ def rebase_dataset_record(record: Mapping[str, Any], source_dir: Path, target_di
 
 def copy_checkpoint(source: str | Path, target: str | Path, carry: bool = True) -> list[Path]:
     """Copy a model file to ``target`` with the dataset files beside it (those in its folder or
-    below, keeping their relative names; none with ``carry=False``); the dataset record names
-    every other file from the new place. Returns the dataset files copied (never over a file
+    below, keeping their relative names; none with ``carry=False``); the dataset record and a
+    user's system file are named from the new place. Returns the dataset files copied (never over a file
     that is not a dataset)."""
     from coils.data import copy_dataset_file
 
@@ -245,6 +258,7 @@ def copy_checkpoint(source: str | Path, target: str | Path, carry: bool = True) 
     carried: list[str] = []
     payload["dataset"] = rebase_dataset_record(payload.get("dataset") or {}, source.parent, target.parent,
                                                carried if carry else None)
+    payload["system"] = rebase_system_record(payload["system"], source.parent, target.parent)
     copied = []
     for name in carried:
         copied.append(copy_dataset_file(source.parent / name, target.parent / name))

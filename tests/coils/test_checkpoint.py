@@ -296,3 +296,31 @@ def test_a_copied_model_file_names_the_same_data(tmp_path, make_model, carry):
     again = load_checkpoint(tmp_path / "copy" / "model.pt")
     data, _ = recorded_dataset(dict(again.dataset), system, tmp_path / "copy")
     assert np.array_equal(data.x, base.concat(added).x) and np.array_equal(data.xdot, base.concat(added).xdot)
+
+
+def test_a_model_file_and_its_system_file_move_together(tmp_path, three_state_system):
+    """Found when CI recomputed a data-only certificate in a fresh clone: a model file recorded
+    its system file's absolute path, so in another folder the verified system "differed" from
+    the model's. The path is recorded relative to the model file now, and a copy renames it."""
+    import shutil
+
+    from coils import CoILSModel, ModelConfig
+    from coils.checkpoint import copy_checkpoint, system_differences
+    from coils.systems import get_system as system_of
+
+    torch.manual_seed(0)
+    spec = three_state_system.spec
+    here = tmp_path / "here"
+    (here / "models").mkdir(parents=True)
+    shutil.copy(spec["path"], here / "plant.py")
+    system = system_of(f"{here / 'plant.py'}:{spec['object']}")
+    model = CoILSModel(system, ModelConfig(hidden_f=(8,), hidden_u=(8,), hidden_v=(8,)))
+    save_checkpoint(here / "models" / "m.pt", model, train_config=None, dataset={}, metrics={})
+    assert torch.load(here / "models" / "m.pt", weights_only=True)["system"]["path"] == os.path.join("..", "plant.py")
+    copy_checkpoint(here / "models" / "m.pt", here / "m.pt")
+    shutil.move(here, tmp_path / "there")
+    moved = system_of(f"{tmp_path / 'there' / 'plant.py'}:{spec['object']}")
+    for where in (tmp_path / "there" / "models" / "m.pt", tmp_path / "there" / "m.pt"):
+        recorded = load_checkpoint(where, moved).recorded_system
+        assert recorded["path"] == str((tmp_path / "there" / "plant.py").resolve())
+        assert system_differences(recorded, moved) == []

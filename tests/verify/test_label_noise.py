@@ -94,7 +94,8 @@ def test_noise_that_fakes_a_decrease_inside_a_repelling_core_proves_nothing_ther
     noise stated, no cell between the radii 0.1 and 0.25 is proven (without adding it, most would
     be) and the check certifies no region for its balls, all inside the core; taken as exact
     labels, the data contradict the stated L_f = 1.5 (samples either side of the origin differ by
-    0.1), and the check fails, naming both numbers."""
+    0.1), and the check fails, naming both numbers; where torch_f is there to ask, the labels
+    already differ from it."""
     _, model, spec = decay
     exact = grid_data(_core_system(), 60)
     noisy = Dataset(exact.x, exact.u, exact.xdot - 0.05 * exact.x / np.linalg.norm(exact.x, axis=1, keepdims=True))
@@ -107,8 +108,10 @@ def test_noise_that_fakes_a_decrease_inside_a_repelling_core_proves_nothing_ther
     settings = replace(LOCAL, excluded_fraction=0.1, local_radius_factors=(1.0, 2.0, 4.0))  # radii 0.05 to 0.2
     stated = local_data_check(model, spec, _core_system(lipschitz_bound=1.5, label_noise=0.05), noisy, settings)
     assert stated.status == "inconclusive" and stated.terms["level"].value is None, stated.summary
-    unstated = local_data_check(model, spec, _core_system(lipschitz_bound=1.5), noisy, settings)
+    unstated = local_data_check(model, spec, replace(_core_system(lipschitz_bound=1.5), torch_f=None), noisy, settings)
     assert unstated.status == "fail" and "a lower bound of L_f that the data prove" in unstated.summary
+    asked = local_data_check(model, spec, _core_system(lipschitz_bound=1.5), noisy, settings)  # torch_f refutes them
+    assert asked.status == "fail" and "differ from the system's torch_f" in asked.summary, asked.summary
 
 
 def test_a_formula_system_accepts_labels_within_the_stated_noise_and_uses_what_it_finds():

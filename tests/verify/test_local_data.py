@@ -166,10 +166,15 @@ def test_a_spent_cell_budget_is_never_a_pass(decay, decay_data):
 
 
 def test_contradicting_data_prove_nothing(decay, decay_data):
-    """xdot = +x next to a model whose f* = -x: every sample's error is 2 ||x||, far above the decrease."""
+    """xdot = +x next to a model whose f* = -x: labels that are not f's values fail at once; taken
+    as exact (no f to compare), every sample's error is 2 ||x||, far above the decrease."""
     system, model, spec = decay
     exact = decay_data["dense"](40)
     check = local_data_check(model, spec, system, Dataset(exact.x, exact.u, -exact.xdot), LOCAL)
+    assert check.status == "fail" and "not samples of this system" in check.summary
+    assert "level" not in check.terms and "decrease_area_fraction" not in check.terms  # no cell is computed
+    unchecked = replace(system, rhs=None, lipschitz_bound=1.0)  # known through its data: nothing to compare
+    check = local_data_check(model, spec, unchecked, Dataset(exact.x, exact.u, -exact.xdot), LOCAL)
     assert check.terms["decrease_area_fraction"].value == 0.0
     assert check.terms["level"].value is None and check.status != "pass"
 

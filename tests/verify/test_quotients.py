@@ -174,29 +174,90 @@ def test_labels_a_few_ulps_apart_at_points_one_ulp_apart_refute_no_true_bound():
     assert why is None, why
 
 
-def test_a_torch_f_that_cannot_be_compared_leaves_the_labels_an_assumption_and_never_crashes():
-    """torch_f in float32 (an error in float64), returning numpy, another shape, or NaN gradients:
-    the labels are not compared (still the named assumption), the Jacobian is sampled where it
-    is finite, and nothing raises; a float32 torch_f whose labels are its own is not refused."""
+def _odd(f, **stated) -> coils.System:
+    return coils.System(name="odd", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,), torch_f=f,
+                        lipschitz_bound=10.0, **stated)
+
+
+def test_a_torch_f_in_float32_is_still_asked_and_one_that_cannot_be_is_an_input_error():
+    """Found by review: a torch_f with float32 weights (an error on float64 input) switched both
+    refusals off, and another plant's data passed. It is asked in float32 then: its own labels
+    pass, another plant's fail, and its Jacobian is sampled. A torch_f that raises whatever it is
+    given, or returns no tensor of shape (B, n), is one input error; one that is not finite where
+    the labels are is refused; a kinked one is sampled where its Jacobian is finite."""
+    import pytest
+
+    from coils.errors import InputError
     from verify.bounds._data_terms import label_check
     from verify.bounds._lipschitz import sampled_jacobian_norm
 
     x = np.random.default_rng(0).uniform(-1, 1, (50, 2))
     u = np.zeros((50, 1))
-    linear = torch.nn.Linear(2, 2)
+    weights = torch.nn.Linear(2, 2)  # float32
+    learned = _odd(lambda x, u: weights(x))
+    with torch.no_grad():
+        own = weights(torch.tensor(x, dtype=torch.float32)).double().numpy()
+    check = label_check(learned, x, u, own)
+    assert check.consistent and check.assumed and check.mismatch.max() == 0  # asked at float32(x), as labelled
+    with torch.no_grad():
+        exact = torch.nn.functional.linear(torch.tensor(x), weights.weight.double(), weights.bias.double()).numpy()
+    rounded = label_check(learned, x, u, exact)  # the same map in float64: torch_f's float32 rounding apart
+    assert rounded.consistent and 0 < rounded.mismatch.max() < 1e-5
+    assert not label_check(learned, x, u, own + 1e-3).consistent
+    assert np.isfinite(sampled_jacobian_norm(learned, 200, 0).value)
+    for f in (lambda x, u: (-x).numpy(), lambda x, u: -x.T, lambda x, u: torch.stack([x[:, 1], u[:, 1]], 1),
+              lambda x, u: (_ for _ in ()).throw(AssertionError("float32 only"))):
+        with pytest.raises(InputError, match="torch_f"):
+            label_check(_odd(f), x, u, -x)
+        assert sampled_jacobian_norm(_odd(f), 200, 0).value is None
+    nowhere = label_check(_odd(lambda x, u: x * float("nan")), x, u, -x)
+    assert not nowhere.consistent and "not finite" in nowhere.refusal
     kinked = lambda x, u: torch.stack([torch.where(x[:, 0] > 0, torch.sqrt(x[:, 0].clamp(min=0)), 0 * x[:, 0]),
                                        -x[:, 1]], 1)
-    for f in (lambda x, u: linear(x), lambda x, u: (-x).numpy(), lambda x, u: -x.T, kinked,
-              lambda x, u: (0.1 * x.float()).double()):
-        system = coils.System(name="odd", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,), torch_f=f,
-                              lipschitz_bound=10.0)
-        with torch.no_grad():
-            try:
-                labels = np.asarray(f(torch.tensor(x), torch.tensor(u)), dtype=np.float64).reshape(50, 2)
-            except (RuntimeError, ValueError):
-                labels = -x
-        check = label_check(system, x, u, labels)
-        assert check.consistent and check.assumed, check.refusal
-        sampled_jacobian_norm(system, 200, 0)  # a Term, whatever torch_f does
-    assert np.isfinite(sampled_jacobian_norm(coils.System(name="kinked", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1),
-                                                          u_lim=(1.0,), torch_f=kinked), 200, 0).value)
+    with torch.no_grad():
+        labels = kinked(torch.tensor(x), torch.tensor(u)).numpy()
+    assert label_check(_odd(kinked), x, u, labels).consistent
+    assert np.isfinite(sampled_jacobian_norm(_odd(kinked), 200, 0).value)
+
+
+def test_labels_rounded_within_the_label_checks_tolerance_refute_no_true_bound():
+    """Found by review: labels written with 7 significant digits pass the label check (within
+    1e-6 relative of torch_f), but pairs 1e-6 apart then 'proved' L_f >= 70 for a pendulum whose
+    L_f is below 33.22. Each label's distance from torch_f's value is part of its error bound now;
+    the same pairs with their labels moved 1e-3 (refused by the label check) still fail."""
+    from verify.bounds._data_terms import label_check
+    from verify.bounds._quotients import stated_bounds_check
+    from verify.certificate import Term
+
+    def pendulum(x, u):
+        return torch.stack([x[:, 1], (0.15 * 9.81 * 0.5 * torch.sin(x[:, 0]) + u[:, 0] - 0.1 * x[:, 1]) / 0.0375], 1)
+
+    system = coils.System(name="pendulum", formula="unknown", x_lb=(-4, -4), x_ub=(4, 4), u_lim=(5.0,),
+                          torch_f=pendulum, lipschitz_bound=33.22)
+    rng = np.random.default_rng(1)
+    z = rng.uniform([-3.9, -3.9, -4.9], [3.9, 3.9, 4.9], (500, 3))
+    z = np.vstack([z, z + rng.uniform(-1e-6, 1e-6, z.shape)])
+    with torch.no_grad():
+        exact = pendulum(torch.tensor(z[:, :2]), torch.tensor(z[:, 2:])).numpy()
+    rounded = np.vectorize(lambda v: float(f"{v:.7g}"))(exact)
+    labels = label_check(system, z[:, :2], z[:, 2:], rounded)
+    assert labels.consistent and labels.mismatch.max() > 0
+    term, why = stated_bounds_check(system, Term(33.22, "assumption", "stated"), z[:, :2], z[:, 2:], rounded,
+                                    labels.mismatch, labels.assumed)
+    assert why is None and term.value <= 33.22, why
+    without = stated_bounds_check(system, Term(33.22, "assumption", "stated"), z[:, :2], z[:, 2:], rounded,
+                                  0.0, True)[1]
+    assert without is not None and "a lower bound of L_f that the data prove" in without  # the test has teeth
+
+
+def test_a_per_box_bound_that_raises_is_an_input_error(decay, decay_data):
+    """A stated local_lipschitz that raises is one clear input error, not a traceback."""
+    import pytest
+
+    from coils.errors import InputError
+
+    _, model, spec = decay
+    broken = lambda lo, hi: 1 / 0
+    with pytest.raises(InputError, match="local_lipschitz"):
+        local_data_check(model, spec, _data_only(lipschitz_bound=1.0, local_lipschitz=broken), decay_data["dense"](10),
+                         LOCAL)

@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 from coils.data import LABEL_TOLERANCE, stated_label_noise, within_rounding
 from coils.systems import in_xu
 from verify.bounds import _enclosures as enc
+from verify.bounds._torch_f import torch_f_at
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Interval, round_up
 from verify.certificate._numbers import said
@@ -144,28 +145,51 @@ class LabelCheck:
 TORCH_F_TOLERANCE = 1e-6
 
 
-def _torch_f_gaps(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray) -> np.ndarray | None:
-    """``||xdot_i - torch_f(x_i, u_i)||`` per sample inside X x U, torch_f evaluated in float64
-    (0 outside X x U and where torch_f's value is not finite: not compared); None where there is
-    no torch_f or it cannot be evaluated on these samples (an error, or values of another shape)."""
-    if system.torch_f is None:
-        return None
+def _torch_f_gaps(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray) -> np.ndarray:
+    """``||xdot_i - torch_f(x_i, u_i)||`` per sample inside X x U (0 outside X x U: not compared;
+    inf where torch_f's value is not finite, which no finite label is), torch_f evaluated by
+    :func:`verify.bounds._torch_f.torch_f_at` (an InputError where it cannot be)."""
     inside = in_xu(system, x, u)
     gaps = np.zeros(len(x))
-    if not inside.any():
-        return gaps
-    try:
-        with torch.no_grad():
-            values = system.torch_f(torch.tensor(x[inside], dtype=torch.float64),
-                                    torch.tensor(u[inside], dtype=torch.float64))
-        values = np.asarray(values.numpy() if isinstance(values, torch.Tensor) else values, dtype=np.float64)
-    except (RuntimeError, TypeError, ValueError, AttributeError):
-        return None
-    if values.shape != xdot[inside].shape:
-        return None
-    found = np.linalg.norm(np.asarray(xdot[inside], np.float64) - values, axis=1)
-    gaps[inside] = np.where(np.isfinite(found), found, 0.0)
+    if inside.any():
+        values = torch_f_at(system, np.hstack([x[inside], u[inside]]))[1].detach().numpy().astype(np.float64)
+        found = np.linalg.norm(np.asarray(xdot[inside], np.float64) - values, axis=1)
+        gaps[inside] = np.where(np.isfinite(found), found, np.inf)
     return gaps
+
+
+def _torch_f_label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, noise) -> LabelCheck:
+    """:func:`label_check` for a system without formula: the labels stay an assumption (exact, or
+    within the stated label_noise), compared with ``torch_f`` where there is one. A label further
+    from torch_f's value than :data:`TORCH_F_TOLERANCE` (1 + ||xdot_i||) plus its noise is refused;
+    each sample's error bound is at least its distance from torch_f's value (rounded up), so labels
+    rounded within the tolerance (a CSV, a float32 simulator) refute no true bound."""
+    stated = np.zeros(len(x)) if noise is None else noise
+    gaps = np.zeros(len(x)) if system.torch_f is None else _torch_f_gaps(system, x, u, xdot)
+    excess = gaps - (TORCH_F_TOLERANCE * (1 + np.linalg.norm(xdot, axis=1)) + stated)
+    consistent = not np.any(excess > 0)
+    worst = int(np.argmax(excess)) if len(x) else 0
+    refusal = "" if consistent else (
+        "the system's torch_f is not finite at a sample inside X x U where its label is: the labels are not samples "
+        "of this system" if np.isinf(gaps[worst]) else
+        f"the data labels differ from the system's torch_f (inside X x U) by up to {float(gaps[worst]):.6g} at a "
+        f"sample, {float(excess[worst]):.6g} more than " + ("" if noise is None else "its stated label_noise plus ")
+        + f"{TORCH_F_TOLERANCE:g} (1 + ||xdot||) for torch_f's own rounding: they are not samples of this system "
+        "(a noisy plant needs label_noise)")
+    finite = np.where(np.isfinite(gaps), gaps, 0.0)  # a distance of 0 is exact: the label is torch_f's value
+    distance = np.where(finite > 0, round_up(finite * (1 + DISTANCE_ROUNDING)), 0.0)
+    mismatch = np.maximum(stated, distance)
+    compared = "" if system.torch_f is None else (
+        f"; compared with torch_f: each sample's error bound is at least its label's distance from torch_f's value "
+        f"(largest {said(float(distance.max(initial=0.0)), 'upper_bound')})")
+    if noise is None:
+        return LabelCheck(Term(None, "assumption", "data labels taken as exact values of f: the system has no "
+                                                   f"formula to check them against{compared}"),
+                          mismatch, consistent, True, refusal)
+    return LabelCheck(Term(float(noise.max(initial=0.0)), "assumption",
+                           f"stated bound of the labels' error ||xdot - f(x, u)|| (label_noise), largest over the "
+                           f"{len(x)} samples; not checked against a formula (f has none); added to each sample's error "
+                           f"bound{compared}"), mismatch, consistent, True, refusal)
 
 
 def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: int = ERROR_BOUND_BATCH) -> LabelCheck:
@@ -174,24 +198,7 @@ def label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray, batch: i
     the stated label_noise, the labels are not of this f); :class:`LabelCheck`."""
     noise = stated_label_noise(system, x, u)
     if system.rhs is None:
-        gaps = _torch_f_gaps(system, x, u, xdot)
-        allowed = TORCH_F_TOLERANCE * (1 + np.linalg.norm(xdot, axis=1)) + (0.0 if noise is None else noise)
-        excess = np.zeros(0) if gaps is None else gaps - allowed
-        consistent = not np.any(excess > 0)
-        refusal = "" if consistent else (
-            f"the data labels differ from the system's torch_f (evaluated in float64, inside X x U) by up to "
-            f"{float(gaps[np.argmax(excess)]):.6g} at a sample, {float(excess.max()):.6g} more than "
-            + ("" if noise is None else "its stated label_noise plus ")
-            + f"{TORCH_F_TOLERANCE:g} (1 + ||xdot||) for torch_f's own rounding: they are not samples of this system "
-            "(a torch_f that computes in low precision, or a noisy plant, needs label_noise)")
-        if noise is None:
-            return LabelCheck(Term(None, "assumption", "data labels taken as exact values of f: the system has no "
-                                                       "formula to check them against"), np.zeros(len(x)), consistent,
-                              True, refusal)
-        return LabelCheck(Term(float(noise.max(initial=0.0)), "assumption",
-                               f"stated bound of the labels' error ||xdot - f(x, u)|| (label_noise), largest over the "
-                               f"{len(x)} samples; not checked (f has no formula); added to each sample's error bound"),
-                          noise, consistent, True, refusal)
+        return _torch_f_label_check(system, x, u, xdot, noise)
     gaps = np.empty(len(x))
     for start in range(0, len(x), batch):
         part = slice(start, start + batch)

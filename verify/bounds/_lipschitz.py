@@ -22,6 +22,7 @@ from coils.systems import System, xu_box
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._domain_lipschitz import interval_spectral_norm_bound
+from verify.bounds._torch_f import torch_f_at
 from verify.bounds._projected import correction_jacobian, projected_jacobian_bound, projected_jacobian_norm
 from verify.arithmetic._partition import Partition, meets_outside_ball, refine_max
 from verify.certificate._numbers import said
@@ -106,17 +107,17 @@ def sample_points(system: System, count: int, seed: int) -> np.ndarray:
 
 def jacobian_norms(system: System, points: np.ndarray) -> np.ndarray | str:
     """The spectral norm of the Jacobian of ``system.torch_f`` in (x, u) at each of ``points``
-    (B, n + m), by autograd in float64; or why there is none (no torch_f, or one autograd
-    cannot follow)."""
+    (B, n + m), by autograd (in float64, or float32 where torch_f computes only in it:
+    :func:`verify.bounds._torch_f.torch_f_at`), NaN where it is not finite; or why there is none
+    (no torch_f, or one autograd cannot follow)."""
     if system.torch_f is None:
         return "the system has no function of f to differentiate"
-    z = torch.tensor(points, dtype=torch.float64, requires_grad=True)
     n = system.state_dim
     try:
-        xdot = system.torch_f(z[:, :n], z[:, n:])
+        z, xdot = torch_f_at(system, points, grad=True)
         rows = [torch.autograd.grad(xdot[:, i].sum(), z, retain_graph=i < n - 1)[0] for i in range(n)]
-        jacobian = torch.stack(rows, dim=1)  # samples are independent: row i of each
-    except (RuntimeError, TypeError, ValueError, AttributeError, IndexError) as exc:  # e.g. autograd cannot follow
+        jacobian = torch.stack(rows, dim=1).to(torch.float64)  # samples are independent: row i of each
+    except Exception as exc:  # noqa: BLE001 - a user's function; autograd may fail on it in any way
         return f"torch_f is not differentiable by autograd ({type(exc).__name__})"
     finite = torch.isfinite(jacobian).all(dim=(1, 2))
     norms = torch.full((len(points),), float("nan"), dtype=torch.float64)
@@ -152,9 +153,14 @@ def _checked(stated, box_lo: np.ndarray, box_hi: np.ndarray):
     """The user's per-box bound, asked on each box's part within X x U (``box_lo``, ``box_hi``:
     the stated bound is about X x U, where the segments between samples and cells lie; an
     enclosure of u* may overhang U by a rounding), and refused (one clear error) where it is not
-    one finite bound >= 0 per box."""
+    one finite bound >= 0 per box, or where it raises."""
     def bound(lo, hi):
-        values = np.asarray(stated(np.clip(lo, box_lo, box_hi), np.clip(hi, box_lo, box_hi)), dtype=np.float64).reshape(-1)
+        try:
+            values = np.asarray(stated(np.clip(lo, box_lo, box_hi), np.clip(hi, box_lo, box_hi)),
+                                dtype=np.float64).reshape(-1)
+        except Exception as exc:  # noqa: BLE001 - a user's function may raise anything
+            raise InputError(f"the system's local_lipschitz(lo, hi) failed on {len(lo)} boxes "
+                             f"({type(exc).__name__}: {' '.join(str(exc).split())[:120]})") from None
         if values.shape != (len(lo),) or not np.all(np.isfinite(values) & (values >= 0)):
             raise InputError("the system's local_lipschitz(lo, hi) must return one finite bound >= 0 per box")
         return values

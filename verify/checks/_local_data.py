@@ -123,8 +123,9 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
     data_lower, contradicted = stated_bounds_check(system, lf, data.x[inside], data.u[inside], data.xdot[inside],
                                                    labels.mismatch, labels.assumed, rows=np.flatnonzero(inside),
                                                    samples=(settings.samples, settings.seed))
-    if contradicted:
+    if contradicted or not labels.consistent:  # nothing the cells could prove would stand
         return Check(NAME, "fail", {"L_f": lf, "L_f_data_lower": data_lower, "label_mismatch": labels.term},
+                     labels.refusal if not labels.consistent else
                      f"the stated assumptions do not hold for these data: {contradicted}", {},
                      time.perf_counter() - start)
     stage("local_data: cells")
@@ -169,8 +170,6 @@ def local_data_check(model64: CoILSModel, spec: ModelSpec, system: System, data:
                    f"radius up to {said(radius, 'exact')} (decrease proven on at least {share} of X); samples on the closed "
                    f"loop (x, u*(x)) in the {int(need_data.sum())} cells the data cannot prove would raise "
                    f"the level{spent}")
-    if not labels.consistent:
-        status, summary = "fail", labels.refusal
     details = {
         "cells": {"decrease": int(decrease.sum()), "unknown": int((cells.state == UNKNOWN).sum()),
                   "need_data": int(need_data.sum()), "excluded": int((cells.state == EXCLUDED).sum())},
