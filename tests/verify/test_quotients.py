@@ -176,7 +176,7 @@ def test_labels_a_few_ulps_apart_at_points_one_ulp_apart_refute_no_true_bound():
 
 def _odd(f, **stated) -> coils.System:
     return coils.System(name="odd", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,), torch_f=f,
-                        lipschitz_bound=10.0, **stated)
+                        **{"lipschitz_bound": 10.0, **stated})
 
 
 def test_a_torch_f_in_float32_is_still_asked_and_one_that_cannot_be_is_an_input_error():
@@ -261,3 +261,35 @@ def test_a_per_box_bound_that_raises_is_an_input_error(decay, decay_data):
     with pytest.raises(InputError, match="local_lipschitz"):
         local_data_check(model, spec, _data_only(lipschitz_bound=1.0, local_lipschitz=broken), decay_data["dense"](10),
                          LOCAL)
+
+
+def test_a_torch_f_autograd_cannot_follow_is_refuted_by_its_own_difference_quotients(decay, decay_data):
+    """Found by review: a torch_f through numpy (no autograd) switched the Jacobian refutation
+    off, and a ripple of slope 1.36 that vanishes at every sample passed under a stated L_f = 1.
+    Difference quotients of torch_f's values refute it; the same plant without the ripple is not
+    refuted. Labels that are not finite, and values that are not real floats, are refused."""
+    import pytest
+
+    from coils.errors import InputError
+    from verify.bounds._data_terms import label_check
+
+    _, model, spec = decay
+    data = decay_data["dense"](40)  # grid centres -1 + (i + 0.5) / 20: the ripple is 0 at each
+    ripple = lambda x: 0.01 * torch.sin(np.pi * (x[:, 0] + 1 - 0.025) / 0.05)
+    through_numpy = lambda g: (lambda x, u: torch.from_numpy(g(torch.from_numpy(x.numpy()), u).numpy()))
+    rippled = through_numpy(lambda x, u: torch.stack([-x[:, 0], -x[:, 1] + ripple(x)], 1))
+    check = local_data_check(model, spec, _odd(rippled, lipschitz_bound=1.0), data, LOCAL)
+    assert check.status == "fail" and "by difference quotients of torch_f's values" in check.summary, check.summary
+    plain = coils.System(name="plain", formula="unknown", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
+                         torch_f=through_numpy(lambda x, u: -x), lipschitz_bound=1.0)
+    assert local_data_check(model, spec, plain, data, LOCAL).status != "fail"
+    x, u = data.x[:20], data.u[:20]
+    labels = -x.copy()
+    labels[3, 0] = np.inf
+    refused = label_check(plain, x, u, labels)
+    assert not refused.consistent and "not finite" in refused.refusal
+    for f in (lambda x, u: -x + 1j, lambda x, u: (-x).long()):
+        with pytest.raises(InputError, match="real floating-point"):
+            label_check(_odd(f), x, u, -x)
+    bfloat = label_check(_odd(lambda x, u: (-x).bfloat16()), x, u, -x)  # 8 bits: its rounding is beyond 1e-6
+    assert not bfloat.consistent and "differ from the system's torch_f" in bfloat.refusal

@@ -152,7 +152,7 @@ def _torch_f_gaps(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray) -> np.
     inside = in_xu(system, x, u)
     gaps = np.zeros(len(x))
     if inside.any():
-        values = torch_f_at(system, np.hstack([x[inside], u[inside]]))[1].detach().numpy().astype(np.float64)
+        values = torch_f_at(system, np.hstack([x[inside], u[inside]]))[1].detach().to(torch.float64).numpy()
         found = np.linalg.norm(np.asarray(xdot[inside], np.float64) - values, axis=1)
         gaps[inside] = np.where(np.isfinite(found), found, np.inf)
     return gaps
@@ -166,10 +166,13 @@ def _torch_f_label_check(system, x: np.ndarray, u: np.ndarray, xdot: np.ndarray,
     rounded within the tolerance (a CSV, a float32 simulator) refute no true bound."""
     stated = np.zeros(len(x)) if noise is None else noise
     gaps = np.zeros(len(x)) if system.torch_f is None else _torch_f_gaps(system, x, u, xdot)
-    excess = gaps - (TORCH_F_TOLERANCE * (1 + np.linalg.norm(xdot, axis=1)) + stated)
+    labelled = np.all(np.isfinite(xdot), axis=1)
+    with np.errstate(invalid="ignore"):  # inf - inf where a label is not finite: refused below in any case
+        excess = np.where(labelled, gaps - (TORCH_F_TOLERANCE * (1 + np.linalg.norm(xdot, axis=1)) + stated), np.inf)
     consistent = not np.any(excess > 0)
     worst = int(np.argmax(excess)) if len(x) else 0
     refusal = "" if consistent else (
+        "a data label is not finite: the labels are not samples of any f" if not labelled[worst] else
         "the system's torch_f is not finite at a sample inside X x U where its label is: the labels are not samples "
         "of this system" if np.isinf(gaps[worst]) else
         f"the data labels differ from the system's torch_f (inside X x U) by up to {float(gaps[worst]):.6g} at a "

@@ -18,12 +18,15 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
 
 from verify.arithmetic._interval import Interval, euclidean_norm, round_down, round_up
 from coils.systems import in_xu, xu_box
 from coils.data import LABEL_TOLERANCE, rounding_allowance
+from verify.bounds._data_terms import TORCH_F_TOLERANCE
 from verify.bounds._lipschitz import jacobian_norms, sample_points, true_lipschitz_on_boxes
+from verify.bounds._torch_f import torch_f_at
 from verify.certificate._numbers import said
 from verify.certificate._result import Term
 
@@ -122,37 +125,65 @@ def contradiction(quotients: Quotients, rows: np.ndarray, stated_global: float |
 JACOBIAN_TOLERANCE = 1e-6
 
 
-def sampled_contradiction(system, stated_global: float | None, count: int, seed: int) -> str | None:
-    """Why the stated bounds of f's rate of change are below what ``torch_f`` itself shows, or
-    None: the largest Jacobian norm of torch_f by autograd at the points of
-    :func:`verify.bounds._lipschitz.sample_points` ``(system, count, seed)`` is above the stated
-    L_f, or the norm at one of them above the stated per-box bound on a small box around it, by
-    more than :data:`JACOBIAN_TOLERANCE` relative. f's Lipschitz constant on a convex set around a
-    point is at least its Jacobian norm there (points where it is not finite are skipped)."""
-    if system.torch_f is None or count < 1 or (stated_global is None and system.local_lipschitz is None):
+def sampled_rates(system, count: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | None:
+    """Where and how fast ``torch_f`` is seen to change: small boxes of (x, u) (``lo``, ``hi``),
+    a lower bound (up to rounding) of every Lipschitz constant of f on each, and how they were
+    found; None without torch_f. At the points of
+    :func:`verify.bounds._lipschitz.sample_points` ``(system, count, seed)``: the Jacobian norm by
+    autograd on a box of 1e-6 of X x U's widths around each; where autograd cannot differentiate
+    torch_f (a simulator through numpy), the difference quotient of torch_f's values between the
+    point and one 1e-3 of the widths away, less their rounding as the label check allows it
+    (:data:`verify.bounds._data_terms.TORCH_F_TOLERANCE`), on the box holding both."""
+    if system.torch_f is None or count < 1:
         return None
     points = sample_points(system, count, seed)
+    lo, hi = xu_box(system)
     norms = jacobian_norms(system, points)
-    if isinstance(norms, str):
+    if not isinstance(norms, str):
+        known = np.isfinite(norms)
+        step = 1e-6 * (hi - lo)
+        return (np.maximum(points[known] - step, lo), np.minimum(points[known] + step, hi), norms[known],
+                f"by autograd at {count} random points of X x U (seed {seed}), an estimate of L_f from below")
+    other = np.clip(points + 1e-3 * (hi - lo) * np.random.default_rng(seed + 1).uniform(-1, 1, points.shape), lo, hi)
+    values = [torch_f_at(system, z)[1].detach().to(torch.float64).numpy() for z in (points, other)]
+    size = lambda v: np.linalg.norm(v, axis=1)
+    rounding = TORCH_F_TOLERANCE * (2 + size(values[0]) + size(values[1]))
+    distance = size(points - other) * (1 + 1e-12)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rates = (size(values[0] - values[1]) - rounding) / distance
+    known = np.isfinite(rates) & (distance > 0)
+    return (np.minimum(points, other)[known], np.maximum(points, other)[known], rates[known],
+            f"by difference quotients of torch_f's values at {count} random pairs of points of X x U 1e-3 of its "
+            f"widths apart (seed {seed}; autograd: {norms}), lower bounds of L_f")
+
+
+def sampled_contradiction(system, stated_global: float | None, count: int, seed: int) -> str | None:
+    """Why the stated bounds of f's rate of change are below what ``torch_f`` itself shows, or
+    None: a rate of :func:`sampled_rates` above the stated L_f, or above the stated per-box bound
+    on its box, by more than :data:`JACOBIAN_TOLERANCE` relative. A Jacobian norm at a point,
+    or a difference quotient, is a lower bound of f's Lipschitz constant on every convex set
+    around the point (or holding both points)."""
+    if stated_global is None and system.local_lipschitz is None:
         return None
-    known = np.isfinite(norms)
-    points, norms = points[known], norms[known]
+    found = sampled_rates(system, count, seed)
+    if found is None or not len(found[2]):
+        return None
+    box_lo, box_hi, rates, where = found
     tolerance = 1.0 + JACOBIAN_TOLERANCE
-    where = f"by autograd at {count} random points of X x U (seed {seed}), an estimate of L_f from below"
-    if stated_global is not None and norms.max() > stated_global * tolerance:
-        return (f"the stated L_f = {said(stated_global, 'assumption')} is below {float(norms.max()):.9g}, "
-                f"the largest Jacobian norm of torch_f {where}")
+    kind = "Jacobian norm" if where.startswith("by autograd") else "rate of change"
+    if stated_global is not None and rates.max() > stated_global * tolerance:
+        return (f"the stated L_f = {said(stated_global, 'assumption')} is below {float(rates.max()):.9g}, "
+                f"the largest {kind} of torch_f {where}")
     per_box = true_lipschitz_on_boxes(system)
     if per_box is not None:
-        lo, hi = xu_box(system)
-        step = 1e-6 * (hi - lo)
-        stated = per_box(np.maximum(points - step, lo), np.minimum(points + step, hi))
-        over = np.flatnonzero(norms > stated * tolerance)
+        stated = per_box(box_lo, box_hi)
+        over = np.flatnonzero(rates > stated * tolerance)
         if len(over):
-            k = over[np.argmax(norms[over] - stated[over])]
-            return (f"the stated per-box bound {said(float(stated[k]), 'assumption')} on a box of 1e-6 of X x U's widths "
-                    f"around the point {np.array2string(points[k], precision=4)} is below {float(norms[k]):.9g}, "
-                    f"the Jacobian norm of torch_f there {where}")
+            k = over[np.argmax(rates[over] - stated[over])]
+            centre = np.array2string(0.5 * (box_lo[k] + box_hi[k]), precision=4)
+            return (f"the stated per-box bound {said(float(stated[k]), 'assumption')} on a box of at most 1e-3 of "
+                    f"X x U's widths around the point {centre} is below {float(rates[k]):.9g}, the {kind} of "
+                    f"torch_f there {where}")
     return None
 
 
