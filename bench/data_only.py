@@ -110,7 +110,7 @@ def _figure(curves, path: Path) -> None:
     ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
     ax.set_xlabel("samples")
     ax.set_ylabel("certified share of X (lower bound)")
-    ax.set_title("local_data from the data and stated bounds of f alone (bicycle: also per box)")
+    ax.set_title("local_data from the data and stated bounds of f alone\n(the bicycle: a global and a per-box bound)", fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
