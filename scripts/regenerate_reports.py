@@ -23,6 +23,8 @@ For each system NAME this runs, from the repository root,
         -o build/refine/NAME-data-only
     coils-verify reports/NAME/data_only/model.pt --system docs/examples/data_only.py:NAME \
         --checks local_data --json reports/NAME/data_only/certificate.json --report reports/NAME/data_only/report.html
+    python -m verify.report reports/NAME/certificate.json reports/NAME/model.pt -o reports/NAME/report.html \
+        --beside reports/NAME/data_only/certificate.json    # and the data-only report with the formula's beside it
 
 (as ``python -m coils.cli``, ``python -m verify.commands._verify`` and ``python -m workflows.refine._cli``, so an
 uninstalled checkout works too; every seed is 0), where reports/NAME/model.pt and
@@ -182,6 +184,19 @@ def data_only(name: str, out: Path, scratch: Path, quiet: bool, refine: bool = T
         if summary:
             (target / "refine.json").write_text(json.dumps(summary, indent=2) + "\n")
     _verify(target / "model.pt", target, system, ["local_data"], quiet)
+    side_by_side(name, out)
+
+
+def side_by_side(name: str, out: Path) -> None:
+    """Re-render reports/NAME/report.html and reports/NAME/data_only/report.html, each with the
+    other's ``local_data`` result beside its own (``python -m verify.report --beside``)."""
+    folders = (out / name, out / name / "data_only")
+    systems = (name, f"{DATA_ONLY_FILE}:{DATA_ONLY[name]}")
+    for (here, there), system in zip((folders, folders[::-1]), systems):
+        command = [sys.executable, "-m", "verify.report", here / "certificate.json", here / "model.pt", "--system",
+                   system, "-o", here / "report.html", "--beside", there / "certificate.json"]
+        if _run(command) != 0:
+            raise SystemExit(f"regenerate_reports: the report of {here} could not be re-rendered")
 
 
 def write_index(out: Path, systems: list[str], force: bool = False) -> Path:

@@ -419,6 +419,37 @@ def test_cli_writes_the_report(model_file, tmp_path, monkeypatch):
     assert code != 2 and report.REPORT_MARK in foreign.read_text()
 
 
+def test_report_command_links_a_certificate_beside_relative_to_the_report(model_file, tmp_path, monkeypatch,
+                                                                           capsys):
+    """``python -m verify.report ... --beside OTHER.json``: links relative to the report's folder
+    (the report.html next to OTHER only where it exists); a missing file beside it, or an output
+    path that is one of the certificates, is a one-line error (exit 2) and nothing is written."""
+    monkeypatch.setattr(cli, "VerifySettings", FAST)
+    monkeypatch.setattr(report, "build_figures", lambda *args, **options: {})  # the links, not the figures
+    run_cli([model_file, "--checks", "model", "--json", tmp_path / "c.json", "--quiet"])
+    base = json.loads((tmp_path / "c.json").read_text())
+    (tmp_path / "data_only").mkdir()
+    write_certificate(tmp_path / "c.json", _with_local_data(base, "pass", "the formula", 0.5, 500))
+    write_certificate(tmp_path / "data_only" / "c.json", _with_local_data(base, "pass_under_assumptions", "stated", 0.25, 900))
+    out = tmp_path / "report.html"
+    assert report_command.main([str(tmp_path / "c.json"), str(model_file), "-o", str(out),
+                                "--beside", str(tmp_path / "data_only" / "c.json")]) == 0
+    section = out.read_text().split('id="local-data-beside"')[1].split("</table>")[0]
+    assert 'href="data_only/c.json"' in section and "data_only/report.html" not in section
+    assert "25.0%" in text_of(section) and "900" in text_of(section)
+    (tmp_path / "data_only" / "report.html").write_text("a report")
+    assert report_command.main([str(tmp_path / "c.json"), str(model_file), "-o", str(out),
+                                "--beside", str(tmp_path / "data_only" / "c.json")]) == 0
+    assert 'href="data_only/report.html"' in out.read_text()
+    capsys.readouterr()
+    for argv in (["-o", str(tmp_path / "r.html"), "--beside", str(tmp_path / "none.json")],
+                 ["-o", str(tmp_path / "data_only" / "c.json"), "--beside", str(tmp_path / "data_only" / "c.json")]):
+        code = report_command.main([str(tmp_path / "c.json"), str(model_file), *argv])
+        err = capsys.readouterr().err
+        assert code == 2 and len([line for line in err.splitlines() if line.strip()]) == 1 and "Traceback" not in err
+    assert not (tmp_path / "r.html").exists() and json.loads((tmp_path / "data_only" / "c.json").read_text())
+
+
 # --- index ----------------------------------------------------------------------------------------
 def test_index_lists_every_system(certificate):
     real = json.loads((DATA / "vanderpol_certificate.json").read_text())
@@ -467,6 +498,50 @@ def test_index_shows_the_data_only_share_beside_the_formulas():
     assert "pendulum" not in table  # no data-only certificate: no row
     assert 'id="from-data-table"' not in render_index([{"name": "pendulum", "certificate": formula,
                                                         "report": "pendulum/report.html"}])
+
+
+def test_a_report_shows_local_data_of_the_same_weights_beside_its_own():
+    """Item 7 in a system's report: its own local_data row (linked to its section) and the
+    data-only one (linked to its report and certificate); a certificate about other weights, or
+    one without local_data, is refused."""
+    real = json.loads((DATA / "vanderpol_certificate.json").read_text())
+    formula = _with_local_data(real, "pass", "the data and the interval Jacobian of f's formula", 0.8315, 200000)
+    alone = _with_local_data(real, "pass_under_assumptions", "the data and the stated L_f alone", 0.41456, 289855)
+    read = lambda document: Certificate.from_json(document, claim_of=registry.claim_of)
+    beside = [{"certificate": read(alone), "report": "data_only/report.html",
+               "certificate_file": "data_only/certificate.json"}]
+    page = report.render_html(read(formula), {}, beside)
+    section = page.split('id="local-data-beside"')[1].split("</table>")[0]
+    table = text_of(section)
+    assert "interval Jacobian of f's formula" in table and "stated L_f alone" in table
+    assert "83.1%" in table and "41.4%" in table and "41.5%" not in table and "289855" in table
+    assert 'href="#check-local_data">this report' in section and 'href="data_only/report.html"' in section
+    assert page.index('id="check-local_data"') < page.index('id="local-data-beside"')
+    assert 'id="local-data-beside"' not in report.render_html(read(formula), {})
+    other = dict(alone, model=dict(alone["model"], weights_sha256="00" * 32))
+    with pytest.raises(InputError, match="not about the same weights"):
+        report.render_report(read(formula), None, beside=[dict(beside[0], certificate=read(other))])
+    with pytest.raises(InputError, match="must have a local_data check"):
+        report.render_html(read(real), {}, beside)
+
+
+def test_bundled_reports_show_the_data_only_share_beside_the_formulas():
+    """Each bundled system with a data-only certificate: its report and the data-only report each
+    show both local_data shares (lower bounds, rounded down) as their certificates record them."""
+    reports = Path(__file__).resolve().parents[2] / "reports"
+    folders = sorted(path.parent for path in reports.glob("*/data_only/certificate.json"))
+    assert {folder.parent.name for folder in folders} >= {"vanderpol", "pendulum", "bicycle"}
+    for folder in folders:
+        shares = {}
+        for where in (folder.parent, folder):
+            check = Certificate.read(where / "certificate.json", claim_of=registry.claim_of).checks["local_data"]
+            term = check.terms["certified_area_fraction_lower"]
+            shares[where] = (report.said(term.value, term.kind, percent=True), check.details["bound"])
+        for where in (folder.parent, folder):
+            page = (where / "report.html").read_text()
+            table = text_of(page.split('id="local-data-beside"')[1].split("</table>")[0])
+            for share, basis in shares.values():
+                assert f"{share} lower bound" in table and html.unescape(basis) in table, (where, share)
 
 
 def test_regeneration_script_writes_the_index(certificate, tmp_path, capsys):

@@ -6,7 +6,8 @@ SVG are inline, there is no script, and a Content-Security-Policy forbids every 
 reads the same offline, in a CI artefact viewer or from ``file://``. Titles, term labels and
 claims come from the check registry (:mod:`verify.checks`), each check's figure, section
 template and index columns from :mod:`verify.report._presentation`; this module knows no check by
-name.
+name but ``local_data``, whose results on the same weights by what is known of f (a formula, or
+stated bounds alone) the index and a report show side by side (:func:`local_data_row`).
 
 * :func:`render_html` -- pure: certificate (and SVG strings) in, HTML text out;
 * :func:`render_report` -- the same with the figures drawn from the model;
@@ -189,8 +190,31 @@ def _thresholds_view(certificate: Certificate) -> dict[str, Any]:
     return {"asked": asked, "unmet": list(record["unmet"])}
 
 
-def report_context(certificate: Certificate, figures: Mapping[str, str] | None = None) -> dict[str, Any]:
-    """Everything the report template shows, derived from the certificate alone (plus figures)."""
+def local_data_beside(certificate: Certificate, beside: Sequence[Mapping[str, Any]]) -> list[dict] | None:
+    """The report's table of ``local_data`` by what is known of f: ``certificate``'s row, then one
+    per entry of ``beside`` (``certificate``, ``report`` and optionally ``certificate_file``, as in
+    :func:`render_index`), each about the same weights (None where ``beside`` is empty).
+
+    Raises InputError for a certificate beside it about other weights, or without ``local_data``."""
+    if not beside:
+        return None
+    own = local_data_row(certificate, "#check-local_data")
+    rows = [own and dict(own, here=True)]
+    for other in beside:
+        mine, theirs = certificate.model.get("weights_sha256"), other["certificate"].model.get("weights_sha256")
+        if not mine or mine != theirs:
+            raise InputError(f"{other.get('certificate_file') or 'a certificate beside this one'} is not about the same "
+                             "weights (their SHA-256 differs or is not recorded)")
+        rows.append(local_data_row(other["certificate"], other["report"], other.get("certificate_file")))
+    if not all(rows):
+        raise InputError("a certificate shown beside another must have a local_data check, as must the report's own")
+    return [{"name": f"weights {str(certificate.model.get('weights_sha256'))[:12]}", "rows": rows}]
+
+
+def report_context(certificate: Certificate, figures: Mapping[str, str] | None = None,
+                   beside: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
+    """Everything the report template shows, derived from the certificate alone (plus figures, and
+    the ``local_data`` results of certificates about the same weights, :func:`local_data_beside`)."""
     verdict = certificate.verdict.value
     document = certificate.to_json()
     system = certificate.system
@@ -225,6 +249,7 @@ def report_context(certificate: Certificate, figures: Mapping[str, str] | None =
         "settings": _flat(document["settings"]), "timings": _flat(dict(certificate.timings)),
         "versions": _flat(dict(certificate.versions)),
         "figures": _figures(figures or {}), "lyapunov": _figure_view(LYAPUNOV_FIGURE, slices),
+        "local_data_beside": local_data_beside(certificate, beside),
         "certificate_json": json.dumps(document, indent=2, allow_nan=False),
         "REPORT_MARK": Markup(REPORT_MARK),
     }
@@ -238,23 +263,28 @@ def _environment() -> Environment:
     return env
 
 
-def render_html(certificate: Certificate, figures: Mapping[str, str] | None = None) -> str:
+def render_html(certificate: Certificate, figures: Mapping[str, str] | None = None,
+                beside: Sequence[Mapping[str, Any]] = ()) -> str:
     """The report of ``certificate`` as one self-contained HTML page (pure: no files, no model).
 
     ``figures`` maps figure keys (each check's :class:`~verify.report._presentation.Figure`, and ``lyapunov``
     and ``training``; a planar figure of an X of three or more states once per slice,
     :meth:`verify.report._slices.Slice.key`) to inline SVG (see :func:`verify.report.build_figures`);
-    missing ones are noted on the page.
+    missing ones are noted on the page. ``beside``: certificates of the same weights whose
+    ``local_data`` result is shown next to this one's (:func:`local_data_beside`).
 
     Raises
     ------
     ValueError
         A figure that is not a plain inline SVG.
+    InputError
+        A certificate beside it about other weights, or without ``local_data``.
     """
-    return _environment().get_template("report.html.j2").render(**report_context(certificate, figures))
+    return _environment().get_template("report.html.j2").render(**report_context(certificate, figures, beside))
 
 
-def render_report(certificate: Certificate, model=None, system=None, **figure_options) -> str:
+def render_report(certificate: Certificate, model=None, system=None, beside: Sequence[Mapping[str, Any]] = (),
+                  **figure_options) -> str:
     """The report of ``certificate`` with its figures drawn from ``model`` (None: no figures that
     need the model), which must be the model the certificate is about (its weights' SHA-256,
     where the certificate records it). ``figure_options`` go to :func:`verify.report.build_figures`.
@@ -262,8 +292,9 @@ def render_report(certificate: Certificate, model=None, system=None, **figure_op
     recorded = certificate.model.get("weights_sha256")
     if model is not None and recorded and weights_sha256(model) != recorded:
         raise InputError("the model is not the one this certificate is about (the SHA-256 of its weights differs)")
+    local_data_beside(certificate, beside)  # refused before the figures are drawn
     figures = {} if model is None else build_figures(certificate, model, system, **figure_options)
-    return render_html(certificate, figures)
+    return render_html(certificate, figures, beside)
 
 
 # --- index ------------------------------------------------------------------------------------
@@ -293,14 +324,16 @@ def index_row(name: str, certificate: Certificate, report: str, certificate_file
 
 def local_data_row(certificate: Certificate, report: str, certificate_file: str | None = None) -> dict | None:
     """What a certificate's ``local_data`` check certified, for the index's table of what the data
-    alone prove (None where the check did not run): its status, what it knew of f besides the
-    data, the certified share of X (lower bound), the excluded radius and the samples used."""
+    alone prove (None where the check did not run): its status, its system and what it knew of f
+    besides the data, the certified share of X (lower bound), the excluded radius and the samples
+    used."""
     check = certificate.checks.get("local_data")
     if check is None:
         return None
     value = lambda term, **options: said(check.terms[term].value, check.terms[term].kind, **options) \
         if term in check.terms and check.terms[term].value is not None else "n/a"
     return {"status": check.status.value, "basis": check.details.get("bound", ""),
+            "system": str(certificate.system.get("name", "?")),
             "share": value("certified_area_fraction_lower", percent=True), "radius": value("excluded_radius"),
             "samples": value("samples_used"), "report": report, "certificate_file": certificate_file}
 
@@ -346,19 +379,21 @@ def check_output_path(path: str | Path, force: bool = False, mark: str = REPORT_
 
 
 def write_report(path: str | Path, certificate: Certificate, model, system=None, force: bool = False,
-                 **figure_options) -> Path:
+                 beside: Sequence[Mapping[str, Any]] = (), **figure_options) -> Path:
     """Draw the figures from ``model`` (and ``system``, default the model's), render, write atomically.
 
-    ``figure_options`` go to :func:`verify.report.build_figures` (grid sizes, simulation lengths).
-    Raises InputError for a path that exists and is not a report (unless ``force``).
+    ``figure_options`` go to :func:`verify.report.build_figures` (grid sizes, simulation lengths);
+    ``beside`` as in :func:`render_html`. Raises InputError for a path that exists and is not a
+    report (unless ``force``).
     """
     path = check_output_path(path, force)
-    write_text_atomic(path, render_report(certificate, model, system, **figure_options))
+    write_text_atomic(path, render_report(certificate, model, system, beside, **figure_options))
     return path
 
 
 def report_from_model_file(path: str | Path, certificate: Certificate, model_path: str | Path,
-                           system: str | None = None, force: bool = False, **figure_options) -> Path:
+                           system: str | None = None, force: bool = False, beside: Sequence[Mapping[str, Any]] = (),
+                           **figure_options) -> Path:
     """:func:`write_report` for the model file the certificate was computed from (checked by SHA-256)."""
     from coils.checkpoint import load_checkpoint
 
@@ -370,4 +405,4 @@ def report_from_model_file(path: str | Path, certificate: Certificate, model_pat
         raise InputError(f"{model_path} is not the model file of this certificate (SHA-256 differs)")
     checkpoint = load_checkpoint(model_path, system)
     figure_options.setdefault("loss_history", checkpoint.metrics.get("loss_history"))
-    return write_report(path, certificate, checkpoint.model, checkpoint.model.system, force, **figure_options)
+    return write_report(path, certificate, checkpoint.model, checkpoint.model.system, force, beside, **figure_options)
