@@ -26,8 +26,12 @@ from checker._model import Model
 from coils.systems import label_noise_record
 
 #: Boxes the checker may evaluate in all, and how often one cell may be halved per dimension.
+#: The depth must reach boxes narrower than the smooth ReLU's corner (d = 0.005) over V's hidden
+#: weights, where the natural enclosure of gradV starts to shrink: the bundled pendulum's
+#: data-only proof (a stated L_f of 33.22 times a sample's distance) left 855 boxes undecided
+#: after 8 halvings (rejected); 11 decide them all (478,962 boxes in all, 65 s).
 MAX_BOXES = 4_000_000
-MAX_DEPTH = 8
+MAX_DEPTH = 12
 _BATCH = 20_000
 
 

@@ -24,6 +24,7 @@ import verify
 import verify.checks._grid as grid_check_module
 from checker import _tiling, replay
 from test_bundled import _gate as gated_checks  # reports/gate.txt: the gated models and their checks
+from test_bundled import DATA_ONLY, _system_argument  # the bundled data-only certificates' folders
 from checker._arith import I, matmul, sin, tanh
 from checker._model import Model
 from checker._replay import covers
@@ -634,6 +635,22 @@ def test_every_gated_bundled_certificate_is_replayed_whole(name):
                           cwd=Path(__file__).parents[1], capture_output=True, text=True, timeout=1800)
     assert done.returncode == 0, done.stdout + done.stderr
     assert done.stdout.splitlines()[-1].startswith("replayed whole"), done.stdout
+
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("folder", DATA_ONLY)
+def test_every_bundled_data_only_certificate_is_replayed(folder):
+    """Each bundled data-only certificate (reports/NAME/data_only/, recomputed byte for byte by
+    tests/test_bundled.py) is replayed by coils-check from its proof file, the model's data and
+    the stated bounds, as a user without f's formula runs it: exit 0, and the practical claim
+    said under its assumptions."""
+    done = subprocess.run([sys.executable, "-m", "checker._cli", f"reports/{folder}/certificate.json", "--system",
+                           _system_argument(folder), "--quiet"], cwd=Path(__file__).parents[1], capture_output=True,
+                          text=True, timeout=1800)
+    assert done.returncode == 0, done.stdout + done.stderr
+    last = done.stdout.splitlines()[-1]
+    assert last.startswith("replayed the local-data proof") and "if the stated assumptions hold" in last, last
 
 
 # --- what a first user met (issue 27, item 8) ----------------------------------------------------

@@ -125,9 +125,11 @@ def test_the_cli_replays_a_claim_resting_on_the_local_data_check(proven, tmp_pat
     assert code == 0 and out.startswith("replayed the local-data proof (") and "if the stated assumptions hold" in out
 
 
-def test_a_sample_swapped_for_a_far_one_is_rejected(proven, tmp_path):
+def test_a_sample_swapped_for_a_far_one_is_rejected(proven, tmp_path, monkeypatch):
     """The proving samples of the three decrease cells nearest the origin replaced by the data's
-    row farthest from it: a bound from there cannot prove them, whatever the splits."""
+    row farthest from it: a bound from there cannot prove them, whatever the splits (8 halvings
+    here, not the checker's 12: the last four would only spend the box budget, 28 s)."""
+    monkeypatch.setattr("checker._replay.MAX_DEPTH", 8)
     folder = _copy(proven, tmp_path)
     rows = np.load(folder / PROOF)
     data = np.load(folder / "data.npz")
