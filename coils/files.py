@@ -21,7 +21,7 @@ def guard_output(path: str | Path, what: str, is_ours: Callable[[Path], bool], *
     """``path`` if a ``what`` may be written there, else :class:`InputError` (one line).
 
     The folder must exist and ``path`` must not be a folder nor one of the ``reserved`` paths
-    (another output of the same run). An existing file is replaced only if ``is_ours(path)``
+    (another input or output of the same run). An existing file is replaced only if ``is_ours(path)``
     says it is a ``what`` of this toolkit, or with ``force`` (None: the command has no ``--force``).
     """
     path = Path(path)
@@ -30,7 +30,7 @@ def guard_output(path: str | Path, what: str, is_ours: Callable[[Path], bool], *
     if not path.parent.is_dir():  # Path("m.pt").parent is Path(".")
         raise InputError(f"the folder of the {what} path {path} does not exist")
     if any(path.resolve() == Path(other).resolve() for other in reserved):
-        raise InputError(f"{what} path {path} is also another output of this run")
+        raise InputError(f"{what} path {path} is also another input or output of this run")
     if path.exists() and not force and not is_ours(path):
         advice = "not overwriting it" if force is None else "pass --force to overwrite it"
         raise InputError(f"{path} exists and is not a CoILS {what}; {advice}")

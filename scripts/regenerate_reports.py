@@ -23,8 +23,9 @@ For each system NAME this runs, from the repository root,
         -o build/refine/NAME-data-only
     coils-verify reports/NAME/data_only/model.pt --system docs/examples/data_only.py:NAME \
         --checks local_data --json reports/NAME/data_only/certificate.json --report reports/NAME/data_only/report.html
-    python -m verify.report reports/NAME/certificate.json reports/NAME/model.pt -o reports/NAME/report.html \
-        --beside reports/NAME/data_only/certificate.json    # and the data-only report with the formula's beside it
+    python -m verify.report reports/NAME/certificate.json reports/NAME/model.pt --system NAME \
+        -o reports/NAME/report.html --beside reports/NAME/data_only/certificate.json   # and the data-only
+        # report (--system docs/examples/data_only.py:NAME) with the formula's beside it
 
 (as ``python -m coils.cli``, ``python -m verify.commands._verify`` and ``python -m workflows.refine._cli``, so an
 uninstalled checkout works too; every seed is 0), where reports/NAME/model.pt and
@@ -189,8 +190,11 @@ def data_only(name: str, out: Path, scratch: Path, quiet: bool, refine: bool = T
 
 def side_by_side(name: str, out: Path) -> None:
     """Re-render reports/NAME/report.html and reports/NAME/data_only/report.html, each with the
-    other's ``local_data`` result beside its own (``python -m verify.report --beside``)."""
+    other's ``local_data`` result beside its own (``python -m verify.report --beside``); nothing
+    where either certificate has no ``local_data`` check (``--checks`` without it)."""
     folders = (out / name, out / name / "data_only")
+    if not all("local_data" in json.loads((folder / "certificate.json").read_text())["checks"] for folder in folders):
+        return
     systems = (name, f"{DATA_ONLY_FILE}:{DATA_ONLY[name]}")
     for (here, there), system in zip((folders, folders[::-1]), systems):
         command = [sys.executable, "-m", "verify.report", here / "certificate.json", here / "model.pt", "--system",

@@ -12,6 +12,7 @@ import functools
 import html
 import io
 import json
+import os
 import re
 from pathlib import Path
 
@@ -421,33 +422,45 @@ def test_cli_writes_the_report(model_file, tmp_path, monkeypatch):
 
 def test_report_command_links_a_certificate_beside_relative_to_the_report(model_file, tmp_path, monkeypatch,
                                                                            capsys):
-    """``python -m verify.report ... --beside OTHER.json``: links relative to the report's folder
-    (the report.html next to OTHER only where it exists); a missing file beside it, or an output
-    path that is one of the certificates, is a one-line error (exit 2) and nothing is written."""
+    """``python -m verify.report ... --beside OTHER.json``: links relative to the report's folder,
+    percent-encoded (a folder name that is not UTF-8 too), to the report.html next to OTHER only
+    where that is a report of it (then never overwritten); a missing file beside it, or an output
+    path that is one of the certificates or that report, is a one-line error (exit 2), nothing
+    written."""
     monkeypatch.setattr(cli, "VerifySettings", FAST)
     monkeypatch.setattr(report, "build_figures", lambda *args, **options: {})  # the links, not the figures
     run_cli([model_file, "--checks", "model", "--json", tmp_path / "c.json", "--quiet"])
     base = json.loads((tmp_path / "c.json").read_text())
-    (tmp_path / "data_only").mkdir()
+    other = tmp_path / "run#2:x"
+    other.mkdir()
     write_certificate(tmp_path / "c.json", _with_local_data(base, "pass", "the formula", 0.5, 500))
-    write_certificate(tmp_path / "data_only" / "c.json", _with_local_data(base, "pass_under_assumptions", "stated", 0.25, 900))
+    stated = _with_local_data(base, "pass_under_assumptions", "stated", 0.25, 900)
+    write_certificate(other / "c.json", stated)
     out = tmp_path / "report.html"
-    assert report_command.main([str(tmp_path / "c.json"), str(model_file), "-o", str(out),
-                                "--beside", str(tmp_path / "data_only" / "c.json")]) == 0
+    command = lambda output, *beside, of=tmp_path / "c.json": report_command.main(
+        [str(of), str(model_file), "-o", str(output), *[f"--beside={b}" for b in beside]])
+    assert command(out, other / "c.json") == 0
     section = out.read_text().split('id="local-data-beside"')[1].split("</table>")[0]
-    assert 'href="data_only/c.json"' in section and "data_only/report.html" not in section
+    assert 'href="run%232%3Ax/c.json"' in section and "report.html" not in section
     assert "25.0%" in text_of(section) and "900" in text_of(section)
-    (tmp_path / "data_only" / "report.html").write_text("a report")
-    assert report_command.main([str(tmp_path / "c.json"), str(model_file), "-o", str(out),
-                                "--beside", str(tmp_path / "data_only" / "c.json")]) == 0
-    assert 'href="data_only/report.html"' in out.read_text()
+    (other / "report.html").write_text(f"{report.REPORT_MARK} a report of another certificate")
+    assert command(out, other / "c.json") == 0 and "report.html" not in out.read_text().split('id="local-data-beside"')[1]
+    assert command(other / "report.html", tmp_path / "c.json", of=other / "c.json") == 0  # a report of it
+    assert command(out, other / "c.json") == 0
+    assert 'href="run%232%3Ax/report.html"' in out.read_text()
+    undecodable = tmp_path / os.fsdecode(b"bad\xff")  # a folder name that is not UTF-8
+    undecodable.mkdir()
+    write_certificate(undecodable / "c.json", stated)
+    assert command(out, undecodable / "c.json") == 0 and 'href="bad%FF/c.json"' in out.read_text()
     capsys.readouterr()
-    for argv in (["-o", str(tmp_path / "r.html"), "--beside", str(tmp_path / "none.json")],
-                 ["-o", str(tmp_path / "data_only" / "c.json"), "--beside", str(tmp_path / "data_only" / "c.json")]):
-        code = report_command.main([str(tmp_path / "c.json"), str(model_file), *argv])
+    before = (other / "report.html").read_bytes()
+    for argv in ((tmp_path / "r.html", tmp_path / "none.json"), (other / "c.json", other / "c.json"),
+                 (other / "report.html", other / "c.json")):
+        code = command(*argv)
         err = capsys.readouterr().err
         assert code == 2 and len([line for line in err.splitlines() if line.strip()]) == 1 and "Traceback" not in err
-    assert not (tmp_path / "r.html").exists() and json.loads((tmp_path / "data_only" / "c.json").read_text())
+    assert not (tmp_path / "r.html").exists() and json.loads((other / "c.json").read_text()) == stated
+    assert (other / "report.html").read_bytes() == before
 
 
 # --- index ----------------------------------------------------------------------------------------
@@ -500,29 +513,47 @@ def test_index_shows_the_data_only_share_beside_the_formulas():
                                                         "report": "pendulum/report.html"}])
 
 
-def test_a_report_shows_local_data_of_the_same_weights_beside_its_own():
+def test_a_report_shows_local_data_of_the_same_model_beside_its_own():
     """Item 7 in a system's report: its own local_data row (linked to its section) and the
-    data-only one (linked to its report and certificate); a certificate about other weights, or
-    one without local_data, is refused."""
+    data-only one (linked to its report and certificate), each number with its own kind; a
+    certificate of other weights, another model configuration, X or U, the report's own, or one
+    without local_data, is refused."""
     real = json.loads((DATA / "vanderpol_certificate.json").read_text())
     formula = _with_local_data(real, "pass", "the data and the interval Jacobian of f's formula", 0.8315, 200000)
     alone = _with_local_data(real, "pass_under_assumptions", "the data and the stated L_f alone", 0.41456, 289855)
     read = lambda document: Certificate.from_json(document, claim_of=registry.claim_of)
-    beside = [{"certificate": read(alone), "report": "data_only/report.html",
-               "certificate_file": "data_only/certificate.json"}]
-    page = report.render_html(read(formula), {}, beside)
+    beside = lambda document: [{"certificate": read(document), "report": "data_only/report.html",
+                                "certificate_file": "data_only/certificate.json"}]
+    page = report.render_html(read(formula), {}, beside(alone))
     section = page.split('id="local-data-beside"')[1].split("</table>")[0]
     table = text_of(section)
     assert "interval Jacobian of f's formula" in table and "stated L_f alone" in table
-    assert "83.1%" in table and "41.4%" in table and "41.5%" not in table and "289855" in table
+    assert "83.1% lower bound" in table and "41.4% lower bound" in table and "41.5%" not in table
+    assert "289855" in table and "0.065 exact" in table
     assert 'href="#check-local_data">this report' in section and 'href="data_only/report.html"' in section
     assert page.index('id="check-local_data"') < page.index('id="local-data-beside"')
     assert 'id="local-data-beside"' not in report.render_html(read(formula), {})
-    other = dict(alone, model=dict(alone["model"], weights_sha256="00" * 32))
-    with pytest.raises(InputError, match="not about the same weights"):
-        report.render_report(read(formula), None, beside=[dict(beside[0], certificate=read(other))])
+
+    term = lambda document, name, **change: dict(document, checks={**document["checks"], "local_data": dict(
+        document["checks"]["local_data"], terms={**document["checks"]["local_data"]["terms"],
+                                                 name: {**document["checks"]["local_data"]["terms"][name], **change}})})
+    estimated = term(alone, "certified_area_fraction_lower", kind="estimate", value=0.41456)
+    table = text_of(report.render_html(read(formula), {}, beside(estimated)).split('id="local-data-beside"')[1])
+    assert "41.5% estimate" in table and "41.4%" not in table  # said and labelled as the term's kind
+    inconclusive = _with_local_data(real, "inconclusive", "the data and the stated L_f alone", 0.0, 289855)
+    row = text_of(report.render_html(read(formula), {}, beside(inconclusive)).split("stated L_f alone")[1].split("</tr>")[0])
+    assert "n/a" in row and "0.065" not in row  # a radius tried, not one certified
+
+    refused = {"weights": dict(alone, model=dict(alone["model"], weights_sha256="00" * 32)),
+               "model configuration": dict(alone, model=dict(alone["model"], config={**alone["model"]["config"], "eps_pd": 0.05})),
+               "X": dict(alone, system=dict(alone["system"], x_ub=[0.7 * b for b in alone["system"]["x_ub"]]))}
+    for what, other in refused.items():
+        with pytest.raises(InputError, match=f"its {what} differ"):
+            report.render_report(read(formula), None, beside=beside(other))
+    with pytest.raises(InputError, match="own certificate"):
+        report.render_html(read(formula), {}, beside(formula))
     with pytest.raises(InputError, match="must have a local_data check"):
-        report.render_html(read(real), {}, beside)
+        report.render_html(read(real), {}, beside(alone))
 
 
 def test_bundled_reports_show_the_data_only_share_beside_the_formulas():

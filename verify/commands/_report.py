@@ -4,11 +4,15 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+from urllib.parse import quote
+
+from markupsafe import escape
 
 from coils.commandline import OneLineArgumentParser, run_command
+from coils.files import has_mark
 from verify import checks as registry
 from verify.certificate import Certificate
-from verify.report import check_output_path, report_from_model_file
+from verify.report import REPORT_MARK, check_output_path, report_from_model_file
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -25,19 +29,39 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _link(path: Path, here: Path) -> str:
+    """``path`` as a link relative to the folder ``here``, percent-encoded (``#``, ``?``, bytes
+    that are not UTF-8), and never read as a URL scheme."""
+    relative = Path(os.path.relpath(path, here)).as_posix()
+    link = quote(relative, errors="surrogateescape")
+    return f"./{link}" if ":" in link.split("/", 1)[0] else link
+
+
+def _its_report(path: Path, certificate: Certificate) -> Path | None:
+    """The report.html beside a certificate file, if it is a CoILS report of that certificate
+    (its model file's SHA-256 and its system's name shown in it)."""
+    report = path.with_name("report.html")
+    if not has_mark(report, REPORT_MARK):
+        return None
+    text = report.read_text(encoding="utf-8", errors="replace")
+    shown = [str(certificate.model.get("sha256") or "\0"), escape(str(certificate.system.get("name", "\0")))]
+    return report if all(part in text for part in shown) else None
+
+
 def _beside(path: str, output: str) -> dict:
     """A certificate to show beside the report, with links relative to the report's folder."""
     here, path = Path(output).resolve().parent, Path(path).resolve()
-    report = path.with_name("report.html")
-    return {"certificate": Certificate.read(path, claim_of=registry.claim_of),
-            "certificate_file": Path(os.path.relpath(path, here)).as_posix(),
-            "report": Path(os.path.relpath(report, here)).as_posix() if report.is_file() else None}
+    certificate = Certificate.read(path, claim_of=registry.claim_of)
+    report = _its_report(path, certificate)
+    return {"certificate": certificate, "certificate_file": _link(path, here), "report_path": report,
+            "report": _link(report, here) if report else None}
 
 
 def _run(args: argparse.Namespace) -> int:
-    check_output_path(args.output, args.force, reserved=[args.certificate, *args.beside])
     certificate = Certificate.read(args.certificate, claim_of=registry.claim_of)
     beside = [_beside(path, args.output) for path in args.beside]
+    reports = [entry["report_path"] for entry in beside if entry["report_path"]]
+    check_output_path(args.output, args.force, reserved=[args.certificate, *args.beside, *reports])
     report_from_model_file(args.output, certificate, args.model, args.system, args.force, beside)
     print(f"report: {args.output}")
     return 0

@@ -30,6 +30,7 @@ from coils.files import file_sha256, guard_output, has_mark, write_text_atomic
 from verify import checks as registry
 from verify._execution import weights_sha256
 from verify.certificate import Certificate, Check, full, said, sentence, show
+from verify.certificate._claim import PASSED
 from verify.report._presentation import Figure, IndexColumn, build_figures, presentation
 from verify.report._slices import Slice, default_slices, state_labels
 
@@ -190,21 +191,32 @@ def _thresholds_view(certificate: Certificate) -> dict[str, Any]:
     return {"asked": asked, "unmet": list(record["unmet"])}
 
 
+#: What a certificate shown beside a report must share with the report's own: the same model
+#: (its weights and configuration) on the same X and U, so that their shares are of one set.
+SAME_MODEL = {"weights": lambda c: c.model.get("weights_sha256"), "model configuration": lambda c: c.model.get("config"),
+              "X": lambda c: (c.system.get("x_lb"), c.system.get("x_ub")), "U": lambda c: c.system.get("u_lim")}
+
+
 def local_data_beside(certificate: Certificate, beside: Sequence[Mapping[str, Any]]) -> list[dict] | None:
     """The report's table of ``local_data`` by what is known of f: ``certificate``'s row, then one
     per entry of ``beside`` (``certificate``, ``report`` and optionally ``certificate_file``, as in
-    :func:`render_index`), each about the same weights (None where ``beside`` is empty).
+    :func:`render_index`), each of the same model on the same X and U (:data:`SAME_MODEL`), each
+    with its own system and data (None where ``beside`` is empty).
 
-    Raises InputError for a certificate beside it about other weights, or without ``local_data``."""
+    Raises InputError for a certificate beside it of another model, X or U (or none recorded),
+    the report's own certificate, or one without ``local_data``."""
     if not beside:
         return None
     own = local_data_row(certificate, "#check-local_data")
     rows = [own and dict(own, here=True)]
     for other in beside:
-        mine, theirs = certificate.model.get("weights_sha256"), other["certificate"].model.get("weights_sha256")
-        if not mine or mine != theirs:
-            raise InputError(f"{other.get('certificate_file') or 'a certificate beside this one'} is not about the same "
-                             "weights (their SHA-256 differs or is not recorded)")
+        name = other.get("certificate_file") or "a certificate beside this one"
+        differs = [what for what, of in SAME_MODEL.items() if not of(certificate) or of(certificate) != of(other["certificate"])]
+        if differs:
+            raise InputError(f"{name} is not of the same model on the same X and U (its {', '.join(differs)} "
+                             "differ or are not recorded)")
+        if other["certificate"].to_json() == certificate.to_json():
+            raise InputError(f"{name} is this report's own certificate")
         rows.append(local_data_row(other["certificate"], other["report"], other.get("certificate_file")))
     if not all(rows):
         raise InputError("a certificate shown beside another must have a local_data check, as must the report's own")
@@ -330,12 +342,18 @@ def local_data_row(certificate: Certificate, report: str, certificate_file: str 
     check = certificate.checks.get("local_data")
     if check is None:
         return None
-    value = lambda term, **options: said(check.terms[term].value, check.terms[term].kind, **options) \
-        if term in check.terms and check.terms[term].value is not None else "n/a"
+    def value(term: str, shown: bool = True, **options) -> tuple[str, str]:  # the value said, and its kind
+        found = check.terms.get(term)
+        if not shown or found is None or found.value is None:
+            return "n/a", ""
+        return said(found.value, found.kind, **options), KIND_LABELS.get(found.kind, "")
+
+    share, share_kind = value("certified_area_fraction_lower", percent=True)
+    radius, radius_kind = value("excluded_radius", check.status in PASSED)  # else only the last one tried
     return {"status": check.status.value, "basis": check.details.get("bound", ""),
-            "system": str(certificate.system.get("name", "?")),
-            "share": value("certified_area_fraction_lower", percent=True), "radius": value("excluded_radius"),
-            "samples": value("samples_used"), "report": report, "certificate_file": certificate_file}
+            "system": str(certificate.system.get("name", "?")), "share": share, "share_kind": share_kind,
+            "radius": radius, "radius_kind": radius_kind, "samples": value("samples_used")[0], "report": report,
+            "certificate_file": certificate_file}
 
 
 def render_index(entries: Iterable[Mapping[str, Any]], title: str = "CoILS certificate reports") -> str:
