@@ -14,7 +14,7 @@ from verify.bounds._domain_lipschitz import (
     taylor_jacobian_norm_bound,
 )
 from verify.arithmetic._centered import CenteredJet
-from verify.arithmetic._interval import Interval, Jet, mlp_jet
+from verify.arithmetic._interval import Interval, mlp_jet
 from verify.arithmetic._network import MLPSpec
 
 

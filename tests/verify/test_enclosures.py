@@ -16,7 +16,6 @@ import coils
 from autograd_reference import value_and_jacobian
 from verify.bounds import _enclosures as enc
 from verify.arithmetic._extract import model_spec
-from verify.arithmetic._interval import Jet
 
 #: float64 evaluation error allowance of the torch side (a few hundred ulps of the magnitude)
 SLACK = 1e-11

@@ -188,7 +188,7 @@ def test_figures_are_inline_svg_without_urls(figures, page):
     for name, svg in figures.items():
         assert svg.startswith("<svg") and "<?xml" not in svg and "DOCTYPE" not in svg
         assert "http" not in svg, name
-        assert f'<svg class="figure"' in svg
+        assert '<svg class="figure"' in svg
     assert page.count("<svg") == len(figures)
     ids = re.findall(r'\bid="([^"]+)"', page)
     assert len(ids) == len(set(ids)), "element ids collide between figures"

@@ -248,7 +248,6 @@ def _terms(system: System, settings, region, certified: bool, target: float, are
     """The check's terms (:data:`TERMS`), each with its method."""
     excluded = settings.excluded_fraction * system.half_width
     basin_radius = BASIN_RADIUS_FRACTION * system.half_width  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
-    x_area = float(np.prod(np.subtract(system.x_ub, system.x_lb)))
     basin_fraction, diverged, slow = simulated.basin_fraction, simulated.diverged, simulated.slow
     sampling = estimate_points(system, SAMPLING_GRID, settings.seed)  # only for the terms' methods
     basin = estimate_points(system, BASIN_GRID, settings.seed)
