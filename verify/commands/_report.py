@@ -23,8 +23,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("-o", "--output", required=True, help="report path (.html)")
     parser.add_argument("--system", help="system spec, if it differs from the one recorded in the model file")
     parser.add_argument("--beside", action="append", default=[], metavar="CERT.json",
-                        help="a certificate of the same weights (for example its data-only one) whose local_data result "
-                             "is shown beside this one's, linked with the report.html next to it (repeatable)")
+                        help="another certificate of the same model on the same X and U (for example its data-only "
+                             "one) whose local_data result is shown beside this one's, linked with the report.html "
+                             "next to it where that is its report (repeatable)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing file that is not a report")
     return parser
 

@@ -6,8 +6,8 @@ SVG are inline, there is no script, and a Content-Security-Policy forbids every 
 reads the same offline, in a CI artefact viewer or from ``file://``. Titles, term labels and
 claims come from the check registry (:mod:`verify.checks`), each check's figure, section
 template and index columns from :mod:`verify.report._presentation`; this module knows no check by
-name but ``local_data``, whose results on the same weights by what is known of f (a formula, or
-stated bounds alone) the index and a report show side by side (:func:`local_data_row`).
+name but ``local_data``, whose results for one model by what is known of f (a formula, or stated
+bounds alone) the index and a report show side by side (:func:`local_data_row`).
 
 * :func:`render_html` -- pure: certificate (and SVG strings) in, HTML text out;
 * :func:`render_report` -- the same with the figures drawn from the model;
@@ -226,7 +226,7 @@ def local_data_beside(certificate: Certificate, beside: Sequence[Mapping[str, An
 def report_context(certificate: Certificate, figures: Mapping[str, str] | None = None,
                    beside: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
     """Everything the report template shows, derived from the certificate alone (plus figures, and
-    the ``local_data`` results of certificates about the same weights, :func:`local_data_beside`)."""
+    the ``local_data`` results of other certificates of the same model, :func:`local_data_beside`)."""
     verdict = certificate.verdict.value
     document = certificate.to_json()
     system = certificate.system
@@ -282,15 +282,15 @@ def render_html(certificate: Certificate, figures: Mapping[str, str] | None = No
     ``figures`` maps figure keys (each check's :class:`~verify.report._presentation.Figure`, and ``lyapunov``
     and ``training``; a planar figure of an X of three or more states once per slice,
     :meth:`verify.report._slices.Slice.key`) to inline SVG (see :func:`verify.report.build_figures`);
-    missing ones are noted on the page. ``beside``: certificates of the same weights whose
-    ``local_data`` result is shown next to this one's (:func:`local_data_beside`).
+    missing ones are noted on the page. ``beside``: other certificates of the same model on the
+    same X and U whose ``local_data`` result is shown next to this one's (:func:`local_data_beside`).
 
     Raises
     ------
     ValueError
         A figure that is not a plain inline SVG.
     InputError
-        A certificate beside it about other weights, or without ``local_data``.
+        A certificate beside it of another model, X or U, or without ``local_data``.
     """
     return _environment().get_template("report.html.j2").render(**report_context(certificate, figures, beside))
 
@@ -337,11 +337,12 @@ def index_row(name: str, certificate: Certificate, report: str, certificate_file
 def local_data_row(certificate: Certificate, report: str, certificate_file: str | None = None) -> dict | None:
     """What a certificate's ``local_data`` check certified, for the index's table of what the data
     alone prove (None where the check did not run): its status, its system and what it knew of f
-    besides the data, the certified share of X (lower bound), the excluded radius and the samples
-    used."""
+    besides the data, the certified share of X (a lower bound), the excluded radius (n/a unless it
+    certified), each with its kind, and the samples used."""
     check = certificate.checks.get("local_data")
     if check is None:
         return None
+
     def value(term: str, shown: bool = True, **options) -> tuple[str, str]:  # the value said, and its kind
         found = check.terms.get(term)
         if not shown or found is None or found.value is None:
