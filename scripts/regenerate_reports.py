@@ -25,7 +25,7 @@ For each system NAME this runs, from the repository root,
         --checks local_data --json reports/NAME/data_only/certificate.json --report reports/NAME/data_only/report.html
     python -m verify.report reports/NAME/certificate.json reports/NAME/model.pt --system NAME \
         -o reports/NAME/report.html --beside reports/NAME/data_only/certificate.json   # and the data-only
-        # report (--system docs/examples/data_only.py:NAME) with the formula's beside it
+        # report (--system docs/examples/data_only.py:VANDERPOL, PENDULUM, BICYCLE) with the formula's beside it
 
 (as ``python -m coils.cli``, ``python -m verify.commands._verify`` and ``python -m workflows.refine._cli``, so an
 uninstalled checkout works too; every seed is 0), where reports/NAME/model.pt and
@@ -58,7 +58,7 @@ from coils.errors import InputError  # noqa: E402
 from coils.files import write_text_atomic  # noqa: E402
 from verify import checks as registry  # noqa: E402
 from verify.certificate import Certificate  # noqa: E402
-from verify.report import INDEX_MARK, check_output_path, render_index  # noqa: E402
+from verify.report import INDEX_MARK, check_output_path, render_index, require_same_model  # noqa: E402
 
 SYSTEMS = ("vanderpol", "pendulum", "bicycle", "unicycle", "cartpole")
 #: Trained and verified only, in reports/NAME/ (no trained/ folder): the trained cart-pole's
@@ -234,9 +234,13 @@ def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
                                        "wall time (s)": round(refine.get("seconds", 0.0))}
         data_only = out / name / "data_only" / "certificate.json"
         if data_only.is_file():
-            entry["data_only"] = {"certificate": Certificate.read(data_only, claim_of=registry.claim_of),
-                                  "report": f"{name}/data_only/report.html",
-                                  "certificate_file": f"{name}/data_only/certificate.json"}
+            other = Certificate.read(data_only, claim_of=registry.claim_of)
+            try:
+                require_same_model(entry["certificate"], other, str(data_only))
+                entry["data_only"] = {"certificate": other, "report": f"{name}/data_only/report.html",
+                                      "certificate_file": f"{name}/data_only/certificate.json"}
+            except InputError as exc:  # left from an earlier model: not shown beside this one
+                print(f"regenerate_reports: {exc}; left out of the index", file=sys.stderr)
         entries.append(entry)
     index = check_output_path(out / "index.html", force, mark=INDEX_MARK)
     write_text_atomic(index, render_index(entries))

@@ -448,6 +448,15 @@ def test_report_command_links_a_certificate_beside_relative_to_the_report(model_
     assert command(other / "report.html", tmp_path / "c.json", of=other / "c.json") == 0  # a report of it
     assert command(out, other / "c.json") == 0
     assert 'href="run%232%3Ax/report.html"' in out.read_text()
+    restated = _with_local_data(base, "pass_under_assumptions", "stated", 0.3, 1000)  # on other data since
+    write_certificate(other / "c.json", restated)
+    assert command(out, other / "c.json") == 0 and "report.html" not in out.read_text().split('id="local-data-beside"')[1]
+    write_certificate(other / "c.json", stated)
+    pipe = tmp_path / "pipe"
+    pipe.mkdir()
+    write_certificate(pipe / "c.json", stated)
+    os.mkfifo(pipe / "report.html")  # not a file: never opened, never linked
+    assert command(out, pipe / "c.json") == 0 and 'href="pipe/c.json"' in out.read_text()
     undecodable = tmp_path / os.fsdecode(b"bad\xff")  # a folder name that is not UTF-8
     undecodable.mkdir()
     write_certificate(undecodable / "c.json", stated)
@@ -483,8 +492,12 @@ def test_index_lists_every_system(certificate):
 
 def _with_local_data(document: dict, status: str, bound: str, share: float, samples: int) -> dict:
     """``document`` with a local_data check of that status, basis, certified share and samples."""
+    certified = status in ("pass", "pass_under_assumptions")  # as local_data writes it: a level only where certified
+    level = {"value": 0.5, "kind": "lower_bound", "method": "cells"} if certified else \
+        {"value": None, "kind": "estimate", "method": "none certifies"}
     check = {"status": status, "summary": "from the data", "details": {"bound": bound},
-             "terms": {"certified_area_fraction_lower": {"value": share, "kind": "lower_bound", "method": "cells"},
+             "terms": {"level": level,
+                       "certified_area_fraction_lower": {"value": share, "kind": "lower_bound", "method": "cells"},
                        "excluded_radius": {"value": 0.065, "kind": "exact", "method": "chosen"},
                        "samples_used": {"value": samples, "kind": "exact", "method": "counted"}}}
     from verify.certificate._certificate import checks_from_json
@@ -509,6 +522,10 @@ def test_index_shows_the_data_only_share_beside_the_formulas():
     assert "289855" in table and "200000" in table
     assert 'href="vanderpol/data_only/report.html"' in page and 'href="vanderpol/data_only/certificate.json"' in page
     assert "pendulum" not in table  # no data-only certificate: no row
+    elsewhere = dict(alone, system=dict(alone["system"], x_ub=[0.7 * b for b in alone["system"]["x_ub"]]))
+    with pytest.raises(InputError, match="its X differ"):
+        render_index([{"name": "vanderpol", "certificate": formula, "report": "vanderpol/report.html",
+                       "data_only": {"certificate": elsewhere, "report": "vanderpol/data_only/report.html"}}])
     assert 'id="from-data-table"' not in render_index([{"name": "pendulum", "certificate": formula,
                                                         "report": "pendulum/report.html"}])
 
@@ -552,6 +569,11 @@ def test_a_report_shows_local_data_of_the_same_model_beside_its_own():
             report.render_report(read(formula), None, beside=beside(other))
     with pytest.raises(InputError, match="own certificate"):
         report.render_html(read(formula), {}, beside(formula))
+    with pytest.raises(InputError, match="given twice"):
+        report.render_html(read(formula), {}, beside(alone) * 2)
+    spent = term(inconclusive, "level", value=0.5, kind="lower_bound")  # the budget spent, a region proven so far
+    row = text_of(report.render_html(read(formula), {}, beside(spent)).split("stated L_f alone")[1].split("</tr>")[0])
+    assert "0.065 exact" in row
     with pytest.raises(InputError, match="must have a local_data check"):
         report.render_html(read(real), {}, beside(alone))
 
@@ -568,11 +590,13 @@ def test_bundled_reports_show_the_data_only_share_beside_the_formulas():
             check = Certificate.read(where / "certificate.json", claim_of=registry.claim_of).checks["local_data"]
             term = check.terms["certified_area_fraction_lower"]
             shares[where] = (report.said(term.value, term.kind, percent=True), check.details["bound"])
-        for where in (folder.parent, folder):
+        for where, link in ((folder.parent, "data_only/report.html"), (folder, "../report.html")):
             page = (where / "report.html").read_text()
-            table = text_of(page.split('id="local-data-beside"')[1].split("</table>")[0])
+            section = page.split('id="local-data-beside"')[1].split("</table>")[0]
+            table = text_of(section)
             for share, basis in shares.values():
                 assert f"{share} lower bound" in table and html.unescape(basis) in table, (where, share)
+            assert f'href="{link}"' in section  # the other's report, known by its certificate's fingerprint
 
 
 def test_regeneration_script_writes_the_index(certificate, tmp_path, capsys):

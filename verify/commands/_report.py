@@ -6,13 +6,10 @@ import os
 from pathlib import Path
 from urllib.parse import quote
 
-from markupsafe import escape
-
 from coils.commandline import OneLineArgumentParser, run_command
-from coils.files import has_mark
 from verify import checks as registry
 from verify.certificate import Certificate
-from verify.report import REPORT_MARK, check_output_path, report_from_model_file
+from verify.report import check_output_path, is_report_of, report_from_model_file
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -38,22 +35,12 @@ def _link(path: Path, here: Path) -> str:
     return f"./{link}" if ":" in link.split("/", 1)[0] else link
 
 
-def _its_report(path: Path, certificate: Certificate) -> Path | None:
-    """The report.html beside a certificate file, if it is a CoILS report of that certificate
-    (its model file's SHA-256 and its system's name shown in it)."""
-    report = path.with_name("report.html")
-    if not has_mark(report, REPORT_MARK):
-        return None
-    text = report.read_text(encoding="utf-8", errors="replace")
-    shown = [str(certificate.model.get("sha256") or "\0"), escape(str(certificate.system.get("name", "\0")))]
-    return report if all(part in text for part in shown) else None
-
-
 def _beside(path: str, output: str) -> dict:
     """A certificate to show beside the report, with links relative to the report's folder."""
     here, path = Path(output).resolve().parent, Path(path).resolve()
     certificate = Certificate.read(path, claim_of=registry.claim_of)
-    report = _its_report(path, certificate)
+    report = path.with_name("report.html")
+    report = report if is_report_of(report, certificate) else None
     return {"certificate": certificate, "certificate_file": _link(path, here), "report_path": report,
             "report": _link(report, here) if report else None}
 

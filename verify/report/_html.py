@@ -17,6 +17,7 @@ bounds alone) the index and a report show side by side (:func:`local_data_row`).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from pathlib import Path
@@ -30,7 +31,6 @@ from coils.files import file_sha256, guard_output, has_mark, write_text_atomic
 from verify import checks as registry
 from verify._execution import weights_sha256
 from verify.certificate import Certificate, Check, full, said, sentence, show
-from verify.certificate._claim import PASSED
 from verify.report._presentation import Figure, IndexColumn, build_figures, presentation
 from verify.report._slices import Slice, default_slices, state_labels
 
@@ -191,10 +191,37 @@ def _thresholds_view(certificate: Certificate) -> dict[str, Any]:
     return {"asked": asked, "unmet": list(record["unmet"])}
 
 
+#: A report's fingerprint of its certificate, in its head (:func:`certificate_fingerprint`).
+FINGERPRINT = re.compile(rb'<meta name="coils-certificate" content="([0-9a-f]{64})">')
+
+
+def certificate_fingerprint(certificate: Certificate) -> str:
+    """The SHA-256 of a certificate's JSON document (keys sorted): written in the head of its
+    report, so that a report is known to be of that certificate (:func:`is_report_of`)."""
+    return hashlib.sha256(json.dumps(certificate.to_json(), sort_keys=True).encode()).hexdigest()
+
+
+def is_report_of(path: Path, certificate: Certificate) -> bool:
+    """Whether ``path`` is a regular file and a CoILS report of exactly ``certificate``."""
+    if not path.is_file() or not has_mark(path, REPORT_MARK):
+        return False
+    with open(path, "rb") as handle:
+        found = FINGERPRINT.search(handle.read(4096))
+    return found is not None and found.group(1).decode() == certificate_fingerprint(certificate)
+
+
 #: What a certificate shown beside a report must share with the report's own: the same model
 #: (its weights and configuration) on the same X and U, so that their shares are of one set.
 SAME_MODEL = {"weights": lambda c: c.model.get("weights_sha256"), "model configuration": lambda c: c.model.get("config"),
               "X": lambda c: (c.system.get("x_lb"), c.system.get("x_ub")), "U": lambda c: c.system.get("u_lim")}
+
+
+def require_same_model(certificate: Certificate, other: Certificate, name: str) -> None:
+    """InputError unless ``other`` (called ``name``) is of the same model on the same X and U."""
+    differs = [what for what, of in SAME_MODEL.items() if not of(certificate) or of(certificate) != of(other)]
+    if differs:
+        raise InputError(f"{name} is not of the same model on the same X and U (its {', '.join(differs)} "
+                         "differ or are not recorded)")
 
 
 def local_data_beside(certificate: Certificate, beside: Sequence[Mapping[str, Any]]) -> list[dict] | None:
@@ -208,15 +235,13 @@ def local_data_beside(certificate: Certificate, beside: Sequence[Mapping[str, An
     if not beside:
         return None
     own = local_data_row(certificate, "#check-local_data")
-    rows = [own and dict(own, here=True)]
+    rows, shown = [own and dict(own, here=True)], [certificate_fingerprint(certificate)]
     for other in beside:
         name = other.get("certificate_file") or "a certificate beside this one"
-        differs = [what for what, of in SAME_MODEL.items() if not of(certificate) or of(certificate) != of(other["certificate"])]
-        if differs:
-            raise InputError(f"{name} is not of the same model on the same X and U (its {', '.join(differs)} "
-                             "differ or are not recorded)")
-        if other["certificate"].to_json() == certificate.to_json():
-            raise InputError(f"{name} is this report's own certificate")
+        require_same_model(certificate, other["certificate"], name)
+        if certificate_fingerprint(other["certificate"]) in shown:
+            raise InputError(f"{name} is this report's own certificate, or given twice")
+        shown.append(certificate_fingerprint(other["certificate"]))
         rows.append(local_data_row(other["certificate"], other["report"], other.get("certificate_file")))
     if not all(rows):
         raise InputError("a certificate shown beside another must have a local_data check, as must the report's own")
@@ -263,6 +288,7 @@ def report_context(certificate: Certificate, figures: Mapping[str, str] | None =
         "figures": _figures(figures or {}), "lyapunov": _figure_view(LYAPUNOV_FIGURE, slices),
         "local_data_beside": local_data_beside(certificate, beside),
         "certificate_json": json.dumps(document, indent=2, allow_nan=False),
+        "certificate_fingerprint": certificate_fingerprint(certificate),
         "REPORT_MARK": Markup(REPORT_MARK),
     }
 
@@ -350,7 +376,9 @@ def local_data_row(certificate: Certificate, report: str, certificate_file: str 
         return said(found.value, found.kind, **options), KIND_LABELS.get(found.kind, "")
 
     share, share_kind = value("certified_area_fraction_lower", percent=True)
-    radius, radius_kind = value("excluded_radius", check.status in PASSED)  # else only the last one tried
+    level = check.terms.get("level")
+    certified = level is not None and level.value is not None and level.kind == "lower_bound"
+    radius, radius_kind = value("excluded_radius", certified)  # else only the last one tried
     return {"status": check.status.value, "basis": check.details.get("bound", ""),
             "system": str(certificate.system.get("name", "?")), "share": share, "share_kind": share_kind,
             "radius": radius, "radius_kind": radius_kind, "samples": value("samples_used")[0], "report": report,
@@ -366,9 +394,13 @@ def render_index(entries: Iterable[Mapping[str, Any]], title: str = "CoILS certi
     (samples, rounds, seconds) and ``figure`` (inline SVG of :func:`verify.report.refinement_figure`);
     an entry with ``data_only`` (the same keys as ``before``: the certificate of the model's data
     under a system known only as a torch function and stated bounds) gets its ``local_data``
-    result beside the one from f's formula (:func:`local_data_row`).
+    result beside the one from f's formula (:func:`local_data_row`); InputError where it is not
+    of the same model on the same X and U (:func:`require_same_model`).
     """
     entries = list(entries)
+    for e in entries:
+        if e.get("data_only"):
+            require_same_model(e["certificate"], e["data_only"]["certificate"], e["data_only"]["report"])
     from_data = [{"name": e["name"], "rows": [
         local_data_row(e["certificate"], e["report"], e.get("certificate_file")),
         local_data_row(e["data_only"]["certificate"], e["data_only"]["report"], e["data_only"].get("certificate_file"))]}
