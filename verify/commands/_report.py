@@ -28,11 +28,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _link(path: Path, here: Path) -> str:
-    """``path`` as a link relative to the folder ``here``, percent-encoded (``#``, ``?``, bytes
-    that are not UTF-8), and never read as a URL scheme."""
-    relative = Path(os.path.relpath(path, here)).as_posix()
-    link = quote(relative, errors="surrogateescape")
-    return f"./{link}" if ":" in link.split("/", 1)[0] else link
+    """``path`` as a link relative to the folder ``here``, percent-encoded (``#``, ``?``, ``:``,
+    so never read as a URL scheme, and bytes that are not UTF-8)."""
+    return quote(Path(os.path.relpath(path, here)).as_posix(), errors="surrogateescape")
 
 
 def _beside(path: str, output: str) -> dict:
