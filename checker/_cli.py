@@ -5,7 +5,9 @@ claim rests on the ``local_data`` check (from the data and, where f has no formu
 bounds; its claim is practical: an asymptotic one resting on it is refused), else the grid proof;
 where the grid-based claim is asymptotic, or the claim, the required checks or a passed
 stability check name the stability check, the stability proof too, and the claim is "replayed
-whole" only when both are; a claim level it does not know is refused. Exit codes: 0
+whole" only when both are. An asymptotic claim that rests on the stability check alone (its
+ellipsoid E in the region of attraction) is replayed from the stability proof alone, the claim's
+lower bound of E's share of X with it. A claim level it does not know is refused. Exit codes: 0
 the claim is replayed; 1 it is not (one line on stdout: which proof, and what failed); 2 usage
 or input error.
 """
@@ -80,6 +82,8 @@ def _run(args: argparse.Namespace) -> int:
         print("not replayed: the certificate's asymptotic claim rests on the local_data check, whose ball no "
               "stability proof continues (only the grid check's)")
         return 1
+    if claim.get("checks") == ["stability"] and claim.get("level") == "asymptotic":
+        return _replay_alone(path, model, system, args.quiet)
     asymptotic = not from_data and _rests_on_stability(certificate, claim)
     with tqdm(desc="coils-check", unit="box", disable=args.quiet or None, file=sys.stderr) as bar:
         if from_data:
@@ -90,7 +94,8 @@ def _run(args: argparse.Namespace) -> int:
         if not region.accepted:
             print(f"not replayed: the {word} proof: " + "; ".join(region.failures))
             return 1
-        stability = replay_stability(path, model, system, lambda boxes: bar.update(region.boxes + boxes - bar.n)) \
+        stability = replay_stability(path, model, system, lambda boxes: bar.update(region.boxes + boxes - bar.n),
+                                     needs="link" if claim.get("level") == "asymptotic" else "proof") \
             if asymptotic else None
     print(f"replayed the {word} proof ({region.cells} cells, {region.boxes} boxes evaluated): {region.claim}")
     if stability is None:
@@ -100,6 +105,18 @@ def _run(args: argparse.Namespace) -> int:
         return 1
     print(f"replayed the stability proof ({stability.boxes} boxes of the shell evaluated): {stability.claim}")
     print(f"replayed whole: the certificate's {claim['level']} claim (the grid and the stability proof)")
+    return 0
+
+
+def _replay_alone(path: Path, model: Path, system, quiet: bool) -> int:
+    """The replay of an asymptotic claim that rests on the stability check's ellipsoid E alone."""
+    with tqdm(desc="coils-check", unit="box", disable=quiet or None, file=sys.stderr) as bar:
+        stability = replay_stability(path, model, system, lambda boxes: bar.update(boxes - bar.n), needs="alone")
+    if not stability.accepted:
+        print("not replayed: the stability proof: " + "; ".join(stability.failures))
+        return 1
+    print(f"replayed the stability proof ({stability.boxes} boxes of the shell evaluated): {stability.claim}")
+    print("replayed whole: the certificate's asymptotic claim (E, from the stability proof alone)")
     return 0
 
 

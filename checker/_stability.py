@@ -20,23 +20,32 @@ check claims (docs/design.md section 6.9) what the checker establishes from the 
    same for the claimed ``ellipsoid_ball_radius``); r' is at most the grid check's excluded
    radius r, the same ball in both checks, and where ``r' < r`` the true ``Vdot < 0`` on every box
    of a cover of the shell ``r' <= ||x|| <= r`` (split as in the grid replay).
-5. **The certificate's terms** are these: its level, radii, P and box are the proof's, and its
+5. **E's share of X**: the cells of the proof's k^n grid that lie in X and whose every vertex of
+   ``cell - X`` (the Krawczyk box) gives ``W <= rho`` (W is convex, so its largest value on a box
+   is at a vertex) lie in E for every x_e; their volume over X's, in exact integers, is at least
+   the certificate's lower bound of E's share (and of the claim's, where the claim rests on E).
+6. **The certificate's terms** are these: its level, radii, P and box are the proof's, and its
    bounds (``||x_e||``, the box's side, E's extent, the rate) hold for the proven values.
 """
 from __future__ import annotations
 
+import decimal
 import json
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
 from checker._arith import I, matmul, positive_definite, printed, sqrt, stack
 from checker._model import Model
+from checker._tiling import volume
 from checker._replay import Rejected, Replay, covers, inside_ball, load_inputs, meets_ball, proof_bytes, settle
 
 PROOF_FORMAT = "coils-stability-proof-1"
 #: Boxes per dimension of the checker's own first cover of the shell.
 SHELL_SPLITS = 16
+#: At most this many cells in the grid of E's share (a larger proof is refused).
+MAX_SHARE_CELLS = 2 ** 20
 
 
 def _matrix(values, n: int, name: str) -> np.ndarray:
@@ -134,6 +143,30 @@ def _ellipsoid(model: Model, system, proof: dict, box, p, shifts) -> tuple[float
     return rho, beta, extent
 
 
+def _share(p: np.ndarray, box, rho: float, proof: dict, x_lb: np.ndarray, x_ub: np.ndarray) -> Fraction:
+    """(5) of the module docstring: a lower bound of E's share of X, exact."""
+    grid = proof["ellipsoid"]["share"]
+    lo, hi, k = np.asarray(grid["lo"], np.float64), np.asarray(grid["hi"], np.float64), int(grid["cells_per_side"])
+    n = len(x_lb)
+    if lo.shape != (n,) or hi.shape != (n,) or not (1 <= k and k ** n <= MAX_SHARE_CELLS):
+        raise Rejected("the proof's grid of E's share is not a box of at most "
+                       f"{MAX_SHARE_CELLS} cells")
+    edges = [np.linspace(a, b, k + 1) for a, b in zip(lo, hi)]
+    if not all(np.all(np.diff(e) > 0) and np.all(np.isfinite(e)) for e in edges):
+        raise Rejected("the proof's grid of E's share has empty or unbounded cells")
+    index = np.array(np.meshgrid(*[np.arange(k)] * n, indexing="ij")).reshape(n, -1).T
+    cell_lo = np.stack([e[index[:, d]] for d, e in enumerate(edges)], 1)
+    cell_hi = np.stack([e[index[:, d] + 1] for d, e in enumerate(edges)], 1)
+    d_lo, d_hi = (I(cell_lo) - I(box[1])).lo, (I(cell_hi) - I(box[0])).hi  # x - x_e over cell x box
+    inside = np.all(cell_lo >= x_lb, axis=1) & np.all(cell_hi <= x_ub, axis=1)
+    for corner in range(2 ** n):
+        v = I(np.where((corner >> np.arange(n)) & 1, d_hi, d_lo))
+        inside &= (v * matmul(v, p)).sum(axis=1).hi <= rho
+    if not inside.any():
+        return Fraction(0)
+    return Fraction(volume(cell_lo[inside], cell_hi[inside]), volume(x_lb[None], x_ub[None]))
+
+
 def ball_inside(top: float, centre_norm: float, radius: float, rho: float) -> bool:
     """Whether ``l (radius + ||x_e||)^2 <= rho``: then, W being at most ``lambda_max(P) ||x - x_e||^2``,
     the ball ``||x|| <= radius`` lies in E."""
@@ -160,15 +193,20 @@ def _shell(model: Model, system, inner: float, outer: float, result: Replay, pro
 
 
 def _agree(check: dict, grid: dict, proof: dict, proven: dict) -> None:
-    """(5) of the module docstring: the certificate's stability terms against the proof."""
+    """(6) of the module docstring: the certificate's stability terms against the proof (against
+    the grid check's ball where the certificate holds a grid check)."""
     terms = {name: term["value"] for name, term in check["terms"].items()}
     balls = proof["balls"]
-    excluded, driven = float(balls["excluded_radius"]), float(balls["driven_radius"])
+    excluded, driven = float(balls["excluded_radius"]), balls["driven_radius"]
+    grid_ball = grid["terms"]["excluded_radius"]["value"] if grid else excluded
+    share = terms.get("ellipsoid_area_fraction_lower")
     claims = [
-        (terms["excluded_radius"] == excluded == grid["terms"]["excluded_radius"]["value"],
+        (terms["excluded_radius"] == excluded == grid_ball,
          "the stability check's excluded ball is not the grid check's (or the proof's)"),
-        (terms["driven_radius"] == driven and 0 < driven <= excluded, "the driven radius is not the proof's, "
-         "or not at most the excluded radius"),
+        (share is None or (proven["share"] is not None and Fraction(share) <= proven["share"]),
+         "E's share of X may be below the claimed lower bound"),
+        ("driven_radius" not in terms if driven is None else terms.get("driven_radius") == driven <= excluded,
+         "the driven radius is not the proof's, or not at most the excluded radius"),
         (terms["ellipsoid_level"] == proven["rho"], "the ellipsoid level is not the proof's"),
         (check["details"]["lyapunov_matrix"] == proof["lyapunov"]["matrix"], "P is not the proof's"),
         (check["details"]["equilibrium_box"] == {key: proof["krawczyk"][key] for key in ("lo", "hi")},
@@ -194,13 +232,17 @@ def _replayed(model: Model, system, proof: dict, result: Replay, progress) -> di
     p, shifts, top = _lyapunov(proof, n)
     rho, beta, extent = _ellipsoid(model, system, proof, box, p, shifts)
     norm = _norm_upper(*box)
-    excluded, driven = float(proof["balls"]["excluded_radius"]), float(proof["balls"]["driven_radius"])
-    if not ball_inside(top, norm, driven, rho):
-        raise Rejected(f"the driven ball ||x|| <= {printed(driven, 'exact')} is not proven inside E")
-    if driven < excluded:
-        _shell(model, system, driven, excluded, result, progress)
+    excluded, driven = float(proof["balls"]["excluded_radius"]), proof["balls"]["driven_radius"]
+    if driven is not None:  # None: E is not linked to the excluded ball
+        driven = float(driven)
+        if not (driven > 0 and ball_inside(top, norm, driven, rho)):
+            raise Rejected(f"the driven ball ||x|| <= {printed(driven, 'exact')} is not proven inside E")
+        if driven < excluded:
+            _shell(model, system, driven, excluded, result, progress)
+    x_lb, x_ub = np.asarray(system.x_lb, np.float64), np.asarray(system.x_ub, np.float64)
+    share = _share(p, box, rho, proof, x_lb, x_ub) if "share" in proof["ellipsoid"] else None
     return {"rho": rho, "beta": beta, "top": top, "norm": norm, "extent": float(extent.max()),
-            "width": _exact_width(*box), "driven": driven, "excluded": excluded}
+            "width": _exact_width(*box), "driven": driven, "excluded": excluded, "share": share}
 
 
 def _exact_width(lo: np.ndarray, hi: np.ndarray) -> float:
@@ -216,9 +258,26 @@ def _exact_width(lo: np.ndarray, hi: np.ndarray) -> float:
     return float(np.max(s))
 
 
+def _percent_down(share: Fraction) -> str:
+    """``100 share`` rounded down to 4 significant digits, with "%"."""
+    quotient = decimal.Context(prec=4, rounding=decimal.ROUND_FLOOR).divide(100 * share.numerator, share.denominator)
+    return f"{quotient:f}%"
+
+
+#: What the claim needs of the stability proof: E linked to the passed grid check's ball (an
+#: asymptotic claim on the grid's set); E alone (an asymptotic claim on E: no grid check needed,
+#: the claim's lower bound of E's share of X proven and ||x_e|| at most the excluded radius); or
+#: only the proof itself (a practical claim beside a passed stability check).
+NEEDS = ("link", "alone", "proof")
+
+
 def replay_stability(certificate_path: str | Path, model_path: str | Path, system,
-                     progress=lambda boxes: None) -> Replay:
-    """Replay the stability proof beside ``certificate_path`` (module docstring)."""
+                     progress=lambda boxes: None, needs: str = "link") -> Replay:
+    """Replay the stability proof beside ``certificate_path`` (module docstring), and what the
+    claim ``needs`` of it (:data:`NEEDS`)."""
+    if needs not in NEEDS:
+        raise ValueError(f"needs must be one of {NEEDS}")
+    alone = needs == "alone"
     result = Replay()
     try:
         certificate, model, _ = load_inputs(Path(certificate_path), Path(model_path), system)
@@ -226,20 +285,35 @@ def replay_stability(certificate_path: str | Path, model_path: str | Path, syste
             raise Rejected("the stability proof encloses the true closed loop from f's formula, and the system has none")
         proof = json.loads(proof_bytes(certificate, Path(certificate_path), "stability", "proof.json"))
         grid = (certificate.get("checks") or {}).get("grid") or {}
-        if grid.get("status") != "pass":
+        if grid.get("status") != "pass" and not alone:
             raise Rejected("the certificate holds no passed grid check whose ball the stability check continues")
         proven = _replayed(model, system, proof, result, progress)
         _agree(certificate["checks"]["stability"], grid, proof, proven)
+        if proven["driven"] is None and needs == "link":
+            raise Rejected("the stability proof does not link E to the grid check's excluded ball")
+        if alone and not (proven["share"] is not None
+                          and Fraction(float(certificate["claim"]["area_fraction_lower"])) <= proven["share"]):
+            raise Rejected("the claim's lower bound of E's share of X is not proven")
+        if alone and not proven["norm"] <= proven["excluded"]:
+            raise Rejected("x_e is not proven inside the excluded ball, so E attracts to another equilibrium "
+                           "than the origin's")
     except Rejected as exc:
         result.failures.append(str(exc))
         return result
     except (KeyError, TypeError, ValueError, ArithmeticError) as exc:
         result.failures.append(f"the stability proof or check is malformed or unprovable ({type(exc).__name__}: {exc})")
         return result
-    driven, excluded = printed(proven["driven"], "exact"), printed(proven["excluded"], "exact")
-    shell = f", and the true Vdot < 0 on the shell {driven} <= ||x|| <= {excluded}" if proven["driven"] < proven["excluded"] else ""
+    excluded = printed(proven["excluded"], "exact")
+    if proven["driven"] is None:
+        link = f"is not linked to the excluded ball ||x|| <= {excluded}"
+    else:
+        driven = printed(proven["driven"], "exact")
+        link = f"contains the ball ||x|| <= {driven}" + (
+            f", and the true Vdot < 0 on the shell {driven} <= ||x|| <= {excluded}"
+            if proven["driven"] < proven["excluded"] else "")
+    share = "" if proven["share"] is None else f"(at least {_percent_down(proven['share'])} of X) "
     result.claim = (f"the true closed loop has exactly one equilibrium x_e in the Krawczyk box (||x_e|| <= "
                     f"{printed(proven['norm'], 'up')}); E = {{(x - x_e)^T P (x - x_e) <= {printed(proven['rho'], 'exact')}}} "
-                    f"is invariant with W(x(t)) <= e^(-k t) W(x(0)), k = {printed(2 * proven['beta'], 'down')}, and "
-                    f"contains the ball ||x|| <= {driven}{shell}")
+                    f"{share}is invariant with W(x(t)) <= e^(-k t) W(x(0)), k = {printed(2 * proven['beta'], 'down')}, and "
+                    f"{link}")
     return result

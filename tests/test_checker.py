@@ -30,7 +30,7 @@ from checker._model import Model
 from checker._replay import covers
 
 sys.path.insert(0, str(Path(__file__).with_name("verify")))
-from grid_fixtures import saddle_system, stabilising_model  # noqa: E402
+from grid_fixtures import fragile_system, saddle_system, shear_system, stabilising_model, zero_model  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -587,6 +587,101 @@ def test_a_swapped_or_missing_stability_proof_is_rejected(proven, tmp_path, caps
     (folder / "certificate.json").write_text(json.dumps(document))
     code, last = _check_cli(proven, folder, capsys, monkeypatch)
     assert code == 1 and "no passed stability check" in last
+
+
+@pytest.fixture(scope="module")
+def attracting(tmp_path_factory):
+    """A certificate whose asymptotic claim rests on the stability check's E alone: the shear
+    system, whose V = eps ||x||^2 fails the grid check."""
+    folder = tmp_path_factory.mktemp("attracting")
+    system = shear_system()
+    coils.save_checkpoint(folder / "model.pt", zero_model(system), train_config=None, dataset={}, metrics={})
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(grid_check_module, "BASIN_STEP", 0.1)
+        certificate = verify.certify_file(folder / "model.pt", system=system, checks=["grid", "stability"], workers=1,
+                                          settings=verify.VerifySettings(grid_max_cells=2000))
+    assert certificate.claim.checks == ("stability",)
+    certificate.write(folder / "certificate.json")
+    return folder, system
+
+
+def _raised_share(factor: float, where: str):
+    def edit(document: dict) -> None:
+        if where in ("claim", "both"):
+            document["claim"]["area_fraction_lower"] *= factor
+        if where in ("term", "both"):
+            document["checks"]["stability"]["terms"]["ellipsoid_area_fraction_lower"]["value"] *= factor
+    return edit
+
+
+def _far_equilibrium(document: dict) -> None:
+    """The excluded ball shrunk below ||x_e|| in the stability check and its proof (re-hashed), and
+    the grid check, whose ball would differ, dropped."""
+    del document["checks"]["grid"]
+    document["checks"]["stability"]["terms"]["excluded_radius"]["value"] = 1e-7
+    folder = Path(document.pop("_folder"))
+    proof_path = folder / "certificate.stability.proof.json"
+    proof = json.loads(proof_path.read_text())
+    proof["balls"].update(excluded_radius=1e-7, driven_radius=1e-7)
+    proof_path.write_text(json.dumps(proof))
+    document["checks"]["stability"]["terms"]["driven_radius"]["value"] = 1e-7
+    document["checks"]["stability"]["details"]["proof"]["sha256"] = hashlib.sha256(proof_path.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("edit, reason", [
+    (None, None),
+    (_raised_share(1.05, "claim"), "the claim's lower bound of E's share of X is not proven"),
+    (_raised_share(1.05, "term"), "E's share of X may be below the claimed lower bound"),
+    (_raised_share(1.05, "both"), "E's share of X may be below the claimed lower bound"),
+    (_far_equilibrium, "x_e is not proven inside the excluded ball"),
+])
+def test_a_claim_on_e_alone_is_replayed_from_the_stability_proof_and_its_share_checked(
+        attracting, tmp_path, capsys, monkeypatch, edit, reason):
+    """The stability proof alone is replayed, with E's share of X counted again (vertices of each
+    cell, exact volumes): a raised share in the claim or the term is refused, and so is an x_e
+    outside the excluded ball (E then attracts to another point than the origin's)."""
+    from checker import _cli
+
+    folder = tmp_path
+    for name in ("model.pt", "certificate.json", "certificate.stability.proof.json", "certificate.grid.proof.npy"):
+        shutil.copy(attracting[0] / name, folder / name)
+    if edit is not None:
+        document = json.loads((folder / "certificate.json").read_text())
+        document["_folder"] = str(folder)
+        edit(document)
+        document.pop("_folder", None)
+        (folder / "certificate.json").write_text(json.dumps(document))
+    monkeypatch.setattr(_cli, "_system", lambda certificate, named: attracting[1])
+    code = _cli.main([str(folder / "certificate.json"), "--quiet"])
+    lines = capsys.readouterr().out.splitlines()
+    if reason is None:
+        assert code == 0 and lines[0].startswith("replayed the stability proof (") and "of X)" in lines[0]
+        assert lines[1] == "replayed whole: the certificate's asymptotic claim (E, from the stability proof alone)"
+    else:
+        assert code == 1 and lines[-1].startswith("not replayed: the stability proof: ") and reason in lines[-1], lines
+
+
+def test_an_ellipsoid_not_linked_to_the_ball_is_replayed_alone_and_never_as_the_link(tmp_path, capsys, monkeypatch):
+    """The fragile system's E lies inside the excluded ball and the shell is refuted: its proof
+    records no driven ball. coils-check replays the claim on E alone; asked for the link (as an
+    asymptotic claim on the grid's set would be), it refuses."""
+    from checker import _cli
+    from checker._stability import replay_stability
+
+    system = fragile_system(0.03)
+    coils.save_checkpoint(tmp_path / "model.pt", zero_model(system), train_config=None, dataset={}, metrics={})
+    certificate = verify.certify_file(tmp_path / "model.pt", system=system, checks=["stability"], workers=1)
+    assert certificate.claim.checks == ("stability",) and "driven_radius" not in certificate.checks["stability"].terms
+    certificate.write(tmp_path / "certificate.json")
+    monkeypatch.setattr(_cli, "_system", lambda certificate, named: system)
+    assert _cli.main([str(tmp_path / "certificate.json"), "--quiet"]) == 0
+    assert "is not linked to the excluded ball" in capsys.readouterr().out
+    document = json.loads((tmp_path / "certificate.json").read_text())
+    ball = document["checks"]["stability"]["terms"]["excluded_radius"]
+    document["checks"]["grid"] = {"status": "pass", "terms": {"excluded_radius": ball}}  # as if it had passed
+    (tmp_path / "certificate.json").write_text(json.dumps(document))
+    linked = replay_stability(tmp_path / "certificate.json", tmp_path / "model.pt", system, needs="link")
+    assert not linked.accepted and "does not link E to the grid check's excluded ball" in linked.failures[0]
 
 
 def test_a_shell_left_to_the_checker_is_replayed_or_refuted(proven, tmp_path):

@@ -19,6 +19,12 @@ sets a few weights by hand:
   ``u* = -3 tanh(tanh(tanh(x_2)))`` and ``Vdot / (2 eps_pd) = -x_1^2 + x_2^2 - 3 x_2 tanh^3(x_2)``
   (tanh^3 the threefold composition): < 0 on X minus the origin (3 tanh^3(1) = 1.70 > 1).
   ``negate_last_layer`` flips u*: then Vdot > 0 near the x_2 axis arbitrarily close to the origin.
+* ``shear_system``: ``xdot = [[-1, k], [0, -1]] x``: Hurwitz, but with V = eps_pd ||x||^2,
+  ``Vdot / (2 eps_pd) = -x_1^2 + k x_1 x_2 - x_2^2 > 0`` on the cone where ``|x_1 x_2|`` is large
+  (k > 2): the grid check is refuted, while a quadratic ``(x^T P x)`` of the Lyapunov equation
+  proves an ellipsoid E around the origin in its region of attraction.
+* ``fragile_system``: ``xdot = -x (1 - ||x||^2 / r^2)``: the origin is exponentially stable and
+  its region of attraction is the open disc of radius r; beyond it trajectories diverge.
 * ``random_cubic_system`` / ``random_model``: ``x_1' = -a_0 x_1 + s x_2 + c_0 x_1 x_2^2``,
   ``x_2' = -s x_1 + a_1 x_2 + c_1 x_1^2 x_2 + u`` with a linear-ish controller of gain k > a_1
   plus small random weights in g_u (zeroed at the origin) and a small random g_V.
@@ -54,6 +60,25 @@ def linear_system(a: float = 1.0, w: float = 0.0, half: float = 1.0) -> coils.Sy
 
     return coils.System(name=f"linear_a{a:g}_w{w:g}", formula="xdot = [[-a, w], [-w, -a]] x", u_lim=(1.0,),
                         rhs=rhs, params={"a": a, "w": w}, **_box(half))
+
+
+def shear_system(k: float = 4.0) -> coils.System:
+    """``xdot = [[-1, k], [0, -1]] x`` (u unused): stable, and ``||x||^2`` increases on part of X."""
+    def rhs(x, u, m, p):
+        return [-x[0] + p["k"] * x[1] + 0 * u[0], -x[1]]
+
+    return coils.System(name=f"shear_k{k:g}", formula="xdot = [[-1, k], [0, -1]] x", u_lim=(1.0,), rhs=rhs,
+                        params={"k": k}, **_box())
+
+
+def fragile_system(radius: float = 0.03) -> coils.System:
+    """``xdot = -x (1 - ||x||^2 / r^2)`` (u unused): attracting only within radius r of the origin."""
+    def rhs(x, u, m, p):
+        shrink = 1.0 - (x[0] * x[0] + x[1] * x[1]) / (p["r"] * p["r"])
+        return [-x[0] * shrink + 0 * u[0], -x[1] * shrink]
+
+    return coils.System(name=f"fragile_r{radius:g}", formula="xdot = -x (1 - ||x||^2 / r^2)", u_lim=(1.0,), rhs=rhs,
+                        params={"r": radius}, **_box())
 
 
 def bump_system(centre=(0.5, 0.0), radius: float = 0.02, gain: float = 2.0) -> coils.System:

@@ -20,11 +20,13 @@ import pytest
 from hypothesis import given, settings as hypothesis_settings, strategies as st
 
 import coils
-from grid_fixtures import core_system, linear_system, saddle_system, zero_model
+from grid_fixtures import core_system, fragile_system, linear_system, saddle_system, shear_system, zero_model
 from verify import certify
 from verify.checks import _grid as grid_check_module
 from verify.arithmetic._extract import model_spec
-from verify.bounds._equilibrium import dyadic_box, krawczyk, newton_point
+from verify.bounds._equilibrium import (CertifiedEllipsoid, EquilibriumBox, QuadraticLyapunov,
+                                        boxes_inside_ellipsoid, dyadic_box, ellipsoid_share_lower, krawczyk,
+                                        newton_point, quantized)
 from verify import checks as registry
 from verify.certificate import Certificate, CertificateError, Check, ClaimLevel, ExitCode, Term
 from verify.checks._stability import closed_loop_jets, stability_check
@@ -125,7 +127,11 @@ def test_a_stable_system_is_claimed_asymptotically_stable_and_its_gates_apply():
     certificate = certify(zero_model(system), system, settings=SETTINGS, checks=["grid", "stability"])
     assert certificate.required == ("grid", "stability")
     claim = certificate.claim
-    assert claim.level == ClaimLevel.ASYMPTOTIC and claim.checks == ("grid", "stability")
+    # of the two asymptotic sets, {V <= c} linked to E and E itself, the larger certified share leads
+    shares = {("grid", "stability"): certificate.checks["grid"].terms["certified_area_fraction_lower"].value,
+              ("stability",): certificate.checks["stability"].terms["ellipsoid_area_fraction_lower"].value}
+    assert claim.level == ClaimLevel.ASYMPTOTIC and claim.checks == max(shares, key=shares.get)
+    assert claim.area_fraction_lower == max(shares.values())
     assert 0 < claim.area_fraction_lower <= claim.area_fraction <= 1
     assert certificate.exit_code() == ExitCode.PASS
     assert certificate.exit_code(require_claim="practical") == ExitCode.PASS
@@ -148,8 +154,11 @@ GRID = dict(level=1.0, certified_area_fraction=0.5, certified_area_fraction_lowe
 
 
 @pytest.mark.parametrize("stability, level, limit", [
-    (_check("stability", "pass", excluded_radius=0.1, equilibrium_norm=0.01), ClaimLevel.ASYMPTOTIC, ""),
-    (_check("stability", "pass", excluded_radius=0.2, equilibrium_norm=0.01), ClaimLevel.PRACTICAL, "another ball"),
+    (_check("stability", "pass", excluded_radius=0.1, equilibrium_norm=0.01, driven_radius=0.1), ClaimLevel.ASYMPTOTIC,
+     ""),
+    (_check("stability", "pass", excluded_radius=0.2, equilibrium_norm=0.01, driven_radius=0.2), ClaimLevel.PRACTICAL,
+     "another ball"),
+    (_check("stability", "pass", excluded_radius=0.1, equilibrium_norm=0.01), ClaimLevel.PRACTICAL, "stability pass"),
     (_check("stability", "fail", excluded_radius=0.1), ClaimLevel.PRACTICAL, "stability fail"),
     (None, ClaimLevel.PRACTICAL, "not run"),
 ])
@@ -168,7 +177,7 @@ def test_the_strongest_rung_wins_over_a_larger_share_of_x():
     """A local-data pass on more of X than the grid check, and the grid check upgraded to
     convergence by the stability check: the claim is the asymptotic one. Without the upgrade the
     larger certified set wins; a claim under assumptions never beats one without."""
-    stability = _check("stability", "pass", excluded_radius=0.1, equilibrium_norm=0.01)
+    stability = _check("stability", "pass", excluded_radius=0.1, equilibrium_norm=0.01, driven_radius=0.1)
     data = _check("local_data", "pass", **{**GRID, "certified_area_fraction_lower": 0.45})
     checks = {"grid": _check("grid", "pass", **GRID), "stability": stability, "local_data": data}
     claim = registry.claim_of(checks)
@@ -220,17 +229,139 @@ def test_a_pass_writes_its_proof_file_hashed_in_its_details():
     assert len(proof["ellipsoid"]["cover"]["lo"]) == 8**2
 
 
-def test_a_proven_ellipsoid_whose_link_fails_is_reported_as_proven():
-    """E proven but not reaching the excluded ball: the check fails (its link is not proven), yet
-    the report lists what E proves under "proven" and only the link under "not proven"."""
+def test_a_proven_ellipsoid_whose_link_fails_passes_and_says_only_the_link_fails():
+    """E proven, its ball smaller than the excluded ball and the shell between them refuted (the
+    fragile system: stable only within 0.03 of the origin): the check passes on E, reports no
+    driven ball, and the report lists E under "proven" and only the link under "not proven"; the
+    claim is asymptotic on E (x_e = 0 lies in the excluded ball), and coils-check's proof file
+    records no driven ball."""
+    import json
     from verify.checks._stability import _claims
 
-    proven = "the true closed loop has exactly one equilibrium x_e ... is invariant"
-    summary = (f"{proven}; only the link to the grid check's ball fails: the largest ball proven inside E has "
-               "radius 0.01 < 0.05 (the excluded ball), and the decrease of V is refuted on 3 cells")
-    claims = _claims(None, Check("stability", "fail", {}, summary, {"proven_locally": proven}, 0.0))
-    assert len(claims.proven) == 1 and proven in claims.proven[0] and "only the link" not in claims.proven[0]
+    system = fragile_system(0.03)
+    certificate = certify(zero_model(system), system, settings=SETTINGS, checks=["stability"])
+    check = certificate.checks["stability"]
+    assert check.status == "pass" and "driven_radius" not in check.terms
+    assert check.terms["ellipsoid_ball_radius"].value < check.terms["excluded_radius"].value
+    assert "its link to the grid check's ball is not proven" in check.summary and "refuted on" in check.summary
+    assert json.loads(check.attachments["proof.json"])["balls"]["driven_radius"] is None
+    claims = _claims(certificate, check)
+    assert len(claims.proven) == 1 and "locally exponentially stable" in claims.proven[0]
+    assert "link" not in claims.proven[0] and "refuted on" not in claims.proven[0]
     assert len(claims.not_proven) == 1 and "link to the grid check's excluded ball" in claims.not_proven[0]
-    assert proven not in claims.not_proven[0] and "refuted on 3 cells" in claims.not_proven[0]
+    assert "refuted on" in claims.not_proven[0]
+    assert certificate.claim.level == ClaimLevel.ASYMPTOTIC and certificate.claim.checks == ("stability",)
+    assert 0 < certificate.claim.area_fraction_lower < 0.01
     bare = _claims(None, Check("stability", "fail", {}, "no equilibrium proven", {}, 0.0))
     assert not bare.proven and bare.not_proven[0].endswith(": no equilibrium proven.")
+
+
+# --- E as a rung of the claim ladder ------------------------------------------------------------
+
+def _thin_box(centre, radius=1e-9) -> EquilibriumBox:
+    centre = np.asarray(centre, float)
+    return EquilibriumBox(centre - radius, centre + radius, True, 0.5, centre, np.eye(len(centre)))
+
+
+def _exact_quadratic(p: np.ndarray, d: np.ndarray) -> Fraction:
+    return sum(Fraction(float(p[i, j])) * Fraction(float(d[i])) * Fraction(float(d[j]))
+               for i in range(len(d)) for j in range(len(d)))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_box_proven_inside_e_has_every_vertex_inside_for_every_x_e(seed):
+    """W is convex, so its largest value over ``box - X`` (X the Krawczyk box) is at a vertex: every
+    box :func:`boxes_inside_ellipsoid` accepts has W <= rho there, exactly (fractions); and boxes
+    well inside are accepted (the enclosure is not vacuous)."""
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(2, 2))
+    p = q @ q.T + 0.5 * np.eye(2)
+    krawczyk_box = _thin_box(rng.normal(scale=0.01, size=2), 1e-3)
+    centres = rng.uniform(-1.5, 1.5, (400, 2))
+    half = rng.uniform(1e-3, 0.2, (400, 2))
+    accepted = boxes_inside_ellipsoid(p, krawczyk_box, 1.0, centres - half, centres + half)
+    for k in np.flatnonzero(accepted):
+        for corner in range(4):
+            pick = (corner >> np.arange(2)) & 1
+            d_hi, d_lo = centres[k] + half[k] - krawczyk_box.lo, centres[k] - half[k] - krawczyk_box.hi
+            assert _exact_quadratic(p, np.where(pick, d_hi, d_lo)) <= 1
+    tiny = boxes_inside_ellipsoid(p, krawczyk_box, 1.0, krawczyk_box.lo[None] - 1e-3, krawczyk_box.hi[None] + 1e-3)
+    assert tiny.all()
+
+
+@pytest.mark.parametrize("n, seed", [(2, 0), (2, 1), (3, 2)])
+def test_the_share_of_x_in_e_is_bounded_below_and_close_to_its_exact_value(n, seed):
+    """The lower bound of E's share of X is at most the exact volume of the ellipsoid over X's
+    (``omega_n rho^(n/2) / sqrt(det P)``, E inside X) and within a few cells' layer of it."""
+    from math import gamma, pi
+
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, n))
+    p = quantized(q @ q.T + np.eye(n), 6)
+    lyapunov = QuadraticLyapunov.prove(p)
+    box = _thin_box(np.zeros(n))
+    rho = 0.5 / float(np.max(lyapunov.extent_unit)) ** 2  # E's bounding box within [-0.5, 0.5]^n
+    ellipsoid = CertifiedEllipsoid(lyapunov, rho, 0.1, 0.0)
+    x_lb, x_ub = -np.ones(n), np.ones(n)
+    exact = pi ** (n / 2) / gamma(n / 2 + 1) * rho ** (n / 2) / np.sqrt(np.linalg.det(p)) / 2.0 ** n
+    lower = ellipsoid_share_lower(ellipsoid, box, x_lb, x_ub)
+    assert lower <= exact
+    assert lower >= (0.97 if n == 2 else 0.8) * exact
+    # an X that cuts E, the positive orthant of volume 1: only the cells inside it count
+    cut = ellipsoid_share_lower(ellipsoid, box, np.zeros(n), x_ub)
+    assert 0 < cut < lower * 2 ** n
+
+
+def test_a_hurwitz_loop_whose_lyapunov_function_fails_is_claimed_on_its_ellipsoid():
+    """The grid check is refuted (V = eps ||x||^2 increases on part of X), and the stability check
+    proves E around the origin: the claim is asymptotic on E, resting on the stability check
+    alone, says why no larger set holds, and the exit code still fails (the grid check is
+    required)."""
+    system = shear_system()
+    certificate = certify(zero_model(system), system, settings=SETTINGS, checks=["grid", "stability"])
+    assert certificate.checks["grid"].status == "fail" and certificate.checks["stability"].status == "pass"
+    claim, terms = certificate.claim, certificate.checks["stability"].terms
+    assert claim.level == ClaimLevel.ASYMPTOTIC and claim.checks == ("stability",) and claim.radius is None
+    assert claim.area_fraction_lower == terms["ellipsoid_area_fraction_lower"].value > 0.1
+    assert terms["ellipsoid_area_fraction_lower"].kind == "lower_bound"
+    assert claim.area_fraction_lower <= claim.area_fraction <= 1
+    assert claim.statement.startswith("every true trajectory starting in the ellipsoid E")
+    assert "region of attraction" in claim.statement and claim.limit.startswith("no larger set: grid: ")
+    assert certificate.exit_code() == ExitCode.FAIL
+    assert replace(certificate, required=("stability",)).exit_code(require_claim="asymptotic") == ExitCode.PASS
+    assert Certificate.from_json(certificate.to_json(), claim_of=registry.claim_of).claim == claim
+
+
+STABLE = dict(excluded_radius=0.1, equilibrium_norm=0.01, ellipsoid_area_fraction=0.2,
+              ellipsoid_area_fraction_lower=0.15, driven_radius=0.1)
+
+
+def _unlinked() -> Check:
+    check = _stable()
+    return replace(check, terms={k: v for k, v in check.terms.items() if k != "driven_radius"})
+
+
+def _stable(status="pass", **terms) -> Check:
+    check = _check("stability", status, **{**STABLE, **terms})
+    return replace(check, details={**check.details, "attraction_claim": "E attracts"})
+
+
+@pytest.mark.parametrize("grid, stability, checks, lower, limit", [
+    (_check("grid", "fail", **GRID), _stable(), ("stability",), 0.15, "no larger set: grid: grid fail"),
+    (_check("grid", "pass", **GRID), _stable(excluded_radius=0.2), ("stability",), 0.15,
+     "grid proves a larger set only practically stable"),
+    (_check("grid", "pass", **GRID), _stable(), ("grid", "stability"), 0.4, ""),
+    (_check("grid", "pass", **GRID), _unlinked(), ("stability",), 0.15,
+     "grid proves a larger set only practically stable (stability: stability pass)"),
+    (_check("grid", "pass", **GRID), _stable(ellipsoid_area_fraction_lower=0.5), ("stability",), 0.5, ""),
+    (_check("grid", "fail", **GRID), _stable(equilibrium_norm=0.11), (), None, "grid fail"),
+    (_check("grid", "fail", **GRID), _stable(status="fail"), (), None, "grid fail"),
+    (_check("grid", "fail", **GRID), replace(_stable(), details={}), (), None, "grid fail"),
+])
+def test_e_is_a_rung_of_the_ladder_where_no_larger_set_certifies(grid, stability, checks, lower, limit):
+    """E leads where no region check's set is asymptotic on a larger share; never where x_e lies
+    outside the excluded ball, the check failed, or it states no set."""
+    claim = registry.claim_of({"grid": grid, "stability": stability})
+    assert claim.checks == checks and claim.area_fraction_lower == lower
+    assert claim.level == (ClaimLevel.ASYMPTOTIC if checks else ClaimLevel.NONE)
+    assert limit in claim.limit

@@ -37,7 +37,7 @@ import numpy as np
 import scipy.linalg
 
 from verify.arithmetic._interval import Interval, Jet, round_down, round_up
-from verify.arithmetic._partition import grid_boxes
+from verify.arithmetic._partition import grid_boxes, share_lower, volume_lower
 from verify.arithmetic._psd import certify_positive_definite
 from verify.certificate._numbers import round_significant, round_to_multiple
 
@@ -61,6 +61,9 @@ MAX_VERTEX_ENTRIES = 4
 ROBUST_SPLITS = 4
 ROBUST_REACH = 2.0
 ROBUST_MARGIN = 0.05
+#: At most this many cells (k per side, k^n of them) of the regular grid over E's bounding box on
+#: which E's share of X is bounded below (:func:`ellipsoid_share_lower`).
+SHARE_CELLS = 2 ** 16
 #: Relative margin kept below 1 in the bounds of E's extent and of P's largest eigenvalue.
 DEFINITE_MARGIN = 1e-3
 
@@ -286,8 +289,13 @@ def ellipsoid_cover(lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float
                     splits: int = COVER_SPLITS) -> tuple[np.ndarray, np.ndarray]:
     """The ``splits^n`` boxes (lo, hi) covering the bounding box of ``{W <= rho}`` for every x_e in
     the Krawczyk box: the cover on which :func:`decrease_proven` encloses the Jacobian."""
+    return grid_boxes(*bounding_box(lyapunov, box, rho), splits)
+
+
+def bounding_box(lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """A box (lo, hi) holding ``{W <= rho}`` for every x_e in the Krawczyk box (E's extent around it)."""
     half = round_up(math.sqrt(rho) * lyapunov.extent_unit * (1 + 4e-16))
-    return grid_boxes(round_down(box.lo - half), round_up(box.hi + half), splits)
+    return round_down(box.lo - half), round_up(box.hi + half)
 
 
 def decrease_proven(closed_loop: ClosedLoop, lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float,
@@ -386,6 +394,41 @@ def largest_ellipsoid(closed_loop: ClosedLoop, lyapunov: QuadraticLyapunov, box:
     if proven is None:
         return None
     return CertifiedEllipsoid(lyapunov, proven, beta, lyapunov.ball_radius(proven, box.norm_upper))
+
+
+def share_cells_per_side(n: int) -> int:
+    """Cells per side of the grid of :func:`ellipsoid_share_lower` in n dimensions (k^n <= SHARE_CELLS)."""
+    k = max(2, int(SHARE_CELLS ** (1.0 / n)))
+    return k + 1 if (k + 1) ** n <= SHARE_CELLS else k
+
+
+def boxes_inside_ellipsoid(p: np.ndarray, box: EquilibriumBox, rho: float, lo: np.ndarray,
+                           hi: np.ndarray) -> np.ndarray:
+    """Whether each box ``[lo, hi]`` (B, n) lies in ``{(x - x_e)^T P (x - x_e) <= rho}`` for every
+    x_e of the Krawczyk box, proven in outward-rounded interval arithmetic: with ``d = x - x_e``
+    in the box ``D = [lo, hi] - [box.lo, box.hi]``, centre c and radius r (``d = c + h``,
+    ``|h| <= r``), ``d^T P d = c^T P c + (P c + P^T c)^T h + h^T P h`` is enclosed term by term
+    (the centred form: its overestimate shrinks with r)."""
+    d = Interval(lo, hi) - Interval(box.lo, box.hi)
+    c, r = d.mid_rad()
+    centre, h = Interval(c), Interval(-r, r)
+    pc = centre.matmul_point(p)  # rows c @ P^T = (P c)^T
+    w = ((centre * pc).sum(-1) + ((pc + centre.matmul_point(p.T)) * h).sum(-1)
+         + (h.matmul_point(p) * h).sum(-1))
+    return w.hi <= rho
+
+
+def ellipsoid_share_lower(ellipsoid: CertifiedEllipsoid, box: EquilibriumBox, x_lb: np.ndarray,
+                          x_ub: np.ndarray) -> float:
+    """A lower bound of the share of X = [x_lb, x_ub] inside E (for every x_e of the Krawczyk
+    box): the volume of the cells of a k^n grid (:func:`share_cells_per_side`) over E's bounding
+    box (:func:`bounding_box`) that lie in X and, proven by :func:`boxes_inside_ellipsoid`, in E
+    (:func:`volume_lower`), over X's volume, rounded down."""
+    x_lb, x_ub = np.asarray(x_lb, float), np.asarray(x_ub, float)
+    lo, hi = grid_boxes(*bounding_box(ellipsoid.lyapunov, box, ellipsoid.rho), share_cells_per_side(len(x_lb)))
+    inside = (boxes_inside_ellipsoid(ellipsoid.lyapunov.p, box, ellipsoid.rho, lo, hi)
+              & np.all(lo >= x_lb, axis=1) & np.all(hi <= x_ub, axis=1))
+    return share_lower(volume_lower(lo[inside], hi[inside]), x_lb, x_ub)
 
 
 LYAPUNOV_METHOD = "P from A^T P + P A = -I at the Jacobian's midpoint (scipy)"

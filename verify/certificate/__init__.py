@@ -12,6 +12,7 @@ from verify.certificate._certificate import (
     validate as validate,
 )
 from verify.certificate._claim import (
+    ClaimAttractor as ClaimAttractor,
     ClaimLevel as ClaimLevel,
     ClaimRegion as ClaimRegion,
     StabilityClaim as StabilityClaim,

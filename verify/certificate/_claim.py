@@ -7,13 +7,17 @@ A ladder, from the top:
   proved, on the same ball, a unique, locally exponentially stable equilibrium x_e whose
   invariant ellipsoid the trajectories reach: every true trajectory starting in Omega_c converges
   to x_e, and Omega_c lies in x_e's region of attraction.
+  Or, where no region check's set does better: a check that proves such an equilibrium and an
+  invariant set around it on which every true trajectory converges to it (``stability``'s
+  ellipsoid E, :class:`ClaimAttractor`): that set lies in x_e's region of attraction.
 * ``practical``: Omega_c is invariant and every true trajectory starting in it reaches the ball
   of radius r; nothing is claimed about convergence inside that ball.
 * ``none``: no region is certified.
 
-Of the passed region checks, the claim is the strongest: one that rests on no assumption first,
-then the higher rung, then the larger certified share of X. It is derived from the checks and the
-definitions of the region checks (:class:`ClaimRegion`, plain data the caller passes: this package
+Of the passed region checks and attractors, the claim is the strongest: one that rests on no
+assumption first, then the higher rung, then the larger certified share of X (its lower bound).
+It is derived from the checks and the definitions of the region checks and attractors
+(:class:`ClaimRegion`, :class:`ClaimAttractor`: plain data the caller passes: this package
 imports no check), like the verdict, and written into the certificate; a certificate whose
 recorded claim is not the one its checks give is refused on reading
 (:meth:`verify.certificate.Certificate.from_json`).
@@ -94,7 +98,9 @@ class ClaimRegion:
     """A check that certifies a sublevel set, as the claim reads it: its name, the names of its
     terms that hold the level, the set's share of X and its lower bound, and the excluded ball's
     radius; and the checks that turn its "reaches the ball" into convergence (``converged_by``,
-    each registered with ``converges_from`` naming it), in the order they are tried."""
+    each registered with ``converges_from`` naming it), in the order they are tried, with for
+    each the term it reports exactly where it proved that link (``link_terms``; None: its pass
+    is the link)."""
 
     name: str
     level_term: str
@@ -102,6 +108,24 @@ class ClaimRegion:
     area_lower_term: str
     radius_term: str
     converged_by: tuple[str, ...] = ()
+    link_terms: tuple[str | None, ...] = ()
+
+
+@dataclass(frozen=True)
+class ClaimAttractor:
+    """A check that proves on its own a set in the region of attraction of a unique, locally
+    exponentially stable equilibrium x_e, as the claim reads it: its name, the names of its terms
+    that hold the set's share of X and its lower bound, of an upper bound of ||x_e|| and of the
+    radius of the ball around the origin that x_e must lie in (the region checks' excluded
+    ball: the claim is about the equilibrium the controller was trained for), and the key of its
+    details that states the set (present where the set is proven)."""
+
+    name: str
+    area_term: str
+    area_lower_term: str
+    norm_term: str = "equilibrium_norm"
+    radius_term: str = "excluded_radius"
+    statement_key: str = "attraction_claim"
 
 
 def _value(check: Check, name: str) -> float | None:
@@ -109,20 +133,53 @@ def _value(check: Check, name: str) -> float | None:
     return None if term is None else term.value
 
 
-def stability_claim(checks: Mapping[str, Check], regions: Sequence[ClaimRegion]) -> StabilityClaim:
+def stability_claim(checks: Mapping[str, Check], regions: Sequence[ClaimRegion],
+                    attractors: Sequence[ClaimAttractor] = ()) -> StabilityClaim:
     """The strongest claim ``checks`` prove (module docstring), with ``regions`` the region
-    checks in their order (of certificates and reports)."""
+    checks in their order (of certificates and reports) and ``attractors`` the checks that prove
+    a region of attraction on their own."""
     regions = [d for d in regions if d.name in checks]
     passed = [d for d in regions if checks[d.name].status in PASSED]
-    if not passed:
+    candidates = [_claim_from(d, checks) for d in passed]
+    attracted = [c for a in attractors if (c := _attracted(a, checks)) is not None]
+    if not candidates and not attracted:
         why = "; ".join(f"{d.name}: {checks[d.name].summary}" for d in regions) or "no region check was run"
         return StabilityClaim(ClaimLevel.NONE, "nothing is proven about the true closed loop's stability", limit=why)
+    best = max(candidates + attracted, key=_strength)
+    if not any(best is c for c in attracted):
+        return best
+    larger = [c for c in candidates if _share(c) > _share(best)]
+    why = "; ".join(f"{' + '.join(c.checks)} proves a larger set only {c.level.headline}"
+                    + (" under stated assumptions" if c.under_assumptions else "") + f" ({c.limit or c.statement})"
+                    for c in larger)
+    if not why:
+        why = "; ".join(f"{d.name}: {checks[d.name].summary}" for d in regions if d not in passed)
+    return StabilityClaim(best.level, best.statement, best.checks, best.area_fraction, best.area_fraction_lower,
+                          None, best.under_assumptions, why and f"no larger set: {why}")
 
-    def strength(claim: StabilityClaim):  # proven outright first, then the rung, then the share of X
-        lower = claim.area_fraction_lower
-        return (not claim.under_assumptions, claim.level.rank, lower if lower is not None else -1.0)
 
-    return max((_claim_from(d, checks) for d in passed), key=strength)
+def _share(claim: StabilityClaim) -> float:
+    return claim.area_fraction_lower if claim.area_fraction_lower is not None else -1.0
+
+
+def _strength(claim: StabilityClaim):
+    """Proven outright first, then the rung, then the certified share of X."""
+    return (not claim.under_assumptions, claim.level.rank, _share(claim))
+
+
+def _attracted(attractor: ClaimAttractor, checks: Mapping[str, Check]) -> StabilityClaim | None:
+    """The asymptotic claim of a passed attractor whose set is proven around an equilibrium in
+    the ball, else None."""
+    found = checks.get(attractor.name)
+    if found is None or found.status not in PASSED or not found.details.get(attractor.statement_key):
+        return None
+    lower, norm, radius = (_value(found, t) for t in (attractor.area_lower_term, attractor.norm_term,
+                                                        attractor.radius_term))
+    if lower is None or norm is None or radius is None or not norm <= radius:
+        return None
+    return StabilityClaim(ClaimLevel.ASYMPTOTIC, str(found.details[attractor.statement_key]), (attractor.name,),
+                          _value(found, attractor.area_term), lower, None,
+                          found.status == Verdict.PASS_UNDER_ASSUMPTIONS)
 
 
 def _claim_from(best: ClaimRegion, checks: Mapping[str, Check]) -> StabilityClaim:
@@ -135,7 +192,8 @@ def _claim_from(best: ClaimRegion, checks: Mapping[str, Check]) -> StabilityClai
     practical = str(region.details.get("claim") or region.summary).rstrip(".")
     assumed = region.status == Verdict.PASS_UNDER_ASSUMPTIONS
     limit = f"no check proves convergence from the {best.name} check's ball"
-    for upgrade in best.converged_by:
+    links = best.link_terms or (None,) * len(best.converged_by)
+    for upgrade, link in zip(best.converged_by, links):
         found = checks.get(upgrade)
         if found is None:
             limit = f"the {upgrade} check was not run"
@@ -143,6 +201,8 @@ def _claim_from(best: ClaimRegion, checks: Mapping[str, Check]) -> StabilityClai
             limit = f"{upgrade}: {found.summary}"
         elif _value(found, best.radius_term) != radius:
             limit = f"the {upgrade} check proves convergence from another ball than the {best.name} check's"
+        elif link is not None and link not in found.terms:
+            limit = f"{upgrade}: {found.summary}"
         else:
             norm = _value(found, "equilibrium_norm")
             statement = (f"every true trajectory starting in {{V <= {said(_value(region, best.level_term), 'exact')}}} "

@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Mapping
 
-from verify.certificate._claim import ClaimRegion, StabilityClaim, stability_claim
+from verify.certificate._claim import ClaimAttractor, ClaimRegion, StabilityClaim, stability_claim
 
 if TYPE_CHECKING:
     from coils.data import Dataset
@@ -75,6 +75,24 @@ class Region:
 
 
 @dataclass(frozen=True)
+class Attraction:
+    """A check that proves, on its own, a set in the region of attraction of a unique, locally
+    exponentially stable equilibrium x_e (``stability``'s ellipsoid E): the terms of the set's
+    share of X (an estimate) and of its lower bound, of an upper bound of ||x_e|| and of the
+    radius of the ball around the origin it must lie in for the claim; where the set is proven,
+    the check's ``details["attraction_claim"]`` states it."""
+
+    area_term: str
+    area_lower_term: str
+    norm_term: str = "equilibrium_norm"
+    radius_term: str = "excluded_radius"
+
+    @property
+    def terms(self) -> tuple[str, ...]:
+        return (self.area_term, self.area_lower_term, self.norm_term, self.radius_term)
+
+
+@dataclass(frozen=True)
 class CheckDefinition:
     """Everything about one check (module docstring).
 
@@ -108,6 +126,12 @@ class CheckDefinition:
         The region check whose "reaches the excluded ball" this check turns into convergence
         to a proven, locally exponentially stable equilibrium when both pass on the same ball
         (checked where the claim is computed, :func:`claim_regions`: it may be registered later).
+    link_term : str or None
+        Where it converges from a region check: the term it reports exactly where it proved that
+        link (absent: its own result stands, the link is not proven); None: its pass is the link.
+    attraction : Attraction or None
+        It proves a region of attraction on its own: a rung of the stability claim where no
+        region check's set does better. Its terms must be among ``terms``.
     """
 
     name: str
@@ -122,6 +146,8 @@ class CheckDefinition:
     print_terms: bool = False
     claim_basis: bool = False
     converges_from: str | None = None
+    link_term: str | None = None
+    attraction: Attraction | None = None
 
 
 _REGISTRY: dict[str, CheckDefinition] = {}
@@ -132,9 +158,11 @@ def register(definition: CheckDefinition) -> CheckDefinition:
     its region's terms among its terms (ValueError)."""
     if definition.name in _REGISTRY:
         raise ValueError(f"a check named {definition.name!r} is already registered")
-    unknown = [t for t in (definition.region.terms if definition.region else ()) if t not in definition.terms]
-    if unknown:
-        raise ValueError(f"check {definition.name!r}: its region names terms it does not report: {', '.join(unknown)}")
+    for part, named in (("region", definition.region), ("attraction", definition.attraction)):
+        unknown = [t for t in (named.terms if named else ()) if t not in definition.terms]
+        if unknown:
+            raise ValueError(f"check {definition.name!r}: its {part} names terms it does not report: "
+                             f"{', '.join(unknown)}")
     _REGISTRY[definition.name] = definition
     return definition
 
@@ -187,13 +215,24 @@ def claim_regions() -> tuple[ClaimRegion, ...]:
                 if d.converges_from is not None and d.converges_from not in regions]
     if dangling:
         raise ValueError(f"converges_from names no registered region check: {', '.join(dangling)}")
+    def upgrades(d: CheckDefinition) -> list[CheckDefinition]:
+        return [u for u in _REGISTRY.values() if u.converges_from == d.name]
+
     return tuple(ClaimRegion(d.name, d.region.level_term, d.region.set_area_term or d.region.area_term,
                              d.region.area_lower_term, d.region.radius_term,
-                             tuple(u.name for u in _REGISTRY.values() if u.converges_from == d.name))
+                             tuple(u.name for u in upgrades(d)), tuple(u.link_term for u in upgrades(d)))
                  for d in region_checks())
+
+
+def claim_attractors() -> tuple[ClaimAttractor, ...]:
+    """The registered checks that prove a region of attraction on their own, as the stability
+    claim reads them (:class:`verify.certificate.ClaimAttractor`)."""
+    return tuple(ClaimAttractor(d.name, d.attraction.area_term, d.attraction.area_lower_term, d.attraction.norm_term,
+                                d.attraction.radius_term)
+                 for d in _REGISTRY.values() if d.attraction is not None)
 
 
 def claim_of(checks: Mapping[str, "Check"]) -> StabilityClaim:
     """The stability claim ``checks`` prove under the registered definitions: what certification
     writes, and what :meth:`verify.certificate.Certificate.from_json` compares on reading."""
-    return stability_claim(checks, claim_regions())
+    return stability_claim(checks, claim_regions(), claim_attractors())

@@ -11,11 +11,13 @@ Omega_c reaches the excluded ball B. This check proves, for the true closed loop
    trajectory converges to x_e exponentially (a quadratic Lyapunov function of the Jacobian);
 3. a ball ``||x|| <= r'`` inside E; where ``r'`` is smaller than B's radius, the true ``Vdot < 0`` on
    the shell between the two balls (cells in interval arithmetic), so that trajectories of
-   Omega_c reach the smaller ball too.
+   Omega_c reach the smaller ball too;
+4. E's share of X: an estimate, and a lower bound from cells proven inside E.
 
 With the grid check passed on the same ball, every true trajectory starting in Omega_c then
 converges exponentially to x_e, which is locally exponentially stable: Omega_c lies in its
-region of attraction (the stability claim, :mod:`verify.certificate._claim`).
+region of attraction (the stability claim, :mod:`verify.certificate._claim`). Where no larger
+set certifies, E itself is that set: every true trajectory starting in E converges to x_e.
 """
 from __future__ import annotations
 
@@ -33,11 +35,14 @@ from verify.bounds import _enclosures as enc
 from verify.bounds._cells import shell_cells
 from verify.bounds._equilibrium import (CONTRACTION_STEP, COVER_SPLITS, KRAWCZYK_RADIUS, PROPOSAL_DIGITS,
                                         RATE_FRACTION, CertifiedEllipsoid, EquilibriumBox, ellipsoid_cover,
-                                        jacobian_at, krawczyk, newton_point, quantized, stable_ellipsoid)
+                                        bounding_box, ellipsoid_share_lower, jacobian_at, krawczyk, newton_point,
+                                        quantized, share_cells_per_side, stable_ellipsoid)
 from verify.certificate._numbers import round_to_multiple, said
 from verify.certificate._result import Check, Term
-from verify.checks._registry import CheckContext, CheckDefinition, Claims, register
+from verify.checks._registry import Attraction, CheckContext, CheckDefinition, Claims, register
+from verify.checks._grid import SAMPLING_GRID
 from verify.checks._regions import ball_outside_x, excluded_term
+from verify._sampling import estimate_points
 
 NAME = "stability"
 #: The proof file's suffix: ``NAME.stability.proof.json`` beside the certificate ``NAME.json``.
@@ -57,6 +62,8 @@ TERMS = {
     "ellipsoid_level": "level ρ of E = {(x − x_e)ᵀ P (x − x_e) ≤ ρ}",
     "ellipsoid_extent": "largest |x_i − x_e,i| on E",
     "ellipsoid_ball_radius": "radius of a ball around the origin inside E",
+    "ellipsoid_area_fraction": "share of X inside E",
+    "ellipsoid_area_fraction_lower": "share of X covered by cells wholly inside E",
     "excluded_radius": "radius of the excluded ball of the grid check",
     "driven_radius": "radius of the ball inside E that trajectories of the grid's set reach",
 }
@@ -82,13 +89,16 @@ def learned_residual(spec: ModelSpec) -> float:
     return float(np.max(value.mag()))
 
 
-def proof_file(box: EquilibriumBox, ellipsoid: CertifiedEllipsoid, excluded: float, driven: float) -> bytes:
+def proof_file(box: EquilibriumBox, ellipsoid: CertifiedEllipsoid, excluded: float, driven: float | None) -> bytes:
     """What the stability proof rests on, as JSON data (deterministic bytes; floats written so
     that they read back exactly): the Krawczyk box X with its midpoint m and preconditioner Y;
     P with the shifts s_i and the bound lambda_max of its definiteness proofs; the level rho, the
     rate beta and the cover of E's bounding box on whose Jacobian enclosures the decrease is
-    proven; the excluded and the driven radius. coils-check proves it all again (docs/checks.md)."""
+    proven, and the box and cells per side of the grid on which E's share of X is counted; the
+    excluded and the driven radius (null where E is not linked to it). coils-check proves it all
+    again (docs/checks.md)."""
     cover_lo, cover_hi = ellipsoid_cover(ellipsoid.lyapunov, box, ellipsoid.rho)
+    share_lo, share_hi = bounding_box(ellipsoid.lyapunov, box, ellipsoid.rho)
     lyapunov = ellipsoid.lyapunov
     document = {
         "format": PROOF_FORMAT,
@@ -97,14 +107,17 @@ def proof_file(box: EquilibriumBox, ellipsoid: CertifiedEllipsoid, excluded: flo
         "lyapunov": {"matrix": lyapunov.p.tolist(), "shifts": lyapunov.shifts.tolist(),
                      "lambda_max": lyapunov.lambda_max},
         "ellipsoid": {"level": ellipsoid.rho, "decay_rate": ellipsoid.beta,
-                      "cover": {"lo": cover_lo.tolist(), "hi": cover_hi.tolist()}},
+                      "cover": {"lo": cover_lo.tolist(), "hi": cover_hi.tolist()},
+                      "share": {"lo": share_lo.tolist(), "hi": share_hi.tolist(),
+                                "cells_per_side": share_cells_per_side(len(box.lo))}},
         "balls": {"excluded_radius": excluded, "driven_radius": driven},
     }
     return (json.dumps(document, sort_keys=True, allow_nan=False) + "\n").encode()
 
 
-def _passed(terms: dict, details: dict, start: float, box, ellipsoid, excluded: float, driven: float) -> Check:
-    """The pass, with its proof file attached and hashed in ``details``."""
+def _passed(terms: dict, details: dict, start: float, box, ellipsoid, excluded: float, driven: float | None) -> Check:
+    """The pass (E proven; ``driven`` None where its link to the excluded ball is not), with its
+    proof file attached and hashed in ``details``."""
     proof = proof_file(box, ellipsoid, excluded, driven)
     details["proof"] = {"file": f"CERTIFICATE.{NAME}.{PROOF_SUFFIX} (beside CERTIFICATE.json)",
                         "sha256": hashlib.sha256(proof).hexdigest(), "format": PROOF_FORMAT,
@@ -184,7 +197,10 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                                           "sqrt(rho / lambda_max(P)) - ||x_e||, lambda_max(P) bounded by a "
                                           "definiteness proof")
     details["ellipsoid_extent"] = ellipsoid.extent.tolist()
+    stage("stability: E's share of X")
+    terms.update(_share_terms(system, settings, box, ellipsoid, guess))
     stated = _stated(terms)
+    details["attraction_claim"] = _attracted(terms)
     if ellipsoid.ball_radius >= excluded:
         terms["driven_radius"] = Term(excluded, "exact", "the excluded ball lies inside E")
         details["claim"] = f"{stated}; E contains the excluded ball ||x|| <= {said(excluded, 'exact')}"
@@ -205,15 +221,43 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                             f"on the shell {said(inner, 'exact')} <= ||x|| <= {said(excluded, 'exact')}")
         return _passed(terms, details, start, box, ellipsoid, excluded, inner)
     if shell.state_counts["fail"]:
-        return _fail("fail", f"{stated}; only the link to the grid check's ball fails: {shortfall}, and the decrease "
-                     f"of V is refuted on {shell.state_counts['fail']} cells of the shell between them", terms, details,
-                     start)
-    why = ("the time budget was spent" if shell.out_of_time else "the cell budget was spent" if shell.cell_budget_spent
-           else f"it stays unproven on {shell.state_counts['unknown']} of the smallest cells")
-    return _fail("inconclusive" if shell.out_of_time or shell.cell_budget_spent else "fail",
-                 f"{stated}; only the link to the grid check's ball is not proven: {shortfall}, and the decrease of V "
-                 f"on the shell between them is not proven: {why}",
-                 terms, details, start)
+        why = f"refuted on {shell.state_counts['fail']} cells of the shell between them"
+    else:
+        why = ("not proven on the shell between them: " +
+               ("the time budget was spent" if shell.out_of_time else "the cell budget was spent"
+                if shell.cell_budget_spent else f"it stays unproven on {shell.state_counts['unknown']} of the smallest cells"))
+    details["link_not_proven"] = f"{shortfall}, and the decrease of V is {why}"
+    details["claim"] = f"{stated}; its link to the grid check's ball is not proven: {details['link_not_proven']}"
+    return _passed(terms, details, start, box, ellipsoid, excluded, None)
+
+
+def _share_terms(system: System, settings, box: EquilibriumBox, ellipsoid: CertifiedEllipsoid,
+                 guess: np.ndarray) -> dict[str, Term]:
+    """E's share of X: an estimate (the sampled points of X in E around Newton's point) and a
+    lower bound (cells proven inside E for every x_e of the Krawczyk box)."""
+    samples = estimate_points(system, SAMPLING_GRID, settings.seed)
+    offset = samples.points - guess
+    inside = np.einsum("bi,ij,bj->b", offset, ellipsoid.lyapunov.p, offset) <= ellipsoid.rho
+    lower = ellipsoid_share_lower(ellipsoid, box, system.x_lb, system.x_ub)
+    n, per_side = system.state_dim, share_cells_per_side(system.state_dim)
+    points = f"{samples.size} of X" if samples.quasi_random else f"a {samples.size} grid of X"
+    return {"ellipsoid_area_fraction": Term(float(inside.mean()), "estimate",
+                                            f"share of {points} in E around Newton's point"),
+            "ellipsoid_area_fraction_lower": Term(lower, "lower_bound",
+                                                  f"area of the cells of a {per_side}^{n} grid over E's bounding box "
+                                                  "that lie in X and, for every x_e in the Krawczyk box, in E (centred "
+                                                  "form of (x - x_e)^T P (x - x_e) in interval arithmetic), over the "
+                                                  "area of X, rounded down")}
+
+
+def _attracted(terms: dict[str, Term]) -> str:
+    """E as a region of attraction, the stability claim's words where it rests on E alone."""
+    value = {name: term.value for name, term in terms.items()}
+    return (f"every true trajectory starting in the ellipsoid E = {{(x - x_e)^T P (x - x_e) <= "
+            f"{said(value['ellipsoid_level'], 'exact')}}} (about {said(value['ellipsoid_area_fraction'], 'estimate', percent=True)} "
+            f"of X) stays in it and converges exponentially to the true closed loop's equilibrium x_e (||x_e|| <= "
+            f"{said(value['equilibrium_norm'], 'upper_bound')}), which is unique in E and locally exponentially "
+            "stable: E lies in its region of attraction")
 
 
 def _stated(terms: dict[str, Term]) -> str:
@@ -233,13 +277,12 @@ def _claims(certificate, check: Check) -> Claims:
     """A pass in its own words; where E is proven but its link to the grid check's ball is not,
     the proven part under "proven" and only the link under "not proven"."""
     method = "(interval Newton and a quadratic Lyapunov function, using the true system's formula)"
+    link = check.details.get("link_not_proven")
+    if check.status == "pass" and link:
+        return Claims(proven=(f"{TITLE}: {check.details['proven_locally']} {method}.",),
+                      not_proven=(f"{TITLE}: E's link to the grid check's excluded ball: {link}.",))
     if check.status == "pass":
         return Claims(proven=(f"{TITLE}: {check.summary} {method}.",))
-    local = check.details.get("proven_locally")
-    if local:
-        link = check.summary.split("; only ", 1)[-1]
-        return Claims(proven=(f"{TITLE}: {local} {method}.",),
-                      not_proven=(f"{TITLE}: E's link to the grid check's excluded ball: only {link}.",))
     return Claims(not_proven=(f"{TITLE}: {check.summary}.",))
 
 
@@ -250,4 +293,5 @@ def _run(context: CheckContext) -> Check:
 
 DEFINITION = register(CheckDefinition(
     name=NAME, title=TITLE, run=_run, terms=TERMS, claims=_claims, requires_formula=True, claim_basis=True,
-    converges_from="grid", cost=4.0))
+    converges_from="grid", link_term="driven_radius", cost=4.0,
+    attraction=Attraction(area_term="ellipsoid_area_fraction", area_lower_term="ellipsoid_area_fraction_lower")))
