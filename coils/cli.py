@@ -10,7 +10,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from coils.checkpoint import check_writable, save_checkpoint
-from coils.closed_loop import closed_loop_summary
+from coils.closed_loop import closed_loop_summary, linearization_summary
 from coils.config import ModelConfig, TrainConfig
 from coils.data import (Dataset, check_dataset_writable, labels_beyond_rounding, load_dataset, sample_dataset,
                         save_dataset)
@@ -101,7 +101,22 @@ def run(args: argparse.Namespace) -> int:
     if "true_convergence_fraction" in metrics:
         print(f"true closed loop reaches ||x|| <= 0.1 half-width(X) within 10 s from "
               f"{100 * metrics['true_convergence_fraction']:.1f}% of 1000 random initial states")
-    return 0
+    print(linearization_summary(metrics["linearization"]))
+    return _not_stabilizing(metrics["linearization"], trained=config.epochs > 0)
+
+
+def _not_stabilizing(lin: dict, trained: bool) -> int:
+    """Exit code 1, with one line on stderr, where after training the closed loop's linearization
+    at the origin (the true one where f is known, else the data's) is not Hurwitz: the controller
+    does not stabilize the origin. An untrained model (``--epochs 0``) is not expected to."""
+    if lin["hurwitz"] is not False or not trained:
+        return 0
+    which = "true closed loop's" if lin["decides"] == "true" else "closed loop's, from the data's local linear model,"
+    print(f"coils-train: error: the {which} linearization at the origin is not Hurwitz (largest real part of its "
+          f"eigenvalues {lin[lin['decides']]:+.3g} >= 0, an estimate): the trained controller does not stabilize the "
+          "origin, so coils-verify can prove no asymptotic stability there; the model file is written for diagnosis",
+          file=sys.stderr)
+    return 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,6 +18,7 @@ import copy
 import numpy as np
 import torch
 
+from coils.data import Dataset
 from coils.model import CoILSModel
 from coils.systems import System
 
@@ -26,12 +27,77 @@ GRID_POINTS = 40_000
 #: States closer to the origin than this many half-widths of X are left out of the Vdot share
 #: (the grid check excludes the same ball; see verify._settings.VerifySettings).
 EXCLUDED_FRACTION = 0.05
+#: The data's local linear model is fitted on the samples nearest the origin (relative to X's
+#: half-widths), this many per unknown of a row (n + m + 1).
+LOCAL_SAMPLES_PER_UNKNOWN = 10
 
 
 def regular_grid(system: System, k: int) -> tuple[np.ndarray, list[np.ndarray]]:
     """The ``k^n`` points of a regular grid of X (rows, first axis slowest) and its axes."""
     axes = [np.linspace(lo, hi, k) for lo, hi in zip(system.x_lb, system.x_ub)]
     return np.stack([m.ravel() for m in np.meshgrid(*axes, indexing="ij")], -1), axes
+
+
+def spectral_abscissa(matrix: np.ndarray) -> float:
+    """Largest real part of the eigenvalues (LAPACK, an estimate); below 0: Hurwitz."""
+    return float(np.max(np.linalg.eigvals(matrix).real))
+
+
+def _jacobian_at_origin(function, n: int) -> np.ndarray:
+    """d function / dx at x = 0 (autograd, float64) of ``function: (B, n) -> (B, k)``."""
+    return torch.autograd.functional.jacobian(lambda x: function(x[None])[0],
+                                              torch.zeros(n, dtype=torch.float64)).numpy()
+
+
+def local_linear_model(data: Dataset, system: System) -> tuple[np.ndarray, np.ndarray, int]:
+    """``(A, B, k)``: the least-squares fit ``xdot = A x + B u + c`` on the k samples nearest the
+    origin (distances in half-widths of X; ``k = LOCAL_SAMPLES_PER_UNKNOWN (n + m + 1)``, or
+    all samples): the data's estimate of the true system's linearization at the origin."""
+    n, m = data.x.shape[1], data.u.shape[1]
+    half = 0.5 * (np.asarray(system.x_ub, float) - np.asarray(system.x_lb, float))
+    k = min(len(data), LOCAL_SAMPLES_PER_UNKNOWN * (n + m + 1))
+    nearest = np.argsort(np.linalg.norm(data.x / half, axis=1), kind="stable")[:k]
+    rows = np.hstack([data.x[nearest], data.u[nearest], np.ones((k, 1))])
+    coefficients = np.linalg.lstsq(rows, data.xdot[nearest], rcond=None)[0]
+    return coefficients[:n].T, coefficients[n:n + m].T, k
+
+
+def linearization(model: CoILSModel, data: Dataset | None = None) -> dict:
+    """Spectral abscissas (estimates) of closed loops linearized at the origin, with the
+    controller's gain ``K = du*/dx(0)``: the learned nominal model's ``f_hat(x, u*(x))``
+    (``learned``; f*'s projection is inactive to first order at the origin, where
+    ``gradV^T f_hat + alpha V`` vanishes), the true ``f(x, u*(x))`` where f can be evaluated
+    (``true``), and ``A + B K`` of the data's local linear model (``data``,
+    :func:`local_linear_model`) where data are given; and which of them decides (``decides``:
+    the true closed loop where known, else the data's) and whether that one is Hurwitz. The
+    bang-bang controller of the control-affine variant has no linearization: all None."""
+    model64 = copy.deepcopy(model).double().eval()
+    system, n = model64.system, model64.state_dim
+    if model64.config.variant != "general":
+        return {"learned": None, "true": None, "data": None, "local_samples": None, "decides": None, "hurwitz": None}
+    gain = _jacobian_at_origin(model64.u_star, n)
+    result = {"learned": spectral_abscissa(_jacobian_at_origin(
+        lambda x: model64.f_hat(x, model64.u_star(x)), n)), "true": None, "data": None, "local_samples": None}
+    if system.simulates:
+        result["true"] = spectral_abscissa(_jacobian_at_origin(lambda x: system.f(x, model64.u_star(x)), n))
+    if data is not None and len(data):
+        a, b, k = local_linear_model(data, system)
+        result["data"], result["local_samples"] = spectral_abscissa(a + b @ gain), k
+    result["decides"] = "true" if result["true"] is not None else "data" if result["data"] is not None else None
+    decisive = result[result["decides"]] if result["decides"] else None
+    result["hurwitz"] = None if decisive is None else bool(decisive < 0)
+    return result
+
+
+def linearization_summary(lin: dict) -> str:
+    """One line for the training output: the abscissas of :func:`linearization` in words."""
+    if lin.get("learned") is None:
+        return "linearization at the origin: none (the bang-bang controller is discontinuous there)"
+    parts = [f"{name} {lin[key]:+.3g}" for key, name in (("true", "true closed loop"), ("data", (
+        f"the data's local linear model ({lin['local_samples']} samples nearest the origin)")),
+        ("learned", "learned f_hat")) if lin.get(key) is not None]
+    return ("linearization at the origin, largest real part of the eigenvalues (estimates; below 0: Hurwitz): "
+            + "; ".join(parts))
 
 
 @torch.no_grad()

@@ -55,7 +55,7 @@ from typing import Callable, Iterator
 import numpy as np
 import torch
 
-from coils.closed_loop import closed_loop_metrics
+from coils.closed_loop import closed_loop_metrics, linearization
 from coils.config import ModelConfig, TrainConfig
 from coils.data import Dataset
 from coils.loss import coils_loss
@@ -344,9 +344,10 @@ def train(system: System, dataset: Dataset, model_config: ModelConfig = ModelCon
           train_config: TrainConfig = TrainConfig(), progress: Progress | None = None) -> TrainResult:
     """Build a model with seeded initialisation, fit it, and measure it on a held-out split.
 
-    The metrics are the residual on the held-out split and the closed-loop metrics of
-    :func:`coils.closed_loop.closed_loop_metrics`. ``train_config.epochs = 0`` returns the
-    randomly initialised model (with its metrics).
+    The metrics are the residual on the held-out split, the closed-loop metrics of
+    :func:`coils.closed_loop.closed_loop_metrics` and the linearizations at the origin of
+    :func:`coils.closed_loop.linearization` (with the training split's local linear model).
+    ``train_config.epochs = 0`` returns the randomly initialised model (with its metrics).
     """
     torch.manual_seed(train_config.seed)
     model = CoILSModel(system, model_config)
@@ -356,6 +357,7 @@ def train(system: System, dataset: Dataset, model_config: ModelConfig = ModelCon
     with _threads(TRAIN_THREADS):
         metrics = {"validation": residual_metrics(model, validation),
                    "closed_loop": closed_loop_metrics(model),
+                   "linearization": linearization(model, train_part),
                    "final_train_loss": fitted.history[-1] if fitted.history else None,
                    "compiled": fitted.compiled}
     return TrainResult(model=model, metrics=metrics, loss_history=fitted.history)

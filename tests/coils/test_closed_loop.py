@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 
 from coils.closed_loop import closed_loop_metrics, closed_loop_summary, regular_grid
@@ -37,3 +39,48 @@ def test_regular_grid_covers_the_corners_of_x():
     points, axes = regular_grid(linear_system(1.0, half=2.0), 5)
     assert points.shape == (25, 2) and points.min() == -2.0 and points.max() == 2.0
     assert list(axes[0]) == [-2.0, -1.0, 0.0, 1.0, 2.0]
+
+
+def test_the_linearizations_at_the_origin_of_a_stabilised_saddle():
+    """The saddle ``xdot = A x + e_2 u``, ``A = [[-1, 0.5], [-0.5, 1]]`` (eigenvalues +-sqrt(0.75)),
+    with the hand-set ``u* = -3 tanh(tanh(tanh(x_2)))``: K = (0, -3), so ``A + B K = [[-1, 0.5],
+    [-0.5, -2]]`` has the double eigenvalue -1.5. The zero model's f_hat is 0 (abscissa 0), and
+    the data's local linear model recovers A and B from exact samples."""
+    import coils
+    from coils.closed_loop import linearization, linearization_summary, local_linear_model
+    from tests.verify.grid_fixtures import saddle_system, stabilising_model
+
+    system = saddle_system()
+    data = coils.sample_dataset(system, 2000, 0)
+    a, b, k = local_linear_model(data, system)
+    assert k == 40 and np.allclose(a, [[-1, 0.5], [-0.5, 1]], atol=1e-9) and np.allclose(b, [[0], [1]], atol=1e-9)
+    stabilised = linearization(stabilising_model(system), data)
+    assert stabilised["true"] == pytest.approx(-1.5, abs=1e-6) and stabilised["data"] == pytest.approx(-1.5, abs=1e-6)
+    assert stabilised["learned"] == 0.0 and stabilised["decides"] == "true" and stabilised["hurwitz"] is True
+    open_loop = linearization(zero_model(system))  # u* = 0: the saddle itself
+    assert open_loop["true"] == pytest.approx(math.sqrt(0.75), rel=1e-9) and open_loop["hurwitz"] is False
+    assert open_loop["data"] is None
+    line = linearization_summary(stabilised)
+    assert "true closed loop -1.5" in line and "(40 samples nearest the origin) -1.5" in line
+
+
+def test_without_f_the_data_decide():
+    import coils
+    from coils.closed_loop import linearization
+
+    known = linear_system(-1.0)  # xdot = +x
+    data = coils.sample_dataset(known, 500, 0)
+    unknown = coils.System(name="unknown", formula="", u_lim=(1.0,), x_lb=known.x_lb, x_ub=known.x_ub)
+    lin = linearization(zero_model(unknown), data)
+    assert lin["true"] is None and lin["decides"] == "data" and lin["hurwitz"] is False
+    assert lin["data"] == pytest.approx(1.0, abs=1e-9)
+
+
+def test_the_bang_bang_controller_has_no_linearization():
+    import coils
+    from coils.closed_loop import linearization, linearization_summary
+    from tests.verify.grid_fixtures import TINY
+
+    lin = linearization(coils.CoILSModel(linear_system(-1.0), coils.ModelConfig(variant="control_affine", **TINY)))
+    assert lin["hurwitz"] is None and lin["true"] is None
+    assert "discontinuous" in linearization_summary(lin)
