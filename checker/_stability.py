@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import decimal
 import json
+import re
 from fractions import Fraction
 from pathlib import Path
 
@@ -46,6 +47,12 @@ PROOF_FORMAT = "coils-stability-proof-1"
 SHELL_SPLITS = 16
 #: At most this many cells in the grid of E's share (a larger proof is refused).
 MAX_SHARE_CELLS = 2 ** 20
+_NUMBER = r"[0-9][0-9.eE+-]*"
+#: The one sentence an asymptotic claim on E alone may state (its numbers are checked).
+E_SENTENCE = (rf"every true trajectory starting in the ellipsoid E = \{{\(x - x_e\)\^T P \(x - x_e\) <= (?P<level>{_NUMBER})\}} "
+              rf"\(about {_NUMBER}% of X\) stays in it and converges exponentially to the true closed loop's "
+              rf"equilibrium x_e \(\|\|x_e\|\| <= (?P<norm>{_NUMBER})\), which is unique in E and locally "
+              r"exponentially stable: E lies in its region of attraction")
 
 
 def _matrix(values, n: int, name: str) -> np.ndarray:
@@ -124,8 +131,9 @@ def _decrease(model: Model, system, p: np.ndarray, beta: float, lo: np.ndarray, 
                        f"{lo[k].tolist()} - {hi[k].tolist()}")
 
 
-def _ellipsoid(model: Model, system, proof: dict, box, p, shifts) -> tuple[float, float, np.ndarray]:
-    """rho, beta and the extent bounds sqrt(rho / s_i) of E, after (3) of the module docstring."""
+def _ellipsoid(model: Model, system, proof: dict, box, p, shifts) -> tuple[float, float, np.ndarray, tuple]:
+    """rho, beta, the extent bounds sqrt(rho / s_i) of E and a box (lo, hi) holding E for every
+    x_e of the Krawczyk box, after (3) of the module docstring."""
     ellipsoid = proof["ellipsoid"]
     rho, beta = float(ellipsoid["level"]), float(ellipsoid["decay_rate"])
     if not (rho > 0 and beta > 0 and np.isfinite(rho)):
@@ -140,15 +148,16 @@ def _ellipsoid(model: Model, system, proof: dict, box, p, shifts) -> tuple[float
     if why or np.any(outer_lo > need_lo) or np.any(outer_hi < need_hi):
         raise Rejected(f"the proof's boxes do not cover E's bounding box ({why or 'E reaches beyond them'})")
     _decrease(model, system, p, beta, lo, hi)
-    return rho, beta, extent
+    return rho, beta, extent, (need_lo, need_hi)
 
 
 def _share(p: np.ndarray, box, rho: float, proof: dict, x_lb: np.ndarray, x_ub: np.ndarray) -> Fraction:
     """(5) of the module docstring: a lower bound of E's share of X, exact."""
     grid = proof["ellipsoid"]["share"]
-    lo, hi, k = np.asarray(grid["lo"], np.float64), np.asarray(grid["hi"], np.float64), int(grid["cells_per_side"])
+    lo, hi, k = np.asarray(grid["lo"], np.float64), np.asarray(grid["hi"], np.float64), grid["cells_per_side"]
     n = len(x_lb)
-    if lo.shape != (n,) or hi.shape != (n,) or not (1 <= k and k ** n <= MAX_SHARE_CELLS):
+    if (lo.shape != (n,) or hi.shape != (n,) or type(k) is not int or not 1 <= k
+            or k ** n > MAX_SHARE_CELLS):
         raise Rejected("the proof's grid of E's share is not a box of at most "
                        f"{MAX_SHARE_CELLS} cells")
     edges = [np.linspace(a, b, k + 1) for a, b in zip(lo, hi)]
@@ -230,7 +239,7 @@ def _replayed(model: Model, system, proof: dict, result: Replay, progress) -> di
     n = len(system.x_lb)
     box = _krawczyk(model, system, proof)
     p, shifts, top = _lyapunov(proof, n)
-    rho, beta, extent = _ellipsoid(model, system, proof, box, p, shifts)
+    rho, beta, extent, bounding = _ellipsoid(model, system, proof, box, p, shifts)
     norm = _norm_upper(*box)
     excluded, driven = float(proof["balls"]["excluded_radius"]), proof["balls"]["driven_radius"]
     if driven is not None:  # None: E is not linked to the excluded ball
@@ -242,7 +251,9 @@ def _replayed(model: Model, system, proof: dict, result: Replay, progress) -> di
     x_lb, x_ub = np.asarray(system.x_lb, np.float64), np.asarray(system.x_ub, np.float64)
     share = _share(p, box, rho, proof, x_lb, x_ub) if "share" in proof["ellipsoid"] else None
     return {"rho": rho, "beta": beta, "top": top, "norm": norm, "extent": float(extent.max()),
-            "width": _exact_width(*box), "driven": driven, "excluded": excluded, "share": share}
+            "width": _exact_width(*box), "driven": driven, "excluded": excluded, "share": share,
+            "inside_x": bool(np.all(bounding[0] >= x_lb) and np.all(bounding[1] <= x_ub)),
+            "ball_inside_x": bool(np.all(x_lb < -excluded) and np.all(x_ub > excluded))}
 
 
 def _exact_width(lo: np.ndarray, hi: np.ndarray) -> float:
@@ -256,6 +267,32 @@ def _exact_width(lo: np.ndarray, hi: np.ndarray) -> float:
     if np.any(error != 0) or not np.all(np.isfinite(s)):
         raise Rejected("the equilibrium box's sides are not exact floats, so its recorded side cannot be exact")
     return float(np.max(s))
+
+
+def _claim_on_e(claim: dict, check: dict, proven: dict) -> None:
+    """What an asymptotic claim on E alone states, against the proven values: its statement is
+    the check's own sentence of E, with E's proven level and a bound of ||x_e|| at least the
+    proven one; its share of X is the check's (the estimate as recorded, the lower bound
+    proven); x_e lies in the excluded ball, which lies strictly inside X, and so does E."""
+    statement = str(claim.get("statement"))
+    matched = re.fullmatch(E_SENTENCE, statement)
+    terms = check["terms"]
+    claims = [
+        (statement == check["details"].get("attraction_claim") and matched is not None
+         and float(matched["level"]) == proven["rho"] and float(matched["norm"]) >= proven["norm"],
+         "the claim's statement is not the stability check's sentence of the proven E"),
+        (claim.get("area_fraction") == terms["ellipsoid_area_fraction"]["value"],
+         "the claim's share of X is not the stability check's"),
+        (proven["share"] is not None and Fraction(float(claim["area_fraction_lower"])) <= proven["share"],
+         "the claim's lower bound of E's share of X is not proven"),
+        (proven["norm"] <= proven["excluded"],
+         "x_e is not proven inside the excluded ball, so E attracts to another equilibrium than the origin's"),
+        (proven["ball_inside_x"], "the excluded ball is not strictly inside X"),
+        (proven["inside_x"], "E is not proven inside X"),
+    ]
+    for holds, what in claims:
+        if not holds:
+            raise Rejected(what)
 
 
 def _percent_down(share: Fraction) -> str:
@@ -291,12 +328,8 @@ def replay_stability(certificate_path: str | Path, model_path: str | Path, syste
         _agree(certificate["checks"]["stability"], grid, proof, proven)
         if proven["driven"] is None and needs == "link":
             raise Rejected("the stability proof does not link E to the grid check's excluded ball")
-        if alone and not (proven["share"] is not None
-                          and Fraction(float(certificate["claim"]["area_fraction_lower"])) <= proven["share"]):
-            raise Rejected("the claim's lower bound of E's share of X is not proven")
-        if alone and not proven["norm"] <= proven["excluded"]:
-            raise Rejected("x_e is not proven inside the excluded ball, so E attracts to another equilibrium "
-                           "than the origin's")
+        if alone:
+            _claim_on_e(certificate["claim"], certificate["checks"]["stability"], proven)
     except Rejected as exc:
         result.failures.append(str(exc))
         return result

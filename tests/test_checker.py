@@ -628,8 +628,30 @@ def _far_equilibrium(document: dict) -> None:
     document["checks"]["stability"]["details"]["proof"]["sha256"] = hashlib.sha256(proof_path.read_bytes()).hexdigest()
 
 
+def _huge_ball(document: dict) -> None:
+    """The excluded ball blown up past X in the check and its proof (re-hashed, no longer linked
+    to E), the grid check dropped."""
+    del document["checks"]["grid"]
+    stability = document["checks"]["stability"]
+    stability["terms"]["excluded_radius"]["value"] = 1e9
+    stability["terms"].pop("driven_radius")
+    proof_path = Path(document.pop("_folder")) / "certificate.stability.proof.json"
+    proof = json.loads(proof_path.read_text())
+    proof["balls"].update(excluded_radius=1e9, driven_radius=None)
+    proof_path.write_text(json.dumps(proof))
+    stability["details"]["proof"]["sha256"] = hashlib.sha256(proof_path.read_bytes()).hexdigest()
+
+
+def _words(document: dict) -> None:
+    document["claim"]["statement"] = "every true trajectory starting in X converges to the origin"
+    document["claim"]["area_fraction"] = 1.0
+
+
 @pytest.mark.parametrize("edit, reason", [
     (None, None),
+    (_words, "the claim's statement is not the stability check's sentence of the proven E"),
+    (lambda document: document["claim"].update(area_fraction=1.0), "the claim's share of X is not the stability check's"),
+    (_huge_ball, "the excluded ball is not strictly inside X"),
     (_raised_share(1.05, "claim"), "the claim's lower bound of E's share of X is not proven"),
     (_raised_share(1.05, "term"), "E's share of X may be below the claimed lower bound"),
     (_raised_share(1.05, "both"), "E's share of X may be below the claimed lower bound"),
@@ -638,8 +660,10 @@ def _far_equilibrium(document: dict) -> None:
 def test_a_claim_on_e_alone_is_replayed_from_the_stability_proof_and_its_share_checked(
         attracting, tmp_path, capsys, monkeypatch, edit, reason):
     """The stability proof alone is replayed, with E's share of X counted again (vertices of each
-    cell, exact volumes): a raised share in the claim or the term is refused, and so is an x_e
-    outside the excluded ball (E then attracts to another point than the origin's)."""
+    cell, exact volumes): a raised share in the claim or the term is refused, and so are other
+    words than the check's sentence of E, another estimate of the share, an excluded ball not
+    inside X, and an x_e outside the excluded ball (E then attracts to another point than the
+    origin's)."""
     from checker import _cli
 
     folder = tmp_path
@@ -659,6 +683,35 @@ def test_a_claim_on_e_alone_is_replayed_from_the_stability_proof_and_its_share_c
         assert lines[1] == "replayed whole: the certificate's asymptotic claim (E, from the stability proof alone)"
     else:
         assert code == 1 and lines[-1].startswith("not replayed: the stability proof: ") and reason in lines[-1], lines
+
+
+def test_a_grid_claim_relabelled_as_resting_on_e_is_refused(proven, tmp_path, capsys, monkeypatch):
+    """An asymptotic claim on the grid's set relabelled as resting on the stability check alone
+    (to skip the grid replay) keeps the grid's words: refused."""
+    folder = _copy(proven, tmp_path)
+    document = json.loads((folder / "certificate.json").read_text())
+    document["claim"].update(checks=["stability"], area_fraction_lower=0.0)
+    (folder / "certificate.json").write_text(json.dumps(document))
+    code, last = _check_cli(proven, folder, capsys, monkeypatch)
+    assert code == 1 and "the claim's statement is not the stability check's sentence of the proven E" in last
+
+
+def test_an_e_reaching_beyond_x_is_never_a_claim_on_e():
+    """E proven for the formula but reaching outside X (verify never writes one): refused."""
+    from checker._stability import Rejected, _claim_on_e
+
+    statement = ("every true trajectory starting in the ellipsoid E = {(x - x_e)^T P (x - x_e) <= 0.5} (about 10.0% "
+                 "of X) stays in it and converges exponentially to the true closed loop's equilibrium x_e (||x_e|| <= "
+                 "0.001), which is unique in E and locally exponentially stable: E lies in its region of attraction")
+    claim = {"statement": statement, "area_fraction": 0.1, "area_fraction_lower": 0.05}
+    check = {"details": {"attraction_claim": statement}, "terms": {"ellipsoid_area_fraction": {"value": 0.1}}}
+    proven = {"rho": 0.5, "norm": 0.001, "excluded": 0.05, "share": Fraction(1, 10), "ball_inside_x": True,
+              "inside_x": True}
+    _claim_on_e(claim, check, proven)  # as verify writes it
+    with pytest.raises(Rejected, match="E is not proven inside X"):
+        _claim_on_e(claim, check, {**proven, "inside_x": False})
+    with pytest.raises(Rejected, match="sentence of the proven E"):
+        _claim_on_e(claim, check, {**proven, "norm": 0.0011})
 
 
 def test_an_ellipsoid_not_linked_to_the_ball_is_replayed_alone_and_never_as_the_link(tmp_path, capsys, monkeypatch):

@@ -229,6 +229,23 @@ def test_a_pass_writes_its_proof_file_hashed_in_its_details():
     assert len(proof["ellipsoid"]["cover"]["lo"]) == 8**2
 
 
+def test_an_unlinked_ellipsoid_around_an_equilibrium_outside_the_ball_fails():
+    """x_e = (0.6, 0), outside the excluded ball of radius 0.2, and E (inside X, so within 0.4 of
+    x_e) cannot contain that ball: E is proven (and said so under "proven"), but the check
+    fails, so it gates the exit code."""
+    from verify.checks._stability import _claims
+
+    system = shifted_system((0.6, 0.0))
+    settings = replace(SETTINGS, excluded_fraction=0.2)
+    certificate = certify(zero_model(system), system, settings=settings, checks=["stability"])
+    check = certificate.checks["stability"]
+    assert "link_not_proven" in check.details and check.status == "fail" and "x_e is not proven inside the excluded ball" in check.summary
+    assert certificate.claim.level == ClaimLevel.NONE and certificate.exit_code() == ExitCode.FAIL
+    claims = _claims(certificate, check)
+    assert "locally exponentially stable" in claims.proven[0]
+    assert claims.not_proven[0].endswith(f"{check.summary.split('; but ', 1)[-1]}.")
+
+
 def test_a_proven_ellipsoid_whose_link_fails_passes_and_says_only_the_link_fails():
     """E proven, its ball smaller than the excluded ball and the shell between them refuted (the
     fragile system: stable only within 0.03 of the origin): the check passes on E, reports no
@@ -354,9 +371,11 @@ def _stable(status="pass", **terms) -> Check:
     (_check("grid", "pass", **GRID), _unlinked(), ("stability",), 0.15,
      "grid proves a larger set only practically stable (stability: stability pass)"),
     (_check("grid", "pass", **GRID), _stable(ellipsoid_area_fraction_lower=0.5), ("stability",), 0.5, ""),
-    (_check("grid", "fail", **GRID), _stable(equilibrium_norm=0.11), (), None, "grid fail"),
+    (_check("grid", "fail", **GRID), _stable(equilibrium_norm=0.11), (), None,
+     "grid: grid fail; stability: its equilibrium is not proven inside the excluded ball"),
     (_check("grid", "fail", **GRID), _stable(status="fail"), (), None, "grid fail"),
-    (_check("grid", "fail", **GRID), replace(_stable(), details={}), (), None, "grid fail"),
+    (_check("grid", "fail", **GRID), replace(_stable(), details={}), (), None,
+     "stability: it states no set in the region of attraction"),
 ])
 def test_e_is_a_rung_of_the_ladder_where_no_larger_set_certifies(grid, stability, checks, lower, limit):
     """E leads where no region check's set is asymptotic on a larger share; never where x_e lies

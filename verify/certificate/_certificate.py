@@ -173,9 +173,11 @@ class Certificate:
         versions = timings.pop("versions")
         checks = checks_from_json(document)
         claim = claim_of(checks)
-        if claim.to_json() != document["claim"]:
+        given = claim.to_json()
+        if given != document["claim"]:
+            differ = [key for key in given if given[key] != document["claim"].get(key)] or ["fields"]
             raise CertificateError(f"not a valid certificate: its claim {document['claim'].get('level')!r} is not the "
-                                   f"one its checks give ({claim.level.value!r})")
+                                   f"one its checks give ({claim.level.value!r}; they differ in: {', '.join(differ)})")
         asked = {k: v for k, v in document["thresholds"].items() if k in NO_THRESHOLDS}
         certificate = cls(required=tuple(document["required"]), system=document["system"], model=document["model"],
                           dataset=document["dataset"], checks=checks, settings=document["settings"],

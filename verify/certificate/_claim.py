@@ -141,9 +141,11 @@ def stability_claim(checks: Mapping[str, Check], regions: Sequence[ClaimRegion],
     regions = [d for d in regions if d.name in checks]
     passed = [d for d in regions if checks[d.name].status in PASSED]
     candidates = [_claim_from(d, checks) for d in passed]
-    attracted = [c for a in attractors if (c := _attracted(a, checks)) is not None]
+    outcomes = [_attracted(a, checks) for a in attractors]
+    attracted = [c for c in outcomes if isinstance(c, StabilityClaim)]
     if not candidates and not attracted:
-        why = "; ".join(f"{d.name}: {checks[d.name].summary}" for d in regions) or "no region check was run"
+        why = "; ".join([f"{d.name}: {checks[d.name].summary}" for d in regions]
+                        + [c for c in outcomes if isinstance(c, str)]) or "no region check was run"
         return StabilityClaim(ClaimLevel.NONE, "nothing is proven about the true closed loop's stability", limit=why)
     best = max(candidates + attracted, key=_strength)
     if not any(best is c for c in attracted):
@@ -167,16 +169,19 @@ def _strength(claim: StabilityClaim):
     return (not claim.under_assumptions, claim.level.rank, _share(claim))
 
 
-def _attracted(attractor: ClaimAttractor, checks: Mapping[str, Check]) -> StabilityClaim | None:
+def _attracted(attractor: ClaimAttractor, checks: Mapping[str, Check]) -> StabilityClaim | str | None:
     """The asymptotic claim of a passed attractor whose set is proven around an equilibrium in
-    the ball, else None."""
+    the ball; else why not, where it passed (None where it was not run or did not pass: its
+    summary is its own)."""
     found = checks.get(attractor.name)
-    if found is None or found.status not in PASSED or not found.details.get(attractor.statement_key):
+    if found is None or found.status not in PASSED:
         return None
     lower, norm, radius = (_value(found, t) for t in (attractor.area_lower_term, attractor.norm_term,
                                                         attractor.radius_term))
-    if lower is None or norm is None or radius is None or not norm <= radius:
-        return None
+    if not found.details.get(attractor.statement_key) or lower is None:
+        return f"{attractor.name}: it states no set in the region of attraction"
+    if norm is None or radius is None or not norm <= radius:
+        return f"{attractor.name}: its equilibrium is not proven inside the excluded ball"
     return StabilityClaim(ClaimLevel.ASYMPTOTIC, str(found.details[attractor.statement_key]), (attractor.name,),
                           _value(found, attractor.area_term), lower, None,
                           found.status == Verdict.PASS_UNDER_ASSUMPTIONS)

@@ -227,6 +227,10 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                ("the time budget was spent" if shell.out_of_time else "the cell budget was spent"
                 if shell.cell_budget_spent else f"it stays unproven on {shell.state_counts['unknown']} of the smallest cells"))
     details["link_not_proven"] = f"{shortfall}, and the decrease of V is {why}"
+    if not box.norm_upper <= excluded:  # E attracts to a point the controller was not trained for
+        return _fail("fail", f"{stated}; but x_e is not proven inside the excluded ball (||x_e|| <= "
+                     f"{said(box.norm_upper, 'upper_bound')}, the ball's radius {said(excluded, 'exact')}), and E's "
+                     f"link to that ball is not proven: {details['link_not_proven']}", terms, details, start)
     details["claim"] = f"{stated}; its link to the grid check's ball is not proven: {details['link_not_proven']}"
     return _passed(terms, details, start, box, ellipsoid, excluded, None)
 
@@ -278,9 +282,12 @@ def _claims(certificate, check: Check) -> Claims:
     the proven part under "proven" and only the link under "not proven"."""
     method = "(interval Newton and a quadratic Lyapunov function, using the true system's formula)"
     link = check.details.get("link_not_proven")
-    if check.status == "pass" and link:
+    if link and check.status == "pass":
         return Claims(proven=(f"{TITLE}: {check.details['proven_locally']} {method}.",),
                       not_proven=(f"{TITLE}: E's link to the grid check's excluded ball: {link}.",))
+    if link:  # E proven around an x_e outside the excluded ball
+        return Claims(proven=(f"{TITLE}: {check.details['proven_locally']} {method}.",),
+                      not_proven=(f"{TITLE}: {check.summary.split('; but ', 1)[-1]}.",))
     if check.status == "pass":
         return Claims(proven=(f"{TITLE}: {check.summary} {method}.",))
     return Claims(not_proven=(f"{TITLE}: {check.summary}.",))

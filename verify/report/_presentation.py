@@ -141,7 +141,7 @@ _LOCAL_DATA_CAPTION = (
 _STABILITY_LEGEND = (
     "green, the ellipsoid E on which the quadratic Lyapunov function is proven to decrease (invariant, inside "
     "the region of attraction of x_e); red cross, the true equilibrium x_e proven unique in its box; grey, the grid "
-    "check's excluded ball, which E must contain; black, true trajectories from the ball's circle (simulated, an "
+    "check's excluded ball, which E contains where the link to the grid check is proven; black, true trajectories from the ball's circle (simulated, an "
     "estimate).")
 
 #: The presentation of every bundled check, by name.
@@ -183,7 +183,8 @@ PRESENTATIONS: dict[str, Presentation] = {
             IndexColumn("equilibrium", "‖x_e‖", "equilibrium_norm", "‖x_e‖: distance of the true closed loop's proven "
                         "equilibrium from the origin;"),
             IndexColumn("ellipsoid_ball", "ball inside E", "ellipsoid_ball_radius", "ball inside E: radius of a ball "
-                        "around the origin inside the certified ellipsoid E (it must contain the excluded ball)."))),
+                        "around the origin inside the certified ellipsoid E (where it is smaller than the excluded ball, "
+                        "the link to the grid check needs the shell's decrease)."))),
     "local_data": Presentation(
         figure=Figure("local_data", _LOCAL_DATA_CAPTION,
                       "Local-data figure not drawn (it needs the model file and at least two states).",
