@@ -43,9 +43,19 @@ def test_an_exact_value_is_printed_exactly(value):
 def test_shares_are_printed_on_their_side_with_one_decimal(value):
     exact = 100 * decimal.Decimal(value)
     upper, lower = said(value, "upper_bound", percent=True), said(value, "lower_bound", percent=True)
-    assert upper.endswith("%") and re.fullmatch(r"\d+\.\d%", lower)
+    small = 0 < exact < decimal.Decimal("0.1")  # two significant digits, never "0.0%"
+    assert upper.endswith("%") and (re.fullmatch(r"0\.0*[1-9]\d?%", lower) if small else re.fullmatch(r"\d+\.\d%", lower))
     assert decimal.Decimal(upper[:-1]) >= exact >= decimal.Decimal(lower[:-1])
-    assert abs(decimal.Decimal(said(value, "estimate", percent=True)[:-1]) - exact) <= decimal.Decimal("0.05")
+    estimate = decimal.Decimal(said(value, "estimate", percent=True)[:-1])
+    assert abs(estimate - exact) <= (exact / 20 if small else decimal.Decimal("0.05"))
+    assert (decimal.Decimal(lower[:-1]) > 0) == (exact > 0)  # a positive share is never printed as 0
+
+
+def test_a_small_share_is_not_printed_as_zero():
+    """The trained unicycle's E: a lower bound of 2.18778e-05 of X."""
+    assert said(2.18778e-05, "lower_bound", percent=True) == "0.0021%"
+    assert said(2.18778e-05, "upper_bound", percent=True) == "0.0022%"
+    assert said(0.0, "lower_bound", percent=True) == "0.0%" and said(0.001, "lower_bound", percent=True) == "0.1%"
 
 
 def test_the_cases_of_the_review():

@@ -111,7 +111,8 @@ def said(value: Any, kind: str, digits: int = 4, percent: bool = False) -> str:
 
     The rounding is done on the float's exact binary value (``decimal``), so a printed upper
     bound is never below ``value`` and a printed lower bound never above it. ``percent`` prints
-    ``100 value`` followed by "%", rounded the same way (one decimal for bounds and estimates).
+    ``100 value`` followed by "%", rounded the same way (one decimal for bounds and estimates;
+    two significant digits below 0.1%, so that a small share is not printed as 0.0%).
     Values that are not finite numbers are shown as by :func:`show`.
     """
     parsed = number(value)
@@ -121,6 +122,8 @@ def said(value: Any, kind: str, digits: int = 4, percent: bool = False) -> str:
     mode = _SAID_ROUNDING.get(kind)
     if mode is None:  # exact or assumption: the shortest decimal that is this float
         text = _plain(decimal.Decimal(repr(parsed)) * (100 if percent else 1))
+    elif percent and 0 < abs(exact) < decimal.Decimal("0.1"):  # a small share: two significant digits, "0.0021%"
+        text = format(decimal.Context(prec=2, rounding=mode).plus(exact), "f")
     elif percent:  # one decimal, kept: "20.0%"
         text = format(exact.quantize(decimal.Decimal("0.1"), rounding=mode), "f")
     else:

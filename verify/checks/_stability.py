@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 
 import numpy as np
@@ -237,16 +238,25 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
 
 def _share_terms(system: System, settings, box: EquilibriumBox, ellipsoid: CertifiedEllipsoid,
                  guess: np.ndarray) -> dict[str, Term]:
-    """E's share of X: an estimate (the sampled points of X in E around Newton's point) and a
-    lower bound (cells proven inside E for every x_e of the Krawczyk box)."""
-    samples = estimate_points(system, SAMPLING_GRID, settings.seed)
-    offset = samples.points - guess
-    inside = np.einsum("bi,ij,bj->b", offset, ellipsoid.lyapunov.p, offset) <= ellipsoid.rho
-    lower = ellipsoid_share_lower(ellipsoid, box, system.x_lb, system.x_ub)
+    """E's share of X: an estimate (E's volume over X's, in floats, where E's bounding box lies in
+    X, as the search for rho keeps it; else the sampled points of X in E around Newton's point)
+    and a lower bound (cells proven inside E for every x_e of the Krawczyk box)."""
     n, per_side = system.state_dim, share_cells_per_side(system.state_dim)
-    points = f"{samples.size} of X" if samples.quasi_random else f"a {samples.size} grid of X"
-    return {"ellipsoid_area_fraction": Term(float(inside.mean()), "estimate",
-                                            f"share of {points} in E around Newton's point"),
+    x_lb, x_ub = np.asarray(system.x_lb, float), np.asarray(system.x_ub, float)
+    lo, hi = bounding_box(ellipsoid.lyapunov, box, ellipsoid.rho)
+    if np.all(lo >= x_lb) and np.all(hi <= x_ub):
+        ball = math.pi ** (n / 2) / math.gamma(n / 2 + 1)
+        volume = ball * ellipsoid.rho ** (n / 2) / math.sqrt(np.linalg.det(ellipsoid.lyapunov.p))
+        estimate, how = volume / float(np.prod(x_ub - x_lb)), ("E's volume omega_n rho^(n/2) / sqrt(det P) over "
+                                                               "X's (floats; E lies in X)")
+    else:
+        samples = estimate_points(system, SAMPLING_GRID, settings.seed)
+        offset = samples.points - guess
+        inside = np.einsum("bi,ij,bj->b", offset, ellipsoid.lyapunov.p, offset) <= ellipsoid.rho
+        points = f"{samples.size} of X" if samples.quasi_random else f"a {samples.size} grid of X"
+        estimate, how = float(inside.mean()), f"share of {points} in E around Newton's point"
+    lower = ellipsoid_share_lower(ellipsoid, box, system.x_lb, system.x_ub)
+    return {"ellipsoid_area_fraction": Term(estimate, "estimate", how),
             "ellipsoid_area_fraction_lower": Term(lower, "lower_bound",
                                                   f"area of the cells of a {per_side}^{n} grid over E's bounding box "
                                                   "that lie in X and, for every x_e in the Krawczyk box, in E (centred "
