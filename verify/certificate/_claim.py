@@ -12,7 +12,7 @@ A ladder, from the top:
   ellipsoid E, :class:`ClaimAttractor`): that set lies in x_e's region of attraction.
 * ``practical``: Omega_c is invariant and every true trajectory starting in it reaches the ball
   of radius r; nothing is claimed about convergence inside that ball.
-* ``none``: no region is certified.
+* ``none``: no region is certified and no attractor's set is proven.
 
 Of the passed region checks and attractors, the claim is the strongest: one that rests on no
 assumption first, then the higher rung, then the larger certified share of X (its lower bound).

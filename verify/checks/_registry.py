@@ -215,6 +215,7 @@ def claim_regions() -> tuple[ClaimRegion, ...]:
                 if d.converges_from is not None and d.converges_from not in regions]
     if dangling:
         raise ValueError(f"converges_from names no registered region check: {', '.join(dangling)}")
+
     def upgrades(d: CheckDefinition) -> list[CheckDefinition]:
         return [u for u in _REGISTRY.values() if u.converges_from == d.name]
 
