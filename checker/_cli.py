@@ -6,8 +6,9 @@ bounds; its claim is practical: an asymptotic one resting on it is refused), els
 where the grid-based claim is asymptotic, or the claim, the required checks or a passed
 stability check name the stability check, the stability proof too, and the claim is "replayed
 whole" only when both are. An asymptotic claim that rests on the stability check alone (its
-ellipsoid E in the region of attraction) is replayed from the stability proof alone, the claim's
-lower bound of E's share of X with it. A claim level it does not know is refused. Exit codes: 0
+ellipsoid E in the region of attraction) is replayed from the stability proof alone, with the
+claim's words (the check's sentence of the proven E) and its lower bound of E's share of X
+(:func:`checker._stability.replay_stability`). A claim level it does not know is refused. Exit codes: 0
 the claim is replayed; 1 it is not (one line on stdout: which proof, and what failed); 2 usage
 or input error.
 """
