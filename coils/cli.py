@@ -105,18 +105,25 @@ def run(args: argparse.Namespace) -> int:
     return _not_stabilizing(metrics["linearization"], trained=config.epochs > 0)
 
 
+#: coils-train's exit code where the model file is written but, after training, the true closed
+#: loop's linearization at the origin is not Hurwitz.
+NOT_STABILIZING = 4
+
+
 def _not_stabilizing(lin: dict, trained: bool) -> int:
-    """Exit code 1, with one line on stderr, where after training the closed loop's linearization
-    at the origin (the true one where f is known, else the data's) is not Hurwitz: the controller
-    does not stabilize the origin. An untrained model (``--epochs 0``) is not expected to."""
+    """Where after training the closed loop's linearization at the origin is not Hurwitz, one
+    line on stderr; and exit code :data:`NOT_STABILIZING` where the true closed loop's decides
+    (the data's local linear model is an estimate too rough to decide an exit code: only the
+    line). An untrained model (``--epochs 0``) is not expected to stabilize: nothing."""
     if lin["hurwitz"] is not False or not trained:
         return 0
-    which = "true closed loop's" if lin["decides"] == "true" else "closed loop's, from the data's local linear model,"
-    print(f"coils-train: error: the {which} linearization at the origin is not Hurwitz (largest real part of its "
-          f"eigenvalues {lin[lin['decides']]:+.3g} >= 0, an estimate): the trained controller does not stabilize the "
-          "origin, so coils-verify can prove no asymptotic stability there; the model file is written for diagnosis",
-          file=sys.stderr)
-    return 1
+    true = lin["decides"] == "true"
+    which = "the true closed loop's linearization" if true else "the linearization of the data's local linear model"
+    print(f"coils-train: warning: {which} at the origin is not Hurwitz (largest real part of its eigenvalues "
+          f"{lin[lin['decides']]:+.3g} >= 0, an estimate): the origin is not an exponentially stable equilibrium of "
+          "the trained closed loop, so coils-verify's asymptotic claim cannot hold there (a practical one still may); "
+          "the model file is written", file=sys.stderr)
+    return NOT_STABILIZING if true else 0
 
 
 def main(argv: list[str] | None = None) -> int:

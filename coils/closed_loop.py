@@ -43,21 +43,32 @@ def spectral_abscissa(matrix: np.ndarray) -> float:
     return float(np.max(np.linalg.eigvals(matrix).real))
 
 
-def _jacobian_at_origin(function, n: int) -> np.ndarray:
-    """d function / dx at x = 0 (autograd, float64) of ``function: (B, n) -> (B, k)``."""
-    return torch.autograd.functional.jacobian(lambda x: function(x[None])[0],
-                                              torch.zeros(n, dtype=torch.float64)).numpy()
+def _jacobian_at_origin(function, n: int) -> np.ndarray | None:
+    """d function / dx at x = 0 (autograd, float64) of ``function: (B, n) -> (B, k)``; None where
+    autograd cannot give it (an output that does not depend on x through autograd, a function
+    that leaves torch, a Jacobian that is not finite)."""
+    try:
+        jacobian = torch.autograd.functional.jacobian(lambda x: function(x[None])[0],
+                                                      torch.zeros(n, dtype=torch.float64), strict=True).numpy()
+    except (RuntimeError, TypeError, ValueError, ArithmeticError):
+        return None
+    return jacobian if np.all(np.isfinite(jacobian)) else None
 
 
-def local_linear_model(data: Dataset, system: System) -> tuple[np.ndarray, np.ndarray, int]:
-    """``(A, B, k)``: the least-squares fit ``xdot = A x + B u + c`` on the k samples nearest the
-    origin (distances in half-widths of X; ``k = LOCAL_SAMPLES_PER_UNKNOWN (n + m + 1)``, or
-    all samples): the data's estimate of the true system's linearization at the origin."""
+def local_linear_model(data: Dataset, system: System, u_origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """``(A, B, k)``: the least-squares fit ``xdot = A x + B u + c`` on the k samples nearest
+    ``(0, u_origin)`` (distances in half-widths of X and in u_lim;
+    ``k = LOCAL_SAMPLES_PER_UNKNOWN (n + m + 1)``, or all samples): the data's estimate of the
+    true system's linearization at the origin. None where those samples do not determine the
+    fit (fewer than n + m + 1 independent rows)."""
     n, m = data.x.shape[1], data.u.shape[1]
     half = 0.5 * (np.asarray(system.x_ub, float) - np.asarray(system.x_lb, float))
+    scaled = np.hstack([data.x / half, (data.u - u_origin) / np.asarray(system.u_lim, float)])
     k = min(len(data), LOCAL_SAMPLES_PER_UNKNOWN * (n + m + 1))
-    nearest = np.argsort(np.linalg.norm(data.x / half, axis=1), kind="stable")[:k]
+    nearest = np.argsort(np.linalg.norm(scaled, axis=1), kind="stable")[:k]
     rows = np.hstack([data.x[nearest], data.u[nearest], np.ones((k, 1))])
+    if np.linalg.matrix_rank(rows) < n + m + 1:
+        return None
     coefficients = np.linalg.lstsq(rows, data.xdot[nearest], rcond=None)[0]
     return coefficients[:n].T, coefficients[n:n + m].T, k
 
@@ -76,12 +87,19 @@ def linearization(model: CoILSModel, data: Dataset | None = None) -> dict:
     if model64.config.variant != "general":
         return {"learned": None, "true": None, "data": None, "local_samples": None, "decides": None, "hurwitz": None}
     gain = _jacobian_at_origin(model64.u_star, n)
-    result = {"learned": spectral_abscissa(_jacobian_at_origin(
-        lambda x: model64.f_hat(x, model64.u_star(x)), n)), "true": None, "data": None, "local_samples": None}
+    learned = _jacobian_at_origin(lambda x: model64.f_hat(x, model64.u_star(x)), n)
+    result = {"learned": None if learned is None else spectral_abscissa(learned), "true": None, "data": None,
+              "local_samples": None}
     if system.simulates:
-        result["true"] = spectral_abscissa(_jacobian_at_origin(lambda x: system.f(x, model64.u_star(x)), n))
-    if data is not None and len(data):
-        a, b, k = local_linear_model(data, system)
+        true = _jacobian_at_origin(lambda x: system.f(x, model64.u_star(x)), n)
+        result["true"] = None if true is None else spectral_abscissa(true)
+    fit = None
+    if data is not None and len(data) and gain is not None:
+        with torch.no_grad():
+            u_origin = model64.u_star(torch.zeros(1, n, dtype=torch.float64))[0].numpy()
+        fit = local_linear_model(data, system, u_origin)
+    if fit is not None:
+        a, b, k = fit
         result["data"], result["local_samples"] = spectral_abscissa(a + b @ gain), k
     result["decides"] = "true" if result["true"] is not None else "data" if result["data"] is not None else None
     decisive = result[result["decides"]] if result["decides"] else None
@@ -91,8 +109,8 @@ def linearization(model: CoILSModel, data: Dataset | None = None) -> dict:
 
 def linearization_summary(lin: dict) -> str:
     """One line for the training output: the abscissas of :func:`linearization` in words."""
-    if lin.get("learned") is None:
-        return "linearization at the origin: none (the bang-bang controller is discontinuous there)"
+    if lin.get("learned") is None and lin.get("true") is None and lin.get("data") is None:
+        return "linearization at the origin: none (a bang-bang controller, or autograd cannot differentiate the model)"
     parts = [f"{name} {lin[key]:+.3g}" for key, name in (("true", "true closed loop"), ("data", (
         f"the data's local linear model ({lin['local_samples']} samples nearest the origin)")),
         ("learned", "learned f_hat")) if lin.get(key) is not None]

@@ -107,7 +107,7 @@ def regenerate_system(name: str, out: Path, scratch: Path, quick: bool, checks: 
     train = [sys.executable, "-m", "coils.cli", "--system", name, "-o", trained / "model.pt", "--seed", "0",
              "--save-data", folder / "data.npz"]
     code = _run(train + (QUICK if quick else []) + (["--quiet"] if quiet else []), trained / "train.log")
-    if code not in (0, 1):  # 1: written, but the closed loop's linearization is not Hurwitz (a result)
+    if code not in (0, 4):  # 4: written, but the closed loop's linearization is not Hurwitz (a result)
         raise SystemExit(f"regenerate_reports: coils-train failed for {name} (exit code {code})")
     _verify(trained / "model.pt", trained, name, checks, quiet)
     refined = time.perf_counter()

@@ -52,7 +52,7 @@ def test_the_linearizations_at_the_origin_of_a_stabilised_saddle():
 
     system = saddle_system()
     data = coils.sample_dataset(system, 2000, 0)
-    a, b, k = local_linear_model(data, system)
+    a, b, k = local_linear_model(data, system, np.zeros(1))
     assert k == 40 and np.allclose(a, [[-1, 0.5], [-0.5, 1]], atol=1e-9) and np.allclose(b, [[0], [1]], atol=1e-9)
     stabilised = linearization(stabilising_model(system), data)
     assert stabilised["true"] == pytest.approx(-1.5, abs=1e-6) and stabilised["data"] == pytest.approx(-1.5, abs=1e-6)
@@ -83,4 +83,22 @@ def test_the_bang_bang_controller_has_no_linearization():
 
     lin = linearization(coils.CoILSModel(linear_system(-1.0), coils.ModelConfig(variant="control_affine", **TINY)))
     assert lin["hurwitz"] is None and lin["true"] is None
-    assert "discontinuous" in linearization_summary(lin)
+    assert "bang-bang" in linearization_summary(lin)
+
+
+def test_undetermined_fits_and_jacobians_are_none_not_a_verdict():
+    """Samples that do not determine (A, B) (one input value: B unidentifiable), and a true f
+    that leaves autograd (its output detached from x): no number, so nothing decides."""
+    import coils
+    import torch
+    from coils.closed_loop import linearization, local_linear_model
+    from tests.verify.grid_fixtures import saddle_system, stabilising_model
+
+    system = saddle_system()
+    data = coils.sample_dataset(system, 500, 0)
+    constant = coils.Dataset(data.x, np.zeros_like(data.u), data.xdot - data.u @ np.array([[0.0, 1.0]]))
+    assert local_linear_model(constant, system, np.zeros(1)) is None
+    detached = coils.System(name="detached", formula="", u_lim=system.u_lim, x_lb=system.x_lb, x_ub=system.x_ub,
+                            torch_f=lambda x, u: torch.as_tensor(system.f(x, u).detach().numpy()))
+    lin = linearization(stabilising_model(detached), data)
+    assert lin["true"] is None and lin["decides"] == "data" and lin["data"] == pytest.approx(-1.5, abs=1e-6)

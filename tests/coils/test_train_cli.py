@@ -96,19 +96,19 @@ def test_labels_that_are_not_the_systems_say_so_and_training_goes_on(tmp_path, c
 
 
 @pytest.mark.slow
-def test_a_system_no_controller_can_stabilize_exits_1_with_one_line(tmp_path, capsys):
+def test_a_system_no_controller_can_stabilize_exits_4_with_one_line(tmp_path, capsys):
     """xdot = x with an input that enters nowhere: after training, the true closed loop's
     linearization at the origin is x' = x (abscissa +1): one line on stderr says so, the model
-    file is still written (for diagnosis) and records the abscissas, and the exit code is 1."""
+    file is still written and records the abscissas, and the exit code is 4."""
     source = tmp_path / "plant.py"
     source.write_text("import coils\n"
                       "PLANT = coils.System(name='plant', formula='xdot = x', u_lim=(1.0,), x_lb=(-1.0, -1.0),\n"
                       "                     x_ub=(1.0, 1.0), rhs=lambda x, u, m, p: [x[0] + 0 * u[0], x[1]])\n")
     out = tmp_path / "m.pt"
-    assert main(["--system", f"{source}:PLANT", "--epochs", "1", "--no-compile", "-o", str(out), *TINY]) == 1
+    assert main(["--system", f"{source}:PLANT", "--epochs", "1", "--no-compile", "-o", str(out), *TINY]) == 4
     captured = capsys.readouterr()
     err = captured.err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("coils-train: error: the true closed loop's linearization at the "
+    assert len(err) == 1 and err[0].startswith("coils-train: warning: the true closed loop's linearization at the "
                                                "origin is not Hurwitz (largest real part of its eigenvalues +1 >= 0")
     assert "linearization at the origin" in captured.out and "true closed loop +1" in captured.out
     lin = load_checkpoint(out, system=f"{source}:PLANT").metrics["linearization"]
@@ -116,13 +116,14 @@ def test_a_system_no_controller_can_stabilize_exits_1_with_one_line(tmp_path, ca
 
 
 @pytest.mark.parametrize("lin, trained, code, says", [
-    ({"hurwitz": False, "decides": "true", "true": 1.5}, True, 1, "true closed loop's linearization"),
-    ({"hurwitz": False, "decides": "data", "data": 0.25}, True, 1, "from the data's local linear model"),
+    ({"hurwitz": False, "decides": "true", "true": 1.5}, True, 4, "true closed loop's linearization"),
+    ({"hurwitz": False, "decides": "data", "data": 0.25}, True, 0, "the data's local linear model"),
     ({"hurwitz": False, "decides": "true", "true": 1.5}, False, 0, None),  # --epochs 0: not expected to
     ({"hurwitz": True, "decides": "true", "true": -1.0}, True, 0, None),
     ({"hurwitz": None, "decides": None}, True, 0, None),
 ])
 def test_the_not_hurwitz_line_and_exit_code(capsys, lin, trained, code, says):
+    """Exit code 4 only where the true closed loop decides; the data's rough estimate only warns."""
     from coils.cli import _not_stabilizing
 
     assert _not_stabilizing(lin, trained) == code
@@ -130,5 +131,5 @@ def test_the_not_hurwitz_line_and_exit_code(capsys, lin, trained, code, says):
     if says is None:
         assert err == ""
     else:
-        assert len(err.splitlines()) == 1 and err.startswith("coils-train: error: ") and says in err
-        assert f"{lin[lin['decides']]:+.3g} >= 0" in err and "does not stabilize the origin" in err
+        assert len(err.splitlines()) == 1 and err.startswith("coils-train: warning: ") and says in err
+        assert f"{lin[lin['decides']]:+.3g} >= 0" in err and "a practical one still may" in err
