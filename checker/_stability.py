@@ -151,6 +151,14 @@ def _ellipsoid(model: Model, system, proof: dict, box, p, shifts) -> tuple[float
     return rho, beta, extent, (need_lo, need_hi)
 
 
+def _grid_cells(lo: np.ndarray, hi: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k^n cells (lo, hi rows) of the regular grid of the box [lo, hi], edges shared exactly."""
+    edges = [np.linspace(a, b, k + 1) for a, b in zip(lo, hi)]
+    index = np.array(np.meshgrid(*[np.arange(k)] * len(lo), indexing="ij")).reshape(len(lo), -1).T
+    return (np.stack([e[index[:, d]] for d, e in enumerate(edges)], 1),
+            np.stack([e[index[:, d] + 1] for d, e in enumerate(edges)], 1))
+
+
 def _share(p: np.ndarray, box, rho: float, proof: dict, x_lb: np.ndarray, x_ub: np.ndarray) -> Fraction:
     """(5) of the module docstring: a lower bound of E's share of X, exact."""
     grid = proof["ellipsoid"]["share"]
@@ -160,12 +168,9 @@ def _share(p: np.ndarray, box, rho: float, proof: dict, x_lb: np.ndarray, x_ub: 
             or k ** n > MAX_SHARE_CELLS):
         raise Rejected("the proof's grid of E's share is not a box of at most "
                        f"{MAX_SHARE_CELLS} cells")
-    edges = [np.linspace(a, b, k + 1) for a, b in zip(lo, hi)]
-    if not all(np.all(np.diff(e) > 0) and np.all(np.isfinite(e)) for e in edges):
+    cell_lo, cell_hi = _grid_cells(lo, hi, k)
+    if not (np.all(cell_lo < cell_hi) and np.all(np.isfinite(cell_lo)) and np.all(np.isfinite(cell_hi))):
         raise Rejected("the proof's grid of E's share has empty or unbounded cells")
-    index = np.array(np.meshgrid(*[np.arange(k)] * n, indexing="ij")).reshape(n, -1).T
-    cell_lo = np.stack([e[index[:, d]] for d, e in enumerate(edges)], 1)
-    cell_hi = np.stack([e[index[:, d] + 1] for d, e in enumerate(edges)], 1)
     d_lo, d_hi = (I(cell_lo) - I(box[1])).lo, (I(cell_hi) - I(box[0])).hi  # x - x_e over cell x box
     inside = np.all(cell_lo >= x_lb, axis=1) & np.all(cell_hi <= x_ub, axis=1)
     for corner in range(2 ** n):
@@ -186,9 +191,7 @@ def _shell(model: Model, system, inner: float, outer: float, result: Replay, pro
     """The true Vdot < 0 on a cover of the shell ``inner <= ||x|| <= outer`` (4 of the module
     docstring): a grid of ``[-outer, outer]^n``, its boxes split wherever undecided."""
     n = len(system.x_lb)
-    edges = np.linspace(-outer, outer, SHELL_SPLITS + 1)
-    index = np.array(np.meshgrid(*[np.arange(SHELL_SPLITS)] * n, indexing="ij")).reshape(n, -1).T
-    lo, hi = edges[index], edges[index + 1]
+    lo, hi = _grid_cells(np.full(n, -outer), np.full(n, outer), SHELL_SPLITS)
 
     def decided(a: np.ndarray, b: np.ndarray, _) -> np.ndarray:
         vdot = model.true_decrease(system, a, b)[1]

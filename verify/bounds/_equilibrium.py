@@ -399,10 +399,10 @@ def largest_ellipsoid(closed_loop: ClosedLoop, lyapunov: QuadraticLyapunov, box:
 def share_cells_per_side(n: int) -> int:
     """Cells per side of the grid of :func:`ellipsoid_share_lower` in n dimensions: the largest k
     with k^n <= SHARE_CELLS (1 from n = 17 on: the one cell, E's bounding box, is never inside E)."""
-    k = max(1, int(SHARE_CELLS ** (1.0 / n)))
-    while k ** n > SHARE_CELLS:
+    k = max(1, round(SHARE_CELLS ** (1.0 / n)))
+    while k ** n > SHARE_CELLS:  # the float root may round up
         k -= 1
-    return k + 1 if (k + 1) ** n <= SHARE_CELLS else k
+    return k
 
 
 def boxes_inside_ellipsoid(p: np.ndarray, box: EquilibriumBox, rho: float, lo: np.ndarray,

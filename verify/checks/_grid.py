@@ -264,7 +264,7 @@ def _terms(system: System, settings, region, certified: bool, target: float, are
         "inner_level": Term(region.inner_level, "upper_bound", "max of V over the excluded ball"),
         "excluded_radius": excluded_term(settings, excluded),
         "certified_area_fraction": Term(area_fraction, "estimate",
-                                        f"share of {_points_of_x(sampling)} in the component of {{V <= c}} at the origin"),
+                                        f"share of {points_of_x(sampling)} in the component of {{V <= c}} at the origin"),
         "certified_area_fraction_lower": Term(share_lower(region.area_lower, system.x_lb, system.x_ub)
                                               if certified else 0.0, "lower_bound",
                                               "area of cells with V <= c throughout, over the area of X, rounded down"),
@@ -332,7 +332,7 @@ def cells_progress(stage, budget: int, every: float = 1.0):
     return progress
 
 
-def _points_of_x(samples: EstimatePoints) -> str:
+def points_of_x(samples: EstimatePoints) -> str:
     """The sampled points of X in a term's method: "a 401^2 grid of X" or "N scrambled Sobol points of X"."""
     return f"{samples.size} of X" if samples.quasi_random else f"a {samples.size} grid of X"
 

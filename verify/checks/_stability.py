@@ -41,7 +41,7 @@ from verify.bounds._equilibrium import (CONTRACTION_STEP, COVER_SPLITS, KRAWCZYK
 from verify.certificate._numbers import round_to_multiple, said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import Attraction, CheckContext, CheckDefinition, Claims, register
-from verify.checks._grid import SAMPLING_GRID
+from verify.checks._grid import SAMPLING_GRID, points_of_x
 from verify.checks._regions import ball_outside_x, excluded_term
 from verify._sampling import estimate_points
 
@@ -253,8 +253,7 @@ def _share_terms(system: System, settings, box: EquilibriumBox, ellipsoid: Certi
         samples = estimate_points(system, SAMPLING_GRID, settings.seed)
         offset = samples.points - guess
         inside = np.einsum("bi,ij,bj->b", offset, ellipsoid.lyapunov.p, offset) <= ellipsoid.rho
-        points = f"{samples.size} of X" if samples.quasi_random else f"a {samples.size} grid of X"
-        estimate, how = float(inside.mean()), f"share of {points} in E around Newton's point"
+        estimate, how = float(inside.mean()), f"share of {points_of_x(samples)} in E around Newton's point"
     lower = ellipsoid_share_lower(ellipsoid, box, system.x_lb, system.x_ub)
     return {"ellipsoid_area_fraction": Term(estimate, "estimate", how),
             "ellipsoid_area_fraction_lower": Term(lower, "lower_bound",
