@@ -246,6 +246,28 @@ def test_an_unlinked_ellipsoid_around_an_equilibrium_outside_the_ball_fails():
     assert claims.not_proven[0].endswith(f"{check.summary.split('; but ', 1)[-1]}.")
 
 
+def test_a_spent_shell_budget_leaves_the_check_inconclusive_and_e_unclaimed(monkeypatch):
+    """The fragile system's shell, its budget spent before the decrease is decided: E is proven
+    (and said so under "proven"), but a spent budget is never a pass: inconclusive, no claim."""
+    from types import SimpleNamespace
+
+    from verify.checks import _stability
+    from verify.checks._stability import _claims
+
+    spent = SimpleNamespace(proven=False, out_of_time=True, cell_budget_spent=False, cells_evaluated=5,
+                            state_counts={"decrease": 0, "fail": 0, "unknown": 5, "excluded": 0})
+    monkeypatch.setattr(_stability, "shell_cells", lambda *args, **kwargs: spent)
+    system = fragile_system(0.03)
+    certificate = certify(zero_model(system), system, settings=SETTINGS, checks=["stability"])
+    check = certificate.checks["stability"]
+    assert check.status == "inconclusive" and "the time budget was spent" in check.summary
+    assert certificate.claim.level == ClaimLevel.NONE and certificate.exit_code() == ExitCode.INCONCLUSIVE
+    claims = _claims(certificate, check)
+    assert "locally exponentially stable" in claims.proven[0]
+    assert "E's link to the grid check's ball is not proven" in claims.not_proven[0]
+    assert "locally exponentially stable" not in claims.not_proven[0]
+
+
 def test_a_proven_ellipsoid_whose_link_fails_passes_and_says_only_the_link_fails():
     """E proven, its ball smaller than the excluded ball and the shell between them refuted (the
     fragile system: stable only within 0.03 of the origin): the check passes on E, reports no

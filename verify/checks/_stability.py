@@ -232,6 +232,9 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
         return _fail("fail", f"{stated}; but x_e is not proven inside the excluded ball (||x_e|| <= "
                      f"{said(box.norm_upper, 'upper_bound')}, the ball's radius {said(excluded, 'exact')}), and E's "
                      f"link to that ball is not proven: {details['link_not_proven']}", terms, details, start)
+    if shell.out_of_time or shell.cell_budget_spent:  # a spent budget is never a pass
+        return _fail("inconclusive", f"{stated}; but E's link to the grid check's ball is not proven: "
+                     f"{details['link_not_proven']}", terms, details, start)
     details["claim"] = f"{stated}; its link to the grid check's ball is not proven: {details['link_not_proven']}"
     return _passed(terms, details, start, box, ellipsoid, excluded, None)
 
@@ -294,7 +297,7 @@ def _claims(certificate, check: Check) -> Claims:
     if link and check.status == "pass":
         return Claims(proven=(f"{TITLE}: {check.details['proven_locally']} {method}.",),
                       not_proven=(f"{TITLE}: E's link to the grid check's excluded ball: {link}.",))
-    if link:  # E proven around an x_e outside the excluded ball
+    if link:  # E proven, but around an x_e outside the excluded ball, or the shell's budget spent
         return Claims(proven=(f"{TITLE}: {check.details['proven_locally']} {method}.",),
                       not_proven=(f"{TITLE}: {check.summary.split('; but ', 1)[-1]}.",))
     if check.status == "pass":
