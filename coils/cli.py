@@ -27,7 +27,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="coils-train",
         description="Train a CoILS model (nominal model, saturated controller, Lyapunov function).")
     p.add_argument("--system", default="vanderpol",
-                   help="vanderpol, pendulum, bicycle, cartpole, unicycle, or path/to/file.py:NAME (default vanderpol)")
+                   help="vanderpol, pendulum, bicycle, cartpole, quadrotor, unicycle, or path/to/file.py:NAME (default vanderpol)")
     p.add_argument("-o", "--output", default="model.pt", help="model file to write (default model.pt)")
     p.add_argument("--data", help="dataset .npz or .csv with x, u, xdot (default: sample the system)")
     p.add_argument("--save-data", help="also write the dataset used to this .npz file; the model file then records that file "
@@ -39,6 +39,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--alpha", type=float, help="decay rate alpha (default: the system's)")
     p.add_argument("--variant", choices=("general", "control_affine"), default="general")
+    p.add_argument("--local-lqr", choices=("auto", "on", "off"), default=defaults.local_lqr,
+                   help="start the controller and V from the LQR of the data's local linear model at the origin, and keep "
+                        "the closed loop's linearization there Hurwitz (default auto: on from 4 states)")
     p.add_argument("--no-compile", action="store_true",
                    help="train eagerly, without torch.compile (it rounds differently; the model file records which)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -73,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if args.save_data:
         check_dataset_writable(args.save_data)
     config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                         n_samples=args.n_samples, seed=args.seed, compile=not args.no_compile)
+                         n_samples=args.n_samples, seed=args.seed, local_lqr=args.local_lqr, compile=not args.no_compile)
     model_config = ModelConfig(alpha=args.alpha, variant=args.variant)
     data, data_record = _dataset(args, system, config)
     if args.save_data:  # the model then names the saved file: its bytes, unlike a regeneration, are stable

@@ -55,8 +55,9 @@ def _jacobian_at_origin(function, n: int) -> np.ndarray | None:
     return jacobian if np.all(np.isfinite(jacobian)) else None
 
 
-def local_linear_model(data: Dataset, system: System, u_origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
-    """``(A, B, k)``: the least-squares fit ``xdot = A x + B u + c`` on the k samples nearest
+def local_linear_model(data: Dataset, system: System, u_origin: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
+    """``(A, B, c, k)``: the least-squares fit ``xdot = A x + B u + c`` on the k samples nearest
     ``(0, u_origin)`` (distances in half-widths of X and in u_lim;
     ``k = LOCAL_SAMPLES_PER_UNKNOWN (n + m + 1)``, or all samples): the data's estimate of the
     true system's linearization at the origin. None where those samples do not determine the
@@ -70,7 +71,7 @@ def local_linear_model(data: Dataset, system: System, u_origin: np.ndarray) -> t
     if np.linalg.matrix_rank(rows) < n + m + 1:
         return None
     coefficients = np.linalg.lstsq(rows, data.xdot[nearest], rcond=None)[0]
-    return coefficients[:n].T, coefficients[n:n + m].T, k
+    return coefficients[:n].T, coefficients[n:n + m].T, coefficients[n + m], k
 
 
 def linearization(model: CoILSModel, data: Dataset | None = None) -> dict:
@@ -99,7 +100,7 @@ def linearization(model: CoILSModel, data: Dataset | None = None) -> dict:
             u_origin = model64.u_star(torch.zeros(1, n, dtype=torch.float64))[0].numpy()
         fit = local_linear_model(data, system, u_origin)
     if fit is not None:
-        a, b, k = fit
+        a, b, _, k = fit
         result["data"], result["local_samples"] = spectral_abscissa(a + b @ gain), k
     result["decides"] = "true" if result["true"] is not None else "data" if result["data"] is not None else None
     decisive = result[result["decides"]] if result["decides"] else None

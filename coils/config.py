@@ -93,6 +93,14 @@ class TrainConfig:
         that a state near the origin whose V has gone dead counts as much as one far away (the
         absolute shortfall there is of order q, negligible); 0 keeps the absolute form. The
         default 0.0025 is the square of the excluded ball's radius in half-widths (0.05)
+    local_lqr : ``"auto"``, ``"on"`` or ``"off"``: start the controller and V from the LQR of the
+        data's local linear model at the origin, and keep the closed loop's linearization there
+        Hurwitz with a margin (:mod:`coils.lqr`, :func:`coils.train.linear_margin`). ``"auto"`` turns it on for
+        the general model of a system with at least ``coils.train.LQR_MIN_STATES`` states, where
+        training without it leaves the origin unstable (docs/design.md section 4.1)
+    local_weight : weight of the linearization's margin and of V's decrease near the origin
+        along the local linear model in the training objective
+    lqr_imitation : weight of the term that keeps the controller near the saturated LQR
     compile : compile the training objective with ``torch.compile`` for runs of at least
         ``coils.train.COMPILE_MIN_STEPS`` steps, falling back to eager execution if compilation
         fails (the model's metrics record which one ran)
@@ -112,6 +120,9 @@ class TrainConfig:
     v_live_weight: float = 1.0
     v_live_margin: float = 0.5
     v_live_core: float = 0.0025
+    local_lqr: str = "auto"
+    local_weight: float = 10.0
+    lqr_imitation: float = 1.0
     compile: bool = True
 
     def __post_init__(self) -> None:
@@ -121,6 +132,10 @@ class TrainConfig:
             raise InputError("warm-start and warm-up steps must be >= 0 and the warm-start scale positive")
         if not (self.v_live_weight >= 0 and self.v_live_margin >= 0):
             raise InputError("v_live_weight and v_live_margin must be >= 0")
+        if self.local_lqr not in ("auto", "on", "off"):
+            raise InputError(f"local_lqr must be auto, on or off, not {self.local_lqr!r}")
+        if not (self.local_weight >= 0 and self.lqr_imitation >= 0):
+            raise InputError("local_weight and lqr_imitation must be >= 0")
         if not 0 < self.val_fraction < 1:
             raise InputError("val_fraction must lie in (0, 1)")
 

@@ -33,9 +33,18 @@ A random g_V is dead on a large part of X, and plain training leaves or makes de
    ``V(x) >= sigma(m q(x)) + eps_pd ||x||^2`` as a soft preference; it changes neither the
    model class nor what Theorem 1 guarantees. The recorded loss history is eq. (11) alone.
 
+4. **local LQR** (``TrainConfig.local_lqr``, by default from 4 states on): eq. (11) charges the
+   closed loop's linearization at the origin only ``O(||x||^2)`` and the projection does not
+   act on it, so with uniform samples of 4 or more states training leaves the origin unstable.
+   The data's local linear model and its LQR (:mod:`coils.lqr`) start the controller (the
+   saturated LQR) and V (its Riccati form as the bowl), and three terms keep them there: the
+   controller near the saturated LQR (:func:`lqr_imitation`), the linearization Hurwitz with a
+   margin (:func:`linear_margin`), and V decreasing along the local linear model around the
+   excluded ball (:func:`local_decrease`). Like the liveness term they shape training only.
+
 The paper specifies neither initialisation nor schedule, and trains with eq. (11) only; these
-three choices are recorded in the checkpoint with the rest of the TrainConfig, and
-``warm_start_steps = v_warmup_steps = v_live_weight = 0`` recovers plain training. ``epochs = 0``
+choices are recorded in the checkpoint with the rest of the TrainConfig, and
+``warm_start_steps = v_warmup_steps = v_live_weight = 0`` with ``local_lqr = "off"`` recovers plain training. ``epochs = 0``
 skips all of it (the randomly initialised model is returned).
 
 Training runs on one intra-op thread (:data:`TRAIN_THREADS`), restored afterwards. The networks
@@ -50,7 +59,7 @@ import contextlib
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Callable, Iterator
+from typing import Callable, Iterator, NamedTuple
 
 import numpy as np
 import torch
@@ -59,6 +68,7 @@ from coils.closed_loop import closed_loop_metrics, linearization
 from coils.config import ModelConfig, TrainConfig
 from coils.data import Dataset
 from coils.loss import coils_loss
+from coils.lqr import LocalLQR, local_lqr
 from coils.model import CoILSModel
 from coils.systems import System
 
@@ -66,6 +76,13 @@ Progress = Callable[[int, int, float], None]  # (epoch, epochs, mean training lo
 
 #: Intra-op threads used by :func:`fit` and :func:`train` (see module docstring).
 TRAIN_THREADS = 1
+
+#: ``TrainConfig.local_lqr = "auto"`` starts from the local LQR from this many states on.
+LQR_MIN_STATES = 4
+#: Central-difference step of the controller's gain at the origin, in half-widths of X.
+GAIN_STEP = 1e-3
+#: Radii, in half-widths of X, of the states of :func:`local_decrease`.
+LOCAL_RADII = (0.02, 0.3)
 
 #: Shortest run (optimizer steps) whose objective is compiled (:class:`TrainObjective`):
 #: compilation costs a fixed time that only longer runs repay (measured: bench/RESULTS.md).
@@ -206,20 +223,41 @@ def _liveness(excess: torch.Tensor, x: torch.Tensor, half: torch.Tensor,
     return (shortfall ** 2).mean()
 
 
+def uses_local_lqr(model: CoILSModel, config: TrainConfig) -> bool:
+    """Whether training starts from the local LQR (``config.local_lqr``; the bang-bang controller
+    of the control-affine variant has no gain to start from)."""
+    if model.config.variant != "general" or config.local_lqr == "off":
+        return False
+    return config.local_lqr == "on" or model.state_dim >= LQR_MIN_STATES
+
+
+def _lqr_bowl(lqr: LocalLQR, half: torch.Tensor) -> torch.Tensor:
+    """The Riccati matrix scaled to the trace of today's bowl: ``P n / trace(P diag(h^2))``, so
+    that ``x^T P x`` has the mean height of ``sum_i (x_i / h_i)^2`` over a box centred at 0."""
+    p = torch.as_tensor(lqr.P, dtype=half.dtype)
+    return p * len(half) / torch.trace(p * (half ** 2))
+
+
 def warm_start(model: CoILSModel, train: Dataset, config: TrainConfig,
-               generator: torch.Generator) -> float:
+               generator: torch.Generator, lqr: LocalLQR | None = None) -> float:
     """Stage 1 of :func:`fit`, in place: a Lyapunov bowl for V and plain regression for f_hat.
 
     For ``config.warm_start_steps`` Adam steps (learning rate ``config.lr``) on mini-batches of
-    ``train``, minimise ``mean (s(x) - c sum_i (x_i / h_i)^2)^2 + mean ||xdot - f_hat(x, u)||^2``
-    with ``s(x) = g_V(x) - g_V(0)`` (after g_V's output ``10 tanh``), ``c =
-    config.v_warm_start_scale`` and ``h_i = max(|x_lb_i|, |x_ub_i|)``. The two terms involve
-    disjoint networks, so this is two independent fits; the controller network is not changed.
-    Returns the final value of the objective.
+    ``train``, minimise ``mean (s(x) - c b(x))^2 + mean ||xdot - f_hat(x, u)||^2`` with ``s(x) =
+    g_V(x) - g_V(0)`` (after g_V's output ``10 tanh``), ``c = config.v_warm_start_scale`` and the
+    bowl ``b(x) = sum_i (x_i / h_i)^2``, ``h_i = max(|x_lb_i|, |x_ub_i|)``. The terms involve
+    disjoint networks, so these are independent fits; the controller network is not changed.
+
+    With ``lqr`` (the data's local LQR, :mod:`coils.lqr`) the bowl is its Riccati form ``x^T P x``
+    scaled to the same trace (:func:`_lqr_bowl`), and the controller is fitted too, by
+    ``mean ||g_u(x) - t(x)||^2`` with the target t of :func:`controller_target`: u* starts as
+    the saturated LQR. Returns the final value of the objective.
     """
     x, u, xdot = train.tensors(next(model.parameters()).dtype)
     half = _half_widths(model.system, x.dtype)
-    controller = list(model.g_u.parameters()) if hasattr(model, "g_u") else []
+    bowl_matrix = torch.diag(half ** -2) if lqr is None else _lqr_bowl(lqr, half)
+    controller = list(model.g_u.parameters()) if hasattr(model, "g_u") and lqr is None else []
+    terms = None if lqr is None else LocalTerms.of(lqr, model.system, x.dtype)
     optimizer = _adam(parameters_outside(model, controller), config.lr)
     batches = _batches(len(x), config.batch_size, generator)
     objective = float("nan")
@@ -227,9 +265,11 @@ def warm_start(model: CoILSModel, train: Dataset, config: TrainConfig,
         for _ in range(config.warm_start_steps):
             batch = next(batches)
             states = x[batch]
-            bowl = config.v_warm_start_scale * ((states / half) ** 2).sum(-1)
+            bowl = config.v_warm_start_scale * ((states @ bowl_matrix) * states).sum(-1)
             loss = (((_lyapunov_excess(model, states) - bowl) ** 2).mean()
                     + ((xdot[batch] - model.f_hat(states, u[batch])) ** 2).sum(-1).mean())
+            if terms is not None:
+                loss = loss + ((model.g_u(states) - controller_target(terms, states)) ** 2).sum(-1).mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -237,13 +277,96 @@ def warm_start(model: CoILSModel, train: Dataset, config: TrainConfig,
     return objective
 
 
+class LocalTerms(NamedTuple):
+    """What training takes from the local LQR (:mod:`coils.lqr`), as tensors: the local linear
+    model ``(A, B, c)``, the arguments of :func:`linear_margin` and :func:`local_decrease` (both
+    ask for half the LQR's own rate of decrease, ``decay``) and the saturated LQR
+    ``u_lim tanh(offset + gain x)``, which is ``u_eq + K x`` to first order at the origin (the
+    controller's warm-start target, :func:`controller_target`, and what :func:`lqr_imitation`
+    keeps it near)."""
+
+    a: torch.Tensor
+    b: torch.Tensor
+    c: torch.Tensor
+    cholesky_t: torch.Tensor
+    cholesky_t_inv: torch.Tensor
+    step: torch.Tensor
+    decay: float
+    offset: torch.Tensor
+    gain: torch.Tensor
+
+    @classmethod
+    def of(cls, lqr: LocalLQR, system: System, dtype: torch.dtype) -> "LocalTerms":
+        half = _half_widths(system, torch.float64)
+        u_lim = torch.tensor(system.u_lim, dtype=torch.float64)
+        ratio = torch.as_tensor(lqr.u_eq) / u_lim
+        cholesky_t = torch.as_tensor(np.linalg.cholesky(lqr.P).T)
+        values = (torch.as_tensor(lqr.A), torch.as_tensor(lqr.B), torch.as_tensor(lqr.c), cholesky_t,
+                  torch.linalg.inv(cholesky_t), GAIN_STEP * half)
+        return cls(*(v.to(dtype) for v in values), 0.5 * lqr.decay, torch.atanh(ratio).to(dtype),
+                   (torch.as_tensor(lqr.K) / (u_lim * (1 - ratio ** 2)).unsqueeze(-1)).to(dtype))
+
+
+def closed_loop_gain(model: CoILSModel, step: torch.Tensor) -> torch.Tensor:
+    """``du*/dx`` at the origin (m, n) by central differences of width ``step`` (n,), a plain
+    function of the parameters that one first-order backward pass differentiates."""
+    offsets = torch.diag(step)
+    values = model.u_star(torch.cat([offsets, -offsets]))
+    return ((values[:len(step)] - values[len(step):]) / (2 * step).unsqueeze(-1)).T
+
+
+def linear_margin(model: CoILSModel, terms: LocalTerms) -> torch.Tensor:
+    """``relu(lambda_max(G + G^T) + decay)^2`` with ``G = L^T J L^-T``, ``J = A + B du*/dx(0)`` the
+    closed loop of the data's local linear model under the model's controller (the gain by
+    central differences of ``terms.step``) and ``P = L L^T`` the local LQR's Riccati matrix
+    (:class:`LocalTerms`). ``G + G^T = L^-1 (J^T P + P J) L^-T``, so the term is zero exactly
+    where ``d/dt x^T P x <= -decay x^T P x`` along J: the linearization at the origin is Hurwitz
+    with that margin. Eq. (11) charges this linearization only ``O(||x||^2)``, and the projection
+    of eq. (9) does not act on it (docs/design.md section 4.1)."""
+    g = terms.cholesky_t @ (terms.a + terms.b @ closed_loop_gain(model, terms.step)) @ terms.cholesky_t_inv
+    return torch.relu(torch.linalg.eigvalsh(g + g.T)[-1] + terms.decay) ** 2
+
+
+def local_states(system: System, count: int, generator: torch.Generator, dtype: torch.dtype) -> torch.Tensor:
+    """``count`` states ``h r w`` (h the half-widths of X) with w uniform on the unit sphere and r
+    uniform on :data:`LOCAL_RADII`: around the grid check's excluded ball (0.05 half-widths), and
+    denser towards the origin than X's uniform samples, by ``r^(1-n)``."""
+    directions = torch.randn(count, system.state_dim, generator=generator, dtype=torch.float64)
+    inner, outer = LOCAL_RADII
+    radii = inner + (outer - inner) * torch.rand(count, 1, generator=generator, dtype=torch.float64)
+    return (directions / directions.norm(dim=-1, keepdim=True) * radii * _half_widths(system, torch.float64)).to(dtype)
+
+
+def local_decrease(model: CoILSModel, terms: LocalTerms, x: torch.Tensor) -> torch.Tensor:
+    """``mean (relu(gradV(x)^T (A x + B u*(x) + c) + decay V(x)) / V(x))^2`` at states ``x`` near
+    the origin (:func:`local_states`): the relative shortfall of V's decrease along the data's
+    local linear model under the model's controller. :func:`linear_margin` makes that closed
+    loop stable; this term makes V decrease along it where the grid check needs it, next to the
+    excluded ball, which eq. (11) charges only ``O(||x||^2)``."""
+    value, grad = model.lyapunov(x)
+    flow = x @ terms.a.T + model.u_star(x) @ terms.b.T + terms.c
+    return (torch.relu((grad * flow).sum(-1) + terms.decay * value) / value).pow(2).mean()
+
+
+def controller_target(terms: LocalTerms, x: torch.Tensor) -> torch.Tensor:
+    """``offset + gain x``: the ``g_u(x)`` of the saturated LQR (:class:`LocalTerms`)."""
+    return terms.offset + x @ terms.gain.T
+
+
+def lqr_imitation(terms: LocalTerms, x: torch.Tensor, u_star: torch.Tensor, u_lim: torch.Tensor) -> torch.Tensor:
+    """``mean ||(u*(x) - u_LQR(x)) / u_lim||^2`` at states ``x``, u_LQR the saturated LQR."""
+    return ((u_star / u_lim - torch.tanh(controller_target(terms, x))) ** 2).sum(-1).mean()
+
+
 @dataclass(frozen=True)
 class FitResult:
-    """What :func:`fit` did: the mean training loss of every epoch of eq. (11), and whether the
-    objective ran compiled by ``torch.compile`` (see :class:`TrainObjective`)."""
+    """What :func:`fit` did: the mean training loss of every epoch of eq. (11), whether the
+    objective ran compiled by ``torch.compile`` (see :class:`TrainObjective`), and the local LQR
+    training started from (:meth:`coils.lqr.LocalLQR.record`; None without)."""
 
     history: tuple[float, ...]
     compiled: bool
+    local_lqr: dict | None
 
 
 def fit(model: CoILSModel, train: Dataset, config: TrainConfig,
@@ -254,12 +377,20 @@ def fit(model: CoILSModel, train: Dataset, config: TrainConfig,
 
 
 def training_objective(model: CoILSModel, x: torch.Tensor, u: torch.Tensor, xdot: torch.Tensor,
-                       half: torch.Tensor, config: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """The loss of eq. (11) on a batch, and the objective minimised (plus the liveness term)."""
+                       half: torch.Tensor, config: TrainConfig, local: LocalTerms | None = None,
+                       near: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The loss of eq. (11) on a batch, and the objective minimised: plus the liveness term and,
+    with ``local``, the linearization's margin (:func:`linear_margin`), the imitation of the
+    saturated LQR (:func:`lqr_imitation`) and V's decrease at the states ``near`` the origin
+    (:func:`local_decrease`)."""
     loss, evaluation = coils_loss(model, x, u, xdot)
-    if not config.v_live_weight:
-        return loss, loss
-    return loss, loss + config.v_live_weight * _liveness(evaluation.lyapunov_excess, x, half, config)
+    objective = loss
+    if config.v_live_weight:
+        objective = objective + config.v_live_weight * _liveness(evaluation.lyapunov_excess, x, half, config)
+    if local is not None:
+        objective = (objective + config.local_weight * (linear_margin(model, local) + local_decrease(model, local, near))
+                     + config.lqr_imitation * lqr_imitation(local, x, evaluation.u_star, model._u_lim(x)))
+    return loss, objective
 
 
 class TrainObjective:
@@ -280,15 +411,15 @@ class TrainObjective:
     """
 
     def __init__(self, model: CoILSModel, half: torch.Tensor, config: TrainConfig, steps: int,
-                 probe: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> None:
-        self.model, self.half, self.config = model, half, config
+                 probe: tuple[torch.Tensor, ...], local: LocalTerms | None = None) -> None:
+        self.model, self.half, self.config, self.local = model, half, config, local
         self.function = training_objective
         self.compiled = False
         self.batch_size = probe[0].shape[0]
         if config.compile and steps >= COMPILE_MIN_STEPS:
             compiled = torch.compile(training_objective, options=dict(COMPILE_OPTIONS))
             try:
-                compiled(model, *probe, half, config)[1].backward()
+                compiled(model, *probe[:3], half, config, local, *probe[3:])[1].backward()
             except Exception as error:  # noqa: BLE001 - any compiler failure means: train eagerly
                 warnings.warn(f"torch.compile failed ({type(error).__name__}: {str(error).splitlines()[0]}); "
                               "training without compilation", RuntimeWarning, stacklevel=3)
@@ -297,21 +428,31 @@ class TrainObjective:
             finally:
                 model.zero_grad(set_to_none=False)  # in place: the gradients may be views (contiguous_parameters)
 
-    def __call__(self, x: torch.Tensor, u: torch.Tensor, xdot: torch.Tensor
+    def __call__(self, x: torch.Tensor, u: torch.Tensor, xdot: torch.Tensor, *near: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The objective on a batch (``near``: the batch's states of :func:`local_decrease`)."""
         function = self.function if x.shape[0] == self.batch_size else training_objective
-        return function(self.model, x, u, xdot, self.half, self.config)
+        return function(self.model, x, u, xdot, self.half, self.config, self.local, *near)
 
 
 def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
          progress: Progress | None) -> FitResult:
     if config.epochs == 0:
-        return FitResult((), False)
+        return FitResult((), False, None)
     generator = torch.Generator().manual_seed(config.seed)
-    warm_start(model, train, config, generator)
+    lqr = local_lqr(train, model.system) if uses_local_lqr(model, config) else None
+    if uses_local_lqr(model, config) and lqr is None:
+        warnings.warn("the data near the origin determine no stabilizing LQR gain (coils.lqr); training starts "
+                      "without it", RuntimeWarning, stacklevel=3)
+    warm_start(model, train, config, generator, lqr)
     x, u, xdot = train.tensors(next(model.parameters()).dtype)
     columns = (x.shape[1], u.shape[1], xdot.shape[1])
-    rows = torch.cat([x, u, xdot], 1)  # one gather per batch instead of three
+    parts, local = [x, u, xdot], None
+    if lqr is not None:  # each sample gets a state near the origin, drawn once
+        local = LocalTerms.of(lqr, model.system, x.dtype)
+        parts.append(local_states(model.system, len(x), generator, x.dtype))
+        columns += (x.shape[1],)
+    rows = torch.cat(parts, 1)  # one gather per batch instead of three or four
     lyapunov = list(model.g_v.parameters())
     others = parameters_outside(model, lyapunov)
     steps_per_epoch = max(1, math.ceil(len(train) / config.batch_size))
@@ -320,7 +461,7 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
     with contiguous_parameters([others, lyapunov]) as leaves:
         optimizer = _adam([{"params": leaves[:1]}, {"params": leaves[1:]}], config.lr)
         others_group, lyapunov_group = optimizer.param_groups
-        objective_of = TrainObjective(model, _half_widths(model.system, x.dtype), config, total, probe)
+        objective_of = TrainObjective(model, _half_widths(model.system, x.dtype), config, total, probe, local)
         for epoch in range(config.epochs):
             order = torch.randperm(len(train), generator=generator)
             running = torch.zeros((), dtype=torch.float64)
@@ -337,7 +478,7 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
             history.append(running.item() / len(train))
             if progress is not None:
                 progress(epoch + 1, config.epochs, history[-1])
-    return FitResult(tuple(history), objective_of.compiled)
+    return FitResult(tuple(history), objective_of.compiled, None if lqr is None else lqr.record())
 
 
 def train(system: System, dataset: Dataset, model_config: ModelConfig = ModelConfig(),
@@ -359,5 +500,5 @@ def train(system: System, dataset: Dataset, model_config: ModelConfig = ModelCon
                    "closed_loop": closed_loop_metrics(model),
                    "linearization": linearization(model, train_part),
                    "final_train_loss": fitted.history[-1] if fitted.history else None,
-                   "compiled": fitted.compiled}
+                   "compiled": fitted.compiled, "local_lqr": fitted.local_lqr}
     return TrainResult(model=model, metrics=metrics, loss_history=fitted.history)

@@ -52,7 +52,7 @@ def test_the_linearizations_at_the_origin_of_a_stabilised_saddle():
 
     system = saddle_system()
     data = coils.sample_dataset(system, 2000, 0)
-    a, b, k = local_linear_model(data, system, np.zeros(1))
+    a, b, c, k = local_linear_model(data, system, np.zeros(1))
     assert k == 40 and np.allclose(a, [[-1, 0.5], [-0.5, 1]], atol=1e-9) and np.allclose(b, [[0], [1]], atol=1e-9)
     stabilised = linearization(stabilising_model(system), data)
     assert stabilised["true"] == pytest.approx(-1.5, abs=1e-6) and stabilised["data"] == pytest.approx(-1.5, abs=1e-6)

@@ -116,7 +116,8 @@ def test_progress_callback():
 
 
 @pytest.mark.parametrize("bad", [dict(epochs=-1), dict(batch_size=0), dict(n_samples=1),
-                                 dict(val_fraction=0.0), dict(val_fraction=1.0)])
+                                 dict(val_fraction=0.0), dict(val_fraction=1.0), dict(local_lqr="yes"),
+                                 dict(local_weight=-1.0), dict(lqr_imitation=-1.0)])
 def test_train_config_validation(bad):
     with pytest.raises(InputError):
         TrainConfig(**bad)
@@ -277,3 +278,39 @@ def test_contiguous_parameters_are_views_of_the_optimised_leaves(data):
     assert all(p.grad is None for p in parameters)
     assert len({p.untyped_storage().data_ptr() for p in parameters}) == len(parameters)
     torch.testing.assert_close(torch.cat([p.detach().reshape(-1) for p in groups[1]]), final[1], rtol=0, atol=0)
+
+
+CARTPOLE = get_system("cartpole")
+CARTPOLE_SHORT = dict(epochs=1, n_samples=2000, compile=False, seed=0)
+
+
+def _cartpole(mode: str):
+    data = sample_dataset(CARTPOLE, CARTPOLE_SHORT["n_samples"], seed=0)
+    return train(CARTPOLE, data, ModelConfig(), TrainConfig(local_lqr=mode, **CARTPOLE_SHORT))
+
+
+def test_a_four_state_system_starts_from_its_local_lqr_and_its_closed_loop_is_hurwitz():
+    """One epoch on 2000 samples of the cart-pole (4 states: ``auto`` turns the local LQR on):
+    the true closed loop's linearization at the origin is Hurwitz, and the model file's metrics
+    record the LQR it started from, whose A + B K is Hurwitz."""
+    result = _cartpole("auto")
+    lin, lqr = result.metrics["linearization"], result.metrics["local_lqr"]
+    assert lin["decides"] == "true" and lin["true"] < 0 and lin["hurwitz"] is True
+    assert lqr["abscissa"] < 0 and len(lqr["K"]) == 1 and len(lqr["K"][0]) == 4 and lqr["decay"] > 0
+
+
+@pytest.mark.slow
+def test_without_the_local_lqr_the_same_budget_leaves_the_cartpole_unstable():
+    """The ingredient matters: the same budget without it (``off``) leaves the origin unstable."""
+    result = _cartpole("off")
+    assert result.metrics["local_lqr"] is None and result.metrics["linearization"]["true"] > 0
+
+
+def test_planar_systems_keep_the_recipe_without_the_local_lqr(data):
+    """``auto`` leaves the local LQR off below 4 states: the Van der Pol model trained with it
+    is the one trained with ``off``, parameter for parameter."""
+    short = dict(SHORT, epochs=1, compile=False)
+    auto, off = (_single_threaded(lambda: train(SYSTEM, data, CONFIG, TrainConfig(local_lqr=mode, **short)))
+                 for mode in ("auto", "off"))
+    assert auto.metrics["local_lqr"] is None
+    assert all(torch.equal(a, b) for a, b in zip(auto.model.state_dict().values(), off.model.state_dict().values()))
