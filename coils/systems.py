@@ -1,4 +1,4 @@
-"""Dynamical systems ``xdot = f(x, u)``: the paper's three benchmarks, two with more states, and
+"""Dynamical systems ``xdot = f(x, u)``: the paper's three benchmarks, three with more states, and
 user systems.
 
 Bundled (``BUNDLED``):
@@ -10,6 +10,17 @@ Bundled (``BUNDLED``):
   OpenAI Gym's CartPole), frictionless, upright at theta = 0. X (position +-1 m, speeds +-1 m/s
   and +-1 rad/s, angle +-0.5 rad) is where a force of 10 N still catches the pole; u_lim is
   the benchmark's force.
+* ``quadrotor``: the planar quadrotor of Yang, Dai, Zhu, Wen, Xu and Zhang, "Lyapunov-stable
+  Neural Control for State and Output Feedback: A Novel Formulation", ICML 2024 (after Tedrake's
+  Underactuated Robotics), with its parameters: mass 0.486 kg, rotor arm 0.25 m, inertia
+  0.00383 kg m^2, g = 9.81 m/s^2. The state is (x, y, theta) and their rates; the inputs are the
+  two rotors' thrusts *minus the hovering thrust* m g / 2, each within +-m g / 2, so that each
+  thrust lies in [0, m g] (a symmetric part of the benchmark's [0, 1.25 m g]) and f(0, 0) = 0.
+  X (positions +-0.75 m, angle +-pi/4, speeds +-2 m/s and +-2 rad/s) keeps the benchmark's
+  positions and halves its angle and speeds (+-pi/2, +-4, +-4, +-3), inside which that paper
+  certifies a sublevel set rather than the box: from the whole of its box those thrusts cannot
+  always catch the quadrotor (a saturated LQR converges from 98.5% of 1000 simulated starts
+  there, from all of them in X).
 * ``unicycle``: tracking of a reference moving at v_r = 1 m/s along a line (omega_r = 0) by a
   unicycle, in the error coordinates of Kanayama, Kimura, Miyazaki and Noguchi, "A stable
   tracking control method for an autonomous mobile robot", ICRA 1990; the inputs are the
@@ -248,6 +259,12 @@ def _cartpole_rhs(x, u, m, p):
     return [v, push - p["m_p"] * p["l"] * alpha * cos / total, omega, alpha]
 
 
+def _quadrotor_rhs(x, u, m, p):
+    _, _, theta, vx, vy, omega = x
+    accel = p["g"] + (u[0] + u[1]) / p["m"]  # total thrust m g + u_1 + u_2, per unit mass
+    return [vx, vy, omega, -m.sin(theta) * accel, m.cos(theta) * accel - p["g"], p["l"] / p["I"] * (u[0] - u[1])]
+
+
 def _unicycle_rhs(x, u, m, p):
     x_e, y_e, theta_e = x
     turn = p["omega_r"] + u[1]
@@ -286,6 +303,17 @@ BUNDLED: dict[str, System] = {
         x_lb=(-1.0, -1.0, -0.5, -1.0), x_ub=(1.0, 1.0, 0.5, 1.0), u_lim=(10.0,),
         rhs=_cartpole_rhs, params={"m_c": 1.0, "m_p": 0.1, "l": 0.5, "g": 9.8}, default_alpha=1.0,
         spec={"kind": "bundled", "name": "cartpole"}, state_names=("p", "v", "theta", "omega"),
+    ),
+    "quadrotor": System(
+        name="quadrotor",
+        formula=("x = [x, y, theta, xdot, ydot, thetadot], thrusts m g / 2 + u_1 and m g / 2 + u_2;  "
+                 "xddot = -sin(theta) (g + (u_1 + u_2) / m);  yddot = cos(theta) (g + (u_1 + u_2) / m) - g;  "
+                 "thetaddot = l (u_1 - u_2) / I"),
+        x_lb=(-0.75, -0.75, -math.pi / 4, -2.0, -2.0, -2.0), x_ub=(0.75, 0.75, math.pi / 4, 2.0, 2.0, 2.0),
+        u_lim=(0.486 * 9.81 / 2, 0.486 * 9.81 / 2),
+        rhs=_quadrotor_rhs, params={"m": 0.486, "l": 0.25, "I": 0.00383, "g": 9.81}, default_alpha=1.0,
+        spec={"kind": "bundled", "name": "quadrotor"},
+        state_names=("x", "y", "theta", "xdot", "ydot", "thetadot"),
     ),
     "unicycle": System(
         name="unicycle",

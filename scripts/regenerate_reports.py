@@ -60,11 +60,10 @@ from verify import checks as registry  # noqa: E402
 from verify.certificate import Certificate  # noqa: E402
 from verify.report import INDEX_MARK, check_output_path, render_index, require_same_model  # noqa: E402
 
-SYSTEMS = ("vanderpol", "pendulum", "bicycle", "unicycle", "cartpole")
-#: Trained and verified only, in reports/NAME/ (no trained/ folder): the trained cart-pole's
-#: closed loop is unstable at the origin (its certificate says so), which refinement rounds of
-#: a four-state grid check (up to an hour each on two cores) would not be expected to repair.
-TRAINED_ONLY = ("cartpole",)
+SYSTEMS = ("vanderpol", "pendulum", "bicycle", "unicycle", "cartpole", "quadrotor")
+#: Trained and verified only, in reports/NAME/ (no trained/ folder): each refinement round of
+#: these would re-verify a four- or six-state grid check, up to an hour on two cores.
+TRAINED_ONLY = ("cartpole", "quadrotor")
 #: The systems with a data-only certificate, and their object in :data:`DATA_ONLY_FILE`.
 DATA_ONLY = {"vanderpol": "VANDERPOL", "pendulum": "PENDULUM", "bicycle": "BICYCLE"}
 DATA_ONLY_FILE = "docs/examples/data_only.py"

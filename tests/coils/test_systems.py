@@ -105,7 +105,7 @@ def test_bundled_domains_are_design_table(name, lb, ub, u_lim):
 
 
 def test_bundled_names():
-    assert set(BUNDLED) == {"vanderpol", "pendulum", "bicycle", "cartpole", "unicycle"}
+    assert set(BUNDLED) == {"vanderpol", "pendulum", "bicycle", "cartpole", "quadrotor", "unicycle"}
     for name in BUNDLED:
         assert get_system(name) is BUNDLED[name]
         assert get_system(BUNDLED[name]) is BUNDLED[name]
@@ -268,3 +268,26 @@ def test_unicycle_is_the_tracking_error_of_a_robot_following_its_reference():
         xdot = system.f(torch.tensor(error(robot, reference))[None], torch.tensor(u)[None]).numpy()[0]
         assert xdot == pytest.approx((ahead - behind) / (2 * dt), abs=1e-6)
     assert system.state_dim == 3 and system.control_dim == 2
+
+
+def test_quadrotor_is_newton_and_euler_for_two_rotors_about_hover():
+    """Two rotors at +-l from the centre push along the body axis (-sin theta, cos theta) with
+    thrusts T_i = m g / 2 + u_i: m a = (T_1 + T_2) (-sin theta, cos theta) - (0, m g) and
+    I thetaddot = l (T_1 - T_2). Hover (x = 0, u = 0) is an equilibrium, and each thrust stays in
+    [0, m g] over U."""
+    system = get_system("quadrotor")
+    p = system.params
+    rng = np.random.default_rng(2)
+    x = rng.uniform(system.x_lb, system.x_ub, (50, 6))
+    u = rng.uniform(-np.asarray(system.u_lim), system.u_lim, (50, 2))
+    xdot = system.f(torch.tensor(x), torch.tensor(u)).numpy()
+    for state, inputs, derivative in zip(x, u, xdot):
+        thrusts = p["m"] * p["g"] / 2 + inputs
+        assert 0 <= thrusts.min() and thrusts.max() <= p["m"] * p["g"] + 1e-12
+        theta = state[2]
+        force = thrusts.sum() * np.array([-np.sin(theta), np.cos(theta)]) - np.array([0.0, p["m"] * p["g"]])
+        expected = [*state[3:], *(force / p["m"]), p["l"] * (thrusts[0] - thrusts[1]) / p["I"]]
+        assert derivative == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    hover = system.f(torch.zeros(1, 6, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64))
+    assert torch.equal(hover, torch.zeros(1, 6, dtype=torch.float64))
+    assert system.state_dim == 6 and system.control_dim == 2 and system.has_component_form

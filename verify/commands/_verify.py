@@ -29,7 +29,7 @@ def _parser() -> argparse.ArgumentParser:
                "2 usage or input error, 3 inconclusive (solver failure or budget spent, or a pass only under "
                "assumptions without --accept-assumptions)")
     p.add_argument("model", help="model file written by coils-train")
-    p.add_argument("--system", help="vanderpol, pendulum, bicycle, cartpole, unicycle or path/to/file.py:NAME "
+    p.add_argument("--system", help="vanderpol, pendulum, bicycle, cartpole, quadrotor, unicycle or path/to/file.py:NAME "
                                     "(default: the system recorded in the model file)")
     p.add_argument("--data", help="dataset .npz/.csv (default: the one recorded in the model file, "
                                   "regenerated from its seed for a bundled system)")
