@@ -40,8 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=float, help="decay rate alpha (default: the system's)")
     p.add_argument("--variant", choices=("general", "control_affine"), default="general")
     p.add_argument("--local-lqr", choices=("auto", "on", "off"), default=defaults.local_lqr,
-                   help="start the controller and V from the LQR of the data's local linear model at the origin, and keep "
-                        "the closed loop's linearization there Hurwitz (default auto: on from 4 states)")
+                   help="start the controller and V from the LQR of the data's local linear model at the origin, and penalise "
+                        "a linearization there that is not Hurwitz with a margin (default auto: on from 4 states)")
     p.add_argument("--no-compile", action="store_true",
                    help="train eagerly, without torch.compile (it rounds differently; the model file records which)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -94,7 +94,7 @@ class TrainConfig:
         absolute shortfall there is of order q, negligible); 0 keeps the absolute form. The
         default 0.0025 is the square of the excluded ball's radius in half-widths (0.05)
     local_lqr : ``"auto"``, ``"on"`` or ``"off"``: start the controller and V from the LQR of the
-        data's local linear model at the origin, and keep the closed loop's linearization there
+        data's local linear model at the origin, and penalise a linearization there that is not
         Hurwitz with a margin (:mod:`coils.lqr`, :func:`coils.train.linear_margin`). ``"auto"`` turns it on for
         the general model of a system with at least ``coils.train.LQR_MIN_STATES`` states, where
         training without it leaves the origin unstable (docs/design.md section 4.1)

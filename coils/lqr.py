@@ -27,12 +27,15 @@ from coils.systems import System
 
 #: Share of u_lim that costs as much as a state at the edge of X (the LQR weight R).
 LQR_INPUT_SHARE = 0.1
+#: The holding input must lie within this share of u_lim for the saturated LQR to hold the origin.
+HOLDING_SHARE = 0.9
 
 
 @dataclass(frozen=True)
 class LocalLQR:
     """The data's local linear model ``xdot = A x + B u + c`` near ``(0, u_eq)``, its holding input
-    ``u_eq`` (``B u_eq + c = 0`` in least squares, within u_lim), the LQR gain ``K`` (``u = u_eq
+    ``u_eq`` (``B' u_eq + c' = 0`` in least squares for the fit ``(B', c')`` near ``(0, 0)``, so
+    ``B u_eq + c`` is near, not exactly, 0), the LQR gain ``K`` (``u = u_eq
     + K x``), the Riccati solution ``P`` and the rate ``decay`` at which ``x^T P x`` decreases
     along ``A + B K`` (``d/dt x^T P x = -x^T (Q + K^T R K) x <= -decay x^T P x``); all estimates
     from ``samples`` data points."""
@@ -60,7 +63,8 @@ class LocalLQR:
 
 def local_lqr(data: Dataset, system: System) -> LocalLQR | None:
     """The LQR of the data's local linear model (module docstring), or None where the data do
-    not determine the fit or its ``(A, B)`` admits no stabilizing LQR gain.
+    not determine the fit, the holding input is not inside :data:`HOLDING_SHARE` of u_lim (the
+    saturated LQR could not hold the origin), or ``(A, B)`` admits no stabilizing LQR gain.
 
     The fit is taken twice: near ``(0, 0)``, which gives the holding input ``u_eq``, then near
     ``(0, u_eq)``.
@@ -69,7 +73,9 @@ def local_lqr(data: Dataset, system: System) -> LocalLQR | None:
     near_zero = local_linear_model(data, system, np.zeros(len(u_lim)))
     if near_zero is None:
         return None
-    u_eq = np.clip(-np.linalg.lstsq(near_zero[1], near_zero[2], rcond=None)[0], -u_lim, u_lim)
+    u_eq = -np.linalg.lstsq(near_zero[1], near_zero[2], rcond=None)[0]
+    if not np.all(np.abs(u_eq) < HOLDING_SHARE * u_lim):
+        return None
     near_eq = local_linear_model(data, system, u_eq)
     if near_eq is None:
         return None

@@ -17,7 +17,8 @@ Bundled (``BUNDLED``):
   two rotors' thrusts *minus the hovering thrust* m g / 2, each within +-m g / 2, so that each
   thrust lies in [0, m g] (a symmetric part of the benchmark's [0, 1.25 m g]) and f(0, 0) = 0.
   X (positions +-0.75 m, angle +-pi/4, speeds +-2 m/s and +-2 rad/s) keeps the benchmark's
-  positions and halves its angle and speeds (+-pi/2, +-4, +-4, +-3), inside which that paper
+  positions, halves its angle and linear speeds and takes 2 of its 3 rad/s (its box: +-0.75,
+  +-0.75, +-pi/2, +-4, +-4, +-3), inside which that paper
   certifies a sublevel set rather than the box: from the whole of its box those thrusts cannot
   always catch the quadrotor (a saturated LQR converges from 98.5% of 1000 simulated starts
   there, from all of them in X).

@@ -35,12 +35,15 @@ A random g_V is dead on a large part of X, and plain training leaves or makes de
 
 4. **local LQR** (``TrainConfig.local_lqr``, by default from 4 states on): eq. (11) charges the
    closed loop's linearization at the origin only ``O(||x||^2)`` and the projection does not
-   act on it, so with uniform samples of 4 or more states training leaves the origin unstable.
-   The data's local linear model and its LQR (:mod:`coils.lqr`) start the controller (the
-   saturated LQR) and V (its Riccati form as the bowl), and three terms keep them there: the
-   controller near the saturated LQR (:func:`lqr_imitation`), the linearization Hurwitz with a
-   margin (:func:`linear_margin`), and V decreasing along the local linear model around the
-   excluded ball (:func:`local_decrease`). Like the liveness term they shape training only.
+   act on it; with uniform samples, training left the origin of the cart-pole (4 states) and of
+   the planar quadrotor (6) unstable (measured: bench/RESULTS.md). The data's local linear
+   model and its LQR (:mod:`coils.lqr`) start the controller (the saturated LQR) and V (its
+   Riccati form as the bowl), and three penalties of the training objective pull towards them:
+   the controller towards the saturated LQR (:func:`lqr_imitation`), the data's linearization
+   ``A + B du*/dx(0)`` towards a Hurwitz margin (:func:`linear_margin`), and V towards
+   decreasing along the local linear model near the origin (:func:`local_decrease`). They are
+   preferences, not constraints: what the true closed loop does is measured after training and
+   proven, or not, by coils-verify. Like the liveness term they shape training only.
 
 The paper specifies neither initialisation nor schedule, and trains with eq. (11) only; these
 choices are recorded in the checkpoint with the rest of the TrainConfig, and
@@ -251,11 +254,12 @@ def warm_start(model: CoILSModel, train: Dataset, config: TrainConfig,
     With ``lqr`` (the data's local LQR, :mod:`coils.lqr`) the bowl is its Riccati form ``x^T P x``
     scaled to the same trace (:func:`_lqr_bowl`), and the controller is fitted too, by
     ``mean ||g_u(x) - t(x)||^2`` with the target t of :func:`controller_target`: u* starts as
-    the saturated LQR. Returns the final value of the objective.
+    the saturated LQR (the regression of f_hat then also reaches g_u, through f_hat's offset
+    at ``(0, u*(0))``). Returns the final value of the objective.
     """
     x, u, xdot = train.tensors(next(model.parameters()).dtype)
     half = _half_widths(model.system, x.dtype)
-    bowl_matrix = torch.diag(half ** -2) if lqr is None else _lqr_bowl(lqr, half)
+    bowl_matrix = None if lqr is None else _lqr_bowl(lqr, half)
     controller = list(model.g_u.parameters()) if hasattr(model, "g_u") and lqr is None else []
     terms = None if lqr is None else LocalTerms.of(lqr, model.system, x.dtype)
     optimizer = _adam(parameters_outside(model, controller), config.lr)
@@ -265,7 +269,8 @@ def warm_start(model: CoILSModel, train: Dataset, config: TrainConfig,
         for _ in range(config.warm_start_steps):
             batch = next(batches)
             states = x[batch]
-            bowl = config.v_warm_start_scale * ((states @ bowl_matrix) * states).sum(-1)
+            quadratic = (states / half) ** 2 if bowl_matrix is None else (states @ bowl_matrix) * states
+            bowl = config.v_warm_start_scale * quadratic.sum(-1)
             loss = (((_lyapunov_excess(model, states) - bowl) ** 2).mean()
                     + ((xdot[batch] - model.f_hat(states, u[batch])) ** 2).sum(-1).mean())
             if terms is not None:
@@ -329,8 +334,10 @@ def linear_margin(model: CoILSModel, terms: LocalTerms) -> torch.Tensor:
 
 def local_states(system: System, count: int, generator: torch.Generator, dtype: torch.dtype) -> torch.Tensor:
     """``count`` states ``h r w`` (h the half-widths of X) with w uniform on the unit sphere and r
-    uniform on :data:`LOCAL_RADII`: around the grid check's excluded ball (0.05 half-widths), and
-    denser towards the origin than X's uniform samples, by ``r^(1-n)``."""
+    uniform on :data:`LOCAL_RADII`: ellipsoidal shells scaled per axis, that contain the grid
+    check's excluded ball (a Euclidean ball of radius 0.05 times the largest half-width) where
+    X is a cube and straddle it otherwise; denser towards the origin than X's uniform samples,
+    by ``r^(1-n)``."""
     directions = torch.randn(count, system.state_dim, generator=generator, dtype=torch.float64)
     inner, outer = LOCAL_RADII
     radii = inner + (outer - inner) * torch.rand(count, 1, generator=generator, dtype=torch.float64)
@@ -440,6 +447,9 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
     if config.epochs == 0:
         return FitResult((), False, None)
     generator = torch.Generator().manual_seed(config.seed)
+    if config.local_lqr == "on" and model.config.variant != "general":
+        warnings.warn("local_lqr 'on' is ignored by the control-affine model: its bang-bang controller has no gain",
+                      RuntimeWarning, stacklevel=3)
     lqr = local_lqr(train, model.system) if uses_local_lqr(model, config) else None
     if uses_local_lqr(model, config) and lqr is None:
         warnings.warn("the data near the origin determine no stabilizing LQR gain (coils.lqr); training starts "

@@ -59,6 +59,22 @@ def test_the_holding_input_of_a_shifted_input():
         assert 3.0 * torch.tanh(terms.offset) == pytest.approx(torch.tensor([0.75], dtype=torch.float64))
 
 
+@pytest.mark.parametrize("shift, found", [(2.6, True), (2.8, False), (3.5, False)])
+def test_no_regulator_where_the_holding_input_is_at_the_limit(shift, found):
+    """u_lim = 3: a holding input of 2.6 (within 90% of u_lim) gives a regulator; 2.8 and one
+    outside U do not (the saturated LQR's offset atanh(u_eq / u_lim) would blow up)."""
+    def rhs(x, u, m, p):
+        return [-x[0] + 0.5 * x[1], -0.5 * x[0] + x[1] + u[0] - p["shift"]]
+
+    system = coils.System(name="held", formula="saddle, input shifted", u_lim=(3.0,), rhs=rhs,
+                          params={"shift": shift}, x_lb=(-1.0, -1.0), x_ub=(1.0, 1.0))
+    lqr = local_lqr(coils.sample_dataset(system, 2000, 0), system)
+    assert (lqr is not None) is found
+    if found:
+        assert lqr.u_eq == pytest.approx([shift], abs=1e-9)
+        assert torch.isfinite(LocalTerms.of(lqr, system, torch.float64).gain).all()
+
+
 def test_no_regulator_where_the_input_cannot_reach_an_unstable_mode():
     def rhs(x, u, m, p):
         return [x[0] + 0 * u[0], -x[1]]

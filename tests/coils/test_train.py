@@ -314,3 +314,10 @@ def test_planar_systems_keep_the_recipe_without_the_local_lqr(data):
                  for mode in ("auto", "off"))
     assert auto.metrics["local_lqr"] is None
     assert all(torch.equal(a, b) for a, b in zip(auto.model.state_dict().values(), off.model.state_dict().values()))
+
+
+def test_the_local_lqr_asked_of_a_control_affine_model_is_refused_in_a_warning(data):
+    config = ModelConfig(hidden_f=(8, 8), hidden_v=(8, 8), variant="control_affine")
+    with pytest.warns(RuntimeWarning, match="control-affine model"):
+        result = train(SYSTEM, data, config, TrainConfig(local_lqr="on", **dict(SHORT, epochs=1, compile=False)))
+    assert result.metrics["local_lqr"] is None
