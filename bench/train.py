@@ -22,6 +22,13 @@ the most any gradV method could save), interleaving them so that load from other
 all alike (median over rounds), and the share of the compiled step spent in matrix products
 (``torch.profiler``), which bounds what fusing or removing everything else could gain.
 
+``--part systems`` instead prints, per system, what the recipe achieves: n, m, training seconds
+(the defaults, ``coils.train.train``), the spectral abscissa of the true closed loop's
+linearization at the origin, the share of 1000 simulated starts that converge and, with
+``--verify``, coils-verify's claim, its certified share of X (a lower bound) and its wall time,
+with the baseline beside it where the recipe differs from it: the same training without the
+local LQR (``TrainConfig(local_lqr="off")``).
+
 Timings on a shared machine are noisy: compare rows of one run, and read the load averages
 printed with the table.
 
@@ -30,6 +37,7 @@ Usage::
     PYTHONPATH=. python bench/train.py                    # vanderpol, coils vs baseline
     PYTHONPATH=. python bench/train.py --quick            # smoke run, seconds
     PYTHONPATH=. python bench/train.py --system pendulum bicycle --no-baseline
+    PYTHONPATH=. python bench/train.py --part systems --system cartpole quadrotor --verify
 """
 from __future__ import annotations
 
@@ -37,6 +45,7 @@ import argparse
 import dataclasses
 import importlib
 import json
+import math
 import os
 import platform
 import statistics
@@ -285,9 +294,60 @@ def print_table(rows: list[RunResult], target: float, header: str) -> None:
                     f"{r.final['residual_max']:.4f}", _fmt(r.convergence, ".3f"))))
 
 
+def _verified(model: str, system: str) -> tuple[str, str, float]:
+    """coils-verify's claim, certified share of X (lower bound, rounded down) and wall seconds."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        certificate = os.path.join(folder, "certificate.json")
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "verify.commands._verify", model, "--system", system, "--json",
+                        certificate, "--quiet"], stdout=subprocess.DEVNULL, check=False)
+        seconds = time.perf_counter() - start
+        claim = json.load(open(certificate))["claim"]
+    share = claim.get("area_fraction_lower")
+    return claim["level"], "-" if share is None else f"{math.floor(1000 * share) / 10:.1f}%", seconds
+
+
+def systems_table(names: list[str], seed: int, verify: bool) -> None:
+    """The ``--part systems`` table (module docstring)."""
+    import tempfile
+
+    from coils.checkpoint import save_checkpoint
+    from coils.train import train, uses_local_lqr
+
+    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, load average (1/5/15 min) at start {_load()}")
+    print(f"{'system':<10} {'recipe':<9} {'n':>2} {'m':>2} {'train s':>8} {'abscissa':>9} {'converge':>9}"
+          + (f" {'claim':>11} {'share':>7} {'verify s':>9}" if verify else ""))
+    for name in names:
+        system = coils.get_system(name)
+        data = coils.sample_dataset(system, TrainConfig().n_samples, seed)
+        recipes = [("defaults", TrainConfig(seed=seed))]
+        if uses_local_lqr(CoILSModel(system, ModelConfig()), TrainConfig()):
+            recipes.append(("no LQR", TrainConfig(seed=seed, local_lqr="off")))
+        for label, config in recipes:
+            start = time.perf_counter()
+            result = train(system, data, ModelConfig(), config)
+            seconds = time.perf_counter() - start
+            row = (f"{name:<10} {label:<9} {system.state_dim:>2} {system.control_dim:>2} {seconds:>8.0f} "
+                   f"{_fmt(result.metrics['linearization']['true'], '+9.3f'):>9} "
+                   f"{100 * coils.convergence_fraction(system, result.model, seed=seed):>8.1f}%")
+            if verify:
+                with tempfile.TemporaryDirectory() as folder:
+                    model = os.path.join(folder, "model.pt")
+                    save_checkpoint(model, result.model, train_config=config, metrics=result.metrics,
+                                    dataset={"kind": "sampled", "seed": seed, "n": len(data), "digest": data.digest})
+                    level, share, verify_seconds = _verified(model, name)
+                row += f" {level:>11} {share:>7} {verify_seconds:>9.0f}"
+            print(row + f"   (load {_load()})", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--part", choices=("throughput", "systems"), default="throughput",
+                   help="throughput: coils vs the autograd baseline (default); systems: the recipe per system")
+    p.add_argument("--verify", action="store_true", help="--part systems: also run coils-verify on each model")
     p.add_argument("--system", nargs="+", default=["vanderpol"], help="systems (default vanderpol)")
     p.add_argument("--n-samples", type=int, default=100_000, help="dataset size N (default 1e5)")
     p.add_argument("--seed", type=int, default=0)
@@ -305,6 +365,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.step_worker:
         print(_step_rate(json.loads(args.step_worker)))
+        return 0
+    if args.part == "systems":
+        systems_table(args.system, args.seed, args.verify)
         return 0
     if args.quick:
         args.n_samples, args.epochs, args.budget = 10_000, 2, 10.0
