@@ -51,6 +51,7 @@ import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 
@@ -296,23 +297,20 @@ def print_table(rows: list[RunResult], target: float, header: str) -> None:
 
 def _verified(model: str, system: str) -> tuple[str, str, float]:
     """coils-verify's claim, certified share of X (lower bound, rounded down) and wall seconds."""
-    import tempfile
-
     with tempfile.TemporaryDirectory() as folder:
         certificate = os.path.join(folder, "certificate.json")
         start = time.perf_counter()
         subprocess.run([sys.executable, "-m", "verify.commands._verify", model, "--system", system, "--json",
                         certificate, "--quiet"], stdout=subprocess.DEVNULL, check=False)
         seconds = time.perf_counter() - start
-        claim = json.load(open(certificate))["claim"]
+        with open(certificate) as file:
+            claim = json.load(file)["claim"]
     share = claim.get("area_fraction_lower")
     return claim["level"], "-" if share is None else f"{math.floor(1000 * share) / 10:.1f}%", seconds
 
 
 def systems_table(names: list[str], seed: int, verify: bool) -> None:
     """The ``--part systems`` table (module docstring)."""
-    import tempfile
-
     from coils.checkpoint import save_checkpoint
     from coils.train import train, uses_local_lqr
 
