@@ -64,7 +64,8 @@ class LocalLQR:
 def local_lqr(data: Dataset, system: System) -> LocalLQR | None:
     """The LQR of the data's local linear model (module docstring), or None where the data do
     not determine the fit, the holding input is not inside :data:`HOLDING_SHARE` of u_lim (the
-    saturated LQR could not hold the origin), or ``(A, B)`` admits no stabilizing LQR gain.
+    saturated LQR could not hold the origin), or ``(A, B)`` admits no stabilizing LQR gain with a
+    positive definite Riccati solution.
 
     The fit is taken twice: near ``(0, 0)``, which gives the holding input ``u_eq``, then near
     ``(0, u_eq)``.
@@ -90,6 +91,8 @@ def local_lqr(data: Dataset, system: System) -> LocalLQR | None:
     if not (np.all(np.isfinite(p)) and spectral_abscissa(a + b @ k) < 0):
         return None
     p = 0.5 * (p + p.T)
+    if not np.linalg.eigvalsh(p)[0] > 0:  # P must be positive definite: V = x^T P x, and its Cholesky factor
+        return None
     decay = float(np.min(scipy.linalg.eigvalsh(q + k.T @ r @ k, p)))
     return LocalLQR(A=a, B=b, c=c, u_eq=u_eq, K=k, P=p, decay=decay, samples=samples)
 
