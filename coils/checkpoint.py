@@ -71,6 +71,8 @@ class Checkpoint:
     path: Path
     sha256: str = ""  # of the bytes the model was read from
     recorded_system: Mapping[str, Any] = field(default_factory=dict)  # the system spec the file records
+    #: The training settings as the file records them (:func:`recorded_settings`); None without.
+    train_settings: Mapping[str, Any] | None = None
 
 
 def system_differences(recorded: Mapping[str, Any] | System, system: System) -> list[str]:
@@ -192,12 +194,24 @@ def load_checkpoint(path: str | Path, system: System | str | None = None) -> Che
     train_config = payload.get("train_config")
     if train_config is not None:  # files written before TrainConfig.compile existed trained eagerly
         train_config = {"compile": False, **train_config}
+    settings = None if train_config is None else config_from_dict(TrainConfig, train_config, strict=False)
     return Checkpoint(
         model=model,
-        train_config=None if train_config is None else config_from_dict(TrainConfig, train_config, strict=False),
+        train_config=settings,
+        train_settings=None if settings is None else MappingProxyType(recorded_settings(settings, train_config)),
         dataset=payload.get("dataset", {}), metrics=payload.get("metrics", {}),
         versions=payload.get("versions", {}), path=path, sha256=payload["sha256"],
         recorded_system=MappingProxyType(dict(recorded)) if isinstance(recorded, Mapping) else MappingProxyType({}))
+
+
+def recorded_settings(config: TrainConfig, recorded: Mapping[str, Any]) -> dict:
+    """``config``'s settings that the file records (``recorded``'s keys), in TrainConfig's order.
+
+    A setting added to TrainConfig after the file was written is left out, rather than shown at
+    a default the model was never trained with; so a certificate of an older model file stays
+    the same, byte for byte, when TrainConfig grows.
+    """
+    return {name: value for name, value in asdict(config).items() if name in recorded}
 
 
 def model_from_payload(payload: Mapping[str, Any], system: System, source: str = "the model") -> CoILSModel:

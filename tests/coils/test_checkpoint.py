@@ -324,3 +324,18 @@ def test_a_model_file_and_its_system_file_move_together(tmp_path, three_state_sy
         recorded = load_checkpoint(where, moved).recorded_system
         assert recorded["path"] == str((tmp_path / "there" / "plant.py").resolve())
         assert system_differences(recorded, moved) == []
+
+
+def test_a_model_file_written_before_a_setting_existed_records_only_its_own_settings():
+    """The bundled Van der Pol model file predates TrainConfig.local_lqr: the loaded TrainConfig
+    has the default, but the settings recorded for certificates are the file's own, in
+    TrainConfig's order, so that its certificate does not change when TrainConfig grows."""
+    from pathlib import Path
+
+    from coils.checkpoint import load_checkpoint, recorded_settings
+    from coils.config import TrainConfig
+
+    checkpoint = load_checkpoint(Path(__file__).resolve().parents[2] / "reports" / "vanderpol" / "model.pt")
+    assert checkpoint.train_config.local_lqr == "auto"
+    assert "local_lqr" not in checkpoint.train_settings and "epochs" in checkpoint.train_settings
+    assert recorded_settings(TrainConfig(epochs=7), {"seed": 0, "epochs": 1}) == {"epochs": 7, "seed": 0}
