@@ -42,6 +42,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--local-lqr", choices=("auto", "on", "off"), default=defaults.local_lqr,
                    help="start the controller and V from the LQR of the data's local linear model at the origin, and penalise "
                         "a linearization there that is not Hurwitz with a margin (default auto: on from 4 states)")
+    p.add_argument("--local-radius", type=float, default=defaults.local_radius,
+                   help="outer radius, in half-widths of X, of the states near the origin where the local LQR's penalty "
+                        f"charges V's decrease (default {defaults.local_radius:g})")
+    p.add_argument("--local-attack-steps", type=int, default=defaults.local_attack_steps,
+                   help="redraw those states every epoch and move them this many gradient-ascent steps towards "
+                        f"counterexamples of that decrease (default {defaults.local_attack_steps}: drawn once)")
     p.add_argument("--no-compile", action="store_true",
                    help="train eagerly, without torch.compile (it rounds differently; the model file records which)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -76,7 +82,9 @@ def run(args: argparse.Namespace) -> int:
     if args.save_data:
         check_dataset_writable(args.save_data)
     config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                         n_samples=args.n_samples, seed=args.seed, local_lqr=args.local_lqr, compile=not args.no_compile)
+                         n_samples=args.n_samples, seed=args.seed, local_lqr=args.local_lqr,
+                         local_radius=args.local_radius, local_attack_steps=args.local_attack_steps,
+                         compile=not args.no_compile)
     model_config = ModelConfig(alpha=args.alpha, variant=args.variant)
     data, data_record = _dataset(args, system, config)
     if args.save_data:  # the model then names the saved file: its bytes, unlike a regeneration, are stable

@@ -11,6 +11,11 @@ from typing import Any, Mapping
 
 from coils.errors import InputError
 
+#: Inner radius, in half-widths of X, of the states near the origin where training charges V's
+#: decrease along the local linear model (``coils.train.local_states``; the outer radius is
+#: ``TrainConfig.local_radius``).
+LOCAL_INNER_RADIUS = 0.02
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -101,6 +106,11 @@ class TrainConfig:
     local_weight : weight of the linearization's margin and of V's decrease near the origin
         along the local linear model in the training objective
     lqr_imitation : weight of the term that keeps the controller near the saturated LQR
+    local_radius : outer radius, in half-widths of X, of the states near the origin where V's
+        decrease along the local linear model is charged (``coils.train.local_states``)
+    local_attack_steps : every epoch those states are drawn afresh and moved this many
+        signed-gradient ascent steps up their shortfall of decrease, towards counterexamples
+        (``coils.train.attacked_states``); 0 draws them once and leaves them
     compile : compile the training objective with ``torch.compile`` for runs of at least
         ``coils.train.COMPILE_MIN_STEPS`` steps, falling back to eager execution if compilation
         fails (the model's metrics record which one ran)
@@ -123,6 +133,8 @@ class TrainConfig:
     local_lqr: str = "auto"
     local_weight: float = 10.0
     lqr_imitation: float = 1.0
+    local_radius: float = 0.3
+    local_attack_steps: int = 0
     compile: bool = True
 
     def __post_init__(self) -> None:
@@ -136,6 +148,10 @@ class TrainConfig:
             raise InputError(f"local_lqr must be auto, on or off, not {self.local_lqr!r}")
         if not (self.local_weight >= 0 and self.lqr_imitation >= 0):
             raise InputError("local_weight and lqr_imitation must be >= 0")
+        if not LOCAL_INNER_RADIUS < self.local_radius <= 1:
+            raise InputError(f"local_radius must lie in ({LOCAL_INNER_RADIUS}, 1] (half-widths of X)")
+        if not (isinstance(self.local_attack_steps, int) and self.local_attack_steps >= 0):
+            raise InputError("local_attack_steps must be an integer >= 0")
         if not 0 < self.val_fraction < 1:
             raise InputError("val_fraction must lie in (0, 1)")
 

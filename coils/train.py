@@ -41,8 +41,10 @@ A random g_V is dead on a large part of X, and plain training leaves or makes de
    Riccati form as the bowl), and three penalties of the training objective pull towards them:
    the controller towards the saturated LQR (:func:`lqr_imitation`), the data's linearization
    ``A + B du*/dx(0)`` towards a Hurwitz margin (:func:`linear_margin`), and V towards
-   decreasing along the local linear model near the origin (:func:`local_decrease`). They are
-   preferences, not constraints: what the true closed loop does is measured after training and
+   decreasing along the local linear model near the origin (:func:`local_decrease`, at states
+   drawn once, or with ``TrainConfig.local_attack_steps`` redrawn every epoch and moved towards
+   counterexamples by :func:`attacked_states`; off by default). They are preferences, not
+   constraints: what the true closed loop does is measured after training and
    proven, or not, by coils-verify. Like the liveness term they shape training only.
 
 The paper specifies neither initialisation nor schedule, and trains with eq. (11) only; these
@@ -68,7 +70,7 @@ import numpy as np
 import torch
 
 from coils.closed_loop import closed_loop_metrics, linearization
-from coils.config import ModelConfig, TrainConfig
+from coils.config import LOCAL_INNER_RADIUS, ModelConfig, TrainConfig
 from coils.data import Dataset
 from coils.loss import coils_loss
 from coils.lqr import LocalLQR, local_lqr
@@ -84,8 +86,8 @@ TRAIN_THREADS = 1
 LQR_MIN_STATES = 4
 #: Central-difference step of the controller's gain at the origin, in half-widths of X.
 GAIN_STEP = 1e-3
-#: Radii, in half-widths of X, of the states of :func:`local_decrease`.
-LOCAL_RADII = (0.02, 0.3)
+#: Step of :func:`attacked_states` per axis, relative to the state's radius.
+ATTACK_STEP = 0.05
 
 #: Shortest run (optimizer steps) whose objective is compiled (:class:`TrainObjective`):
 #: compilation costs a fixed time that only longer runs repay (measured: bench/RESULTS.md).
@@ -332,14 +334,15 @@ def linear_margin(model: CoILSModel, terms: LocalTerms) -> torch.Tensor:
     return torch.relu(torch.linalg.eigvalsh(g + g.T)[-1] + terms.decay) ** 2
 
 
-def local_states(system: System, count: int, generator: torch.Generator, dtype: torch.dtype) -> torch.Tensor:
+def local_states(system: System, count: int, generator: torch.Generator, dtype: torch.dtype,
+                 outer: float) -> torch.Tensor:
     """``count`` states ``h r w`` (h the half-widths of X) with w uniform on the unit sphere and r
-    uniform on :data:`LOCAL_RADII`: ellipsoidal shells scaled per axis, that contain the grid
-    check's excluded ball (a Euclidean ball of radius 0.05 times the largest half-width) where
-    X is a cube and straddle it otherwise; denser towards the origin than X's uniform samples,
-    by ``r^(1-n)``."""
+    uniform on ``[LOCAL_INNER_RADIUS, outer]``: ellipsoidal shells scaled per axis, that contain
+    the grid check's excluded ball (a Euclidean ball of radius 0.05 times the largest
+    half-width) where X is a cube and straddle it otherwise; denser towards the origin than X's
+    uniform samples, by ``r^(1-n)``."""
     directions = torch.randn(count, system.state_dim, generator=generator, dtype=torch.float64)
-    inner, outer = LOCAL_RADII
+    inner = LOCAL_INNER_RADIUS
     radii = inner + (outer - inner) * torch.rand(count, 1, generator=generator, dtype=torch.float64)
     return (directions / directions.norm(dim=-1, keepdim=True) * radii * _half_widths(system, torch.float64)).to(dtype)
 
@@ -350,9 +353,37 @@ def local_decrease(model: CoILSModel, terms: LocalTerms, x: torch.Tensor) -> tor
     local linear model under the model's controller. :func:`linear_margin` makes that closed
     loop stable; this term makes V decrease along it where the grid check needs it, next to the
     excluded ball, which eq. (11) charges only ``O(||x||^2)``."""
+    value, rate = _local_rate(model, terms, x)
+    return (torch.relu(rate + terms.decay * value) / value).pow(2).mean()
+
+
+def _local_rate(model: CoILSModel, terms: LocalTerms, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``V(x)`` and ``gradV(x)^T (A x + B u*(x) + c)``: V's rate along the local linear model."""
     value, grad = model.lyapunov(x)
     flow = x @ terms.a.T + model.u_star(x) @ terms.b.T + terms.c
-    return (torch.relu((grad * flow).sum(-1) + terms.decay * value) / value).pow(2).mean()
+    return value, (grad * flow).sum(-1)
+
+
+def attacked_states(model: CoILSModel, terms: LocalTerms, x: torch.Tensor, steps: int,
+                    outer: float) -> torch.Tensor:
+    """``x`` moved by ``steps`` signed-gradient ascent steps of the relative shortfall
+    ``(gradV^T (A x + B u*(x) + c) + decay V) / V`` of :func:`local_decrease`, each of
+    :data:`ATTACK_STEP` times the state's radius per axis (in half-widths of X), and kept in the
+    shells of :func:`local_states`: counterexamples along the data's local linear model, where
+    V's decrease is thinnest (projected gradient ascent, as in adversarial training). The
+    model's parameters get no gradient."""
+    half = _half_widths(model.system, x.dtype)
+    inner = LOCAL_INNER_RADIUS
+    for _ in range(steps):
+        x = x.detach().requires_grad_(True)
+        value, rate = _local_rate(model, terms, x)
+        (ascent,) = torch.autograd.grad(((rate + terms.decay * value) / value).sum(), x)
+        scaled = x.detach() / half
+        radius = scaled.norm(dim=-1, keepdim=True)
+        moved = scaled + ATTACK_STEP * radius * ascent.sign()
+        length = moved.norm(dim=-1, keepdim=True)
+        x = moved / length * length.clamp(inner, outer) * half
+    return x.detach()
 
 
 def controller_target(terms: LocalTerms, x: torch.Tensor) -> torch.Tensor:
@@ -451,6 +482,9 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
         warnings.warn("local_lqr 'on' is ignored by the control-affine model: its bang-bang controller has no gain",
                       RuntimeWarning, stacklevel=3)
     lqr = local_lqr(train, model.system) if uses_local_lqr(model, config) else None
+    if config.local_attack_steps and not uses_local_lqr(model, config):
+        warnings.warn("local_attack_steps is ignored without the local LQR (local_lqr 'off', or 'auto' below "
+                      f"{LQR_MIN_STATES} states, or the control-affine model)", RuntimeWarning, stacklevel=3)
     if uses_local_lqr(model, config) and lqr is None:
         warnings.warn("the data near the origin determine no stabilizing LQR gain (coils.lqr); training starts "
                       "without it", RuntimeWarning, stacklevel=3)
@@ -458,9 +492,9 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
     x, u, xdot = train.tensors(next(model.parameters()).dtype)
     columns = (x.shape[1], u.shape[1], xdot.shape[1])
     parts, local = [x, u, xdot], None
-    if lqr is not None:  # each sample gets a state near the origin, drawn once
+    if lqr is not None:  # each sample gets a state near the origin (redrawn every epoch where attacked)
         local = LocalTerms.of(lqr, model.system, x.dtype)
-        parts.append(local_states(model.system, len(x), generator, x.dtype))
+        parts.append(local_states(model.system, len(x), generator, x.dtype, config.local_radius))
         columns += (x.shape[1],)
     rows = torch.cat(parts, 1)  # one gather per batch instead of three or four
     lyapunov = list(model.g_v.parameters())
@@ -475,6 +509,10 @@ def _fit(model: CoILSModel, train: Dataset, config: TrainConfig,
         for epoch in range(config.epochs):
             order = torch.randperm(len(train), generator=generator)
             running = torch.zeros((), dtype=torch.float64)
+            if local is not None and config.local_attack_steps:  # fresh counterexamples every epoch
+                fresh = local_states(model.system, len(x), generator, x.dtype, config.local_radius)
+                rows[:, -x.shape[1]:] = attacked_states(model, local, fresh, config.local_attack_steps,
+                                                        config.local_radius)
             for batch in order.split(config.batch_size):
                 others_group["lr"] = _learning_rate(config, step, total)
                 lyapunov_group["lr"] = others_group["lr"] * min(1.0, step / max(config.v_warmup_steps, 1))

@@ -123,17 +123,63 @@ def test_the_local_decrease_term_is_its_closed_form_on_the_saddle():
     """With every weight zero, V = ||x||^2 / 2 and u* = 0, so along the saddle's local linear
     model Vdot = x^T A x = x_2^2 - x_1^2: the term is the mean squared relative shortfall
     ``relu(x_2^2 - x_1^2 + decay V) / V``, at states drawn around the excluded ball."""
-    from coils.train import LOCAL_RADII, local_decrease, local_states
+    from coils.config import LOCAL_INNER_RADIUS
+    from coils.train import local_decrease, local_states
 
     system = saddle_system()
     lqr = local_lqr(coils.sample_dataset(system, 2000, 0), system)
     terms = LocalTerms.of(lqr, system, torch.float64)
-    x = local_states(system, 4000, torch.Generator().manual_seed(0), torch.float64)
+    x = local_states(system, 4000, torch.Generator().manual_seed(0), torch.float64, 0.3)
     radii = x.norm(dim=-1)  # X = [-1, 1]^2: half-widths 1
-    assert LOCAL_RADII[0] <= radii.min() and radii.max() <= LOCAL_RADII[1]
+    assert LOCAL_INNER_RADIUS <= radii.min() and radii.max() <= 0.3
     value = 0.5 * (x ** 2).sum(-1)
     expected = (torch.relu(x[:, 1] ** 2 - x[:, 0] ** 2 + terms.decay * value) / value).pow(2).mean()
     term = local_decrease(zero_model(system).double(), terms, x).detach()
     assert float(term) == pytest.approx(float(expected), rel=1e-9) and float(term) > 0
     # the hand-set controller u* = -3 tanh(tanh(tanh(x_2))) makes Vdot <= -x_1^2 - 1.7 x_2^2 there (|x_2| <= 0.3)
     assert float(local_decrease(stabilising_model(system).double(), terms, x).detach()) == 0.0
+
+
+def test_the_attack_moves_the_local_states_up_their_shortfall_and_keeps_them_in_the_shells():
+    """With every weight zero (V = ||x||^2 / 2, u* = 0) the relative shortfall along the saddle's
+    local linear model is ``2 (x_2^2 - x_1^2) / ||x||^2 + decay``, largest on the x_2 axis: the
+    attacked states turn towards it (signed steps may overshoot the axis by a step, so nearly
+    every state's shortfall rises, and on average by much),
+    their radii stay in the shells, the model's parameters get no gradient, and the term of
+    :func:`local_decrease` grows."""
+    from coils.config import LOCAL_INNER_RADIUS
+    from coils.train import attacked_states, local_decrease, local_states
+
+    system = saddle_system()
+    lqr = local_lqr(coils.sample_dataset(system, 2000, 0), system)
+    terms = LocalTerms.of(lqr, system, torch.float64)
+    model = zero_model(system).double()
+    fresh = local_states(system, 2000, torch.Generator().manual_seed(1), torch.float64, 0.6)
+    moved = attacked_states(model, terms, fresh, 5, 0.6)
+
+    def shortfall(x):
+        return 2 * (x[:, 1] ** 2 - x[:, 0] ** 2) / (x ** 2).sum(-1) + terms.decay
+
+    rose = shortfall(moved) >= shortfall(fresh) - 1e-12
+    assert float(rose.double().mean()) > 0.9, float(rose.double().mean())
+    assert float(shortfall(moved).mean()) > float(shortfall(fresh).mean()) + 0.3
+    radii = moved.norm(dim=-1)
+    assert LOCAL_INNER_RADIUS * (1 - 1e-12) <= radii.min() and radii.max() <= 0.6 * (1 + 1e-12)
+    assert all(p.grad is None for p in model.parameters()) and not moved.requires_grad
+    assert float(local_decrease(model, terms, moved).detach()) > float(local_decrease(model, terms, fresh).detach())
+
+
+def test_the_attack_keeps_the_states_in_the_shells_of_unequal_half_widths():
+    """The cart-pole's X has half-widths (1, 1, 0.5, 1): the attacked states' radii, measured in
+    half-widths per axis, stay in ``[LOCAL_INNER_RADIUS, outer]``."""
+    from coils.config import LOCAL_INNER_RADIUS
+    from coils.train import _half_widths, attacked_states, local_states
+
+    system = coils.get_system("cartpole")
+    lqr = local_lqr(coils.sample_dataset(system, 4000, 0), system)
+    terms = LocalTerms.of(lqr, system, torch.float64)
+    fresh = local_states(system, 3000, torch.Generator().manual_seed(2), torch.float64, 0.6)
+    moved = attacked_states(zero_model(system).double(), terms, fresh, 8, 0.6)
+    radii = (moved / _half_widths(system, torch.float64)).norm(dim=-1)
+    assert LOCAL_INNER_RADIUS * (1 - 1e-12) <= radii.min() and radii.max() <= 0.6 * (1 + 1e-12)
+    assert not torch.equal(moved, fresh)

@@ -117,7 +117,8 @@ def test_progress_callback():
 
 @pytest.mark.parametrize("bad", [dict(epochs=-1), dict(batch_size=0), dict(n_samples=1),
                                  dict(val_fraction=0.0), dict(val_fraction=1.0), dict(local_lqr="yes"),
-                                 dict(local_weight=-1.0), dict(lqr_imitation=-1.0)])
+                                 dict(local_weight=-1.0), dict(lqr_imitation=-1.0), dict(local_radius=0.02),
+                                 dict(local_radius=1.5), dict(local_attack_steps=-1), dict(local_attack_steps=1.5)])
 def test_train_config_validation(bad):
     with pytest.raises(InputError):
         TrainConfig(**bad)
@@ -321,3 +322,50 @@ def test_the_local_lqr_asked_of_a_control_affine_model_is_refused_in_a_warning(d
     with pytest.warns(RuntimeWarning, match="control-affine model"):
         result = train(SYSTEM, data, config, TrainConfig(local_lqr="on", **dict(SHORT, epochs=1, compile=False)))
     assert result.metrics["local_lqr"] is None
+
+
+def test_counterexample_states_are_redrawn_attacked_and_trained_on_every_epoch(data, monkeypatch):
+    """With the local LQR on, ``local_attack_steps`` redraws the local states every epoch and moves
+    them up their shortfall (:func:`coils.train.attacked_states`, once per epoch, with the
+    configured radius and steps); exactly those states reach the objective's local decrease term
+    in that epoch, beside the unchanged data; the run is reproducible, and without the local LQR
+    the setting is refused in a warning."""
+    import importlib
+
+    training = importlib.import_module("coils.train")  # the module: the package's ``train`` is the function
+    attacked, seen = [], []
+    attack, objective = training.attacked_states, training.TrainObjective.__call__
+
+    def recording_attack(model, terms, x, steps, outer):
+        attacked.append((attack(model, terms, x, steps, outer), steps, outer))
+        return attacked[-1][0]
+
+    def recording_objective(self, x, u, xdot, *near):
+        seen.append((len(attacked), x, near))
+        return objective(self, x, u, xdot, *near)
+
+    monkeypatch.setattr(training, "attacked_states", recording_attack)
+    monkeypatch.setattr(training.TrainObjective, "__call__", recording_objective)
+
+    def run(**fields):
+        torch.manual_seed(0)
+        model = CoILSModel(SYSTEM, CONFIG)
+        config = TrainConfig(**dict(SHORT, epochs=2, compile=False, warm_start_steps=20), **fields)
+        _single_threaded(lambda: training.fit(model, data, config))
+        return list(model.state_dict().values())
+
+    first = run(local_lqr="on", local_attack_steps=2, local_radius=0.5)
+    assert [(len(x), steps, outer) for x, steps, outer in attacked] == [(len(data), 2, 0.5)] * 2
+    key = torch.randn(SYSTEM.state_dim, dtype=torch.float32, generator=torch.Generator().manual_seed(0))
+    data_x = data.tensors(torch.float32)[0]
+    for epoch in (1, 2):
+        near = torch.cat([n[0] for k, _, n in seen if k == epoch])
+        states = torch.cat([x for k, x, _ in seen if k == epoch])
+        assert torch.equal(torch.sort(near @ key).values, torch.sort(attacked[epoch - 1][0] @ key).values)
+        assert torch.equal(torch.sort(states @ key).values, torch.sort(data_x @ key).values)
+    assert not torch.equal(attacked[0][0], attacked[1][0])
+    again = run(local_lqr="on", local_attack_steps=2, local_radius=0.5)
+    assert all(torch.equal(a, b) for a, b in zip(first, again))
+    with pytest.warns(RuntimeWarning, match="local_attack_steps is ignored"):
+        run(local_lqr="off", local_attack_steps=2)
+    assert len(attacked) == 4

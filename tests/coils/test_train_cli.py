@@ -64,7 +64,7 @@ def test_bad_data_is_one_line_and_writes_nothing(tmp_path, capsys, problem):
 
 
 @pytest.mark.parametrize("argv", [["--system", "no-such-system"], ["--epochs", "-1"], ["-o", "missing/m.pt"],
-                                  ["--batch-size", "x"]])
+                                  ["--batch-size", "x"], ["--local-radius", "0.01"], ["--local-attack-steps", "-2"]])
 def test_bad_arguments_are_one_line(tmp_path, capsys, monkeypatch, argv):
     monkeypatch.chdir(tmp_path)
     try:
