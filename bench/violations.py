@@ -26,11 +26,11 @@ from __future__ import annotations
 import argparse
 import math
 
-import numpy as np
 import torch
 
 from coils.checkpoint import load_model
 from coils.closed_loop import EXCLUDED_FRACTION
+from coils.train import _half_widths
 
 NEAR = 2.0                # "next to the ball": within this many ball radii of the origin
 OUTSIDE = 1.0001          # states are kept at least this many ball radii from the origin
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     for parameter in model.parameters():
         parameter.requires_grad_(False)
     system, n = model.system, model.state_dim
-    half = torch.as_tensor(np.maximum(np.abs(system.x_lb), np.abs(system.x_ub)), dtype=torch.float64)
+    half = _half_widths(system, torch.float64)
     box = (torch.as_tensor(system.x_lb, dtype=torch.float64), torch.as_tensor(system.x_ub, dtype=torch.float64))
     ball = EXCLUDED_FRACTION * system.half_width
     generator = torch.Generator().manual_seed(args.seed)

@@ -242,7 +242,8 @@ def certify_file(model_path: str | Path, *, system: str | None = None, data: str
         dataset, dataset_record = None, {"kind": "not used", "recorded_digest": dict(checkpoint.dataset).get("digest")}
     model = checkpoint.model
     model_record = {"path": Path(model_path).name, "sha256": sha256, "weights_sha256": weights_sha256(model),
-                    "config": _plain_config(model.config), "train_config": None if checkpoint.train_settings is None else dict(checkpoint.train_settings),
+                    "config": _plain_config(model.config),
+                    "train_config": None if checkpoint.train_settings is None else dict(checkpoint.train_settings),
                     "training_metrics": {k: v for k, v in checkpoint.metrics.items() if k != "loss_history"},
                     "trained_with": dict(checkpoint.versions)}
     return _certify(model, model.system, dataset, settings, checks, required, workers or default_workers(),
