@@ -206,5 +206,5 @@ def closed_form_checks():
     system = decay_system()
     model = zero_model(system)
     spec = model_spec(model)
-    return {name: theorem2_check(spec, system, data, 0.9, CLOSED_FORM_SETTINGS)
+    return {name: theorem2_check(model, spec, system, data, 0.9, CLOSED_FORM_SETTINGS)
             for name, data in (("dense", dense_decay_data()), ("sparse", sparse_decay_data()))}

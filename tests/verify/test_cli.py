@@ -231,7 +231,8 @@ def test_certificate_schema(vdp_runs):
     t2 = cert["checks"]["theorem2"]["terms"]
     for name in ("L_f", "L_f_star", "delta", "M_r", "L_u"):
         assert t2[name]["kind"] == "upper_bound"
-    assert t2["e"]["kind"] == "upper_bound"
+    refined = cert["checks"]["theorem2"]["details"]["bounds_refined"]  # e is bounded only where it can matter
+    assert t2["e"]["kind"] == ("upper_bound" if refined else "estimate")
     assert t2["M_r_sampled"]["kind"] == "estimate" and t2["L_f_sampled"]["kind"] == "estimate"
     assert cert["settings"]["r"] == pytest.approx(0.13)
     assert {"python", "torch", "numpy"} <= set(cert["timings"]["versions"])  # run facts, with the seconds

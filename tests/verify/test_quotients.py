@@ -62,7 +62,7 @@ def test_a_stated_lipschitz_bound_below_the_datas_fails_both_checks(decay, decay
     data = decay_data["dense"](40)
     wrong = _data_only(lipschitz_bound=0.5)
     local = local_data_check(model, spec, wrong, data, LOCAL)
-    theorem2 = theorem2_check(spec, wrong, data, 0.9, CLOSED_FORM_SETTINGS)
+    theorem2 = theorem2_check(model, spec, wrong, data, 0.9, CLOSED_FORM_SETTINGS)
     for check in (local, theorem2):
         assert check.status == "fail", check.summary
         assert "the stated L_f = 0.5 is below 0.99" in check.summary and "rows " in check.summary
@@ -136,7 +136,7 @@ def test_labels_that_are_not_torch_fs_values_fail(decay, decay_data):
                          torch_f=lambda x, u: x, lipschitz_bound=1.0)
     check = local_data_check(model, spec, other, data, LOCAL)
     assert check.status == "fail" and "differ from the system's torch_f" in check.summary, check.summary
-    assert theorem2_check(spec, other, data, 0.9, CLOSED_FORM_SETTINGS).status == "fail"
+    assert theorem2_check(model, spec, other, data, 0.9, CLOSED_FORM_SETTINGS).status == "fail"
     shifted = Dataset(data.x, data.u, data.xdot + 1e-4, "shifted")
     assert local_data_check(model, spec, _data_only(lipschitz_bound=1.0), shifted, LOCAL).status == "fail"
     noisy = local_data_check(model, spec, _data_only(lipschitz_bound=1.0, label_noise=2e-4), shifted, LOCAL)

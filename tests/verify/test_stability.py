@@ -12,6 +12,7 @@ equilibrium, Jacobian and decay rate is known exactly:
 """
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from fractions import Fraction
 
@@ -24,9 +25,9 @@ from grid_fixtures import core_system, fragile_system, linear_system, saddle_sys
 from verify import certify
 from verify.checks import _grid as grid_check_module
 from verify.arithmetic._extract import model_spec
-from verify.bounds._equilibrium import (CertifiedEllipsoid, EquilibriumBox, QuadraticLyapunov,
-                                        boxes_inside_ellipsoid, dyadic_box, ellipsoid_share_lower, krawczyk,
-                                        newton_point, quantized)
+from verify.bounds._equilibrium import (COVER_BOXES, COVER_SPLITS, CertifiedEllipsoid, EquilibriumBox,
+                                        QuadraticLyapunov, boxes_inside_ellipsoid, cover_splits, dyadic_box,
+                                        ellipsoid_share_lower, krawczyk, newton_point, quantized)
 from verify import checks as registry
 from verify.certificate import Certificate, CertificateError, Check, ClaimLevel, ExitCode, Term
 from verify.checks._stability import closed_loop_jets, stability_check
@@ -91,6 +92,33 @@ def test_a_stable_linear_closed_loop_passes_at_a_rate_no_faster_than_the_true_on
     assert 0 < check.terms["decay_rate"].value <= 1.0
     assert check.terms["ellipsoid_ball_radius"].value >= check.terms["excluded_radius"].value
     assert check.terms["decay_rate"].kind == "lower_bound" and check.terms["equilibrium_norm"].kind == "upper_bound"
+
+
+def test_the_cover_of_e_keeps_eight_boxes_a_side_up_to_four_states_and_its_box_count_beyond():
+    """Up to four states (every bundled system) the cover is 8^n boxes, as it always was; from five
+    on the most boxes a side whose count stays within 8^4 (8^6 = 262,144 boxes ran for 20 minutes)."""
+    assert [cover_splits(n) for n in range(1, 5)] == [COVER_SPLITS] * 4
+    for n in range(5, 13):
+        k = cover_splits(n)
+        assert k ** n <= COVER_BOXES and (k == 1 or (k + 1) ** n > COVER_BOXES), n
+    assert cover_splits(6) == 4
+
+
+def chain_system(n: int) -> coils.System:
+    """``xdot_i = -x_i + x_{i+1} / 2`` on [-1, 1]^n (u unused): stable, equilibrium 0."""
+    def rhs(x, u, m, p):
+        return [-x[i] + 0.5 * x[i + 1] + 0 * u[0] for i in range(n - 1)] + [-x[n - 1] + 0 * u[0]]
+
+    return coils.System(name=f"chain{n}", formula="xdot_i = -x_i + x_(i+1) / 2", u_lim=(1.0,), rhs=rhs,
+                        x_lb=(-1.0,) * n, x_ub=(1.0,) * n)
+
+
+def test_a_six_state_stable_loop_is_proven_on_a_cover_of_at_most_cover_boxes():
+    check = run(chain_system(6))
+    assert check.status == "pass", check.summary
+    proof = json.loads(check.attachments["proof.json"])
+    assert len(proof["ellipsoid"]["cover"]["lo"]) == cover_splits(6) ** 6
+    assert check.terms["ellipsoid_ball_radius"].value >= check.terms["excluded_radius"].value
 
 
 @pytest.mark.parametrize("system", [core_system(0.015, 4.0), saddle_system()], ids=["unstable core", "saddle"])
@@ -217,7 +245,6 @@ def test_the_stability_figure_draws_the_certified_ellipsoid_and_nothing_without_
 def test_a_pass_writes_its_proof_file_hashed_in_its_details():
     """The stability proof (JSON data for coils-check), its SHA-256 in ``details.proof``."""
     import hashlib
-    import json
 
     check = run(linear_system(a=1.0, w=0.5))
     assert check.status == "pass"

@@ -282,7 +282,7 @@ def random_check(vanderpol_model):
     system, model, spec = vanderpol_model
     data = coils.sample_dataset(system, 1500, 0)
     r = 0.5 * system.half_width
-    return r, theorem2_check(spec, system, data, r, SMALL)
+    return r, theorem2_check(model, spec, system, data, r, SMALL)
 
 
 def test_untrained_model_fails_with_consistent_terms(random_check, vanderpol_model):
@@ -294,7 +294,9 @@ def test_untrained_model_fails_with_consistent_terms(random_check, vanderpol_mod
     for name in ("L_f", "L_f_star", "L_u", "delta", "M_r"):
         assert check.terms[name].kind == "upper_bound", name
         assert t[name] >= t[f"{name}_sampled" if name != "delta" else "delta_grid"], name
-    assert check.terms["e"].kind == "upper_bound" and check.terms["e_p99"].value <= t["e"]
+    # hopeless even with the sampled values: e is its float64 maximum, not bounded, so LHS is an estimate
+    assert check.terms["e"].kind == "estimate" and "not bounded" in check.terms["e"].method
+    assert check.terms["e_p99"].value <= t["e"] and check.terms["lhs"].kind == "estimate"
     lhs = (t["L_f"] + t["L_f_star"]) * t["delta"] + t["e"]
     rhs = spec.alpha * spec.eps_pd * r * r / t["M_r"]
     assert lhs <= t["lhs"] <= canonical(lhs * (1 + 1e-12), "upper_bound")
@@ -327,9 +329,13 @@ def test_a_condition_that_fails_even_with_sampled_values_leaves_the_bounds_unref
 def test_always_refining_the_hopeless_condition_gives_the_same_verdict(random_check, vanderpol_model):
     """The baseline of bench/theorem2.py: refined bounds and the floor, and still the same fail."""
     r, check = random_check
-    system, _, spec = vanderpol_model
-    always = theorem2_check(spec, system, coils.sample_dataset(system, 1500, 0), r, SMALL, always_refine=True)
+    system, model, spec = vanderpol_model
+    always = theorem2_check(model, spec, system, coils.sample_dataset(system, 1500, 0), r, SMALL, always_refine=True)
     assert always.details["bounds_refined"] is True and always.status == check.status == "fail"
+    # e's bound at every sample lies within rounding above its float64 value (each recorded to 6 digits)
+    bound, estimate = always.terms["e"], check.terms["e"]
+    assert bound.kind == "upper_bound" and estimate.kind == "estimate"
+    assert estimate.value * (1 - 1e-5) <= bound.value <= estimate.value * (1 + 1e-5)
     assert always.terms["grad_V_norm_min"].kind == "lower_bound"
     assert always.details["partitions"]["M_r"]["boxes"] > check.details["partitions"]["M_r"]["boxes"]
     assert "no sound bound can establish it" in check.summary and "initial grids" not in always.summary
@@ -360,13 +366,14 @@ def test_a_sample_inside_the_excluded_ball_of_a_larger_radius_does_not_hide_a_pr
         return [-x[0] + 0 * u[0]]
 
     system = coils.System(name="decay1", formula="xdot = -x", x_lb=(-1,), x_ub=(1,), u_lim=(1.0,), rhs=rhs)
-    spec = model_spec(_tent_model(system, 0.94))
+    tent = _tent_model(system, 0.94)
+    spec = model_spec(tent)
     x = np.linspace(-1, 1, 2001)[:, None]
     x = x[(np.abs(x[:, 0]) >= 0.0317) & ~((x[:, 0] > 0.925) & (x[:, 0] < 0.955))]  # no data on the tent
     data = coils.data.Dataset(x, np.zeros((len(x), 1)), -x)
     settings = VerifySettings(density_cells=128, max_boxes=2000, fstar_max_boxes=512, samples=500, r_candidates=4)
-    default = theorem2_check(spec, system, data, 0.99, settings)
-    always = theorem2_check(spec, system, data, 0.99, settings, always_refine=True)
+    default = theorem2_check(tent, spec, system, data, 0.99, settings)
+    always = theorem2_check(tent, spec, system, data, 0.99, settings, always_refine=True)
     assert always.status == "pass" and always.terms["r_star"].value == 0.99
     assert default.status == always.status and default.terms["r_star"].value == always.terms["r_star"].value
     assert default.terms["M_r_sampled"].value <= 1.0  # gradV = x at |x| >= 0.99: no sample from the tent
@@ -397,7 +404,7 @@ def test_control_affine_model_is_inconclusive():
     system = coils.get_system("vanderpol")
     model = coils.CoILSModel(system, coils.ModelConfig(variant="control_affine", hidden_f=(8, 8),
                                                        hidden_v=(8, 8))).double()
-    check = theorem2_check(model_spec(model), system, coils.sample_dataset(system, 500, 0), 0.3, SMALL)
+    check = theorem2_check(model, model_spec(model), system, coils.sample_dataset(system, 500, 0), 0.3, SMALL)
     assert check.status == "inconclusive"
     for name in ("delta", "L_u", "L_f_star"):
         assert check.terms[name].value is None and check.terms[name].kind == "estimate"
@@ -411,7 +418,7 @@ def test_black_box_system_with_a_stated_bound_passes_only_under_assumptions(deca
     _, model, spec = decay
     system = coils.System(name="decay-bb", formula="xdot = -x", x_lb=(-1, -1), x_ub=(1, 1), u_lim=(1.0,),
                           torch_f=lambda x, u: -x, lipschitz_bound=1.0)
-    check = theorem2_check(spec, system, decay_data["dense"](), 0.9, closed_form_settings)
+    check = theorem2_check(model, spec, system, decay_data["dense"](), 0.9, closed_form_settings)
     assert check.terms["L_f"].kind == "assumption"
     assert check.terms["L_f_sampled"].value == pytest.approx(1.0, abs=1e-12)  # torch_f's Jacobian, by autograd
     assert check.status == "pass_under_assumptions" and check.terms["lhs"].value < check.terms["rhs"].value
@@ -545,7 +552,7 @@ def test_ring_counterexample_by_hand(ring):
 def test_theorem2_does_not_pass_when_the_projection_floor_is_active(ring):
     system, model, spec, make_data = ring
     settings = VerifySettings(density_cells=256, max_boxes=2000, fstar_max_boxes=512, samples=500, r_candidates=4)
-    check = theorem2_check(spec, system, make_data(256), 0.35, settings)
+    check = theorem2_check(model, spec, system, make_data(256), 0.35, settings)
     floor = model_check(model, spec, system, 0.35, SMALL)
     assert floor.details["checks"]["||gradV||^2 >= eps_proj outside N_r"] == "fail"  # correctly flagged here
     assert check.status != "pass", check.summary
@@ -560,11 +567,11 @@ def test_labels_that_are_not_values_of_f_fail_both_data_checks(decay, decay_data
 
     system, model, spec = decay
     exact = decay_data["dense"]()
-    check = theorem2_check(spec, system, exact, 0.9, closed_form_settings)
+    check = theorem2_check(model, spec, system, exact, 0.9, closed_form_settings)
     assert check.terms["label_mismatch"].kind == "upper_bound"
     assert check.terms["label_mismatch"].value <= 1e-9 * (1 + abs(exact.xdot).max())
     shifted = Dataset(exact.x, exact.u, exact.xdot + 1e-3)
-    wrong = theorem2_check(spec, system, shifted, 0.9, closed_form_settings)
+    wrong = theorem2_check(model, spec, system, shifted, 0.9, closed_form_settings)
     assert wrong.status == "fail" and "not samples of this system" in wrong.summary
     assert wrong.terms["label_mismatch"].value >= 1e-3
     local = local_data_check(model, spec, system, shifted, closed_form_settings)

@@ -6,7 +6,8 @@
   so by the triangle inequality ``dist((x, u*(x)), D) <= dist((c, u*(c)), D) + rho sqrt(1 + L_u^2)``.
 * ``e = max_i ||f(y_i, v_i) - f*(y_i, v_i)||`` over the dataset (the paper's e; not an MSE):
   a finite maximum, bounded above by enclosing f* at each sample in interval arithmetic (a
-  float64 evaluation alone carries no bound of its rounding error).
+  float64 evaluation alone carries no bound of its rounding error: :func:`sample_errors` is an
+  estimate, which the theorem2 check reports only where no sound bound could change its verdict).
 """
 from __future__ import annotations
 
@@ -237,7 +238,8 @@ def stated_assumptions(system, lf: Term, labels: LabelCheck, per_box: bool = Tru
 
 @dataclass(frozen=True)
 class DataErrorResult:
-    """e (upper bound), the 99th percentile of the samples' bounds (for scale), the worst sample."""
+    """e (an upper bound, or an estimate from float64 values), the 99th percentile of the samples'
+    values (for scale), the worst sample."""
 
     e: Term
     p99: Term
@@ -245,15 +247,26 @@ class DataErrorResult:
     worst_sample: tuple[float, ...]
 
 
-def data_error(bounds: np.ndarray, x: np.ndarray, u: np.ndarray, plus: str = "") -> DataErrorResult:
+def data_error(values: np.ndarray, x: np.ndarray, u: np.ndarray, plus: str = "", sound: bool = True) -> DataErrorResult:
     """``e = max_i ||f(y_i, v_i) - f*(y_i, v_i)||`` (Theorem 2) from sound upper bounds at the
     samples (:func:`sample_error_bounds` plus each label's error bound; ``plus`` says how that
-    was found where it is not exact)."""
-    worst = int(np.argmax(bounds))
+    was found where it is not exact), or (``sound`` false) from float64 values, an estimate
+    (:func:`sample_errors`)."""
+    worst = int(np.argmax(values))
+    how = ("f* enclosed by interval arithmetic at each sample" if sound
+           else "f* evaluated in float64 at each sample (an estimate: no rounding error bound)")
     return DataErrorResult(
-        e=Term(float(bounds[worst]), "upper_bound",
-               f"maximum over the {len(bounds)} samples of ||xdot - f*(x, u)||, f* enclosed by interval "
-               f"arithmetic at each sample{plus}"),
-        p99=Term(float(np.quantile(bounds, 0.99)), "estimate",
+        e=Term(float(values[worst]), "upper_bound" if sound else "estimate",
+               f"maximum over the {len(values)} samples of ||xdot - f*(x, u)||, {how}{plus}"),
+        p99=Term(float(np.quantile(values, 0.99)), "estimate",
                  "99th percentile of the samples' errors (for scale; not the theorem's e)"),
         worst_index=worst, worst_sample=tuple(float(v) for v in np.concatenate([x[worst], u[worst]])))
+
+
+@torch.no_grad()
+def sample_errors(model, x: np.ndarray, u: np.ndarray, xdot: np.ndarray) -> np.ndarray:
+    """``||xdot_i - f*(x_i, u_i)||`` at every sample (B,), f* evaluated by the torch model in its
+    dtype (float64 for verification): estimates, a few rounding errors from the exact values."""
+    dtype = next(model.parameters()).dtype
+    f_star = model.f_star(torch.tensor(x, dtype=dtype), torch.tensor(u, dtype=dtype)).double().numpy()
+    return np.linalg.norm(np.asarray(xdot, np.float64) - f_star, axis=1)

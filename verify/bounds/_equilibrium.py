@@ -49,8 +49,11 @@ NEWTON_STEPS = 30
 #: Half-width of the Krawczyk box, relative to max(1, ||x_e||_inf) (float accuracy of Newton's
 #: point is about 1e-16; the box leaves room for the rounding of F and J).
 KRAWCZYK_RADIUS = 1e-6
-#: Boxes per dimension of the cover of E's bounding box (the Jacobian is enclosed on each).
+#: Boxes per dimension of the cover of E's bounding box (the Jacobian is enclosed on each), up to
+#: four states; beyond, fewer (:func:`cover_splits`), so that the cover holds at most COVER_SPLITS^4
+#: boxes (8^6 = 262,144 boxes made a six-state check run for over 20 minutes in 4.5 GB).
 COVER_SPLITS = 8
+COVER_BOXES = COVER_SPLITS ** 4
 #: The decay rate proven on E is this fraction of the rate of the linearisation with the P used.
 RATE_FRACTION = 0.1
 #: Halvings of the ellipsoid's level in the search for the largest certified one.
@@ -285,11 +288,21 @@ def _vertex_matrices(jacobian: Interval) -> Interval:
     return Interval(vertices)
 
 
+def cover_splits(n: int) -> int:
+    """Boxes per dimension of E's cover in n dimensions: :data:`COVER_SPLITS`, or the largest k with
+    k^n <= :data:`COVER_BOXES`."""
+    k = COVER_SPLITS
+    while k > 1 and k ** n > COVER_BOXES:
+        k -= 1
+    return k
+
+
 def ellipsoid_cover(lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float,
-                    splits: int = COVER_SPLITS) -> tuple[np.ndarray, np.ndarray]:
+                    splits: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The ``splits^n`` boxes (lo, hi) covering the bounding box of ``{W <= rho}`` for every x_e in
-    the Krawczyk box: the cover on which :func:`decrease_proven` encloses the Jacobian."""
-    return grid_boxes(*bounding_box(lyapunov, box, rho), splits)
+    the Krawczyk box (``splits`` by default :func:`cover_splits`): the cover on which
+    :func:`decrease_proven` encloses the Jacobian."""
+    return grid_boxes(*bounding_box(lyapunov, box, rho), splits or cover_splits(len(box.lo)))
 
 
 def bounding_box(lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float) -> tuple[np.ndarray, np.ndarray]:
@@ -299,7 +312,7 @@ def bounding_box(lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float) -
 
 
 def decrease_proven(closed_loop: ClosedLoop, lyapunov: QuadraticLyapunov, box: EquilibriumBox, rho: float,
-                    beta: float, splits: int = COVER_SPLITS) -> bool:
+                    beta: float, splits: int | None = None) -> bool:
     """Whether ``P A + A^T P + 2 beta P`` is proven negative definite for every A in the Jacobian
     enclosure of every box of a ``splits^n`` cover of ``{W <= rho}``'s bounding box (module
     docstring): on each vertex matrix of the enclosures (small n), or on the enclosure with its

@@ -34,9 +34,9 @@ from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._interval import Jet
 from verify.bounds import _enclosures as enc
 from verify.bounds._cells import shell_cells
-from verify.bounds._equilibrium import (CONTRACTION_STEP, COVER_SPLITS, KRAWCZYK_RADIUS, PROPOSAL_DIGITS,
-                                        RATE_FRACTION, CertifiedEllipsoid, EquilibriumBox, ellipsoid_cover,
-                                        bounding_box, ellipsoid_share_lower, jacobian_at, krawczyk, newton_point,
+from verify.bounds._equilibrium import (CONTRACTION_STEP, KRAWCZYK_RADIUS, PROPOSAL_DIGITS, RATE_FRACTION,
+                                        CertifiedEllipsoid, EquilibriumBox, bounding_box, cover_splits,
+                                        ellipsoid_cover, ellipsoid_share_lower, jacobian_at, krawczyk, newton_point,
                                         quantized, share_cells_per_side, stable_ellipsoid)
 from verify.certificate._numbers import round_to_multiple, said
 from verify.certificate._result import Check, Term
@@ -188,7 +188,7 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
                      f"Jacobian's eigenvalues {said(terms['spectral_abscissa'].value, 'estimate')}, an estimate)", terms, details, start)
     details["lyapunov_matrix"] = ellipsoid.lyapunov.p.tolist()
     method = (f"{ellipsoid.method}; P A + A^T P + 2 beta P proven negative definite (Rump) for every A in the "
-              f"Jacobian enclosures of a {COVER_SPLITS}^n cover of E's bounding box")
+              f"Jacobian enclosures of a {cover_splits(spec.state_dim)}^n cover of E's bounding box")
     terms["decay_rate"] = Term(ellipsoid.beta, "lower_bound",
                                f"{RATE_FRACTION:g} x the linearisation's rate 1 / (2 lambda_max(P)); {method}")
     terms["ellipsoid_level"] = Term(ellipsoid.rho, "exact", f"largest level found at which {method}")

@@ -7,9 +7,11 @@ import time
 from typing import Callable, Sequence
 
 from coils.data import Dataset
+from coils.model import CoILSModel
 from coils.systems import System
 from verify.arithmetic._interval import round_up
-from verify.bounds._data_terms import data_density, data_error, label_check, sample_error_bounds, stated_assumptions
+from verify.bounds._data_terms import (data_density, data_error, label_check, sample_error_bounds, sample_errors,
+                                      stated_assumptions)
 from verify.bounds._enclosures import controller_bounds
 from verify.arithmetic._extract import ModelSpec
 from verify.bounds._gradient import gradient_floor, gradient_norm_partition
@@ -48,18 +50,19 @@ TERMS = {
     "ratio": "LHS / RHS (the condition needs < 1)",
     "r_star": "smallest radius for which the condition is proven",
     "grad_V_norm_min": "min of ‖∇V‖ outside N_r (Theorem 1 needs ≥ √eps_proj)",
-    "lhs_with_sampled_values": "LHS with the sampled values of L_f, L_f*, δ",
+    "lhs_with_sampled_values": "LHS with the sampled values of L_f, L_f*, δ and e",
 }
 
 
-def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
+def theorem2_check(model64: CoILSModel, spec: ModelSpec, system: System, data: Dataset, r: float,
                    settings, deadline: float | None = None, stage: Stage = lambda name: None,
                    always_refine: bool = False) -> Check:
     """Evaluate Theorem 2's condition at ``r`` and find r_star (docs/design.md section 6).
 
-    M_r and L_f* are refined, and the floor checked, only where the condition could still hold
-    with the sampled values (docs/checks.md); ``always_refine`` refines them whatever the sampled
-    values say (the baseline of ``bench/theorem2.py``)."""
+    e is bounded (interval arithmetic at every sample), M_r and L_f* are refined, and the floor
+    checked, only where the condition could still hold with the sampled values, e among them
+    (the float64 errors of ``model64`` at the samples; docs/checks.md); ``always_refine`` does all
+    of it whatever the sampled values say (the baseline of ``bench/theorem2.py``)."""
     start = time.perf_counter()
     n = system.state_dim
     stage("L_f (true system)")
@@ -74,12 +77,13 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
         density = data_density(system.x_lb, system.x_ub, system.u_lim, data.x, data.u,
                                lambda p: controller_bounds(spec, p), lu.bound.value, settings.density_cells)
         delta = density.delta
-    stage("e (data error)")
+    stage("labels")
     labels = label_check(system, data.x, data.u, data.xdot)
     data_lower, contradicted = stated_bounds_check(system, lf.bound, data.x, data.u, data.xdot, labels.mismatch,
                                                    labels.assumed, samples=(settings.samples, settings.seed))
-    err = data_error(round_up(sample_error_bounds(spec, data.x, data.u, data.xdot) + labels.mismatch), data.x, data.u,
-                     ", plus each label's error bound (label_mismatch, an assumption)" if labels.assumed else "")
+    plus = ", plus each label's error bound (label_mismatch, an assumption)" if labels.assumed else ""
+    sampled_err = data_error(sample_errors(model64, data.x, data.u, data.xdot) + labels.mismatch, data.x, data.u,
+                             plus, sound=False)
     radii = candidate_radii(r, system.half_width, settings.r_candidates)
     delta_value = 0.0 if delta.value is None else delta.value
     optimistic_delta = density.grid_max if density else delta
@@ -107,18 +111,25 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
 
     def optimistic_at(radius: float, m_r: Term, lfs_r: Term):
         """The condition with sampled values where there are: none is above the supremum its bound bounds."""
-        return condition(_or(lf.sampled, lf.bound), lfs_r, optimistic_delta, err.e, m_r, spec.alpha, spec.eps_pd,
-                         radius)
+        return condition(_or(lf.sampled, lf.bound), lfs_r, optimistic_delta, sampled_err.e, m_r, spec.alpha,
+                         spec.eps_pd, radius)
 
     # The bounds' initial grids first. The condition is monotone in every term, so where it fails at every
     # radius even with the sampled values (values in the region at each radius, so never above the suprema that
-    # the bounds bound), no refinement of M_r or L_f* can establish it.
+    # the bounds bound, and e's float64 values at the samples), no bound of e and no refinement of M_r or L_f*
+    # can establish it.
     gradients, lfs = partitions(initial_grids_only(settings))
     optimistic_rows = [optimistic_at(float(radius), *terms_at(float(radius), sampled=True)) for radius in radii]
     left_coarse = "" if always_refine or any(row.holds for row in optimistic_rows) else (
         UNAVAILABLE if any(row.missing for row in optimistic_rows) else HOPELESS)
     refinement = f"; initial grid only: {left_coarse}" if left_coarse else ""
-    if not left_coarse:
+    if left_coarse:
+        err = dataclasses.replace(sampled_err, e=dataclasses.replace(
+            sampled_err.e, method=f"{sampled_err.e.method}; not bounded: {left_coarse}"))
+    else:
+        stage("e (data error)")
+        err = data_error(round_up(sample_error_bounds(spec, data.x, data.u, data.xdot) + labels.mismatch), data.x,
+                         data.u, plus)
         gradients, lfs = partitions(settings)
 
     rows = []
@@ -164,7 +175,7 @@ def theorem2_check(spec: ModelSpec, system: System, data: Dataset, r: float,
                               assumed=stated_assumptions(system, lf.bound, labels, per_box=False))
     terms["grad_V_norm_min"] = floor.lower if floor is not None else Term(None, "estimate", f"not computed: {left_coarse}")
     terms["lhs_with_sampled_values"] = Term(optimistic.lhs.value, "estimate",
-                                            "LHS with sampled L_f, L_f*, delta: no bound can be below this")
+                                            "LHS with sampled L_f, L_f*, delta and e: no bound can be below this")
     details = {
         "radii": [{"r": row[0], "lhs": row[1].lhs.value, "rhs": row[1].rhs.value, "holds": row[1].holds,
                    "M_r": row[2].value, "L_f_star": row[3].value} for row in rows],
@@ -237,7 +248,7 @@ def _partition_info(partition) -> dict | None:
 
 
 def _run(context: CheckContext) -> Check:
-    return theorem2_check(context.spec, context.system, context.dataset, context.r, context.settings,
+    return theorem2_check(context.model64, context.spec, context.system, context.dataset, context.r, context.settings,
                           context.deadline, context.stage)
 
 
@@ -255,10 +266,11 @@ def _claims(certificate, check: Check) -> Claims:
         lines.append(f"Theorem 2's condition (L_f + L_f*) δ + e < α eps_pd r² / M_r is not established at "
                      f"r = {said(r, 'exact')}, and no sound bound can establish it at any radius tried: it fails at every "
                      "one even with the sampled values of L_f, L_f*, δ and M_r, values of these functions in the region, "
-                     "never above the suprema that the bounds bound. So M_r and L_f* were left on their initial grids, "
-                     f"and the computed LHS = {said(lhs, 'upper_bound')} and RHS = {said(rhs, 'lower_bound')} are "
-                     "sound but not refined, so possibly loose. Nothing is proven here about true trajectories "
-                     "reaching N_r.")
+                     "never above the suprema that the bounds bound, and e's double-precision value at the samples. "
+                     "So e was not bounded and M_r and L_f* were left on their initial grids (sound but not refined, "
+                     f"so possibly loose): the computed LHS is about {said(lhs, 'estimate')} (an estimate, with e's "
+                     f"double-precision value) and RHS = {said(rhs, 'lower_bound')}. Nothing is proven here about "
+                     "true trajectories reaching N_r.")
     elif ratio is not None and lhs is not None and rhs is not None and math.isfinite(ratio) and ratio >= 1:
         lines.append(f"Theorem 2's condition (L_f + L_f*) δ + e < α eps_pd r² / M_r is not established at "
                      f"r = {said(r, 'exact')}: the computed LHS = {said(lhs, 'upper_bound')} is "

@@ -39,11 +39,15 @@ from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify import checks as registry
 from verify.certificate import Certificate, number, said
-from verify.checks._grid import simulate_convergence
+from verify.checks._grid import BASIN_STEP, simulate_convergence
 from verify.report._slices import Slice, default_slices
 
 PASS, FAIL, AMBER = "#1a7f37", "#cf222e", "#e08a00"
 SET_FILL, BASIN, EXCLUDED = "#2da44e", "#0969da", "#6e7781"
+#: RK4 step of the figures' true trajectories: the simulated basin's. They are drawings, not
+#: checks: the bundled planar and unicycle ones lie within 1e-7 half-widths of X of those of a
+#: 0.01 s step, which took about a fifth of a planar report's time.
+TRAJECTORY_STEP = BASIN_STEP
 _RC = {"svg.fonttype": "none", "svg.hashsalt": "coils-report", "font.size": 9.0}
 _METADATA = {"Date": None, "Creator": None, "Format": None, "Type": None}
 
@@ -126,7 +130,7 @@ def _trajectories(model64: CoILSModel, system: System, cut: Slice, n: int, t_fin
     axes = [cut.i, cut.j]
     start = np.random.default_rng(seed).uniform(np.asarray(system.x_lb)[axes], np.asarray(system.x_ub)[axes], (n, 2))
     result = rollout(true_closed_loop(system, model64), cut.embed(start[:, 0], start[:, 1]), t_final,
-                     bound=system.escape_box())
+                     dt=TRAJECTORY_STEP, bound=system.escape_box())
     return cut.project(result.x)
 
 
@@ -367,7 +371,8 @@ def stability_figure(inputs: FigureInputs, check: str = "stability") -> Figure |
     if system.simulates and radius:
         angles = np.linspace(0.0, 2 * np.pi, STABILITY_STARTS, endpoint=False)
         starts = cut.embed(radius * np.cos(angles), radius * np.sin(angles))
-        paths = cut.project(rollout(true_closed_loop(system, inputs.model64), starts, STABILITY_SECONDS, dt=0.01).x)
+        paths = cut.project(rollout(true_closed_loop(system, inputs.model64), starts, STABILITY_SECONDS,
+                                     dt=TRAJECTORY_STEP).x)
         for j in range(paths.shape[1]):
             ax.plot(paths[:, j, 0], paths[:, j, 1], color="black", lw=0.8, zorder=4)
         handles.append(Line2D([], [], color="black", lw=0.8,
