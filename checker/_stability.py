@@ -17,7 +17,7 @@ check claims (docs/design.md section 6.9) what the checker establishes from the 
    matrices in the plane, where the condition, affine in A, is decided there; on the interval
    matrix beyond). By the mean value along the segment from x_e, ``Wdot <= -2 beta W`` on E.
 4. **Balls**: ``l (r' + ||x_e||)^2 <= rho`` puts the driven ball ``||x|| <= r'`` in E (and the
-   same for the claimed ``ellipsoid_ball_radius``); r' is at most the grid check's excluded
+   same for the claimed ``ellipsoid_ball_radius``, where one is claimed); r' is at most the grid check's excluded
    radius r, the same ball in both checks, and where ``r' < r`` the true ``Vdot < 0`` on every box
    of a cover of the shell ``r' <= ||x|| <= r`` (split as in the grid replay).
 5. **E's share of X**: the cells of the proof's k^n grid that lie in X and whose every vertex of
@@ -227,7 +227,8 @@ def _agree(check: dict, grid: dict, proof: dict, proven: dict) -> None:
         (terms["equilibrium_norm"] >= proven["norm"], "||x_e|| may exceed the claimed bound"),
         (terms["equilibrium_box_width"] == proven["width"], "the equilibrium box's side is not the claimed one"),
         (terms["ellipsoid_extent"] >= proven["extent"], "E's extent may exceed the claimed bound"),
-        (ball_inside(proven["top"], proven["norm"], terms["ellipsoid_ball_radius"], proven["rho"]),
+        (terms["ellipsoid_ball_radius"] is None  # no ball claimed (E may not hold the origin)
+         or ball_inside(proven["top"], proven["norm"], terms["ellipsoid_ball_radius"], proven["rho"]),
          "the claimed ball around the origin is not proven inside E"),
     ]
     for holds, what in claims:

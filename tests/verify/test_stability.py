@@ -22,6 +22,7 @@ from hypothesis import given, settings as hypothesis_settings, strategies as st
 
 import coils
 from grid_fixtures import core_system, fragile_system, linear_system, saddle_system, shear_system, zero_model
+import verify
 from verify import certify
 from verify.checks import _grid as grid_check_module
 from verify.arithmetic._extract import model_spec
@@ -376,6 +377,28 @@ def test_the_share_of_x_in_e_is_bounded_below_and_close_to_its_exact_value(n, se
     # an X that cuts E, the positive orthant of volume 1: only the cells inside it count
     cut = ellipsoid_share_lower(ellipsoid, box, np.zeros(n), x_ub)
     assert 0 < cut < lower * 2 ** n
+
+
+def test_an_ellipsoid_that_may_not_hold_the_origin_claims_no_ball_and_replays(tmp_path):
+    """x_e = (0.8, 0) inside the excluded ball (radius 0.9), E inside X so within 0.2 of x_e: no
+    ball around the origin lies in E, so none is claimed (a radius 0 would claim the origin in E,
+    which coils-check refuses) and no shell is tried; E itself is proven, the claim rests on it,
+    and coils-check replays it."""
+    from checker._stability import replay_stability
+
+    system = shifted_system((0.8, 0.0))
+    settings = replace(SETTINGS, excluded_fraction=0.9)
+    coils.save_checkpoint(tmp_path / "model.pt", zero_model(system), train_config=None, dataset={}, metrics={})
+    certificate = verify.certify_file(tmp_path / "model.pt", system=system, checks=["stability"], workers=1,
+                                      settings=settings)
+    check = certificate.checks["stability"]
+    assert check.status == "pass" and "shell_cells" not in check.details, check.summary
+    assert check.terms["ellipsoid_ball_radius"].value is None and check.terms["ellipsoid_extent"].value <= 0.2
+    assert "no ball around the origin is proven inside E" in check.details["link_not_proven"]
+    assert certificate.claim.level == ClaimLevel.ASYMPTOTIC and certificate.claim.checks == ("stability",)
+    certificate.write(tmp_path / "certificate.json")
+    replayed = replay_stability(tmp_path / "certificate.json", tmp_path / "model.pt", system, needs="alone")
+    assert not replayed.failures, replayed.failures
 
 
 def test_a_hurwitz_loop_whose_lyapunov_function_fails_is_claimed_on_its_ellipsoid():

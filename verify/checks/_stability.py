@@ -194,9 +194,11 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
     terms["ellipsoid_level"] = Term(ellipsoid.rho, "exact", f"largest level found at which {method}")
     terms["ellipsoid_extent"] = Term(float(np.max(ellipsoid.extent)), "upper_bound",
                                      "sqrt(rho / s_i), P - s_i e_i e_i^T proven positive definite")
-    terms["ellipsoid_ball_radius"] = Term(ellipsoid.ball_radius, "lower_bound",
-                                          "sqrt(rho / lambda_max(P)) - ||x_e||, lambda_max(P) bounded by a "
-                                          "definiteness proof")
+    terms["ellipsoid_ball_radius"] = (
+        Term(ellipsoid.ball_radius, "lower_bound", "sqrt(rho / lambda_max(P)) - ||x_e||, lambda_max(P) bounded by a "
+             "definiteness proof") if ellipsoid.ball_radius > 0 else
+        Term(None, "estimate", "none proven: sqrt(rho / lambda_max(P)) does not exceed the bound of ||x_e||, so E "
+             "may not hold the origin"))
     details["ellipsoid_extent"] = ellipsoid.extent.tolist()
     stage("stability: E's share of X")
     terms.update(_share_terms(system, settings, box, ellipsoid, guess))
@@ -209,34 +211,48 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
 
     stage("stability: shell")
     details["proven_locally"] = stated  # a result even where the link to the excluded ball fails
-    inner = ellipsoid.ball_radius
+    driven, why_not, spent = _shell_link(spec, system, ellipsoid.ball_radius, excluded, details, deadline)
+    if driven is not None:
+        terms["driven_radius"] = Term(driven, "exact", "the ball inside E; Vdot < 0 proven on the shell up to the "
+                                      "excluded ball (interval jets of the true closed loop on cells)")
+        details["claim"] = (f"{stated}; it contains the ball ||x|| <= {said(driven, 'exact')}, and the true Vdot < 0 "
+                            f"on the shell {said(driven, 'exact')} <= ||x|| <= {said(excluded, 'exact')}")
+        return _passed(terms, details, start, box, ellipsoid, excluded, driven)
+    details["link_not_proven"] = why_not
+    if not box.norm_upper <= excluded:  # E attracts to a point the controller was not trained for
+        return _fail("fail", f"{stated}; but x_e is not proven inside the excluded ball (||x_e|| <= "
+                     f"{said(box.norm_upper, 'upper_bound')}, the ball's radius {said(excluded, 'exact')}), and E's "
+                     f"link to that ball is not proven: {why_not}", terms, details, start)
+    if spent:  # a spent budget is never a pass
+        return _fail("inconclusive", f"{stated}; but E's link to the grid check's ball is not proven: {why_not}",
+                     terms, details, start)
+    details["claim"] = f"{stated}; its link to the grid check's ball is not proven: {why_not}"
+    return _passed(terms, details, start, box, ellipsoid, excluded, None)
+
+
+def _shell_link(spec: ModelSpec, system: System, inner: float, excluded: float, details: dict,
+                deadline) -> tuple[float | None, str | None, bool]:
+    """Whether every true trajectory that reaches the excluded ball also reaches the ball
+    ``||x|| <= inner`` inside E: the true Vdot < 0 proven on the shell between them (cells, their
+    counts in ``details``). ``(inner, None, False)`` where proven, else ``(None, why not, whether a
+    budget was spent)``. Without a ball inside E (``inner`` 0: E may not hold the origin) nothing
+    links them, and no shell is tried."""
+    if inner <= 0:
+        return None, ("no ball around the origin is proven inside E (sqrt(rho / lambda_max(P)) does not exceed the "
+                      "bound of ||x_e||), so a trajectory that reaches the excluded ball need not enter E"), False
     shell = shell_cells(spec, system, inner, excluded, deadline=deadline)
     details["shell_cells"] = {**shell.state_counts, "evaluated": shell.cells_evaluated}
-    inner_said = said(terms["ellipsoid_ball_radius"].value, "lower_bound")
-    shortfall = (f"the largest ball proven inside E has radius {inner_said} < {said(excluded, 'exact')} "
-                 "(the excluded ball)")
     if shell.proven:
-        terms["driven_radius"] = Term(inner, "exact", "the ball inside E; Vdot < 0 proven on the shell up to the "
-                                      "excluded ball (interval jets of the true closed loop on cells)")
-        details["claim"] = (f"{stated}; it contains the ball ||x|| <= {said(inner, 'exact')}, and the true Vdot < 0 "
-                            f"on the shell {said(inner, 'exact')} <= ||x|| <= {said(excluded, 'exact')}")
-        return _passed(terms, details, start, box, ellipsoid, excluded, inner)
+        return inner, None, False
+    shortfall = (f"the largest ball proven inside E has radius {said(inner, 'lower_bound')} < "
+                 f"{said(excluded, 'exact')} (the excluded ball)")
     if shell.state_counts["fail"]:
         why = f"refuted on {shell.state_counts['fail']} cells of the shell between them"
     else:
         why = ("not proven on the shell between them: " +
                ("the time budget was spent" if shell.out_of_time else "the cell budget was spent"
                 if shell.cell_budget_spent else f"it stays unproven on {shell.state_counts['unknown']} of the smallest cells"))
-    details["link_not_proven"] = f"{shortfall}, and the decrease of V is {why}"
-    if not box.norm_upper <= excluded:  # E attracts to a point the controller was not trained for
-        return _fail("fail", f"{stated}; but x_e is not proven inside the excluded ball (||x_e|| <= "
-                     f"{said(box.norm_upper, 'upper_bound')}, the ball's radius {said(excluded, 'exact')}), and E's "
-                     f"link to that ball is not proven: {details['link_not_proven']}", terms, details, start)
-    if shell.out_of_time or shell.cell_budget_spent:  # a spent budget is never a pass
-        return _fail("inconclusive", f"{stated}; but E's link to the grid check's ball is not proven: "
-                     f"{details['link_not_proven']}", terms, details, start)
-    details["claim"] = f"{stated}; its link to the grid check's ball is not proven: {details['link_not_proven']}"
-    return _passed(terms, details, start, box, ellipsoid, excluded, None)
+    return None, f"{shortfall}, and the decrease of V is {why}", shell.out_of_time or shell.cell_budget_spent
 
 
 def _share_terms(system: System, settings, box: EquilibriumBox, ellipsoid: CertifiedEllipsoid,
