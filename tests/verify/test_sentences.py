@@ -92,8 +92,11 @@ def _rules(certificate: Certificate):
     get = lambda name: t.get(name)
     levels = _levels(certificate)
     radii = {get(f"{c}.excluded_radius") for c in certificate.checks} | {get("stability.driven_radius")}
-    upper = lambda name: (lambda p: get(name) is not None and p >= get(name))
-    lower = lambda name: (lambda p: get(name) is not None and p <= get(name))
+    estimates = {f"{c}.{n}" for c, check in certificate.checks.items() for n, term in check.terms.items()
+                 if term.kind == "estimate"}
+    near = lambda name, p: abs(p - get(name)) <= 5e-4 * abs(p)  # an estimate is printed to nearest
+    upper = lambda name: (lambda p: get(name) is not None and (p >= get(name) or name in estimates and near(name, p)))
+    lower = lambda name: (lambda p: get(name) is not None and (p <= get(name) or name in estimates and near(name, p)))
     equal = lambda name: (lambda p: p == get(name))
     near_percent = lambda *names: (lambda p: any(get(n) is not None and abs(p - 100 * get(n)) <= 0.05 + 1e-9
                                                  for n in names))
@@ -114,6 +117,7 @@ def _rules(certificate: Certificate):
         (r"at least " + NUM + "%", lambda p: p <= 100 * get("claim.area_lower")),
         (r"r = " + NUM, equal("theorem2.r")),
         (r"LHS (?:= )?" + NUM, upper("theorem2.lhs")),
+        (r"LHS is about " + NUM + r" \(an estimate", lambda p: "theorem2.lhs" in estimates and near("theorem2.lhs", p)),
         (r"RHS (?:= )?" + NUM, lower("theorem2.rhs")),
         (r"ratio " + NUM, upper("theorem2.ratio")),
         (r"is " + NUM + " times the computed RHS", upper("theorem2.ratio")),
