@@ -36,7 +36,7 @@ renders reports/index.html from the certificates. For the systems of ``DATA_ONLY
 commands give the data-only certificate: the same weights, their data with closed-loop samples added
 where the local-data check needs them under a system known only as a torch function and a stated
 L_f (docs/examples/data_only.py), in reports/NAME/data_only/. The systems of ``TRAINED_ONLY`` are only
-trained and verified, in reports/NAME/. A verdict of fail or inconclusive is a result,
+trained and verified, in reports/NAME/, and those of ``CHECKS`` by the checks named there. A verdict of fail or inconclusive is a result,
 not an error; a usage or input error (exit code 2) stops the script.
 """
 from __future__ import annotations
@@ -64,6 +64,10 @@ SYSTEMS = ("vanderpol", "pendulum", "bicycle", "unicycle", "cartpole", "quadroto
 #: Trained and verified only, in reports/NAME/ (no trained/ folder): each refinement round of
 #: these would re-verify a four- or six-state grid check, up to an hour on two cores.
 TRAINED_ONLY = ("cartpole", "quadrotor")
+#: The checks of the systems verified by fewer than all (the others get every check that applies):
+#: the six-state quadrotor's grid check needs far more than its budget of 3,000,000 cells and CI's
+#: hour, so its certificate holds the model and stability checks (about 8 minutes on two cores).
+CHECKS = {"quadrotor": ["model", "stability"]}
 #: The systems with a data-only certificate, and their object in :data:`DATA_ONLY_FILE`.
 DATA_ONLY = {"vanderpol": "VANDERPOL", "pendulum": "PENDULUM", "bicycle": "BICYCLE"}
 DATA_ONLY_FILE = "docs/examples/data_only.py"
@@ -91,6 +95,7 @@ def _run(command: list, log: Path | None = None) -> int:
 def _verify(model: Path, folder: Path, system: str, checks: list[str] | None, quiet: bool) -> None:
     command = [sys.executable, "-m", "verify.commands._verify", model, "--system", system, "--json",
                folder / "certificate.json", "--report", folder / "report.html"]
+    checks = checks or CHECKS.get(system)
     code = _run(command + (["--checks", *checks] if checks else []) + (["--quiet"] if quiet else []))
     if code not in VERDICTS:
         raise SystemExit(f"regenerate_reports: coils-verify failed for {model} (exit code {code})")

@@ -41,7 +41,7 @@ def _bundled(name: str, where: str = ".") -> tuple[Certificate, coils.CoILSModel
 
 
 def test_there_are_bundled_systems():
-    assert {"vanderpol", "pendulum", "bicycle", "unicycle", "cartpole"} <= set(SYSTEMS)
+    assert {"vanderpol", "pendulum", "bicycle", "unicycle", "cartpole", "quadrotor"} <= set(SYSTEMS)
     assert all((REPORTS / name / "trained" / "certificate.json").is_file() for name in ("vanderpol", "unicycle"))
     assert DATA_ONLY == ["bicycle/data_only", "pendulum/data_only", "vanderpol/data_only"]
 
@@ -103,9 +103,11 @@ def test_the_data_only_systems_are_the_bundled_ones_and_their_stated_bounds_hold
 
 
 def _checks_argument(folder: str) -> list[str]:
-    """``--checks`` of a bundled certificate's recomputation: those of a data-only one, else none
-    (every check that applies, as the bundled certificates were verified)."""
-    return ["--checks", "local_data"] if folder in DATA_ONLY else []
+    """``--checks`` of a bundled certificate's recomputation: none where it holds every check (as
+    most bundled certificates were verified), else its own (a data-only one's local_data; the
+    quadrotor's, scripts/regenerate_reports.py ``CHECKS``)."""
+    checks = list(json.loads((REPORTS / folder / "certificate.json").read_text())["checks"])
+    return [] if checks == list(registry.names()) else ["--checks", *checks]
 
 
 def test_a_data_only_certificate_rests_on_a_stated_bound_and_the_data_alone():
@@ -169,7 +171,27 @@ def test_region_claims_survive_dense_sampling_and_simulation(name):
             peak = np.max([model64.V(torch.as_tensor(x)).numpy() for x in paths.x], axis=0)
         assert (peak <= level * (1 + 1e-9)).all(), f"{found.name}: a simulated trajectory leaves {{V <= c}}"
         tested += 1
+    if certificate.claim.checks == ("stability",):  # the claim rests on the ellipsoid E alone
+        tested += _ellipsoid_survives_simulation(certificate, model64)
     assert tested or (certificate.verdict != "pass" and name not in DATA_ONLY)
+
+
+def _ellipsoid_survives_simulation(certificate: Certificate, model64) -> int:
+    """True trajectories from 32 points on the boundary of the stability check's E (around the
+    centre of its equilibrium box, whose side is 2e-6) stay in E (W within a relative 1e-3 of its
+    level, for the box's rounding of x_e) and end nearer x_e (W halved) after 10 s."""
+    check, system = certificate.checks["stability"], model64.system
+    p, rho = np.asarray(check.details["lyapunov_matrix"]), certificate.value("stability", "ellipsoid_level")
+    box = check.details["equilibrium_box"]
+    centre = 0.5 * (np.asarray(box["lo"]) + np.asarray(box["hi"]))
+    directions = np.random.default_rng(0).normal(size=(32, system.state_dim))
+    directions *= np.sqrt(rho / np.einsum("bi,ij,bj->b", directions, p, directions))[:, None]
+    paths = rollout(true_closed_loop(system, model64), centre + directions, 10.0, dt=0.025, bound=system.escape_box())
+    offsets = paths.x - centre
+    w = np.einsum("tbi,ij,tbj->tb", offsets, p, offsets)
+    assert not paths.escaped.any() and (w <= rho * (1 + 1e-3)).all(), "a simulated trajectory leaves E"
+    assert (w[-1] <= 0.5 * rho).all(), "a simulated trajectory from E's boundary does not approach x_e"
+    return 1
 
 
 #: What another x86-64 CPU changes: numpy's SIMD kernels (tanh, exp, sin, ...), OpenBLAS's dot
