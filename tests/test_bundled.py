@@ -102,12 +102,28 @@ def test_the_data_only_systems_are_the_bundled_ones_and_their_stated_bounds_hold
             assert np.all(inner_norms <= twin.local_lipschitz(box_lo, box_hi)), name
 
 
+def _regenerated_checks(folder: str) -> list[str] | None:
+    """The checks scripts/regenerate_reports.py verifies a bundled folder with: local_data for a
+    data-only one, those of its ``CHECKS`` for a system named there, else None (every check)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("regenerate_reports", ROOT / "scripts" / "regenerate_reports.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    return ["local_data"] if folder in DATA_ONLY else script.CHECKS.get(folder.split("/")[0])
+
+
 def _checks_argument(folder: str) -> list[str]:
-    """``--checks`` of a bundled certificate's recomputation: none where it holds every check (as
-    most bundled certificates were verified), else its own (a data-only one's local_data; the
-    quadrotor's, scripts/regenerate_reports.py ``CHECKS``)."""
-    checks = list(json.loads((REPORTS / folder / "certificate.json").read_text())["checks"])
-    return [] if checks == list(registry.names()) else ["--checks", *checks]
+    """``--checks`` of a bundled certificate's recomputation: the checks it was regenerated with
+    (none: every check that applies)."""
+    checks = _regenerated_checks(folder)
+    return ["--checks", *checks] if checks else []
+
+
+@pytest.mark.parametrize("folder", SYSTEMS + DATA_ONLY)
+def test_a_bundled_certificate_holds_the_checks_it_was_regenerated_with(folder):
+    document = json.loads((REPORTS / folder / "certificate.json").read_text())
+    assert list(document["checks"]) == (_regenerated_checks(folder) or list(registry.names()))
 
 
 def test_a_data_only_certificate_rests_on_a_stated_bound_and_the_data_alone():

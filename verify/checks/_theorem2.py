@@ -284,12 +284,14 @@ def _claims(certificate, check: Check) -> Claims:
     m_r, m_r_sampled = value("M_r"), value("M_r_sampled")
     best_rhs = rhs * m_r / m_r_sampled if rhs and m_r and m_r_sampled and m_r_sampled > 0 else rhs
     if e is not None and rhs and rhs > 0 and best_rhs and e > best_rhs:
-        lines.append(f"The data error e = {said(e, 'upper_bound')} (an upper bound) alone is about "
+        e_said = (f"{said(e, 'estimate')} (its double-precision value, an estimate)" if check.terms["e"].kind == "estimate"
+                  else f"{said(e, 'upper_bound')} (an upper bound)")
+        lines.append(f"The data error e = {e_said} alone is about "
                      f"{said(e / rhs, 'estimate')} times the right-hand side, and still about "
                      f"{said(e / best_rhs, 'estimate')} times it with M_r at its sampled value: no tighter bound of "
                      "L_f, L_f*, δ or M_r can close the gap at this r; only a more accurate model can.")
     if optimistic is not None and rhs and rhs > 0 and optimistic > rhs:
-        lines.append(f"Even with the sampled (optimistic) values of L_f, L_f* and δ the left-hand side would be "
+        lines.append(f"Even with the sampled (optimistic) values of L_f, L_f*, δ and e the left-hand side would be "
                      f"{said(optimistic, 'estimate')} (an estimate), about {said(optimistic / rhs, 'estimate')} times "
                      "the right-hand side.")
     return Claims(not_proven=tuple(lines))
