@@ -198,7 +198,11 @@ def test_every_check_runs_on_a_three_state_system_and_every_bound_holds():
     outside = x.norm(dim=-1).numpy() >= value("theorem2", "r")
     assert value("model", "grad_V_norm_min") <= grad_norm[outside].min()
     assert grad_norm[outside].max() <= value("theorem2", "M_r")
-    assert errors.norm(dim=-1).max().item() <= value("theorem2", "e") * (1 + 1e-12)
+    e, largest = certificate.checks["theorem2"].terms["e"], errors.norm(dim=-1).max().item()
+    if e.kind == "estimate":  # not bounded where the condition fails even with it: its float64 value, to nearest
+        assert "not bounded" in e.method and abs(largest - e.value) <= 5e-6 * largest
+    else:
+        assert largest <= e.value * (1 + 1e-12)
     # delta bounds the distance of (x, u*(x)) to the data at any x in X
     distance, _ = cKDTree(np.hstack([data.x, data.u])).query(np.hstack([x.numpy(), u_star]))
     assert distance.max() <= value("theorem2", "delta")
