@@ -177,8 +177,15 @@ def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> Equi
     n = len(m)
     jacobian = closed_loop(lo[None], hi[None]).grad[0]  # (n, n): J[i, k] = dF_i / dx_k over X
     try:
-        y = quantized(np.linalg.inv(jacobian.mid), PROPOSAL_DIGITS["matrix"], symmetric=False)
+        inverse = np.linalg.inv(jacobian.mid)
     except np.linalg.LinAlgError:
+        return EquilibriumBox(lo, hi, False, math.inf)
+    # entries within 1e-12 of the largest are LAPACK's rounding noise where Y has a structural zero;
+    # their bits differ between BLAS kernels (the cart-pole's did), so they are set to 0: Y is any
+    # matrix, the test below proves with the one it is given
+    inverse[np.abs(inverse) < 1e-12 * np.max(np.abs(inverse))] = 0.0
+    y = quantized(inverse, PROPOSAL_DIGITS["matrix"], symmetric=False)
+    if not np.all(np.isfinite(y)):
         return EquilibriumBox(lo, hi, False, math.inf)
     value = closed_loop(m[None], m[None]).val  # (1, n): F(m) enclosed
     y_value = value.matmul_point(y)[0]  # Y F(m)
