@@ -7,6 +7,7 @@ sampling and simulation cannot prove that, but they must never contradict it.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -102,15 +103,21 @@ def test_the_data_only_systems_are_the_bundled_ones_and_their_stated_bounds_hold
             assert np.all(inner_norms <= twin.local_lipschitz(box_lo, box_hi)), name
 
 
-def _regenerated_checks(folder: str) -> list[str] | None:
-    """The checks scripts/regenerate_reports.py verifies a bundled folder with: local_data for a
-    data-only one, those of its ``CHECKS`` for a system named there, else None (every check)."""
+@functools.cache
+def _regeneration_checks() -> dict[str, list[str]]:
+    """scripts/regenerate_reports.py's ``CHECKS`` (the script loaded once)."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("regenerate_reports", ROOT / "scripts" / "regenerate_reports.py")
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
-    return ["local_data"] if folder in DATA_ONLY else script.CHECKS.get(folder.split("/")[0])
+    return script.CHECKS
+
+
+def _regenerated_checks(folder: str) -> list[str] | None:
+    """The checks scripts/regenerate_reports.py verifies a bundled folder with: local_data for a
+    data-only one, those of its ``CHECKS`` for a system named there, else None (every check)."""
+    return ["local_data"] if folder in DATA_ONLY else _regeneration_checks().get(folder.split("/")[0])
 
 
 def _checks_argument(folder: str) -> list[str]:
