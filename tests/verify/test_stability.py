@@ -456,3 +456,13 @@ def test_e_is_a_rung_of_the_ladder_where_no_larger_set_certifies(grid, stability
     assert claim.checks == checks and claim.area_fraction_lower == lower
     assert claim.level == (ClaimLevel.ASYMPTOTIC if checks else ClaimLevel.NONE)
     assert limit in claim.limit
+
+
+def test_proposals_carry_no_negative_zero():
+    """A proposal's zero has no sign (LAPACK's -0.0 at a structural zero of Y would change a proof
+    file's bytes between CPUs); other values keep theirs, rounded to the digits asked for."""
+    values = np.array([[-0.0, -1.23456789e-7], [2.0, -0.0]])
+    for symmetric in (True, False):
+        rounded = quantized(values, 6, symmetric)
+        assert not np.signbit(rounded[rounded == 0.0]).any()
+    assert quantized(values, 6, symmetric=False)[0, 1] == -1.23457e-7

@@ -82,9 +82,11 @@ CONTRACTION_STEP = "0.01"
 
 
 def quantized(values, digits: int, symmetric: bool = True) -> np.ndarray:
-    """``values`` rounded to ``digits`` significant digits (a symmetric matrix stays exactly so)."""
+    """``values`` rounded to ``digits`` significant digits (a symmetric matrix stays exactly so),
+    with -0.0 written as 0.0: the sign of a zero is LAPACK's rounding noise, and it would change
+    a proof file's bytes between CPUs."""
     rounded = np.array([round_significant(float(v), digits) for v in np.ravel(values)]).reshape(np.shape(values))
-    return 0.5 * (rounded + rounded.T) if symmetric and rounded.ndim == 2 else rounded
+    return (0.5 * (rounded + rounded.T) if symmetric and rounded.ndim == 2 else rounded) + 0.0
 
 
 def jacobian_at(closed_loop: ClosedLoop, point: np.ndarray) -> np.ndarray:
