@@ -70,6 +70,18 @@ def test_krawczyk_encloses_the_true_equilibrium_off_the_origin():
     assert not krawczyk(closed_loop, np.array([0.3 + 1e-3, -0.2]), 1e-6).proven
 
 
+def test_krawczyk_proves_the_equilibrium_of_a_system_whose_states_differ_in_scale_by_1e13():
+    """Y = diag(-1e-13, -1): its small entry is not rounding noise, and the test needs it."""
+    def rhs(x, u, m, p):
+        return [-1e13 * x[0] + 0 * u[0], -x[1]]
+
+    system = coils.System(name="scaled", formula="xdot = (-1e13 x_1, -x_2)", u_lim=(1.0,), rhs=rhs, params={},
+                          x_lb=(-1.0, -1.0), x_ub=(1.0, 1.0))
+    box = krawczyk(closed_loop_jets(model_spec(zero_model(system)), system), np.zeros(2), 1e-6)
+    assert box.proven and box.contraction < 1
+    assert box.preconditioner[0, 0] == -1e-13
+
+
 @hypothesis_settings(max_examples=200, deadline=None)
 @given(st.lists(st.floats(-1e3, 1e3) | st.floats(-1e-5, 1e-5), min_size=1, max_size=4),
        st.floats(1e-9, 1e-2))

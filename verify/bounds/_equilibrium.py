@@ -176,7 +176,6 @@ def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> Equi
     """The Krawczyk test of a box holding ``centre +- radius`` (:func:`dyadic_box`; module docstring)."""
     m = np.asarray(centre, dtype=np.float64)
     lo, hi = dyadic_box(m, radius)
-    n = len(m)
     jacobian = closed_loop(lo[None], hi[None]).grad[0]  # (n, n): J[i, k] = dF_i / dx_k over X
     try:
         inverse = np.linalg.inv(jacobian.mid)
@@ -184,15 +183,24 @@ def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> Equi
         return EquilibriumBox(lo, hi, False, math.inf)
     # entries within 1e-12 of the largest are LAPACK's rounding noise where Y has a structural zero;
     # their bits differ between BLAS kernels (the cart-pole's did), so they are set to 0: Y is any
-    # matrix, the test below proves with the one it is given
-    inverse[np.abs(inverse) < 1e-12 * np.max(np.abs(inverse))] = 0.0
-    y = quantized(inverse, PROPOSAL_DIGITS["matrix"], symmetric=False)
+    # matrix, the test proves with the one it is given. On a badly scaled system (states whose
+    # scales differ by 1e12) such an entry is needed, and Y as LAPACK gives it is tried next.
+    denoised = np.where(np.abs(inverse) < 1e-12 * np.max(np.abs(inverse)), 0.0, inverse)
+    box = _krawczyk_test(closed_loop, m, lo, hi, jacobian, quantized(denoised, PROPOSAL_DIGITS["matrix"], False))
+    if box.proven or np.array_equal(denoised, inverse):
+        return box
+    return _krawczyk_test(closed_loop, m, lo, hi, jacobian, quantized(inverse, PROPOSAL_DIGITS["matrix"], False))
+
+
+def _krawczyk_test(closed_loop: ClosedLoop, m: np.ndarray, lo: np.ndarray, hi: np.ndarray, jacobian: Interval,
+                   y: np.ndarray) -> EquilibriumBox:
+    """Whether ``K(X) = m - Y F(m) + (I - Y J(X))(X - m)`` lies in the interior of X = [lo, hi]."""
     if not np.all(np.isfinite(y)):
         return EquilibriumBox(lo, hi, False, math.inf)
     value = closed_loop(m[None], m[None]).val  # (1, n): F(m) enclosed
     y_value = value.matmul_point(y)[0]  # Y F(m)
     y_jacobian = jacobian.moveaxis(0, 1).matmul_point(y).moveaxis(0, 1)  # (J^T Y^T)^T = Y J
-    slope = -y_jacobian + np.eye(n)  # I - Y J(X)
+    slope = -y_jacobian + np.eye(len(m))  # I - Y J(X)
     offset = Interval(lo, hi) - m  # X - m, rounded outward
     image = (slope * offset[None, :]).sum(axis=1)
     k = -y_value + m + image
