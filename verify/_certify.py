@@ -90,6 +90,9 @@ def _checks_asked(system: System, settings: VerifySettings, checks: Sequence[str
         raise InputError(f"--time-budget must be positive, got {settings.time_budget:g}")
     if not 0 < settings.excluded_fraction < 1:
         raise InputError(f"--excluded-fraction must lie in (0, 1), got {settings.excluded_fraction:g}")
+    if not settings.excluded_fraction * system.half_width > 0:
+        raise InputError(f"--excluded-fraction {settings.excluded_fraction:g} gives an excluded ball of radius 0 "
+                         f"in this domain (half-width {system.half_width:g})")
     r = settings.r if settings.r is not None else 0.1 * system.half_width
     if not 0 < r < system.half_width:
         raise InputError(f"--r must lie in (0, {system.half_width:g}) for this domain, got {r:g}")

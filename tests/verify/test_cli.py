@@ -21,6 +21,7 @@ import torch
 import coils
 import verify
 from coils.data import Dataset, save_dataset
+from coils.errors import InputError
 from verify.commands import _verify as cli
 from coils.files import file_sha256
 from verify.certificate import SCHEMA_VERSION
@@ -420,6 +421,18 @@ def test_bad_excluded_fraction(capsys, vdp_model, tmp_path, fraction):
     code, _, err = run(capsys, [vdp_model, "--excluded-fraction", fraction, "--json", tmp_path / "c.json"])
     assert_usage_error(code, err, "--excluded-fraction")
     assert not (tmp_path / "c.json").exists()
+
+
+def test_an_excluded_fraction_whose_ball_has_radius_0_is_refused():
+    """A ball of radius 0 would let the stability check say that E contains it (the origin)."""
+    from types import SimpleNamespace
+
+    from verify._certify import _checks_asked
+
+    system = SimpleNamespace(half_width=0.4, has_component_form=True)
+    with pytest.raises(InputError, match="radius 0"):
+        _checks_asked(system, VerifySettings(excluded_fraction=5e-324), ["model"], None)  # 5e-324 x 0.4 is 0
+    assert _checks_asked(system, VerifySettings(excluded_fraction=1e-300), ["model"], None)[1] == ["model"]
 
 
 def test_excluded_fraction_sets_the_excluded_ball(capsys, vdp_model, tmp_path):

@@ -204,7 +204,7 @@ def stability_check(model64: CoILSModel, spec: ModelSpec, system: System, settin
     terms.update(_share_terms(system, settings, box, ellipsoid, guess))
     stated = _stated(terms)
     details["attraction_claim"] = _attracted(terms)
-    if ellipsoid.ball_radius >= excluded:
+    if 0 < excluded <= ellipsoid.ball_radius:  # a ball of radius 0 would claim the origin in E unproven
         terms["driven_radius"] = Term(excluded, "exact", "the excluded ball lies inside E")
         details["claim"] = f"{stated}; E contains the excluded ball ||x|| <= {said(excluded, 'exact')}"
         return _passed(terms, details, start, box, ellipsoid, excluded, excluded)
