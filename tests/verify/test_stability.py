@@ -70,16 +70,31 @@ def test_krawczyk_encloses_the_true_equilibrium_off_the_origin():
     assert not krawczyk(closed_loop, np.array([0.3 + 1e-3, -0.2]), 1e-6).proven
 
 
-def test_krawczyk_proves_the_equilibrium_of_a_system_whose_states_differ_in_scale_by_1e13():
-    """Y = diag(-1e-13, -1): its small entry is not rounding noise, and the test needs it."""
+def _linear(a: list[list[float]]) -> coils.System:
+    """``xdot = A x`` on [-1, 1]^2."""
     def rhs(x, u, m, p):
-        return [-1e13 * x[0] + 0 * u[0], -x[1]]
+        return [a[0][0] * x[0] + a[0][1] * x[1] + 0 * u[0], a[1][0] * x[0] + a[1][1] * x[1]]
 
-    system = coils.System(name="scaled", formula="xdot = (-1e13 x_1, -x_2)", u_lim=(1.0,), rhs=rhs, params={},
-                          x_lb=(-1.0, -1.0), x_ub=(1.0, 1.0))
-    box = krawczyk(closed_loop_jets(model_spec(zero_model(system)), system), np.zeros(2), 1e-6)
+    return coils.System(name="linear", formula="xdot = A x", u_lim=(1.0,), rhs=rhs, params={},
+                        x_lb=(-1.0, -1.0), x_ub=(1.0, 1.0))
+
+
+def _krawczyk_of(system: coils.System):
+    return krawczyk(closed_loop_jets(model_spec(zero_model(system)), system), np.zeros(2), 1e-6)
+
+
+def test_krawczyk_sets_the_preconditioners_entries_below_a_millionth_of_its_largest_to_zero():
+    """Their leading digits are LAPACK's noise, which differs between CPUs (the proof file's Y must
+    not); with Y = -I the box is proven all the same."""
+    box = _krawczyk_of(_linear([[-1.0, 1e-9], [0.0, -1.0]]))
+    assert box.proven and box.preconditioner.tolist() == [[-1.0, 0.0], [0.0, -1.0]]
+
+
+def test_krawczyk_proves_the_equilibrium_of_a_system_whose_states_differ_in_scale_by_1e7():
+    """Y = diag(-1e-7, -1): its small entry is needed, and Y as LAPACK gives it is tried."""
+    box = _krawczyk_of(_linear([[-1e7, 0.0], [0.0, -1.0]]))
     assert box.proven and box.contraction < 1
-    assert box.preconditioner[0, 0] == -1e-13
+    assert box.preconditioner[0, 0] == -1e-7
 
 
 @hypothesis_settings(max_examples=200, deadline=None)

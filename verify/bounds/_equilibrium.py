@@ -77,6 +77,8 @@ DEFINITE_MARGIN = 1e-3
 #: (:func:`proposed_point`), so that its components at rounding level are 0.
 PROPOSAL_DIGITS = {"point": 12, "matrix": 6}
 
+#: Entries of Krawczyk's preconditioner below this share of its largest are set to 0 (:func:`krawczyk`).
+SMALL_ENTRY = 1e-6
 #: Resolution of the Krawczyk contraction a certificate records (:class:`EquilibriumBox`).
 CONTRACTION_STEP = "0.01"
 
@@ -181,11 +183,12 @@ def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> Equi
         inverse = np.linalg.inv(jacobian.mid)
     except np.linalg.LinAlgError:
         return EquilibriumBox(lo, hi, False, math.inf)
-    # entries within 1e-12 of the largest are LAPACK's rounding noise where Y has a structural zero;
-    # their bits differ between BLAS kernels (the cart-pole's did), so they are set to 0: Y is any
-    # matrix, the test proves with the one it is given. On a badly scaled system (states whose
-    # scales differ by 1e12) such an entry is needed, and Y as LAPACK gives it is tried next.
-    denoised = np.where(np.abs(inverse) < 1e-12 * np.max(np.abs(inverse)), 0.0, inverse)
+    # entries within 1e-6 of the largest carry LAPACK's rounding noise in their leading digits (a
+    # structural zero's 1e-17; the trained unicycle's -2.24676e-12 was -2.24678e-12 under other BLAS
+    # kernels), so they are set to 0: Y is any matrix, the test proves with the one it is given. On
+    # a badly scaled system (states whose scales differ by 1e6) such an entry is needed, and Y as
+    # LAPACK gives it is tried next.
+    denoised = np.where(np.abs(inverse) < SMALL_ENTRY * np.max(np.abs(inverse)), 0.0, inverse)
     box = _krawczyk_test(closed_loop, m, lo, hi, jacobian, quantized(denoised, PROPOSAL_DIGITS["matrix"], False))
     if box.proven or np.array_equal(denoised, inverse):
         return box
