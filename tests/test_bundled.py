@@ -32,6 +32,8 @@ SYSTEMS = sorted(path.parent.name for path in REPORTS.glob("*/certificate.json")
 #: The data-only certificates (scripts/regenerate_reports.py): each model's data under a system
 #: known only as a torch function and a stated Lipschitz bound, certified by local_data alone.
 DATA_ONLY = sorted(path.parent.relative_to(REPORTS).as_posix() for path in REPORTS.glob("*/data_only/certificate.json"))
+#: The trained models before refinement (reports/NAME/trained/), verified with every check.
+TRAINED = sorted(path.parent.relative_to(REPORTS).as_posix() for path in REPORTS.glob("*/trained/certificate.json"))
 MACHINE_PATH = re.compile(r"(?<![\w.:/])/(?:tmp|root|home|work|usr|Users|var)/")
 
 
@@ -45,6 +47,7 @@ def test_there_are_bundled_systems():
     assert {"vanderpol", "pendulum", "bicycle", "unicycle", "cartpole", "quadrotor"} <= set(SYSTEMS)
     assert all((REPORTS / name / "trained" / "certificate.json").is_file() for name in ("vanderpol", "unicycle"))
     assert DATA_ONLY == ["bicycle/data_only", "pendulum/data_only", "vanderpol/data_only"]
+    assert TRAINED == ["bicycle/trained", "pendulum/trained", "unicycle/trained", "vanderpol/trained"]
 
 
 def _system_argument(folder: str) -> str:
@@ -127,7 +130,7 @@ def _checks_argument(folder: str) -> list[str]:
     return ["--checks", *checks] if checks else []
 
 
-@pytest.mark.parametrize("folder", SYSTEMS + DATA_ONLY)
+@pytest.mark.parametrize("folder", SYSTEMS + DATA_ONLY + TRAINED)
 def test_a_bundled_certificate_holds_the_checks_it_was_regenerated_with(folder):
     document = json.loads((REPORTS / folder / "certificate.json").read_text())
     assert list(document["checks"]) == (_regenerated_checks(folder) or list(registry.names()))
@@ -170,7 +173,7 @@ def test_no_file_under_reports_names_a_folder_of_the_machine_that_wrote_it():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", SYSTEMS + DATA_ONLY)
+@pytest.mark.parametrize("name", SYSTEMS + DATA_ONLY + TRAINED)
 def test_region_claims_survive_dense_sampling_and_simulation(name):
     """Also the data-only claims, under their stated bound (which the bundled formula satisfies)."""
     certificate, model = _bundled(*name.split("/"))
@@ -229,12 +232,12 @@ def _gate() -> dict[str, list[str]]:
     for line in (REPORTS / "gate.txt").read_text().splitlines():
         if line.strip() and not line.startswith("#"):
             model, _, *checks = line.split()
-            gate[Path(model).parent.name] = checks
+            gate[Path(model).parent.relative_to("reports").as_posix()] = checks
     return gate
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", SYSTEMS + DATA_ONLY)
+@pytest.mark.parametrize("name", SYSTEMS + DATA_ONLY + TRAINED)
 def test_bundled_certificate_is_reproduced_by_coils_verify_with_another_cpus_kernels(name, tmp_path):
     """The one recomputation of each bundled certificate in CI: a fresh coils-verify of the
     bundled model under :data:`OTHER_CPU` gives its certificate.json (timings aside) and its proof
@@ -257,8 +260,7 @@ def test_bundled_certificate_is_reproduced_by_coils_verify_with_another_cpus_ker
     assert proofs == sorted(p.name for p in (REPORTS / name).glob("certificate.*.proof.*"))
     for proof in proofs:
         assert (tmp_path / proof).read_bytes() == (REPORTS / name / proof).read_bytes(), proof
+    assert code == again["exit_code"]
     gated = _gate().get(name)
     if gated is not None:
         assert code == 0 and all(again["checks"][check]["status"] == "pass" for check in gated)
-    else:
-        assert code in (1, 3)
