@@ -189,15 +189,17 @@ def krawczyk(closed_loop: ClosedLoop, centre: np.ndarray, radius: float) -> Equi
     # a badly scaled system (states whose scales differ by 1e6) such an entry is needed, and Y as
     # LAPACK gives it is tried next.
     denoised = np.where(np.abs(inverse) < SMALL_ENTRY * np.max(np.abs(inverse)), 0.0, inverse)
-    box = _krawczyk_test(closed_loop, m, lo, hi, jacobian, quantized(denoised, PROPOSAL_DIGITS["matrix"], False))
+    box = _krawczyk_test(closed_loop, m, lo, hi, jacobian, denoised)
     if box.proven or np.array_equal(denoised, inverse):
         return box
-    return _krawczyk_test(closed_loop, m, lo, hi, jacobian, quantized(inverse, PROPOSAL_DIGITS["matrix"], False))
+    return _krawczyk_test(closed_loop, m, lo, hi, jacobian, inverse)
 
 
 def _krawczyk_test(closed_loop: ClosedLoop, m: np.ndarray, lo: np.ndarray, hi: np.ndarray, jacobian: Interval,
-                   y: np.ndarray) -> EquilibriumBox:
-    """Whether ``K(X) = m - Y F(m) + (I - Y J(X))(X - m)`` lies in the interior of X = [lo, hi]."""
+                   proposal: np.ndarray) -> EquilibriumBox:
+    """Whether ``K(X) = m - Y F(m) + (I - Y J(X))(X - m)`` lies in the interior of X = [lo, hi],
+    with Y the ``proposal`` quantized (the Y the proof file records)."""
+    y = quantized(proposal, PROPOSAL_DIGITS["matrix"], symmetric=False)
     if not np.all(np.isfinite(y)):
         return EquilibriumBox(lo, hi, False, math.inf)
     value = closed_loop(m[None], m[None]).val  # (1, n): F(m) enclosed
