@@ -34,7 +34,7 @@ from grid_fixtures import (EPS_PD, bump_failing_point, bump_system, core_positiv
                            saddle_system, stabilising_model, zero_model)
 from verify.arithmetic._extract import model_spec
 from verify.certificate._numbers import canonical
-from verify.bounds._cells import DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells
+from verify.bounds._cells import BALL_POINTS, DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_value_lower, certified_region, check_cells, refutation
 from verify.checks._grid import grid_check, region_mask, sampled_level, true_decrease_samples
 from verify.checks._local_data import local_data_check
 from verify.certificate._result import KINDS
@@ -144,6 +144,80 @@ def test_stabilising_controller_passes_and_its_sign_flip_fails(coarse_rollouts):
     assert failed.terms["certified_area_fraction"].value == 0.0
     assert failed.details["cells"]["fail"] > 0 and failed.details["failing_cells"]
     assert "no sublevel set certified" in failed.summary
+
+
+@pytest.mark.parametrize("radius", [0.05, 0.3])
+def test_the_ball_value_lower_bound_lies_below_the_maximum_of_v_on_the_ball(radius):
+    """V = eps_pd ||x||^2 (the zero model): max_B V = eps_pd r^2 exactly, and the lower bound from
+    points just inside the ball is at most that and within a relative 1e-5 of it. For a random
+    model it is below V at the documented points (seed 0, radius (1 - 1e-6) r), and within 1e-9
+    of their largest V: a rigorous and tight bound at those points."""
+    system = linear_system()
+    bound = ball_value_lower(model_spec(zero_model(system)), radius)
+    assert EPS_PD * radius**2 * (1 - 1e-5) < bound <= EPS_PD * radius**2
+    model = random_model(random_cubic_system(3), seed=3)
+    with torch.no_grad():  # g_V's output weights 0.3, not 1e-3: V far from quadratic
+        model.g_v.linears[-1].weight.mul_(300.0)
+    bound = ball_value_lower(model_spec(model), radius)
+    directions = np.random.default_rng(0).normal(size=(BALL_POINTS, 2))
+    points = directions * ((1 - 1e-6) * radius / np.linalg.norm(directions, axis=1, keepdims=True))
+    with torch.no_grad():
+        largest = model.V(torch.as_tensor(points)).max().item()
+    assert largest - 1e-9 < bound <= largest
+
+
+class _Bounds:
+    """An interval column: what an enclosure returns for V, Vdot and Vdot at the centres."""
+
+    def __init__(self, lo, hi):
+        self.lo, self.hi = np.asarray(lo, float)[:, None], np.asarray(hi, float)[:, None]
+
+
+def _refuted_near(point, radius=0.2):
+    """An enclosure for :func:`check_cells`: V = x_1^2 + 4 x_2^2 (exact bounds), Vdot < 0 proven
+    except on cells within 0.05 of ``point`` (unknown), refuted (Vdot >= 0 at the centre) where
+    the centre lies within 0.01 of it."""
+    point = np.asarray(point, float)
+
+    def enclosure(lo, hi):
+        low = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(lo**2, hi**2))
+        high = np.maximum(lo**2, hi**2)
+        near = np.linalg.norm(np.clip(point, lo, hi) - point, axis=1) < 0.05
+        refuted = np.linalg.norm(0.5 * (lo + hi) - point, axis=1) < 0.01
+        return (_Bounds(low[:, 0] + 4 * low[:, 1], high[:, 0] + 4 * high[:, 1]),
+                _Bounds(np.full(len(lo), -2.0), np.where(near, 1.0, -1.0)),
+                _Bounds(np.where(refuted, 0.0, -1.0), np.where(refuted, 1.0, -1.0)))
+
+    return enclosure
+
+
+def test_a_counterexample_below_v_on_the_excluded_ball_stops_the_refinement():
+    """V = x_1^2 + 4 x_2^2 with a counterexample near (0.265, 0.015), where V is about 0.071, while V
+    reaches 0.16 on the excluded ball of radius 0.2 (on the x_2 axis): every sublevel set that
+    holds the ball holds the counterexample. :func:`refutation` shows it from the cells (V's upper
+    bound on a failing cell below its lower bound on a cell inside the ball), and given a
+    ``ball_floor`` the refinement stops at once; without it, it goes on splitting the
+    unproven cells below the counterexample's V, and certifies nothing either."""
+    system, radius = linear_system(), 0.2
+    spec = model_spec(zero_model(system))
+    runs = {floor: check_cells(spec, system, radius, target_level=1.0, initial=64, max_cells=20000,
+                              enclosure=_refuted_near((0.265, 0.015)), ball_floor=floor) for floor in (None, 0.0)}
+    for cells in runs.values():
+        region = certified_region(cells, radius)
+        assert not region.level > region.inner_level
+    assert runs[0.0].cells_evaluated == 64 * 64 < runs[None].cells_evaluated / 2
+    upper, lower = refutation(runs[0.0].state, runs[0.0].v_lo, runs[0.0].v_hi, 0.0)
+    assert 0.265**2 < upper < lower <= 4 * radius**2
+    failing = (runs[0.0].state == FAIL) & (runs[0.0].v_hi == upper)
+    centre = 0.5 * (runs[0.0].lo[failing] + runs[0.0].hi[failing])[0]
+    assert np.linalg.norm(centre - [0.265, 0.015]) < 0.01 and np.linalg.norm(centre) > radius
+    inside = (runs[0.0].state == EXCLUDED) & (runs[0.0].v_lo == lower)
+    assert (far_corner_norm(runs[0.0])[inside] <= radius).all()
+    # no refutation where no failing cell lies below V on a cell inside the ball
+    assert refutation(np.array([FAIL, EXCLUDED]), np.array([0.3, 0.1]), np.array([0.4, 0.2]), 0.0) is None
+    assert refutation(np.array([UNKNOWN, EXCLUDED]), np.array([0.0, 0.1]), np.array([0.01, 0.2]), 0.0) is None
+    # the floor given (V's lower bound at points of the ball) counts as a cell inside it does
+    assert refutation(np.array([FAIL, EXCLUDED]), np.array([0.3, 0.1]), np.array([0.4, 0.2]), 0.5) == (0.4, 0.5)
 
 
 # --- 3. a linear system: the inscribed disc -------------------------------------------------------

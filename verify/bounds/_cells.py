@@ -228,7 +228,7 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
                 initial: int = 32, rel_tol: float = 0.01, min_size: float = 1e-4, max_cells: int = 200_000,
                 batch: int = 2048, deadline: float | None = None, progress=None,
                 enclosure=None, start: GridCells | None = None, stop_when_capped: bool = False,
-                pool=None) -> GridCells:
+                ball_floor: float | None = None, pool=None) -> GridCells:
     """Adaptive partition of X with every cell outside the excluded ball classified.
 
     ``enclosure(lo, hi) -> (V, Vdot, Vdot at centres or None)`` encloses V and an upper bound
@@ -258,7 +258,9 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
     ``target_level`` of infinity) no cell is split whose V lies above a further cap of the level:
     the lower bound of V on an unproven cell too small to split, and the upper bound of V on a
     boundary cell whose V is known within ``rel_tol`` (such a cell is not split either: it would
-    gain less).
+    gain less). With ``ball_floor``, a lower bound of max_B V (:func:`ball_value_lower`; for the
+    true closed loop's enclosure, whose failing cells hold a counterexample at their centre),
+    refinement stops once :func:`refutation` shows that no level can be certified.
     """
     x_lb, x_ub = np.asarray(system.x_lb, float), np.asarray(system.x_ub, float)
     smallest = min_size * (x_ub - x_lb)
@@ -271,7 +273,8 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         cells, evaluated = _continued(start, excluded_radius, smallest), start.cells_evaluated
     parents = round_cells(len(x_lb), batch) // (4 if len(x_lb) <= 2 else 2)
     out_of_time, cell_budget_spent = False, False
-    while (candidates := _to_split(cells, target_level, excluded_radius, rel_tol, stop_when_capped)).size:
+    while (candidates := _to_split(cells, target_level, excluded_radius, rel_tol, stop_when_capped,
+                                   ball_floor)).size:
         if evaluated >= max_cells:
             cell_budget_spent = True
             break
@@ -326,10 +329,13 @@ def _continued(start: GridCells, excluded_radius: float, smallest: np.ndarray) -
 
 
 def _to_split(cells: _Store, target_level: float, excluded_radius: float, rel_tol: float,
-              stop_when_capped: bool) -> np.ndarray:
+              stop_when_capped: bool, ball_floor: float | None) -> np.ndarray:
     """The cells that the next round of :func:`check_cells` may split (its docstring); none once
-    the level is close enough to the sampled level, or sampling shows nothing can be certified."""
+    the level is close enough to the sampled level, or sampling (an estimate) or, given
+    ``ball_floor``, a counterexample (:func:`refutation`) shows nothing can be certified."""
     alive, state, v_lo, v_hi = cells["alive"], cells["state"], cells["v_lo"], cells["v_hi"]
+    if ball_floor is not None and refutation(state[alive], v_lo[alive], v_hi[alive], ball_floor) is not None:
+        return np.zeros(0, int)
     boundary = cells["boundary"]
     limiting = alive & ((boundary & (state != EXCLUDED)) | (state == UNKNOWN) | (state == FAIL))
     level = float(v_lo[limiting].min()) if limiting.any() else np.inf
@@ -349,6 +355,34 @@ def _to_split(cells: _Store, target_level: float, excluded_radius: float, rel_to
         cap = min(cap, float(v_lo[stuck].min(initial=np.inf)), float(v_hi[tight].min(initial=np.inf)))
         settled |= tight
     return np.flatnonzero((limiting & ~settled & large & (v_lo < min(target_level, cap))) | ball_limits)
+
+
+def refutation(state: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray,
+               ball_floor: float) -> tuple[float, float] | None:
+    """Where the grid check's cells show that no sublevel set can be certified: ``(a, b)`` with
+    ``a`` the upper bound of V over a failing cell (so V <= a at its centre, a counterexample
+    outside the excluded ball B: the true Vdot >= 0 there) below ``b``, the larger of
+    ``ball_floor`` and the lower bounds of V over cells inside B (so max_B V >= b); else None.
+    A certified level c exceeds max_B V, so {V <= c} would hold that counterexample: no
+    refinement certifies any level."""
+    failing = v_hi[state == FAIL]
+    floor = float(v_lo[state == EXCLUDED].max(initial=ball_floor))
+    if not failing.size or failing.min() >= floor:
+        return None
+    return float(failing.min()), floor
+
+
+#: Points, on a sphere just inside the excluded ball, at which :func:`ball_value_lower` bounds V.
+BALL_POINTS = 4096
+
+
+def ball_value_lower(spec: ModelSpec, radius: float, seed: int = 0) -> float:
+    """A lower bound of max V over the ball ``||x|| <= radius``: the largest rigorous lower bound
+    of V at :data:`BALL_POINTS` points of the ball (normal directions drawn with ``seed``, scaled
+    to ``(1 - 1e-6) radius``)."""
+    directions = np.random.default_rng(seed).normal(size=(BALL_POINTS, spec.state_dim))
+    points = directions * ((1 - 1e-6) * radius / np.linalg.norm(directions, axis=1, keepdims=True))
+    return float(enc.lyapunov(spec, enc.point_jet(points)).val.lo.max())
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,8 @@ from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._partition import share_lower
 from verify._cell_pool import cell_pool
-from verify.bounds._cells import proof_file, proof_record, DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells
+from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells,
+                                  ball_value_lower, proof_file, proof_record, refutation)
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Region, register
@@ -195,9 +196,10 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     target = sampled_level(model64, system, excluded, seed=settings.seed)
     budget = settings.grid_cells(system.state_dim)
     stage(f"grid: cells (budget {budget})")
+    floor = ball_value_lower(spec, excluded)
     with cell_pool() as pool:
         cells = check_cells(spec, system, excluded, target_level=target, max_cells=budget, deadline=deadline,
-                            pool=pool, progress=cells_progress(stage, budget))
+                            pool=pool, progress=cells_progress(stage, budget), ball_floor=floor)
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
     _, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID, settings.seed)
@@ -210,7 +212,8 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     claim = (f"every true trajectory starting in {{V <= {said(region.level, 'exact')}}} (component of the origin, "
              f"about {said(terms['certified_area_fraction'].value, 'estimate', percent=True)} of X) stays in it and "
              f"reaches the ball ||x|| <= {said(excluded, 'exact')}")
-    status, summary = _verdict(cells, region, certified, target, simulated.diverged, claim)
+    status, summary = _verdict(cells, region, certified, target, simulated.diverged, claim,
+                               refutation(cells.state, cells.v_lo, cells.v_hi, floor))
     details, proof = _details(cells, claim if status == "pass" else None)
     return Check(NAME, status, terms, summary, details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
 
@@ -284,8 +287,10 @@ def _terms(system: System, settings, region, certified: bool, target: float, are
     }
 
 
-def _verdict(cells, region, certified: bool, target: float, diverged: int | None, claim: str) -> tuple[str, str]:
-    """The status and summary: a contradiction seen in simulation fails; a spent budget is never a pass."""
+def _verdict(cells, region, certified: bool, target: float, diverged: int | None, claim: str,
+             refuted: tuple[float, float] | None) -> tuple[str, str]:
+    """The status and summary: a contradiction seen in simulation fails; a spent budget is never a
+    pass; ``refuted`` (:func:`refutation`) says why no refinement could certify a set."""
     if diverged:  # None (not simulated) or 0: no contradiction seen
         return "fail", (f"BUG: {diverged} simulated trajectories from inside the certified region leave it; "
                         "the certificate contradicts the simulation and must not be trusted")
@@ -294,6 +299,11 @@ def _verdict(cells, region, certified: bool, target: float, diverged: int | None
                                 f"proven so far: {claim}")
     if certified:
         return "pass", claim
+    if refuted is not None:
+        return "fail", (f"no sublevel set can be certified: the true Vdot >= 0 at the centre of a cell outside the "
+                        f"excluded ball where V <= {said(refuted[0], 'upper_bound')}, while V >= "
+                        f"{said(refuted[1], 'lower_bound')} at a point of the ball, so every sublevel set "
+                        "{V <= c} that holds the ball holds that point")
     if cells.budget_spent:
         return "inconclusive", f"{_spent(cells)} before a region could be certified"
     return "fail", (f"no sublevel set certified: the decrease of V is refuted or unproven at level "
