@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 import warnings
 from dataclasses import replace
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -155,12 +157,17 @@ def test_the_ball_value_lower_bound_lies_below_the_maximum_of_v_on_the_ball(radi
     system = linear_system()
     bound = ball_value_lower(model_spec(zero_model(system)), radius)
     assert EPS_PD * radius**2 * (1 - 1e-5) < bound <= EPS_PD * radius**2
+    directions = np.random.default_rng(0).normal(size=(BALL_POINTS, 2))
+    points = directions * ((1 - 1e-6) * radius / np.linalg.norm(directions, axis=1, keepdims=True))
+    exact = max(Fraction(EPS_PD) * (Fraction(p) ** 2 + Fraction(q) ** 2) for p, q in points)
+    assert Fraction(bound) <= exact  # below V's exact value at one of the points (V there: no rounding)
+    assert all(Fraction(p) ** 2 + Fraction(q) ** 2 <= Fraction(radius) ** 2 for p, q in points)
+    # no point, and so no bound, for a radius whose squares underflow
+    assert ball_value_lower(model_spec(zero_model(system)), 1e-320) == -np.inf
     model = random_model(random_cubic_system(3), seed=3)
     with torch.no_grad():  # g_V's output weights 0.3, not 1e-3: V far from quadratic
         model.g_v.linears[-1].weight.mul_(300.0)
     bound = ball_value_lower(model_spec(model), radius)
-    directions = np.random.default_rng(0).normal(size=(BALL_POINTS, 2))
-    points = directions * ((1 - 1e-6) * radius / np.linalg.norm(directions, axis=1, keepdims=True))
     with torch.no_grad():
         largest = model.V(torch.as_tensor(points)).max().item()
     assert largest - 1e-9 < bound <= largest
@@ -216,8 +223,45 @@ def test_a_counterexample_below_v_on_the_excluded_ball_stops_the_refinement():
     # no refutation where no failing cell lies below V on a cell inside the ball
     assert refutation(np.array([FAIL, EXCLUDED]), np.array([0.3, 0.1]), np.array([0.4, 0.2]), 0.0) is None
     assert refutation(np.array([UNKNOWN, EXCLUDED]), np.array([0.0, 0.1]), np.array([0.01, 0.2]), 0.0) is None
+    # a floor given alone stops it too: here V on the failing cell (about 0.12) exceeds V on every
+    # cell inside the ball (below 0.1), but not a lower bound 0.15 of max_B V = 0.16
+    alone = {floor: check_cells(spec, system, radius, target_level=1.0, initial=64, max_cells=20000,
+                                enclosure=_refuted_near((0.33, 0.015)), ball_floor=floor) for floor in (0.0, 0.15)}
+    assert alone[0.15].cells_evaluated == 64 * 64 < alone[0.0].cells_evaluated
+    assert refutation(alone[0.15].state, alone[0.15].v_lo, alone[0.15].v_hi, 0.0) is None
+    assert refutation(alone[0.15].state, alone[0.15].v_lo, alone[0.15].v_hi, 0.15)[1] == 0.15
+    # NaN bounds claim nothing
+    assert refutation(np.array([FAIL, EXCLUDED]), np.array([0.0, np.nan]), np.array([0.01, 0.2]), 0.0) is None
+    assert refutation(np.array([FAIL, EXCLUDED]), np.array([0.0, 0.1]), np.array([np.nan, 0.2]), 0.5) is None
+    assert refutation(np.array([FAIL, EXCLUDED]), np.array([0.0, 0.1]), np.array([0.01, 0.2]), np.nan) is None
     # the floor given (V's lower bound at points of the ball) counts as a cell inside it does
     assert refutation(np.array([FAIL, EXCLUDED]), np.array([0.3, 0.1]), np.array([0.4, 0.2]), 0.5) == (0.4, 0.5)
+
+
+def test_the_grid_check_says_when_a_counterexample_lies_below_v_on_the_excluded_ball():
+    """A random controller, negated, with a steep random g_V: V is far from radial, and the true
+    Vdot >= 0 at a cell's centre outside the ball where V is below its values on the ball. The
+    check fails saying so, its two numbers printed on their safe sides and apart, and the
+    counterexample it names is one."""
+    system = random_cubic_system(3)
+    model = negate_last_layer(random_model(system, seed=3))
+    with torch.no_grad():
+        model.g_v.linears[-1].weight.mul_(300.0)
+    spec = model_spec(model)
+    check = grid_check(model, spec, system, GRID_SETTINGS)
+    assert check.status == "fail" and check.summary.startswith("no sublevel set can be certified"), check.summary
+    upper, lower = (float(word) for word in re.findall(r"V [<>]= ([0-9.e+-]+)", check.summary))
+    assert upper < lower
+    excluded = GRID_SETTINGS.excluded_fraction * system.half_width
+    cells = check_cells(spec, system, excluded, target_level=sampled_level(model, system, excluded),
+                        max_cells=GRID_SETTINGS.grid_cells(2), ball_floor=ball_value_lower(spec, excluded))
+    a, b = refutation(cells.state, cells.v_lo, cells.v_hi, ball_value_lower(spec, excluded))
+    assert a <= upper and lower <= b
+    failing = np.flatnonzero((cells.state == FAIL) & (cells.v_hi == a))[0]
+    centre = 0.5 * (cells.lo[failing] + cells.hi[failing])
+    assert np.linalg.norm(centre) > excluded and true_vdot(model, system, centre)[0] >= 0
+    with torch.no_grad():
+        assert model.V(torch.as_tensor(centre[None])).item() <= a
 
 
 # --- 3. a linear system: the inscribed disc -------------------------------------------------------

@@ -157,8 +157,8 @@ def classify_chunk(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: f
     ball, ``unknown`` otherwise."""
     v, vdot, centre = enclosure(lo, hi)
     refuted = np.zeros(len(v.lo), bool) if centre is None else centre.lo[:, 0] >= 0
-    middle = 0.5 * (lo + hi)  # a counterexample must lie outside the ball
-    refuted &= np.sqrt((middle**2).sum(1)) >= excluded_radius
+    middle = 0.5 * (lo + hi)  # a counterexample must lie outside the closed ball (its norm rounded to err inward)
+    refuted &= np.sqrt((middle**2).sum(1)) * (1 - 1e-12) > excluded_radius
     state = np.where(vdot.hi[:, 0] < 0, DECREASE, np.where(refuted, FAIL, UNKNOWN))
     return v.lo[:, 0], v.hi[:, 0], vdot.hi[:, 0], np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, state)
 
@@ -361,15 +361,15 @@ def refutation(state: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray,
                ball_floor: float) -> tuple[float, float] | None:
     """Where the grid check's cells show that no sublevel set can be certified: ``(a, b)`` with
     ``a`` the upper bound of V over a failing cell (so V <= a at its centre, a counterexample
-    outside the excluded ball B: the true Vdot >= 0 there) below ``b``, the larger of
+    outside the closed excluded ball B: the true Vdot >= 0 there) below ``b``, the larger of
     ``ball_floor`` and the lower bounds of V over cells inside B (so max_B V >= b); else None.
     A certified level c exceeds max_B V, so {V <= c} would hold that counterexample: no
     refinement certifies any level."""
     failing = v_hi[state == FAIL]
     floor = float(v_lo[state == EXCLUDED].max(initial=ball_floor))
-    if not failing.size or failing.min() >= floor:
-        return None
-    return float(failing.min()), floor
+    if failing.size and failing.min() < floor:  # False where a bound is NaN: no claim
+        return float(failing.min()), floor
+    return None
 
 
 #: Points, on a sphere just inside the excluded ball, at which :func:`ball_value_lower` bounds V.
@@ -379,9 +379,15 @@ BALL_POINTS = 4096
 def ball_value_lower(spec: ModelSpec, radius: float, seed: int = 0) -> float:
     """A lower bound of max V over the ball ``||x|| <= radius``: the largest rigorous lower bound
     of V at :data:`BALL_POINTS` points of the ball (normal directions drawn with ``seed``, scaled
-    to ``(1 - 1e-6) radius``)."""
+    to ``(1 - 1e-6) radius``; those whose norm, rounded to err outward, exceeds the radius are
+    dropped), or -inf: none for a radius below 1e-100, where the squares underflow."""
+    if not radius >= 1e-100:
+        return -np.inf
     directions = np.random.default_rng(seed).normal(size=(BALL_POINTS, spec.state_dim))
     points = directions * ((1 - 1e-6) * radius / np.linalg.norm(directions, axis=1, keepdims=True))
+    points = points[np.sqrt((points**2).sum(1)) * (1 + 1e-12) <= radius]
+    if not len(points):
+        return -np.inf
     return float(enc.lyapunov(spec, enc.point_jet(points)).val.lo.max())
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from decimal import Decimal
 
 import numpy as np
 import torch
@@ -18,8 +19,8 @@ from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._partition import share_lower
 from verify._cell_pool import cell_pool
-from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, certified_region, check_cells, listed_cells,
-                                  ball_value_lower, proof_file, proof_record, refutation)
+from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_value_lower, certified_region, check_cells,
+                                  listed_cells, proof_file, proof_record, refutation)
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Region, register
@@ -300,15 +301,25 @@ def _verdict(cells, region, certified: bool, target: float, diverged: int | None
     if certified:
         return "pass", claim
     if refuted is not None:
-        return "fail", (f"no sublevel set can be certified: the true Vdot >= 0 at the centre of a cell outside the "
-                        f"excluded ball where V <= {said(refuted[0], 'upper_bound')}, while V >= "
-                        f"{said(refuted[1], 'lower_bound')} at a point of the ball, so every sublevel set "
-                        "{V <= c} that holds the ball holds that point")
+        upper, lower = _apart(*refuted)
+        return "fail", (f"no sublevel set can be certified: the true Vdot >= 0 at a point outside the excluded ball "
+                        f"(a cell's centre) where V <= {upper}, while V >= {lower} at a point of the ball, so every "
+                        "sublevel set {V <= c} that holds the ball holds that point")
     if cells.budget_spent:
         return "inconclusive", f"{_spent(cells)} before a region could be certified"
     return "fail", (f"no sublevel set certified: the decrease of V is refuted or unproven at level "
                     f"{said(region.level, 'exact')} <= {said(region.inner_level, 'exact')} "
                     "(an upper bound of V on the excluded ball)")
+
+
+def _apart(upper: float, lower: float) -> tuple[str, str]:
+    """``upper`` rounded up and ``lower`` rounded down (``upper < lower``), with as many significant
+    digits as the printed upper bound needs to lie below the printed lower bound."""
+    for digits in range(4, 18):
+        shown = said(upper, "upper_bound", digits), said(lower, "lower_bound", digits)
+        if Decimal(shown[0]) < Decimal(shown[1]):
+            break
+    return shown
 
 
 def _details(cells, claim: str | None) -> tuple[dict, bytes]:
