@@ -1,9 +1,10 @@
-"""Cells of the grid check per second on one process and on a Dask cluster, and the cost to
-certify against the number of states.
+"""Cells of the grid check per second on one process and on a Dask cluster, the cost to certify
+against the number of states, and the cells a refuted decrease no longer costs.
 
     PYTHONPATH=. python bench/cells.py                      # both parts
     PYTHONPATH=. python bench/cells.py --part workers --model reports/cartpole/model.pt --system cartpole
     PYTHONPATH=. python bench/cells.py --part dimensions
+    PYTHONPATH=. python bench/cells.py --part refuted       # the bundled cart-pole
 
 1. ``workers``: one refinement of the grid check's cells (``verify.bounds._cells.check_cells``,
    ``--cells`` cells of the true closed loop) in this process (the baseline), then with its
@@ -20,6 +21,11 @@ certify against the number of states.
    the cells and seconds of the grid check's refinement until its level is within 1% of the
    exact one (eps_pd: the ball inscribed in X), in one process; then what n = 6 would need at
    the measured growth per dimension.
+3. ``refuted``: the grid check's refinement of a model whose decrease is refuted below V on the
+   excluded ball (default: the bundled cart-pole), as the grid check runs it (its sampled level,
+   its cell budget, one process), without a floor of max_B V (the baseline: refinement as before
+   the stop) and with :func:`verify.bounds._cells.ball_value_lower` (it stops at the refutation);
+   printed: cells, seconds and whether a level is certified, for both.
 
 The load average is printed with every figure: measure on a quiet machine before quoting one.
 """
@@ -42,7 +48,9 @@ from grid_fixtures import zero_model  # noqa: E402  (V = eps_pd ||x||^2 and u* =
 from verify._cell_pool import CellPool  # noqa: E402
 from verify._cluster import cluster_client  # noqa: E402
 from verify.arithmetic._extract import model_spec  # noqa: E402
-from verify.bounds._cells import certified_region, check_cells  # noqa: E402
+from verify.bounds._cells import ball_value_lower, certified_region, check_cells, refutation  # noqa: E402
+from verify.checks._grid import sampled_level  # noqa: E402
+from verify._settings import VerifySettings  # noqa: E402
 
 
 def _linear_rhs(x, u, m, p):
@@ -115,10 +123,28 @@ def dimensions_part() -> None:
           f"{need / rate / 3600:.1f} h on one worker at n = 4's rate")
 
 
+def refuted_part(model: coils.CoILSModel) -> None:
+    system, settings = model.system, VerifySettings()
+    spec, excluded = model_spec(model), settings.excluded_fraction * system.half_width
+    target, budget = sampled_level(model, system, excluded), settings.grid_cells(system.state_dim)
+    print(f"the grid check's refinement of {system.name} ({system.state_dim} states), sampled level {target:.4g}, "
+          f"budget {budget} cells; {load()}")
+    for name, floor in (("baseline (no floor)", None), ("floor of max_B V", ball_value_lower(spec, excluded))):
+        start = time.perf_counter()
+        cells = check_cells(spec, system, excluded, target_level=target, max_cells=budget, ball_floor=floor)
+        seconds = time.perf_counter() - start
+        region = certified_region(cells, excluded)
+        found = refutation(cells.state, cells.v_lo, cells.v_hi, -np.inf if floor is None else floor)
+        print(f"  {name:20s}: {cells.cells_evaluated:8d} cells  {seconds:7.1f} s  certified: "
+              f"{region.level > region.inner_level}  refutation (V at the counterexample <=, on the ball >=): "
+              f"{found}  ({load()})", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--part", choices=("workers", "dimensions", "both"), default="both")
-    parser.add_argument("--model", help="a model file (default: the zero model of LINEAR4)")
+    parser.add_argument("--part", choices=("workers", "dimensions", "refuted", "both"), default="both")
+    parser.add_argument("--model", help="a model file (default: the zero model of LINEAR4; for refuted the bundled "
+                                        "cart-pole's)")
     parser.add_argument("--system", help="its system (bundled name or path.py:NAME)")
     parser.add_argument("--cells", type=int, default=200_000)
     args = parser.parse_args()
@@ -130,6 +156,9 @@ def main() -> None:
         workers_part(model, args.cells)
     if args.part in ("dimensions", "both"):
         dimensions_part()
+    if args.part == "refuted":
+        path, system = (args.model, args.system) if args.model else (ROOT / "reports/cartpole/model.pt", "cartpole")
+        refuted_part(coils.load_model(path, system).double().eval())
 
 
 if __name__ == "__main__":
