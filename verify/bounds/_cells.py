@@ -364,7 +364,9 @@ def refutation(state: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray,
     outside the closed excluded ball B: the true Vdot >= 0 there) below ``b``, the larger of
     ``ball_floor`` and the lower bounds of V over cells inside B (so max_B V >= b); else None.
     A certified level c exceeds max_B V, so {V <= c} would hold that counterexample: no
-    refinement certifies any level."""
+    refinement certifies any level. (This rests on :func:`certified_region` capping the level by
+    every failing and unproven cell, not only by those of the origin's component: the cell that
+    holds the counterexample is never proven, whatever its component.)"""
     failing = v_hi[state == FAIL]
     floor = float(v_lo[state == EXCLUDED].max(initial=ball_floor))
     if failing.size and failing.min() < floor:  # False where a bound is NaN: no claim
