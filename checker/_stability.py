@@ -47,6 +47,8 @@ PROOF_FORMAT = "coils-stability-proof-1"
 SHELL_SPLITS = 16
 #: At most this many cells in the grid of E's share (a larger proof is refused).
 MAX_SHARE_CELLS = 2 ** 20
+#: At most this many boxes in the proof's cover of E (the prover writes at most a few thousand).
+MAX_COVER_BOXES = 2 ** 20
 _NUMBER = r"[0-9][0-9.eE+-]*"
 #: The one sentence an asymptotic claim on E alone may state (its numbers are checked).
 E_SENTENCE = (rf"every true trajectory starting in the ellipsoid E = \{{\(x - x_e\)\^T P \(x - x_e\) <= (?P<level>{_NUMBER})\}} "
@@ -143,6 +145,8 @@ def _ellipsoid(model: Model, system, proof: dict, box, p, shifts) -> tuple[float
     lo, hi = (np.asarray(ellipsoid["cover"][key], dtype=np.float64) for key in ("lo", "hi"))
     if lo.ndim != 2 or lo.shape != hi.shape or lo.shape[1] != len(shifts):
         raise Rejected("the proof's cover of E is not a list of boxes")
+    if len(lo) > MAX_COVER_BOXES:
+        raise Rejected(f"the proof's cover of E has {len(lo)} boxes, more than the {MAX_COVER_BOXES} replayed")
     outer_lo, outer_hi = lo.min(0), hi.max(0)
     why = covers(lo, hi, outer_lo, outer_hi)
     if why or np.any(outer_lo > need_lo) or np.any(outer_hi < need_hi):

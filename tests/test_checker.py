@@ -573,6 +573,22 @@ def test_a_tampered_stability_proof_or_claim_is_rejected(proven, tmp_path, capsy
     assert code == 1 and last.startswith("not replayed: the stability proof: ") and reason in last, last
 
 
+def test_a_cover_of_e_larger_than_the_checker_replays_is_refused(proven, tmp_path, capsys, monkeypatch):
+    """The checker's cost grows with the proof's cover of E: a cover of more boxes than
+    checker._stability.MAX_COVER_BOXES (here lowered to fewer than the proof's) is refused, not
+    replayed."""
+    from checker import _stability
+
+    folder = _copy(proven, tmp_path)
+    boxes = len(json.loads((folder / "certificate.stability.proof.json").read_text())["ellipsoid"]["cover"]["lo"])
+    monkeypatch.setattr(_stability, "MAX_COVER_BOXES", boxes - 1)
+    code, last = _check_cli(proven, folder, capsys, monkeypatch)
+    assert code == 1 and f"cover of E has {boxes} boxes, more than the {boxes - 1} replayed" in last, last
+    monkeypatch.setattr(_stability, "MAX_COVER_BOXES", boxes)
+    code, last = _check_cli(proven, folder, capsys, monkeypatch)
+    assert code == 0, last
+
+
 def test_a_swapped_or_missing_stability_proof_is_rejected(proven, tmp_path, capsys, monkeypatch):
     folder = _copy(proven, tmp_path)
     proof_path = folder / "certificate.stability.proof.json"
