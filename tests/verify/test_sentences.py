@@ -127,6 +127,8 @@ def _rules(certificate: Certificate):
         (r"radius up to " + NUM, equal("local_data.excluded_radius")),
         (r"at level " + NUM + r" <= ", lambda p: get("grid.inner_level") is not None and p <= get("grid.inner_level")),
         (NUM + r" \(an upper bound of V on the excluded ball\)", equal("grid.inner_level")),
+        (r"where V <= " + NUM, upper("grid.counterexample_level")),
+        (r"while V >= " + NUM + " at a point of the ball", lower("grid.inner_level_lower")),
         (r"\b(\d+) cells\b", lambda p: p == int(p) >= 0),  # counts of cells: exact integers
         (r"eigenvalues " + NUM + ", an estimate", lambda p: abs(p - get("stability.spectral_abscissa")) <= 5e-4 * abs(p)),
         (r"about " + NUM + " times", lambda p: p > 0),  # a ratio of two recorded values, said to be approximate

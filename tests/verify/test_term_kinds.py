@@ -3,7 +3,8 @@
 The term tables of docs/checks.md are parsed (a kind cell names one or more of
 :data:`verify.certificate._result.KINDS`, or refers to another check's row: "as in theorem2");
 every check then runs on the closed form of conftest (V = 0.5 ||x||^2, f = -x: every check
-reports every term), its simulation for 0.5 s instead of 10 (the real code, briefly).
+reports every term but the grid check's two of a refutation, which a refuted case reports), its
+simulation for 0.5 s instead of 10 (the real code, briefly).
 The documented terms must be the registered ones, each reported on the closed form, and each
 kind reported one that its row names.
 """
@@ -14,6 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import torch
 
 import verify
 import verify.checks._grid as grid_check_module
@@ -79,9 +81,27 @@ def certificate():
         return verify.certify(zero_model(system), system, dense_decay_data(40), settings=settings)
 
 
-def test_every_reported_kind_is_one_that_docs_checks_md_names(certificate):
+@pytest.fixture(scope="module")
+def refuted_grid():
+    """The grid check where a counterexample lies below V on the excluded ball (the terms only a
+    refutation reports): tests/verify/test_grid.py's non-radial V with a negated controller."""
+    from grid_fixtures import negate_last_layer, random_cubic_system, random_model
+    from verify.arithmetic._extract import model_spec
+
+    system = random_cubic_system(3)
+    model = negate_last_layer(random_model(system, seed=3))
+    with torch.no_grad():
+        model.g_v.linears[-1].weight.mul_(300.0)
+    check = grid_check_module.grid_check(model, model_spec(model), system, replace(SMALL, grid_max_cells=2000))
+    assert check.status == "fail" and "counterexample_level" in check.terms
+    return check
+
+
+def test_every_reported_kind_is_one_that_docs_checks_md_names(certificate, refuted_grid):
     documented = documented_kinds(CHECKS_MD.read_text())
     reported = {(name, term): t.kind for name, check in certificate.checks.items() for term, t in check.terms.items()}
+    reported |= {("grid", term): t.kind for term, t in refuted_grid.terms.items()
+                 if ("grid", term) not in reported}
     assert set(documented) == set(certificate.checks)
     assert {(c, t) for c, terms in documented.items() for t in terms} == set(reported)
     wrong = {key: (kind, documented[key[0]][key[1]]) for key, kind in reported.items()

@@ -19,8 +19,8 @@ from coils.systems import System
 from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._partition import share_lower
 from verify._cell_pool import cell_pool
-from verify.bounds._cells import (DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_value_lower, certified_region, check_cells,
-                                  listed_cells, proof_file, proof_record, refutation)
+from verify.bounds._cells import (BALL_POINTS, DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_value_lower, certified_region,
+                                  check_cells, listed_cells, proof_file, proof_record, refutation)
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Region, register
@@ -41,6 +41,8 @@ TERMS = {
     "sampled_level": "largest c that dense sampling cannot refute",
     "level_over_sampled": "certified level / sampled level",
     "inner_level": "max of V over the excluded ball",
+    "inner_level_lower": "max of V over the excluded ball, from below (where a counterexample lies under it)",
+    "counterexample_level": "V at a proven counterexample outside the excluded ball, below max of V over the ball",
     "excluded_radius": "radius of the excluded ball around the origin",
     "certified_area_fraction": "share of X inside the certified set",
     "certified_area_fraction_lower": "share of X covered by cells wholly inside the certified set",
@@ -209,12 +211,12 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     if not cells.out_of_time:  # a spent time budget makes the check inconclusive: no 10 s simulation more
         stage("grid: simulated basin")
         simulated = _simulate(model64, system, settings, region.level, certified)
-    terms = _terms(system, settings, region, certified, target, area_fraction, simulated)
+    refuted = refutation(cells.state, cells.v_lo, cells.v_hi, floor)
+    terms = {**_terms(system, settings, region, certified, target, area_fraction, simulated), **_refuted_terms(refuted)}
     claim = (f"every true trajectory starting in {{V <= {said(region.level, 'exact')}}} (component of the origin, "
              f"about {said(terms['certified_area_fraction'].value, 'estimate', percent=True)} of X) stays in it and "
              f"reaches the ball ||x|| <= {said(excluded, 'exact')}")
-    status, summary = _verdict(cells, region, certified, target, simulated.diverged, claim,
-                               refutation(cells.state, cells.v_lo, cells.v_hi, floor))
+    status, summary = _verdict(cells, region, certified, target, simulated.diverged, claim, refuted)
     details, proof = _details(cells, claim if status == "pass" else None)
     return Check(NAME, status, terms, summary, details, time.perf_counter() - start, {PROOF_SUFFIX: proof})
 
@@ -286,6 +288,18 @@ def _terms(system: System, settings, region, certified: bool, target: float, are
                                                    f"certified initial states not within the basin radius after {BASIN_SECONDS:g} s "
                                                    "(slow, not a contradiction)" + not_simulated),
     }
+
+
+def _refuted_terms(refuted: tuple[float, float] | None) -> dict[str, Term]:
+    """The two bounds of a refutation (:func:`verify.bounds._cells.refutation`), none without one."""
+    if refuted is None:
+        return {}
+    return {"counterexample_level": Term(refuted[0], "upper_bound",
+                                         "upper bound of V over the failing cell (the true Vdot >= 0 proven at its centre, "
+                                         "outside the excluded ball) with the lowest such bound"),
+            "inner_level_lower": Term(refuted[1], "lower_bound",
+                                      f"the largest rigorous lower bound of V at {BALL_POINTS} points of the excluded "
+                                      "ball (seed 0) or over a cell inside it")}
 
 
 def _verdict(cells, region, certified: bool, target: float, diverged: int | None, claim: str,
