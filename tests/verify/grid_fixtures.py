@@ -190,3 +190,13 @@ def random_model(system: coils.System, seed: int) -> coils.CoILSModel:
         last.weight[0, 0] -= 1.0
         last.bias.sub_(model.g_u(torch.zeros(1, system.state_dim, dtype=torch.float64))[0])
     return model
+
+
+def refuted_model(system: coils.System) -> coils.CoILSModel:
+    """:func:`random_model` (seed 3) with its controller negated and g_V's output weights 0.3, not
+    1e-3: V far from radial, and on ``random_cubic_system(3)`` the true Vdot >= 0 at points outside
+    the excluded ball where V is below its values on the ball (a refuted grid check)."""
+    model = negate_last_layer(random_model(system, seed=3))
+    with torch.no_grad():
+        model.g_v.linears[-1].weight.mul_(300.0)
+    return model

@@ -32,7 +32,7 @@ import verify.checks._grid as grid_check_module
 import coils
 from coils.simulate import rollout, true_closed_loop
 from grid_fixtures import (EPS_PD, bump_failing_point, bump_system, core_positive_radius, core_system,
-                           linear_system, negate_last_layer, random_cubic_system, random_model,
+                           linear_system, negate_last_layer, random_cubic_system, random_model, refuted_model,
                            saddle_system, stabilising_model, zero_model)
 from verify.arithmetic._extract import model_spec
 from verify.certificate._numbers import canonical
@@ -244,9 +244,7 @@ def test_the_grid_check_says_when_a_counterexample_lies_below_v_on_the_excluded_
     check fails saying so, its two numbers printed on their safe sides and apart, and the
     counterexample it names is one."""
     system = random_cubic_system(3)
-    model = negate_last_layer(random_model(system, seed=3))
-    with torch.no_grad():
-        model.g_v.linears[-1].weight.mul_(300.0)
+    model = refuted_model(system)
     spec = model_spec(model)
     check = grid_check(model, spec, system, GRID_SETTINGS)
     assert check.status == "fail" and check.summary.startswith("no sublevel set can be certified"), check.summary

@@ -15,7 +15,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-import torch
 
 import verify
 import verify.checks._grid as grid_check_module
@@ -85,13 +84,11 @@ def certificate():
 def refuted_grid():
     """The grid check where a counterexample lies below V on the excluded ball (the terms only a
     refutation reports): tests/verify/test_grid.py's non-radial V with a negated controller."""
-    from grid_fixtures import negate_last_layer, random_cubic_system, random_model
+    from grid_fixtures import random_cubic_system, refuted_model
     from verify.arithmetic._extract import model_spec
 
     system = random_cubic_system(3)
-    model = negate_last_layer(random_model(system, seed=3))
-    with torch.no_grad():
-        model.g_v.linears[-1].weight.mul_(300.0)
+    model = refuted_model(system)
     check = grid_check_module.grid_check(model, model_spec(model), system, replace(SMALL, grid_max_cells=2000))
     assert check.status == "fail" and "counterexample_level" in check.terms
     return check
