@@ -158,7 +158,7 @@ def classify_chunk(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: f
     v, vdot, centre = enclosure(lo, hi)
     refuted = np.zeros(len(v.lo), bool) if centre is None else centre.lo[:, 0] >= 0
     middle = 0.5 * (lo + hi)  # a counterexample must lie outside the closed ball (its norm rounded to err inward)
-    refuted &= np.sqrt((middle**2).sum(1)) * (1 - 1e-12) > excluded_radius
+    refuted &= ~_meets_ball(middle, middle, excluded_radius)
     state = np.where(vdot.hi[:, 0] < 0, DECREASE, np.where(refuted, FAIL, UNKNOWN))
     return v.lo[:, 0], v.hi[:, 0], vdot.hi[:, 0], np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, state)
 
@@ -381,13 +381,13 @@ BALL_POINTS = 4096
 def ball_value_lower(spec: ModelSpec, radius: float, seed: int = 0) -> float:
     """A lower bound of max V over the ball ``||x|| <= radius``: the largest rigorous lower bound
     of V at :data:`BALL_POINTS` points of the ball (normal directions drawn with ``seed``, scaled
-    to ``(1 - 1e-6) radius``; those whose norm, rounded to err outward, exceeds the radius are
-    dropped), or -inf: none for a radius below 1e-100, where the squares underflow."""
+    to ``(1 - 1e-6) radius``; those not surely inside the ball, as :func:`_inside_ball` decides
+    it, are dropped), or -inf: none for a radius below 1e-100, where the squares underflow."""
     if not radius >= 1e-100:
         return -np.inf
     directions = np.random.default_rng(seed).normal(size=(BALL_POINTS, spec.state_dim))
     points = directions * ((1 - 1e-6) * radius / np.linalg.norm(directions, axis=1, keepdims=True))
-    points = points[np.sqrt((points**2).sum(1)) * (1 + 1e-12) <= radius]
+    points = points[_inside_ball(points, points, radius)]
     if not len(points):
         return -np.inf
     return float(enc.lyapunov(spec, enc.point_jet(points)).val.lo.max())
