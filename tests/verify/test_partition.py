@@ -145,6 +145,29 @@ def test_target_undecided_when_the_budget_is_spent():
     assert partition.upper_bound() > 1.0 + 1e-9
 
 
+def test_target_stops_once_the_budget_left_cannot_prove_it_and_never_earlier():
+    """Every box above the target must be halved once more, so with fewer than two evaluations per
+    open box left no continuation proves the target; the stop must not cost a proof that the
+    budget allows. The proof with a generous budget fixes the refinement's path (the budget only
+    decides where it ends): its last batch starts at ``started``, so any budget above that proves."""
+    bound, target, batch = lipschitz_bound(bump, 7.5), 1.02, 16
+    batches = []
+    run = lambda budget: refine_max(bound, bump, LO, HI, splits=4, rel_tol=0.0, max_boxes=budget, batch=batch,
+                                    target=target, progress=batches.append)
+    generous = run(10**6)
+    assert generous.decided == "proved" and generous.boxes_evaluated > 500
+    started = generous.boxes_evaluated - batches[-1]
+    just_enough = run(started + 1)
+    assert just_enough.decided == "proved"
+    assert just_enough.boxes_evaluated == generous.boxes_evaluated
+    short = run(generous.boxes_evaluated // 3)
+    assert short.decided == "beyond_budget" and not short.converged
+    assert short.boxes_evaluated < generous.boxes_evaluated // 3  # it stopped before spending the budget
+    assert short.upper_bound() > target  # not proved, and it says so
+    open_boxes = int((short.upper > target).sum())
+    assert short.boxes_evaluated + 2 * open_boxes >= generous.boxes_evaluated // 3 + 2 * batch
+
+
 def test_target_with_a_region_is_not_refuted_by_a_point_outside_it():
     """min ||x|| over {x in [-1, 1]^2 : ||x|| >= 0.5} is 0.5, so sup(-||x||) = -0.5 <= -0.4 there:
     refine_max(target=-0.4, relevant=outside the 0.5-ball) must never say "refuted"."""

@@ -41,7 +41,9 @@ class Partition:
     converged: bool
     out_of_time: bool
     boxes_evaluated: int
-    decided: str = ""  # with a target: "proved" (bound <= target) or "refuted" (a sample > target)
+    #: with a target: "proved" (bound <= target), "refuted" (a sample > target) or "beyond_budget"
+    #: (the boxes still above the target are too many for the budget left to prove it)
+    decided: str = ""
     centre_relevant: np.ndarray | None = None  # whether each box's centre lies in the region
 
     def upper_bound(self, mask: np.ndarray | None = None) -> float:
@@ -151,6 +153,11 @@ def refine_max(bound_fn: BoxFn, sample_fn: PointFn, lo, hi, *, splits: int | tup
     the partition (they still cover the domain) but are never refined. With a ``target``, the
     question is only whether the supremum is at most ``target``: refinement stops as soon as the
     bound proves it or a sampled value refutes it, and boxes already below it are not refined.
+    It also stops once the proof no longer fits in the budget: every box still above the target
+    must be halved at least once more (two evaluations), and a batch starts only while fewer than
+    ``max_boxes`` boxes have been evaluated, so a proof ends below ``max_boxes + 2 batch``
+    evaluations; when the evaluations so far plus two per open box reach that, no continuation
+    within the budget could prove the target (only a later sample could still refute it).
     Boxes are halved along the side ``bound_fn`` names, if it returns ``(upper, axis)``
     (``axis[k] = -1``: no preference), else along ``argmax(width * split_weights)`` (default:
     width relative to the domain's). Which side is halved never affects soundness, only how
@@ -183,6 +190,9 @@ def refine_max(bound_fn: BoxFn, sample_fn: PointFn, lo, hi, *, splits: int | tup
             break
         if target is not None:
             mask &= upper > target
+            if evaluated + 2 * int(mask.sum()) >= max_boxes + 2 * batch:
+                decided = "beyond_budget"
+                break
         if top_upper <= best_sample + rel_tol * abs(best_sample):
             converged = True
             break

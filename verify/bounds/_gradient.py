@@ -85,8 +85,10 @@ def gradient_floor(spec: ModelSpec, system: System, r: float, settings, deadline
     if region.any():
         k = np.flatnonzero(region)[np.argmax(boxes.upper[region])]
         worst = (boxes.lo[k].tolist(), boxes.hi[k].tolist())
+    stop = ("; refinement stopped where the box budget left could no longer prove the floor"
+            if boxes.decided == "beyond_budget" else "")
     return FloorResult(status,
                        Term(lower, "lower_bound", f"interval enclosures of gradV on {int(region.sum())} boxes "
-                                                  f"meeting X minus N_r, r = {said(r, 'exact')}"),
+                                                  f"meeting X minus N_r, r = {said(r, 'exact')}{stop}"),
                        Term(sampled, "estimate", "smallest ||gradV|| sampled at box centres outside N_r"),
                        needed, worst)
