@@ -35,8 +35,10 @@ from grid_fixtures import (EPS_PD, bump_failing_point, bump_system, core_positiv
                            linear_system, negate_last_layer, random_cubic_system, random_model, refuted_model,
                            saddle_system, stabilising_model, zero_model)
 from verify.arithmetic._extract import model_spec
+from verify.arithmetic._interval import Interval
 from verify.certificate._numbers import canonical
-from verify.bounds._cells import BALL_POINTS, DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_value_lower, certified_region, check_cells, refutation
+from verify.bounds._cells import (BALL_POINTS, DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_value_lower, certified_region,
+                                  check_cells, decrease_enclosure, refine_area, refutation)
 from verify.checks._grid import grid_check, region_mask, sampled_level, true_decrease_samples
 from verify.checks._local_data import local_data_check
 from verify.certificate._result import KINDS
@@ -356,14 +358,9 @@ def test_random_model_cells_at_the_origin_give_no_nan(make_model):
 
 
 # --- per-cell soundness ---------------------------------------------------------------------------
-@pytest.mark.parametrize("name,seed", [("vanderpol", 0), ("pendulum", 1), ("bicycle", 2)])
-def test_cell_bounds_hold_at_random_points(make_model, name, seed):
-    """v_lo <= V <= v_hi and Vdot <= vdot_hi at random points and corners of every cell of the final
-    partition of a random untrained model; DECREASE cells sample Vdot < 0; FAIL centres Vdot >= 0."""
-    model = make_model(name, seed)
-    system = model.system
-    radius = 0.02 * system.half_width
-    cells, _ = cells_and_region(model, system, radius, target=1e9, initial=8, max_cells=600)
+def assert_cell_bounds_hold(model, system, cells, seed):
+    """v_lo <= V <= v_hi and Vdot <= vdot_hi at random points, a corner and the centre of every
+    cell; DECREASE cells sample Vdot < 0; FAIL centres Vdot >= 0."""
     rng = np.random.default_rng(seed)
     k, n = len(cells.lo), system.state_dim
     t = rng.uniform(0, 1, (k, 4, n))
@@ -379,6 +376,91 @@ def test_cell_bounds_hold_at_random_points(make_model, name, seed):
     assert (vdot[checked] <= (cells.vdot_hi[:, None] + tol(cells.vdot_hi))[checked]).all()
     assert (vdot[cells.state == DECREASE] < 0).all()
     assert (vdot[cells.state == FAIL, 1] >= -1e-12).all()
+
+
+@pytest.mark.parametrize("name,seed", [("vanderpol", 0), ("pendulum", 1), ("bicycle", 2)])
+def test_cell_bounds_hold_at_random_points(make_model, name, seed):
+    """The bounds of every cell of the final partition of a random untrained model hold at
+    random points of it (:func:`assert_cell_bounds_hold`)."""
+    model = make_model(name, seed)
+    system = model.system
+    radius = 0.02 * system.half_width
+    cells, _ = cells_and_region(model, system, radius, target=1e9, initial=8, max_cells=600)
+    assert_cell_bounds_hold(model, system, cells, seed)
+
+
+# --- the area pass ----------------------------------------------------------------------------
+def test_the_area_pass_raises_the_certified_area_toward_the_exact_disc_and_keeps_the_level():
+    """With V = eps_pd ||x||^2 the certified set {V <= c} is the disc of radius sqrt(c / eps_pd)
+    (inside X): its area is known, so the lower bound must stay below it while the pass, splitting
+    the cells across the level, closes most of the gap; the level and V's bound on the ball stay."""
+    system = linear_system(a=1.0)
+    model = zero_model(system)
+    spec, radius = model_spec(model), 0.05
+    cells = check_cells(spec, system, radius, target_level=EPS_PD, initial=8, max_cells=3000)
+    before = certified_region(cells, radius)
+    refined = refine_area(spec, system, cells, radius, max_cells=20_000)
+    after = certified_region(refined, radius)
+    exact = np.pi * after.level / EPS_PD
+    assert after.level == before.level and after.inner_level <= before.inner_level
+    assert before.area_lower < after.area_lower <= exact
+    assert exact - after.area_lower < 0.3 * (exact - before.area_lower)  # measured: 2.61 -> 3.00 of 3.12
+    assert cells.cells_evaluated < refined.cells_evaluated <= 2 * cells.cells_evaluated
+    assert_cell_bounds_hold(model, system, refined, seed=3)
+
+
+def test_the_area_pass_keeps_every_cells_bounds_sound_on_a_network_v(make_model):
+    """A random model whose V is a network: after the pass every cell's bounds of V and of Vdot
+    still hold at random points (a child keeps the tighter of its own and its parent's bounds,
+    both sound on it), and nothing is changed where no level is certified."""
+    system = random_cubic_system(4)
+    model = random_model(system, 4)
+    spec, radius = model_spec(model), 0.1
+    cells = check_cells(spec, system, radius, target_level=1e9, initial=8, max_cells=3000)
+    before = certified_region(cells, radius)
+    assert before.level > before.inner_level
+    refined = refine_area(spec, system, cells, radius, max_cells=20_000)
+    after = certified_region(refined, radius)
+    assert after.level == before.level and after.area_lower > before.area_lower
+    assert_cell_bounds_hold(model, system, refined, seed=4)
+    uncertified = check_cells(spec, system, 0.5, target_level=1e9, initial=4, max_cells=16)
+    assert refine_area(spec, system, uncertified, 0.5, max_cells=20_000) is uncertified
+
+
+def test_the_area_pass_children_keep_their_parents_proof_where_their_own_enclosure_is_looser():
+    """An enclosure sound but far looser on the children (V widened by 1, Vdot's bound raised by
+    10: no child proves its own decrease): every child keeps its parent's decrease and bounds of
+    V, so the partition stays sound, the level stays, and no area is gained from bounds that
+    did not tighten."""
+    system = linear_system(a=1.0)
+    model = zero_model(system)
+    spec, radius = model_spec(model), 0.05
+    cells = check_cells(spec, system, radius, target_level=EPS_PD, initial=8, max_cells=3000)
+
+    def looser(lo, hi):
+        v, vdot, _, axes = decrease_enclosure(spec, system, lo, hi)
+        return Interval(v.lo - 1.0, v.hi + 1.0), Interval(vdot.lo, vdot.hi + 10.0), None, axes
+
+    refined = refine_area(spec, system, cells, radius, max_cells=20_000, enclosure=looser)
+    old = {(tuple(a), tuple(b)) for a, b in zip(cells.lo, cells.hi)}
+    child = np.array([(tuple(a), tuple(b)) not in old for a, b in zip(refined.lo, refined.hi)])
+    assert child.sum() > 0
+    assert (refined.state[child] == DECREASE).all() and (refined.vdot_hi[child] < 0).all()
+    assert (refined.v_hi[child] - refined.v_lo[child] < 1.0).all()  # the parents' V bounds, not the widened ones
+    before, after = certified_region(cells, radius), certified_region(refined, radius)
+    assert after.level == before.level and after.area_lower == before.area_lower
+    assert_cell_bounds_hold(model, system, refined, seed=5)
+
+
+def test_a_time_budget_spent_during_the_area_pass_keeps_the_refinements_partition():
+    """The pass is dropped, not cut short: a partition that depended on where the clock stopped
+    would make the certificate depend on the machine's speed."""
+    system = linear_system(a=1.0)
+    model = zero_model(system)
+    spec, radius = model_spec(model), 0.05
+    cells = check_cells(spec, system, radius, target_level=EPS_PD, initial=8, max_cells=3000)
+    assert refine_area(spec, system, cells, radius, max_cells=20_000, deadline=time.monotonic() - 1.0) is cells
+    assert refine_area(spec, system, cells, radius, max_cells=20_000).cells_evaluated > cells.cells_evaluated
 
 
 # --- grid_check: terms, claim, BUG branch ---------------------------------------------------------

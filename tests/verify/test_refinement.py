@@ -2,8 +2,10 @@
 and its chunks as tasks on a Dask cluster (verify/_cell_pool.py).
 
 * A round takes the candidates of lowest V as a stable sort would, without sorting them all.
-* From three dimensions on a cell is halved along its widest side relative to X (in the plane it
-  is quartered, as before), and the children tile their parent exactly.
+* From three dimensions on a cell is halved along the side its enclosure names (where the bound
+  that keeps it open spreads most; its widest side relative to X where none is named; in the
+  plane it is quartered, as before), and the children tile their parent exactly; on the closed
+  form of three states that certifies the level in a twentieth of the widest side's cells.
 * The touching pairs of a partition's cells, found class by class of size, are exactly the
   pairs that share a point (brute force), in two to four dimensions.
 * A set of cells is cut into chunks that depend on its count alone: in the plane ``batch`` at a
@@ -25,8 +27,8 @@ from verify._cell_pool import classify_task
 from verify._settings import VerifySettings
 from verify.arithmetic._extract import model_spec
 from verify.arithmetic._partition import grid_boxes
-from verify.bounds._cells import (MIN_CHUNK, ROUND_CHUNKS, _lowest, check_cells, chunks, round_cells, split_cells,
-                                 touching_pairs)
+from verify.bounds._cells import (MIN_CHUNK, ROUND_CHUNKS, _lowest, certified_region, check_cells, chunks, round_cells,
+                                 split_axes, split_cells, touching_pairs)
 from verify.certificate import system_record
 from grid_fixtures import zero_model
 
@@ -67,6 +69,35 @@ def test_from_three_dimensions_a_cell_is_halved_along_its_widest_side_relative_t
     assert np.array_equal(child_hi[1], [0.4, 0.25, 1.2]) and np.array_equal(child_lo[3], [0.0, 0.25, 0.0])
     planar_lo, _ = split_cells(lo[:, :2], hi[:, :2], width[:2])
     assert len(planar_lo) == 8  # the plane keeps its quarters
+
+
+def test_a_cell_is_halved_where_its_limiting_bound_spreads_most_and_near_ties_are_ties():
+    """split_axes: slope bound times width, of Vdot where the decrease is unproven and of V where it
+    is proven; scores equal to SPLIT_SCORE_BITS bits are a tie (the first side), so that a
+    difference in the last bits, as another CPU's kernels make, picks the same side."""
+    lo, hi = np.zeros((3, 3)), np.array([[1.0, 2.0, 1.0], [1.0, 2.0, 1.0], [1.0, 1.0, 1.0]])
+    v_slope = np.array([[5.0, 1.0, 1.0], [5.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    vdot_slope = np.array([[1.0, 1.0, 3.0], [1.0, 1.0, 3.0], [1.0, 1.0 + 2.0**-40, 1.0]])
+    decreasing = np.array([True, False, False])
+    assert split_axes(lo, hi, v_slope, vdot_slope, decreasing).tolist() == [0, 2, 0]
+    assert split_axes(lo, hi, v_slope, vdot_slope * (1 + 2.0**-12), decreasing).tolist() == [0, 2, 0]
+    child_lo, child_hi = split_cells(lo[:2], hi[:2], np.ones(3), np.array([0, 2]))
+    assert child_hi[:2].tolist() == [[0.5, 2.0, 1.0], [1.0, 2.0, 0.5]]
+    assert child_lo[2:].tolist() == [[0.5, 0.0, 0.0], [0.0, 0.0, 0.5]]
+
+
+def test_three_states_certify_the_closed_form_level_in_a_twentieth_of_the_widest_sides_cells(tmp_path):
+    """The closed form xdot = A x + B u (A + A^T = -2 I) with V = eps_pd ||x||^2: the exact level
+    is eps_pd (the inscribed ball). Halving where the limiting bound spreads most reaches 1% of it
+    in 4,764 cells (level 0.4981); halving the widest side took 109,922 (level 0.4958), measured
+    side by side on this system."""
+    system = linear3_system(tmp_path)
+    model = zero_model(system)
+    exact = model.config.eps_pd
+    cells = check_cells(model_spec(model), system, 0.05, target_level=exact, max_cells=200_000)
+    level = certified_region(cells, 0.05).level
+    assert 0.99 * exact <= level < exact
+    assert cells.cells_evaluated < 10_000
 
 
 def random_partition(n: int, rounds: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -145,7 +176,7 @@ def test_cells_classified_chunk_by_chunk_give_the_same_partition(tmp_path):
 @pytest.mark.slow
 def test_the_grid_check_of_a_three_state_system_on_two_workers_is_the_single_process_one(tmp_path, capsys):
     """The grid check runs as a task on a two-worker LocalCluster and sends its rounds' chunks
-    (8 of 2048 cells) to both workers; its certificate is the one written in one process, and
+    (8 of at least 256 cells each) to both workers; its certificate is the one written in one process, and
     the progress bar here shows the stage the worker reports. The
     system (a file, so that the workers rebuild it) with the all-zero model has Vdot = -||x||^2,
     so the refinement goes on toward the inscribed ball's level."""
@@ -155,7 +186,7 @@ def test_the_grid_check_of_a_three_state_system_on_two_workers_is_the_single_pro
     double = certify(model, checks=["grid"], settings=settings, workers=2, show_progress=True).to_json()
     assert "on the cluster: grid: cells (budget 50000)" in capsys.readouterr().err  # the worker's stage, shown here
     assert double["timings"]["cluster_workers"] == 2
-    assert double["checks"]["grid"]["details"]["cells_evaluated"] > 2 * round_cells(3, 2048)
+    assert double["checks"]["grid"]["details"]["cells_evaluated"] > 2 * ROUND_CHUNKS * MIN_CHUNK  # rounds in chunks
     single.pop("timings"), double.pop("timings")
     assert double == single
 

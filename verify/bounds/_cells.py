@@ -8,11 +8,14 @@ quadratically as cells shrink), and V over the cell. A cell is
 * ``decrease`` when the upper bound of Vdot over C is < 0,
 * ``fail`` when the rigorous enclosure of Vdot at the cell centre is >= 0 (a counterexample),
 * ``unknown`` otherwise; unknown cells are split (in four in the plane; from three dimensions on,
-  in two along their widest side relative to X), those with the smallest lower bound of V first
-  (they limit the certified level), until none limits it or the budget is spent.
+  in two along the side whose halving most narrows the bound that limits them:
+  :func:`split_axes`), those with the smallest lower bound of V first (they limit the certified
+  level), until none limits it or the budget is spent.
 
 Cells inside the excluded ball B (radius ``excluded_radius``) are not checked: near the
-equilibrium Vdot tends to 0 and no finite partition proves strict decrease there.
+equilibrium Vdot tends to 0 and no finite partition proves strict decrease there. Once a level
+is certified, :func:`refine_area` splits the cells across it, keeping every bound, so that more
+of {V <= c} is counted in the lower bound of its area.
 
 Region of attraction (Khalil, *Nonlinear Systems*, Thm. 4.1 / LaSalle): let ``c_X`` be a lower
 bound of min V over the boundary of X and ``c_D`` a lower bound of V over every cell outside B
@@ -74,6 +77,7 @@ class GridCells:
     out_of_time: bool
     cells_evaluated: int
     cell_budget_spent: bool = False  # stopped by max_cells while cells were still worth splitting
+    split_axis: np.ndarray | None = None  # the side to halve each cell along (-1: its widest; split_axes)
 
     @property
     def budget_spent(self) -> bool:
@@ -82,7 +86,8 @@ class GridCells:
 
 
 def decrease_enclosure(spec: ModelSpec, system: System, lo: np.ndarray, hi: np.ndarray):
-    """Bounds over boxes of V, of the true Vdot, and of Vdot at the box centres (rigorous)."""
+    """Bounds over boxes of V, of the true Vdot, and of Vdot at the box centres (rigorous), and
+    the side to halve each box along (:func:`split_axes`, from the enclosures' slopes)."""
     n = spec.state_dim
     x2 = enc.variables(lo, hi, 2)
     v2 = enc.lyapunov(spec, x2)
@@ -92,7 +97,30 @@ def decrease_enclosure(spec: ModelSpec, system: System, lo: np.ndarray, hi: np.n
     vdot = grad[0] * f[0]
     for g_i, f_i in zip(grad[1:], f[1:]):
         vdot = vdot + g_i * f_i
-    return v2.val, vdot.val, vdot.centre.val
+    axes = split_axes(lo, hi, v2.grad.mag()[:, 0, :], vdot.grad.mag()[:, 0, :], vdot.val.hi[:, 0] < 0)
+    return v2.val, vdot.val, vdot.centre.val, axes
+
+
+#: Significant bits of the split scores compared by :func:`split_axes`: sides whose scores agree
+#: to them are a tie (the first wins), so that the last bits of a CPU's kernels are unlikely to
+#: pick another side, and so another partition and certificate (a score within a few ulps of a
+#: step of this grid still can: as with the cells' own decisions, ``vdot_hi < 0``, no rounding
+#: rules that out).
+SPLIT_SCORE_BITS = 8
+
+
+def split_axes(lo: np.ndarray, hi: np.ndarray, v_slope: np.ndarray, vdot_slope: np.ndarray,
+               decreasing: np.ndarray) -> np.ndarray:
+    """The side to halve each box along: the one whose width times the bound of the slope along
+    it is largest (the smear heuristic of interval branch and bound: that side spreads the
+    mean-value enclosure most), of Vdot where the decrease is not proven (the bound that keeps
+    the cell unknown), of V where it is (such a cell is split for its bounds of V: on the boundary
+    of X, next to the excluded ball or across the certified level). Scores are compared to
+    :data:`SPLIT_SCORE_BITS` bits. Which side is halved never affects soundness."""
+    scores = np.where(decreasing[:, None], v_slope, vdot_slope) * (hi - lo)
+    scores = np.where(np.isfinite(scores), scores, np.finfo(float).max)
+    mantissa, exponent = np.frexp(scores)
+    return np.argmax(np.ldexp(np.floor(mantissa * 2**SPLIT_SCORE_BITS), exponent), axis=1)
 
 
 def _inside_ball(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
@@ -113,11 +141,12 @@ def ball_inside_box(lo, hi, radius: float) -> bool:
     return bool(np.all(np.asarray(lo) < -radius) and np.all(np.asarray(hi) > radius))
 
 
-def split_cells(lo: np.ndarray, hi: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def split_cells(lo: np.ndarray, hi: np.ndarray, width: np.ndarray,
+                axis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The children of refined cells, sharing the cuts exactly: in the plane each cell in four;
-    from three dimensions on, in two along its widest side relative to ``width`` (X's), so that
-    the count of cells grows by one cell per split, not by 2^n."""
-    return _split4(lo, hi) if lo.shape[1] <= 2 else bisect(lo, hi, width)
+    from three dimensions on, in two along ``axis`` (per cell; -1 or None: its widest side
+    relative to ``width``, X's), so that the count of cells grows by one cell per split, not by 2^n."""
+    return _split4(lo, hi) if lo.shape[1] <= 2 else bisect(lo, hi, width, axis)
 
 
 def round_cells(dims: int, batch: int) -> int:
@@ -151,16 +180,18 @@ def _split4(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def classify_chunk(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: float):
-    """Bounds of V, the upper bound of Vdot and the state of each box (``enclosure`` as in
-    :func:`check_cells`, evaluated on all the boxes at once): ``decrease`` where Vdot < 0 is
-    proven, ``fail`` where Vdot >= 0 at the centre (outside the ball), ``excluded`` inside the
-    ball, ``unknown`` otherwise."""
-    v, vdot, centre = enclosure(lo, hi)
+    """Bounds of V, the upper bound of Vdot, the state of each box and the side to split it along
+    (``enclosure`` as in :func:`check_cells`, evaluated on all the boxes at once; -1 where it
+    names none): ``decrease`` where Vdot < 0 is proven, ``fail`` where Vdot >= 0 at the centre
+    (outside the ball), ``excluded`` inside the ball, ``unknown`` otherwise."""
+    v, vdot, centre, *named = enclosure(lo, hi)
+    axes = named[0] if named and named[0] is not None else np.full(len(lo), -1)
     refuted = np.zeros(len(v.lo), bool) if centre is None else centre.lo[:, 0] >= 0
     middle = 0.5 * (lo + hi)  # a counterexample must lie outside the closed ball (its norm rounded to err inward)
     refuted &= ~_meets_ball(middle, middle, excluded_radius)
     state = np.where(vdot.hi[:, 0] < 0, DECREASE, np.where(refuted, FAIL, UNKNOWN))
-    return v.lo[:, 0], v.hi[:, 0], vdot.hi[:, 0], np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, state)
+    return (v.lo[:, 0], v.hi[:, 0], vdot.hi[:, 0], np.where(_inside_ball(lo, hi, excluded_radius), EXCLUDED, state),
+            np.asarray(axes, np.int64))
 
 
 def classify(enclosure, lo: np.ndarray, hi: np.ndarray, excluded_radius: float, batch: int = 2048):
@@ -214,7 +245,8 @@ def _lowest(values: np.ndarray, index: np.ndarray, count: int) -> np.ndarray:
 
 
 def closed_loop_enclosure(spec: ModelSpec, system: System):
-    """The true closed loop's enclosure ``(lo, hi) -> (V, Vdot, Vdot at centres)`` (:func:`decrease_enclosure`)."""
+    """The true closed loop's enclosure ``(lo, hi) -> (V, Vdot, Vdot at centres, split side)``
+    (:func:`decrease_enclosure`)."""
     return lambda lo, hi: decrease_enclosure(spec, system, lo, hi)
 
 
@@ -231,8 +263,8 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
                 ball_floor: float | None = None, pool=None) -> GridCells:
     """Adaptive partition of X with every cell outside the excluded ball classified.
 
-    ``enclosure(lo, hi) -> (V, Vdot, Vdot at centres or None)`` encloses V and an upper bound
-    of the decrease over boxes; the default is the true closed loop's (:func:`decrease_enclosure`),
+    ``enclosure(lo, hi) -> (V, Vdot, Vdot at centres or None[, split side per box])`` encloses V
+    and an upper bound of the decrease over boxes; the default is the true closed loop's (:func:`decrease_enclosure`),
     which ``pool`` (:func:`verify._cell_pool.cell_pool`), if given, evaluates on a cluster, chunk by
     chunk of ``batch`` cells: the same chunks as here, so the same bounds.
     The partition starts from ``initial`` cells per dimension, fewer from three dimensions on
@@ -282,15 +314,81 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
             out_of_time = True
             break
         take = _lowest(cells["v_lo"][candidates], candidates, parents)
-        children = evaluate(*split_cells(cells["lo"][take], cells["hi"][take], x_ub - x_lb))
+        children = evaluate(*split_cells(cells["lo"][take], cells["hi"][take], x_ub - x_lb, cells["axis"][take]))
         cells["alive"][take] = False
         cells.append(**children)
         evaluated += len(children["lo"])
         if progress is not None:
             progress(len(children["lo"]))
-    final = cells.live()
+    return _grid_cells(cells, out_of_time, evaluated, cell_budget_spent)
+
+
+def refine_area(spec: ModelSpec, system: System, cells: GridCells, excluded_radius: float, *, max_cells: int,
+                rel_tol: float = 0.01, batch: int = 2048, deadline: float | None = None, progress=None,
+                enclosure=None, pool=None) -> GridCells:
+    """Raise the lower bound of the certified set's area (:func:`certified_region`) without
+    changing its level: split the cells that straddle the level (Vdot < 0 proven, ``V_lo <= c <
+    V_hi``), the largest first, at most :func:`round_cells` children a round, along the side that
+    spreads V's bounds most (:func:`split_axes`; in four in the plane).
+
+    A child lies in its parent, so the parent's bounds hold on it too: each child keeps the
+    tighter of its own and its parent's bounds of V and of Vdot (a NaN bound yields to the other),
+    and so its proven decrease (a child whose own enclosure refutes the decrease at its centre
+    stays ``fail``: both cannot be sound, and the level then falls as it must). The cells split
+    are never boundary cells nor meet the excluded ball (their V is below c there, above it on
+    the boundary), so neither the level nor ``inner_level`` changes; the cells with
+    ``V_hi <= c`` can only grow. The pass ends when no cell straddles the level, a round raises
+    the area by less than ``rel_tol`` of it, or the cells it evaluated reach those of the
+    refinement before it (at most twice the cells in all) or ``max_cells``. If the deadline
+    passes during the pass, its work is dropped and ``cells`` is returned: a certificate must not
+    depend on the machine's speed, and ``cells`` is the one the check gives without the pass.
+    ``enclosure`` is as in :func:`check_cells` (default: the true closed loop's, or ``pool``).
+    A partition that certifies no level is returned as it is.
+    """
+    region = certified_region(cells, excluded_radius)
+    if not (np.isfinite(region.level) and region.level > region.inner_level) or cells.out_of_time:
+        return cells
+    x_lb, x_ub = np.asarray(system.x_lb, float), np.asarray(system.x_ub, float)
+    no_floor = np.zeros_like(x_lb)  # the "large" column is the refinement's size floor; the pass has none
+    evaluate = _evaluator(_classifier(spec, system, excluded_radius, batch, enclosure, pool), x_lb, x_ub,
+                          excluded_radius, no_floor)
+    store, evaluated = _continued(cells, excluded_radius, no_floor), cells.cells_evaluated
+    allowed = min(max_cells, 2 * cells.cells_evaluated)
+    parts = 4 if len(x_lb) <= 2 else 2  # children per split (split_cells)
+    area = region.area_lower
+    while evaluated + parts <= allowed:
+        straddling = np.flatnonzero(store["alive"] & (store["state"] == DECREASE) & (store["v_lo"] <= region.level)
+                                    & (store["v_hi"] > region.level))
+        if not straddling.size:
+            break
+        if deadline is not None and time.monotonic() > deadline:
+            return cells
+        volume = np.prod(store["hi"][straddling] - store["lo"][straddling], axis=1)
+        take = straddling[np.argsort(-volume, kind="stable")[:min(round_cells(len(x_lb), batch),
+                                                                  allowed - evaluated) // parts]]
+        children = evaluate(*split_cells(store["lo"][take], store["hi"][take], x_ub - x_lb, store["axis"][take]))
+        parent = np.tile(take, len(children["lo"]) // len(take))  # split_cells stacks the parts: child k of i at k len + i
+        children["v_lo"] = np.fmax(children["v_lo"], store["v_lo"][parent])
+        children["v_hi"] = np.fmin(children["v_hi"], store["v_hi"][parent])
+        children["vdot_hi"] = np.fmin(children["vdot_hi"], store["vdot_hi"][parent])
+        children["state"] = np.where(np.isin(children["state"], (EXCLUDED, FAIL)), children["state"], DECREASE)
+        store["alive"][take] = False
+        store.append(**children)
+        evaluated += len(children["lo"])
+        if progress is not None:
+            progress(len(children["lo"]))
+        gained = certified_region(_grid_cells(store, False, evaluated, False), excluded_radius).area_lower
+        if gained - area < rel_tol * area:
+            break
+        area = gained
+    return _grid_cells(store, cells.out_of_time, evaluated, cells.cell_budget_spent)
+
+
+def _grid_cells(store: _Store, out_of_time: bool, evaluated: int, cell_budget_spent: bool) -> GridCells:
+    """The live cells of ``store`` as the partition a refinement returns."""
+    final = store.live()
     return GridCells(final["lo"], final["hi"], final["v_lo"], final["v_hi"], final["vdot_hi"], final["state"],
-                     final["boundary"], out_of_time, evaluated, cell_budget_spent)
+                     final["boundary"], out_of_time, evaluated, cell_budget_spent, final["axis"])
 
 
 def _classifier(spec: ModelSpec, system: System, excluded_radius: float, batch: int, enclosure, pool):
@@ -307,8 +405,8 @@ def _evaluator(classify_all, x_lb: np.ndarray, x_ub: np.ndarray, excluded_radius
     """``evaluate(lo, hi)``: the columns of :class:`_Store` of new cells, classified."""
 
     def evaluate(a, b) -> dict[str, np.ndarray]:
-        v_lo, v_hi, vdot_hi, state = classify_all(a, b)
-        return {"lo": a, "hi": b, "v_lo": v_lo, "v_hi": v_hi, "vdot_hi": vdot_hi, "state": state,
+        v_lo, v_hi, vdot_hi, state, axis = classify_all(a, b)
+        return {"lo": a, "hi": b, "v_lo": v_lo, "v_hi": v_hi, "vdot_hi": vdot_hi, "state": state, "axis": axis,
                 "boundary": np.any((a <= x_lb) | (b >= x_ub), axis=1), "in_ball": _meets_ball(a, b, excluded_radius),
                 "large": np.any(b - a > smallest, axis=1)}
 
@@ -323,7 +421,8 @@ def _continued(start: GridCells, excluded_radius: float, smallest: np.ndarray) -
     if np.any((start.state == EXCLUDED) & ~inside):
         raise ValueError("check_cells: start was excluded from a larger ball than excluded_radius")
     state = np.where(inside, EXCLUDED, start.state)
-    return _Store(lo=lo, hi=hi, v_lo=start.v_lo, v_hi=start.v_hi, vdot_hi=start.vdot_hi, state=state,
+    axis = np.full(len(lo), -1) if start.split_axis is None else start.split_axis
+    return _Store(lo=lo, hi=hi, v_lo=start.v_lo, v_hi=start.v_hi, vdot_hi=start.vdot_hi, state=state, axis=axis,
                   boundary=start.on_boundary, in_ball=_meets_ball(lo, hi, excluded_radius),
                   large=np.any(hi - lo > smallest, axis=1))
 

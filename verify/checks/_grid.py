@@ -20,7 +20,7 @@ from verify.arithmetic._extract import ModelSpec
 from verify.arithmetic._partition import share_lower
 from verify._cell_pool import cell_pool
 from verify.bounds._cells import (BALL_POINTS, DECREASE, EXCLUDED, FAIL, UNKNOWN, ball_value_lower, certified_region,
-                                  check_cells, listed_cells, proof_file, proof_record, refutation)
+                                  check_cells, listed_cells, proof_file, proof_record, refine_area, refutation)
 from verify.certificate._numbers import said
 from verify.certificate._result import Check, Term
 from verify.checks._registry import CheckContext, CheckDefinition, Region, register
@@ -201,8 +201,11 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
     stage(f"grid: cells (budget {budget})")
     floor = ball_value_lower(spec, excluded)
     with cell_pool() as pool:
+        progress = cells_progress(stage, budget)
         cells = check_cells(spec, system, excluded, target_level=target, max_cells=budget, deadline=deadline,
-                            pool=pool, progress=cells_progress(stage, budget), ball_floor=floor)
+                            pool=pool, progress=progress, ball_floor=floor)
+        cells = refine_area(spec, system, cells, excluded, max_cells=budget, deadline=deadline, pool=pool,
+                            progress=progress)
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
     _, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID, settings.seed)
