@@ -5,6 +5,7 @@ against the number of states, and the cells a refuted decrease no longer costs.
     PYTHONPATH=. python bench/cells.py --part workers --model reports/cartpole/model.pt --system cartpole
     PYTHONPATH=. python bench/cells.py --part dimensions
     PYTHONPATH=. python bench/cells.py --part refuted       # the bundled cart-pole
+    PYTHONPATH=. python bench/cells.py --part splits        # the bundled (refined) unicycle
 
 1. ``workers``: one refinement of the grid check's cells (``verify.bounds._cells.check_cells``,
    ``--cells`` cells of the true closed loop) in this process (the baseline), then with its
@@ -16,16 +17,26 @@ against the number of states, and the cells a refuted decrease no longer costs.
    partitions must be identical (checked); printed: seconds, cells per second, cells per second
    per worker, speed-up over one worker.
    Default model: the all-zero model of ``LINEAR4`` below (the bundled cart-pole's when given).
-2. ``dimensions``: for n = 2, 3, 4 the closed form ``LINEAR<n>`` (xdot = A x + e_1 u with
-   A + A^T = -2 I) with the all-zero model (V = eps_pd ||x||^2, u* = 0, so Vdot = -2 eps_pd ||x||^2):
-   the cells and seconds of the grid check's refinement until its level is within 1% of the
-   exact one (eps_pd: the ball inscribed in X), in one process; then what n = 6 would need at
-   the measured growth per dimension.
+2. ``dimensions``: for n = 2 to ``--max-states`` (default 4) the closed form ``LINEAR<n>``
+   (xdot = A x + e_1 u with A + A^T = -2 I) with the all-zero model (V = eps_pd ||x||^2, u* = 0, so
+   Vdot = -2 eps_pd ||x||^2): the cells, seconds and peak memory of the grid check's refinement
+   until its level is within 1% of the exact one (eps_pd: the ball inscribed in X), in one
+   process, with each cell halved where its limiting bound spreads most (the enclosure names the
+   side: ``verify.bounds._cells.split_axes``) and, as the baseline in the same run, along its
+   widest side (the same enclosure naming none), the baseline up to ``--baseline-states``
+   (default 4: it needs 2e6 cells at n = 4); then the growth per added state.
 3. ``refuted``: the grid check's refinement of a model whose decrease is refuted below V on the
    excluded ball (default: the bundled cart-pole), as the grid check runs it (its sampled level,
    its cell budget, one process), without a floor of max_B V (the baseline: refinement as before
    the stop) and with :func:`verify.bounds._cells.ball_value_lower` (it stops at the refutation);
    printed: cells, seconds and whether a level is certified, for both.
+
+4. ``splits``: the grid check's refinement of a bundled model (default: the refined unicycle) as
+   the grid check runs it (its sampled level, its cell budget, the floor of max_B V, one process),
+   three ways in one run: the baseline (each cell halved along its widest side, no area pass: the
+   check before both), each cell halved where its enclosure names (``split_axes``), and that
+   followed by the area pass (``refine_area``: the check now); printed: cells, seconds, the level
+   and the lower bound of the certified share of X.
 
 The load average is printed with every figure: measure on a quiet machine before quoting one.
 """
@@ -35,6 +46,7 @@ import argparse
 import os
 import sys
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +60,9 @@ from grid_fixtures import zero_model  # noqa: E402  (V = eps_pd ||x||^2 and u* =
 from verify._cell_pool import CellPool  # noqa: E402
 from verify._cluster import cluster_client  # noqa: E402
 from verify.arithmetic._extract import model_spec  # noqa: E402
-from verify.bounds._cells import ball_value_lower, certified_region, check_cells, refutation  # noqa: E402
+from verify.arithmetic._partition import share_lower  # noqa: E402
+from verify.bounds._cells import (ball_value_lower, certified_region, check_cells, decrease_enclosure,  # noqa: E402
+                                 refine_area, refutation)
 from verify.checks._grid import sampled_level  # noqa: E402
 from verify._settings import VerifySettings  # noqa: E402
 
@@ -71,7 +85,7 @@ def _linear(n: int) -> coils.System:
                         x_ub=(1.0,) * n, u_lim=(1.0,), rhs=_linear_rhs)
 
 
-LINEAR2, LINEAR3, LINEAR4 = _linear(2), _linear(3), _linear(4)
+LINEAR4 = _linear(4)  # the workers part's default, loaded by name on every worker
 
 
 def load() -> str:
@@ -104,23 +118,37 @@ def workers_part(model: coils.CoILSModel, cells: int) -> None:
               f"{rate / workers:8.0f} per worker  speed-up {rate / one:.2f}x over one worker  (same partition; {load()})")
 
 
-def dimensions_part() -> None:
-    rows = []
-    for system in (LINEAR2, LINEAR3, LINEAR4):
+def widest_side(spec, system: coils.System):
+    """The true closed loop's enclosure naming no side to split: the baseline halves the widest."""
+    return lambda lo, hi: decrease_enclosure(spec, system, lo, hi)[:3]
+
+
+def dimensions_part(max_states: int, baseline_states: int) -> None:
+    rows = {"named side": [], "widest side": []}
+    for n in range(2, max_states + 1):
+        system = _linear(n)
         model = zero_model(system)
+        spec = model_spec(model)
         exact = model.config.eps_pd  # min of V = eps_pd ||x||^2 on the boundary of [-1, 1]^n
-        start = time.perf_counter()
-        cells = check_cells(model_spec(model), system, 0.05, target_level=exact, max_cells=5_000_000)
-        seconds = time.perf_counter() - start
-        level = certified_region(cells, 0.05).level
-        rows.append((system.state_dim, cells.cells_evaluated, seconds))
-        print(f"  n = {system.state_dim}: {cells.cells_evaluated:9d} cells  {seconds:7.1f} s  level {level:.4f} "
-              f"({100 * level / exact:.1f}% of the exact {exact})  ({load()})", flush=True)
-    growth = (rows[-1][1] / rows[0][1]) ** (1 / (rows[-1][0] - rows[0][0]))
-    rate = rows[-1][1] / rows[-1][2]
-    need = rows[-1][1] * growth ** 2
-    print(f"  growth {growth:.1f}x cells per added state; n = 6 would need about {need:.2e} cells, "
-          f"{need / rate / 3600:.1f} h on one worker at n = 4's rate")
+        for name, enclosure in (("named side", None), ("widest side", widest_side(spec, system))):
+            if name == "widest side" and n > baseline_states:
+                continue
+            tracemalloc.start()
+            start = time.perf_counter()
+            cells = check_cells(spec, system, 0.05, target_level=exact, max_cells=50_000_000, enclosure=enclosure)
+            seconds = time.perf_counter() - start
+            peak = tracemalloc.get_traced_memory()[1] / 2**30
+            tracemalloc.stop()
+            level = certified_region(cells, 0.05).level
+            rows[name].append((n, cells.cells_evaluated))
+            print(f"  n = {n} {name:11s}: {cells.cells_evaluated:9d} cells  {seconds:7.1f} s  peak {peak:.2f} GB "
+                  f"(numpy's)  level {level:.4f} ({100 * level / exact:.1f}% of the exact {exact})  ({load()})",
+                  flush=True)
+    for name, done in rows.items():
+        if len(done) > 1:
+            growth = (done[-1][1] / done[0][1]) ** (1 / (done[-1][0] - done[0][0]))
+            steps = ", ".join(f"{b[1] / a[1]:.1f}x" for a, b in zip(done, done[1:]))
+            print(f"  {name}: {growth:.1f}x cells per added state from n = {done[0][0]} to {done[-1][0]} ({steps})")
 
 
 def refuted_part(model: coils.CoILSModel) -> None:
@@ -140,13 +168,36 @@ def refuted_part(model: coils.CoILSModel) -> None:
               f"{found}  ({load()})", flush=True)
 
 
+def splits_part(model: coils.CoILSModel) -> None:
+    system, settings = model.system, VerifySettings()
+    spec, excluded = model_spec(model), settings.excluded_fraction * system.half_width
+    target, budget = sampled_level(model, system, excluded), settings.grid_cells(system.state_dim)
+    floor = ball_value_lower(spec, excluded)
+    print(f"the grid check's refinement of {system.name} ({system.state_dim} states), sampled level {target:.4g}, "
+          f"budget {budget} cells; {load()}")
+    for name, enclosure, area_pass in (("baseline: widest side", widest_side(spec, system), False),
+                                       ("named side", None, False), ("named side + area pass", None, True)):
+        start = time.perf_counter()
+        cells = check_cells(spec, system, excluded, target_level=target, max_cells=budget, ball_floor=floor,
+                            enclosure=enclosure)
+        if area_pass:
+            cells = refine_area(spec, system, cells, excluded, max_cells=budget)
+        seconds = time.perf_counter() - start
+        region = certified_region(cells, excluded)
+        share = share_lower(region.area_lower, system.x_lb, system.x_ub) if region.level > region.inner_level else 0.0
+        print(f"  {name:24s}: {cells.cells_evaluated:8d} cells  {seconds:7.1f} s  level {region.level:.6g}  "
+              f"certified share of X at least {100 * share:.2f}% (rounded to nearest here)  ({load()})", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--part", choices=("workers", "dimensions", "refuted", "both"), default="both")
+    parser.add_argument("--part", choices=("workers", "dimensions", "refuted", "splits", "both"), default="both")
     parser.add_argument("--model", help="a model file (default: the zero model of LINEAR4; for refuted the bundled "
                                         "cart-pole's)")
     parser.add_argument("--system", help="its system (bundled name or path.py:NAME)")
     parser.add_argument("--cells", type=int, default=200_000)
+    parser.add_argument("--max-states", type=int, default=4, help="dimensions: the largest n")
+    parser.add_argument("--baseline-states", type=int, default=4, help="dimensions: the largest n of the baseline")
     args = parser.parse_args()
     single_threaded()
     print(f"cores: {os.cpu_count()}; {load()}")
@@ -155,10 +206,13 @@ def main() -> None:
                  else zero_model(coils.get_system(f"{Path(__file__).resolve()}:LINEAR4")))
         workers_part(model, args.cells)
     if args.part in ("dimensions", "both"):
-        dimensions_part()
+        dimensions_part(args.max_states, args.baseline_states)
     if args.part == "refuted":
         path, system = (args.model, args.system) if args.model else (ROOT / "reports/cartpole/model.pt", "cartpole")
         refuted_part(coils.load_model(path, system).double().eval())
+    if args.part == "splits":
+        path, system = (args.model, args.system) if args.model else (ROOT / "reports/unicycle/model.pt", "unicycle")
+        splits_part(coils.load_model(path, system).double().eval())
 
 
 if __name__ == "__main__":
