@@ -239,6 +239,22 @@ def test_rendering_is_deterministic(certificate):
     assert first == again
 
 
+def test_a_figure_is_one_text_whatever_the_last_bits_of_its_layout():
+    """matplotlib names a clip path by a hash of its rectangle: axes placed 1e-12 apart (as
+    another run's text metrics may place them) draw the same picture, and give the same SVG."""
+    from matplotlib.figure import Figure
+
+    def drawn(left: float) -> str:
+        figure = Figure(figsize=(3, 2))
+        ax = figure.add_axes((left, 0.1, 0.8, 0.8))
+        ax.plot([0, 1], [0, 1], marker="o")
+        return figures_module.svg_text(figure, "f")
+
+    first, moved = drawn(0.1), drawn(0.1 + 1e-12)
+    assert re.search(r'<clipPath id="f-p0"', first) and 'clip-path="url(#f-p0)"' in first
+    assert first == moved
+
+
 def test_real_certificate_renders():
     certificate = json.loads((DATA / "vanderpol_certificate.json").read_text())
     page = render(certificate)
@@ -643,3 +659,23 @@ def test_index_shows_each_refined_system_before_and_after(certificate):
         render_index([{"name": "v", "certificate": real, "report": "r.html",
                               "before": {"certificate": real, "report": "t.html"},
                               "figure": '<svg><script>alert(1)</script></svg>'}])
+
+
+def test_the_planar_basin_drawn_is_the_certificates_simulated_basin():
+    """The figures' simulated basin is the grid check's (``simulated_basin``: the same starts, the
+    same time, the same radius of 0.1 x half-width of X), not another definition beside the
+    certificate's ``simulated_basin_fraction``. After 1.5 s the trained Van der Pol loop has
+    trajectories between the excluded ball and that radius, so another radius draws another basin."""
+    from verify.checks._grid import BASIN_RADIUS_FRACTION, simulated_basin
+    from verify.report._figures import FigureInputs
+
+    checkpoint = coils.load_checkpoint(Path(__file__).parents[2] / "reports" / "vanderpol" / "trained" / "model.pt")
+    system, model64 = checkpoint.model.system, checkpoint.model.double().eval()
+    k, t_final = 9, 1.5
+    document = Certificate.from_json(hand_made_certificate(), claim_of=registry.claim_of)
+    drawn = FigureInputs(document, model64, system, 15, k, t_final, 0, 1.0).basin[2]
+    _, expected = simulated_basin(model64, system, BASIN_RADIUS_FRACTION * system.half_width, k=k, t_final=t_final)
+    assert (drawn == expected.reshape(k, k)).all()
+    _, within_the_ball = simulated_basin(model64, system, coils.closed_loop.EXCLUDED_FRACTION * system.half_width, k=k,
+                                         t_final=t_final)
+    assert within_the_ball.sum() < expected.sum()  # the radius matters here: the test can tell them apart

@@ -33,13 +33,12 @@ from matplotlib.patches import Circle, Patch, Rectangle
 from matplotlib.ticker import NullFormatter
 from scipy import ndimage
 
-from coils.closed_loop import EXCLUDED_FRACTION
 from coils.model import CoILSModel
 from coils.simulate import rollout, true_closed_loop
 from coils.systems import System
 from verify import checks as registry
 from verify.certificate import Certificate, number, said
-from verify.checks._grid import BASIN_STEP, simulate_convergence
+from verify.checks._grid import BASIN_RADIUS_FRACTION, BASIN_STEP, simulate_convergence
 from verify.report._slices import Slice, default_slices
 
 PASS, FAIL, AMBER = "#1a7f37", "#cf222e", "#e08a00"
@@ -57,7 +56,9 @@ def svg_text(figure: Figure, prefix: str) -> str:
     """``figure`` as an inline ``<svg>`` element without prolog, DTD or namespace URLs.
 
     Ids and the references to them (``href="#id"``, ``url(#id)``) get ``prefix`` so that the
-    ids of several figures in one page never collide.
+    ids of several figures in one page never collide. matplotlib names clip paths and markers by
+    a hash of their coordinates, whose last bits may differ from run to run while the drawing
+    does not: they are numbered in order of appearance instead, so that one figure is one text.
     """
     FigureCanvasSVG(figure)
     buffer = io.StringIO()
@@ -65,6 +66,7 @@ def svg_text(figure: Figure, prefix: str) -> str:
         figure.savefig(buffer, format="svg", metadata=_METADATA)
     text = buffer.getvalue()
     text = text[text.index("<svg"):]
+    text = _numbered_ids(text)
     text = re.sub(r'\s+xmlns(:\w+)?="[^"]*"', "", text, count=0)
     text = re.sub(r'\bid="([^"]+)"', rf'id="{prefix}-\1"', text)
     text = re.sub(r'href="#([^"]+)"', rf'href="#{prefix}-\1"', text)
@@ -73,6 +75,16 @@ def svg_text(figure: Figure, prefix: str) -> str:
     text = re.sub(r'<svg\s+width="[^"]*"\s+height="[^"]*"', f'<svg class="figure" role="img" '
                   f'aria-label="{prefix.replace("_", " ")}"', text, count=1)
     return text.strip()
+
+
+def _numbered_ids(text: str) -> str:
+    """matplotlib's hashed ids of clip paths (``p`` and 10 hex digits) and markers (``m``) as
+    ``p0, p1, ...`` and ``m0, m1, ...`` in order of appearance, with every reference to them."""
+    numbered, counts = {}, {"p": 0, "m": 0}
+    for name in dict.fromkeys(re.findall(r'\bid="([pm][0-9a-f]{10})"', text)):
+        numbered[name] = f"{name[0]}{counts[name[0]]}"
+        counts[name[0]] += 1
+    return re.sub(r"\b[pm][0-9a-f]{10}\b", lambda found: numbered.get(found.group(0), found.group(0)), text)
 
 
 def _round_path(match: re.Match) -> str:
@@ -198,9 +210,8 @@ class FigureInputs:
             return
         self._simulated = True
         _, basin_grid, basin_t_final, trajectories, trajectory_t_final = self._options
-        radii = [self.certificate.value(d.name, "excluded_radius") for d in registry.region_checks()]
-        radius = next((r for r in radii if r), None) or EXCLUDED_FRACTION * self.system.half_width
         xs, ys, starts = _slice_grid(self.system, self.slice, basin_grid)
+        radius = BASIN_RADIUS_FRACTION * self.system.half_width  # the certificate's simulated_basin_fraction's
         _, converged = simulate_convergence(self.model64, self.system, starts, radius, basin_t_final)
         self._basin = (xs, ys, converged.reshape(basin_grid, basin_grid))
         if trajectories:

@@ -21,7 +21,7 @@ from coils.systems import System
 from verify import checks as registry
 from verify.bounds._cells import LISTED_CELLS
 from verify.certificate import Certificate, Verdict, number, said, show
-from verify.checks._grid import BASIN_GRID, BASIN_SECONDS
+from verify.checks._grid import BASIN_GRID, BASIN_RADIUS_FRACTION, BASIN_SECONDS
 from verify.report._figures import (FigureInputs, condition_figure, lyapunov_figure, region_portrait, stability_figure,
                                     svg_text, training_figure)
 from verify.report._slices import default_slices
@@ -123,10 +123,14 @@ def portrait(check: str, title: str) -> Callable[[FigureInputs], Any]:
     return lambda inputs: region_portrait(inputs, check, title)
 
 
+#: The simulated basin as the figures draw it: the certificate's ``simulated_basin_fraction``'s starts.
+_BASIN = (f"the simulated basin (the starts whose simulated true trajectory is at most {BASIN_RADIUS_FRACTION:g} x "
+          f"half-width of X from the origin after {BASIN_SECONDS:g} s: an estimate)")
+
 #: What the grid check's figure shows, in its caption.
 _GRID_LEGEND = ("green, the certified sublevel set (component of the origin); red, cells where the decrease of V is "
-                "refuted; orange, cells where it is unproven; grey, the excluded ball; dashed blue, the boundary of the "
-                "simulated basin (dotted area, an estimate); black, true trajectories (simulated, 20 s; dot at the start, "
+                "refuted; orange, cells where it is unproven; grey, the excluded ball; dashed blue, the boundary of "
+                f"{_BASIN}, dotted inside; black, true trajectories (simulated, 20 s; dot at the start, "
                 f"square at the end). The certificate lists at most {LISTED_CELLS} cells of each kind, lowest V first.")
 
 #: The local-data check's figure's caption.
@@ -134,7 +138,7 @@ _LOCAL_DATA_CAPTION = (
     "Region certified from the data and bounds of f's rate of change alone: green, the certified sublevel set; "
     f"orange, cells the data leave open (the certificate lists at most {LISTED_CELLS}, lowest V first: those that "
     "cap the level); purple crosses, where new samples (x, u*(x)) would help most; solid blue, the set the grid "
-    "check certifies from f's formula, where it ran; dashed blue, the simulated basin (an estimate).")
+    "check certifies from f's formula, where it ran; dashed blue, the boundary of " + _BASIN + ".")
 
 # --- stability ----------------------------------------------------------------------------------
 #: What the stability check's figure shows, in its caption.
