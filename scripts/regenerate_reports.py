@@ -8,6 +8,7 @@ with the before/after comparison (docs/design.md section 2, "report browsing").
     python scripts/regenerate_reports.py --add-data     # the data-only stage on them, then re-verify
     python scripts/regenerate_reports.py --data-only    # only the data-only stage and certificates
     python scripts/regenerate_reports.py --data-only --verify-only  # re-verify the data-only models
+    python scripts/regenerate_reports.py --reports-only  # re-render the reports of the certificates there
     python scripts/regenerate_reports.py --index-only
 
 For each system NAME this runs, from the repository root,
@@ -192,19 +193,38 @@ def data_only(name: str, out: Path, scratch: Path, quiet: bool, refine: bool = T
     side_by_side(name, out)
 
 
-def side_by_side(name: str, out: Path) -> None:
+def side_by_side(name: str, out: Path) -> bool:
     """Re-render reports/NAME/report.html and reports/NAME/data_only/report.html, each with the
     other's ``local_data`` result beside its own (``python -m verify.report --beside``); nothing
-    where either certificate has no ``local_data`` check (``--checks`` without it)."""
+    where either certificate has no ``local_data`` check (``--checks`` without it). Whether it did."""
     folders = (out / name, out / name / "data_only")
     if not all("local_data" in json.loads((folder / "certificate.json").read_text())["checks"] for folder in folders):
-        return
+        return False
     systems = (name, f"{DATA_ONLY_FILE}:{DATA_ONLY[name]}")
     for (here, there), system in zip((folders, folders[::-1]), systems):
         command = [sys.executable, "-m", "verify.report", here / "certificate.json", here / "model.pt", "--system",
                    system, "-o", here / "report.html", "--beside", there / "certificate.json"]
         if _run(command) != 0:
             raise SystemExit(f"regenerate_reports: the report of {here} could not be re-rendered")
+    return True
+
+
+def _render(folder: Path, system: str) -> None:
+    """Re-render folder/report.html from its certificate and model (``python -m verify.report``)."""
+    command = [sys.executable, "-m", "verify.report", folder / "certificate.json", folder / "model.pt", "--system",
+               system, "-o", folder / "report.html"]
+    if _run(command) != 0:
+        raise SystemExit(f"regenerate_reports: the report of {folder} could not be re-rendered")
+
+
+def rerender(name: str, out: Path) -> None:
+    """Every report of NAME re-rendered from the certificates and models there, nothing verified
+    (after a change of the reports alone): the trained model's, the refined model's, and the
+    data-only model's, those two each with the other's ``local_data`` result beside its own."""
+    if name not in TRAINED_ONLY:
+        _render(out / name / "trained", name)
+    if not (name in DATA_ONLY and (out / name / "data_only" / "certificate.json").is_file() and side_by_side(name, out)):
+        _render(out / name, name)
 
 
 def write_index(out: Path, systems: list[str], force: bool = False) -> Path:
@@ -267,6 +287,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data-only", action="store_true",
                         help="keep the models, only run the data-only stage and verify its certificates "
                              "(with --verify-only: only re-verify the data-only models)")
+    parser.add_argument("--reports-only", action="store_true",
+                        help="keep the models and certificates, only re-render their reports (after a change of the "
+                             "reports alone)")
     parser.add_argument("--index-only", action="store_true", help="only re-render index.html from the certificates")
     parser.add_argument("--force", action="store_true", help="overwrite an index.html that is not a CoILS index")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -275,7 +298,9 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     made = lambda name: (args.out / name / "data_only" / "model.pt").is_file()  # a data-only model exists
     for name in [] if args.index_only else args.systems:
-        if args.data_only:
+        if args.reports_only:
+            rerender(name, args.out)
+        elif args.data_only:
             if name in DATA_ONLY:
                 data_only(name, args.out, args.scratch, args.quiet, refine=not args.verify_only or not made(name))
         elif args.verify_only or args.add_data:

@@ -615,13 +615,19 @@ def test_bundled_reports_show_the_data_only_share_beside_the_formulas():
             assert f'href="{link}"' in section  # the other's report, known by its certificate's fingerprint
 
 
-def test_regeneration_script_writes_the_index(certificate, tmp_path, capsys):
+def regeneration_script():
+    """scripts/regenerate_reports.py as a module."""
     import importlib.util
 
     script = Path(__file__).resolve().parents[2] / "scripts" / "regenerate_reports.py"
     spec = importlib.util.spec_from_file_location("regenerate_reports", script)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+def test_regeneration_script_writes_the_index(certificate, tmp_path, capsys):
+    module = regeneration_script()
     (tmp_path / "pendulum").mkdir()
     write_certificate(tmp_path / "pendulum" / "certificate.json", certificate)
     (tmp_path / "index.html").write_text("someone's page")
@@ -635,6 +641,25 @@ def test_regeneration_script_writes_the_index(certificate, tmp_path, capsys):
     write_certificate(tmp_path / "pendulum" / "certificate.json", dict(certificate, schema_version=0))
     assert module.main(["--index-only", "--out", str(tmp_path)]) == 2
     assert "schema version 0" in capsys.readouterr().err
+
+
+def test_regeneration_script_rerenders_each_report_once_and_verifies_nothing(tmp_path, monkeypatch):
+    """--reports-only renders every report of a system from its files, once each: the trained
+    model's alone, the refined and the data-only models' each with the other's local_data beside;
+    a trained-only system's single report; never coils-verify, never a training."""
+    module = regeneration_script()
+    commands = []
+    monkeypatch.setattr(module, "_run", lambda command, log=None: commands.append(command) or 0)
+    monkeypatch.setattr(module, "write_index", lambda *args, **kwargs: None)
+    for folder in ("vanderpol", "vanderpol/data_only", "cartpole"):
+        (tmp_path / folder).mkdir(parents=True)
+        write_certificate(tmp_path / folder / "certificate.json", {"checks": {"local_data": {}}})
+    assert module.main(["--reports-only", "--systems", "vanderpol", "cartpole", "--out", str(tmp_path)]) == 0
+    assert all(command[1:3] == ["-m", "verify.report"] for command in commands)
+    rendered = [(Path(command[command.index("-o") + 1]).relative_to(tmp_path).as_posix(),
+                 "--beside" in command) for command in commands]
+    assert sorted(rendered) == [("cartpole/report.html", False), ("vanderpol/data_only/report.html", True),
+                                ("vanderpol/report.html", True), ("vanderpol/trained/report.html", False)]
 
 
 def test_index_shows_each_refined_system_before_and_after(certificate):
