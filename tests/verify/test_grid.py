@@ -452,15 +452,32 @@ def test_the_area_pass_children_keep_their_parents_proof_where_their_own_enclosu
     assert_cell_bounds_hold(model, system, refined, seed=5)
 
 
-def test_a_time_budget_spent_during_the_area_pass_keeps_the_refinements_partition():
-    """The pass is dropped, not cut short: a partition that depended on where the clock stopped
-    would make the certificate depend on the machine's speed."""
+def test_a_time_budget_spent_during_the_area_pass_keeps_the_refinements_partition_out_of_time(monkeypatch):
+    """The pass is dropped, not cut short, and the result says the time budget was spent: a
+    partition that depended on where the clock stopped, or a pass silently dropped, would make the
+    certificate depend on the machine's speed without saying so. Also when the clock passes the
+    deadline during the pass's last round."""
+    import verify.bounds._cells as cells_module
+
     system = linear_system(a=1.0)
     model = zero_model(system)
     spec, radius = model_spec(model), 0.05
     cells = check_cells(spec, system, radius, target_level=EPS_PD, initial=8, max_cells=3000)
-    assert refine_area(spec, system, cells, radius, max_cells=20_000, deadline=time.monotonic() - 1.0) is cells
-    assert refine_area(spec, system, cells, radius, max_cells=20_000).cells_evaluated > cells.cells_evaluated
+    assert not cells.out_of_time
+    complete = refine_area(spec, system, cells, radius, max_cells=20_000)
+    assert complete.cells_evaluated > cells.cells_evaluated and not complete.out_of_time
+    late = refine_area(spec, system, cells, radius, max_cells=20_000, deadline=time.monotonic() - 1.0)
+    asked = []  # the clock in time whenever the pass asks: how often it asks
+    monkeypatch.setattr(cells_module, "_past", lambda deadline: asked.append(deadline) or False)
+    assert refine_area(spec, system, cells, radius, max_cells=20_000, deadline=1.0).lo.shape == complete.lo.shape
+    assert len(asked) > 2  # rounds, each asked at its start, and once at the end
+    answers = iter([False] * (len(asked) - 1) + [True])  # in time at every round's start, late at the end
+    monkeypatch.setattr(cells_module, "_past", lambda deadline: next(answers))
+    last_round_late = refine_area(spec, system, cells, radius, max_cells=20_000, deadline=1.0)
+    for dropped in (late, last_round_late):
+        assert dropped.out_of_time and dropped.budget_spent
+        assert dropped.cells_evaluated == cells.cells_evaluated
+        assert (dropped.lo == cells.lo).all() and (dropped.v_hi == cells.v_hi).all()
 
 
 # --- grid_check: terms, claim, BUG branch ---------------------------------------------------------
@@ -570,6 +587,21 @@ def test_a_spent_time_budget_is_inconclusive_and_skips_the_simulation():
     for name in ("simulated_basin_fraction", "certified_over_basin", "certified_starts_leaving_region"):
         term = check.terms[name]
         assert term.value is None and "not simulated" in term.method, name
+
+
+def test_a_time_budget_spent_in_the_area_pass_is_inconclusive_with_the_region_proven(monkeypatch):
+    """The check certified a level, then its area pass ran out of time: not a pass (a spent
+    budget never is), the region the refinement proved as what is proven so far, no simulation."""
+    system = saddle_system()
+    model = stabilising_model(system)
+    real = grid_check_module.refine_area
+    monkeypatch.setattr(grid_check_module, "refine_area",
+                        lambda *args, **kwargs: real(*args, **{**kwargs, "deadline": time.monotonic() - 1.0}))
+    check = grid_check(model, model_spec(model), system, GRID_SETTINGS)
+    assert check.status == "inconclusive" and check.details["time_budget_spent"]
+    assert "time budget spent before the check completed; proven so far: every true trajectory" in check.summary
+    assert check.terms["level"].value > check.terms["inner_level"].value
+    assert check.terms["simulated_basin_fraction"].value is None
 
 
 @pytest.mark.slow

@@ -29,7 +29,7 @@ from __future__ import annotations
 import hashlib
 import io
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -310,7 +310,7 @@ def check_cells(spec: ModelSpec, system: System, excluded_radius: float, *, targ
         if evaluated >= max_cells:
             cell_budget_spent = True
             break
-        if deadline is not None and time.monotonic() > deadline:
+        if _past(deadline):
             out_of_time = True
             break
         take = _lowest(cells["v_lo"][candidates], candidates, parents)
@@ -340,8 +340,10 @@ def refine_area(spec: ModelSpec, system: System, cells: GridCells, excluded_radi
     ``V_hi <= c`` can only grow. The pass ends when no cell straddles the level, a round raises
     the area by less than ``rel_tol`` of it, or the cells it evaluated reach those of the
     refinement before it (at most twice the cells in all) or ``max_cells``. If the deadline
-    passes during the pass, its work is dropped and ``cells`` is returned: a certificate must not
-    depend on the machine's speed, and ``cells`` is the one the check gives without the pass.
+    passes before the pass ends, its work is dropped and ``cells`` is returned marked out of
+    time: the check is then inconclusive, as with any spent time budget, with the region the
+    refinement proved; a pass cut where the clock stopped would give a certificate that depends
+    on the machine's speed without saying so.
     ``enclosure`` is as in :func:`check_cells` (default: the true closed loop's, or ``pool``).
     A partition that certifies no level is returned as it is.
     """
@@ -361,8 +363,8 @@ def refine_area(spec: ModelSpec, system: System, cells: GridCells, excluded_radi
                                     & (store["v_hi"] > region.level))
         if not straddling.size:
             break
-        if deadline is not None and time.monotonic() > deadline:
-            return cells
+        if _past(deadline):
+            return replace(cells, out_of_time=True)
         volume = np.prod(store["hi"][straddling] - store["lo"][straddling], axis=1)
         take = straddling[np.argsort(-volume, kind="stable")[:min(round_cells(len(x_lb), batch),
                                                                   allowed - evaluated) // parts]]
@@ -381,7 +383,14 @@ def refine_area(spec: ModelSpec, system: System, cells: GridCells, excluded_radi
         if gained - area < rel_tol * area:
             break
         area = gained
+    if _past(deadline):
+        return replace(cells, out_of_time=True)
     return _grid_cells(store, cells.out_of_time, evaluated, cells.cell_budget_spent)
+
+
+def _past(deadline: float | None) -> bool:
+    """Whether the monotonic clock is past ``deadline`` (None: no deadline)."""
+    return deadline is not None and time.monotonic() > deadline
 
 
 def _grid_cells(store: _Store, out_of_time: bool, evaluated: int, cell_budget_spent: bool) -> GridCells:
@@ -676,7 +685,7 @@ def shell_cells(spec: ModelSpec, system: System, inner_radius: float, outer_radi
         if evaluated + (2**n if n <= 2 else 2) * len(lo) > max_cells:
             spent = True
             break
-        if deadline is not None and time.monotonic() > deadline:
+        if _past(deadline):
             out_of_time = True
             break
         lo, hi = split_cells(lo, hi, 2 * edge)

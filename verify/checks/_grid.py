@@ -313,8 +313,9 @@ def _verdict(cells, region, certified: bool, target: float, diverged: int | None
         return "fail", (f"BUG: {diverged} simulated trajectories from inside the certified region leave it; "
                         "the certificate contradicts the simulation and must not be trusted")
     if certified and cells.budget_spent:  # the claim holds, but a spent budget is never a pass
-        return "inconclusive", (f"{_spent(cells)} before the sampled level {said(target, 'estimate')} (an estimate) was reached; "
-                                f"proven so far: {claim}")
+        unfinished = ("before the check completed" if cells.out_of_time  # in the refinement or the area pass
+                      else f"before the sampled level {said(target, 'estimate')} (an estimate) was reached")
+        return "inconclusive", f"{_spent(cells)} {unfinished}; proven so far: {claim}"
     if certified:
         return "pass", claim
     if refuted is not None:
