@@ -482,7 +482,7 @@ def test_a_time_budget_spent_during_the_area_pass_keeps_the_refinements_partitio
 
 # --- grid_check: terms, claim, BUG branch ---------------------------------------------------------
 EXPECTED_TERMS = {"level", "sampled_level", "level_over_sampled", "inner_level", "excluded_radius",
-                  "certified_area_fraction", "certified_area_fraction_lower", "simulated_basin_fraction",
+                  "certified_area_fraction", "sampled_area_fraction", "certified_area_fraction_lower", "simulated_basin_fraction",
                   "certified_over_basin", "certified_starts_leaving_region", "certified_starts_not_yet_converged"}
 
 
@@ -500,6 +500,10 @@ def test_grid_check_terms_and_claim(coarse_rollouts):
     assert 0.95 * EPS_PD <= level <= check.terms["sampled_level"].value <= EPS_PD * (1 + 1e-12)
     assert check.terms["certified_area_fraction"].value == pytest.approx(math.pi * level / EPS_PD / 4, abs=0.01)
     assert check.terms["certified_area_fraction_lower"].value <= math.pi * level / EPS_PD / 4
+    sampled_share = check.terms["sampled_area_fraction"]
+    assert sampled_share.kind == "estimate"
+    assert sampled_share.value == pytest.approx(math.pi * check.terms["sampled_level"].value / EPS_PD / 4, abs=0.01)
+    assert sampled_share.value >= check.terms["certified_area_fraction"].value  # a larger level's component
     assert check.terms["simulated_basin_fraction"].value == 1.0
     assert check.terms["certified_starts_leaving_region"].value == 0
     assert check.terms["excluded_radius"].value == pytest.approx(GRID_SETTINGS.excluded_fraction * system.half_width)

@@ -45,6 +45,7 @@ TERMS = {
     "counterexample_level": "V at a proven counterexample outside the excluded ball, below max of V over the ball",
     "excluded_radius": "radius of the excluded ball around the origin",
     "certified_area_fraction": "share of X inside the certified set",
+    "sampled_area_fraction": "share of X inside {V ≤ sampled level}: about the most a certificate of this V could reach",
     "certified_area_fraction_lower": "share of X covered by cells wholly inside the certified set",
     "simulated_basin_fraction": "share of X from which simulation converges",
     "certified_over_basin": "certified area / simulated basin area",
@@ -100,17 +101,27 @@ def region_mask(model64: CoILSModel, system: System, level: float, k: int,
     quasi-random points, those of the graph linking each point below the level to its ``2n``
     nearest such points within twice the mean spacing (X scaled to the unit cube), and the origin's
     component is that of the point nearest to the origin."""
+    points, (mask,) = region_masks(model64, system, [level], k, seed)
+    return points, mask
+
+
+def region_masks(model64: CoILSModel, system: System, levels, k: int,
+                 seed: int = 0) -> tuple[np.ndarray, list[np.ndarray]]:
+    """:func:`region_mask` for each of ``levels``, V evaluated once."""
     samples = estimate_points(system, k, seed)
     value, _ = true_decrease_samples(model64, system, samples.points)
-    below = value <= level
+    return samples.points, [_origin_mask(samples, system, value <= level, k) for level in levels]
+
+
+def _origin_mask(samples: EstimatePoints, system: System, below: np.ndarray, k: int) -> np.ndarray:
+    """Which of ``samples`` below a level lie in the component of the origin (:func:`region_mask`)."""
     if samples.quasi_random:
-        return samples.points, _origin_component(samples, system, below)
-    axes = samples.axes
+        return _origin_component(samples, system, below)
     below = below.reshape([k] * system.state_dim)
     labels, _ = ndimage.label(below)
-    origin = tuple(int(np.argmin(np.abs(a))) for a in axes)
+    origin = tuple(int(np.argmin(np.abs(a))) for a in samples.axes)
     mask = (labels == labels[origin]) & below if below[origin] else np.zeros_like(below)
-    return samples.points, mask.ravel()
+    return mask.ravel()
 
 
 def _origin_component(samples: EstimatePoints, system: System, below: np.ndarray) -> np.ndarray:
@@ -208,14 +219,16 @@ def grid_check(model64: CoILSModel, spec: ModelSpec, system: System, settings, d
                             progress=progress)
     region = certified_region(cells, excluded)
     certified = region.level > region.inner_level and np.isfinite(region.level)
-    _, inside = region_mask(model64, system, region.level if certified else -np.inf, SAMPLING_GRID, settings.seed)
+    _, (inside, inside_sampled) = region_masks(model64, system, [region.level if certified else -np.inf, target],
+                                               SAMPLING_GRID, settings.seed)
     area_fraction = float(inside.mean()) if certified else 0.0
     simulated = _Simulated()
     if not cells.out_of_time:  # a spent time budget makes the check inconclusive: no 10 s simulation more
         stage("grid: simulated basin")
         simulated = _simulate(model64, system, settings, region.level, certified)
     refuted = refutation(cells.state, cells.v_lo, cells.v_hi, floor)
-    terms = {**_terms(system, settings, region, certified, target, area_fraction, simulated), **_refuted_terms(refuted)}
+    terms = {**_terms(system, settings, region, certified, target, (area_fraction, float(inside_sampled.mean())),
+                      simulated), **_refuted_terms(refuted)}
     claim = (f"every true trajectory starting in {{V <= {said(region.level, 'exact')}}} (component of the origin, "
              f"about {said(terms['certified_area_fraction'].value, 'estimate', percent=True)} of X) stays in it and "
              f"reaches the ball ||x|| <= {said(excluded, 'exact')}")
@@ -252,9 +265,11 @@ def _simulate(model64: CoILSModel, system: System, settings, level: float, certi
     return _Simulated(float(converged.mean()), diverged, int((start_inside & ~converged).sum()))
 
 
-def _terms(system: System, settings, region, certified: bool, target: float, area_fraction: float,
+def _terms(system: System, settings, region, certified: bool, target: float, shares: tuple[float, float],
            simulated: _Simulated) -> dict[str, Term]:
-    """The check's terms (:data:`TERMS`), each with its method."""
+    """The check's terms (:data:`TERMS`), each with its method; ``shares`` are the sampled shares of
+    X in the components of {V <= c} and of {V <= the sampled level}."""
+    area_fraction, sampled_fraction = shares
     excluded = settings.excluded_fraction * system.half_width
     basin_radius = BASIN_RADIUS_FRACTION * system.half_width  # "reaches the neighbourhood": the learned equilibrium may sit off the origin
     basin_fraction, diverged, slow = simulated.basin_fraction, simulated.diverged, simulated.slow
@@ -274,6 +289,11 @@ def _terms(system: System, settings, region, certified: bool, target: float, are
         "excluded_radius": excluded_term(settings, excluded),
         "certified_area_fraction": Term(area_fraction, "estimate",
                                         f"share of {points_of_x(sampling)} in the component of {{V <= c}} at the origin"),
+        "sampled_area_fraction": Term(sampled_fraction, "estimate",
+                                      f"share of {points_of_x(sampling)} in the component of {{V <= sampled level}} at "
+                                      "the origin: what a certificate of this V could reach, as far as sampling sees; "
+                                      "the certified share falls short of it by what the bounds and the budget left "
+                                      "unproven"),
         "certified_area_fraction_lower": Term(share_lower(region.area_lower, system.x_lb, system.x_ub)
                                               if certified else 0.0, "lower_bound",
                                               "area of cells with V <= c throughout, over the area of X, rounded down"),
