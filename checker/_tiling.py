@@ -134,10 +134,10 @@ def merged(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # Candidate pairs. Coordinates are scaled by powers of two (exact but for subnormal results:
 # an error of at most 2^-1075); each box gets a float centre c and a half-width h rounded up so
 # that the scaled box lies in [c - h, c + h] (up to that error). Boxes are grouped by the binary
-# exponent of their largest h, and H is the largest h of a group in each dimension. If the
-# interiors of a box of group A and one of group B meet, their centres are less than
-# H_A + H_B + 2^-1074 apart in every dimension; the k-d tree computes the distance with a
-# relative error of at most 2^-53, so the radius below, with its relative and absolute slack
+# exponent of their largest h, and H is the largest h of a group in each dimension. If a box of
+# group A and one of group B share a point (and so if their interiors meet), their centres are
+# at most H_A + H_B + 2^-1074 apart in every dimension; the k-d tree computes the distance with
+# a relative error of at most 2^-53, so the radius below, with its relative and absolute slack
 # (and the relative error of H_A + H_B), finds every such pair; the tree prunes with the same
 # rounded differences, which round monotonically, so it never prunes such a pair away.
 def _radius(half_a: np.ndarray, half_b: np.ndarray) -> float:
@@ -145,30 +145,10 @@ def _radius(half_a: np.ndarray, half_b: np.ndarray) -> float:
     return float((half_a + half_b).max()) * (1 + 1e-9) + 2.0**-1000
 
 
-def _pairs_meet(lo: np.ndarray, hi: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether the interiors of boxes ``a[k]`` and ``b[k]`` meet for some k with a[k] != b[k]."""
-    meet = np.all((lo[a] < hi[b]) & (lo[b] < hi[a]), axis=1) & (a != b)
-    return bool(meet.any())
-
-
-def _near_meet(lo, hi, centre, small: np.ndarray, large: np.ndarray, tree: cKDTree, radius: float) -> bool:
-    """Whether a box of ``small`` has a box of ``large`` (whose centres are in ``tree``) within
-    ``radius`` whose interior meets its own; at most :data:`_PAIRS` candidates at a time."""
-    counts = tree.query_ball_point(centre[small], radius, p=np.inf, return_length=True)
-    batch = np.cumsum(counts) // _PAIRS
-    for k in np.unique(batch):
-        part = small[batch == k]
-        near = cKDTree(centre[part]).sparse_distance_matrix(tree, radius, p=np.inf, output_type="ndarray")
-        if _pairs_meet(lo, hi, part[near["i"]], large[near["j"]]):
-            return True
-    return False
-
-
-def overlap(lo: np.ndarray, hi: np.ndarray) -> bool:
-    """Whether the interiors of two of the (nonempty) boxes meet, decided exactly on the float
-    bounds for every pair the k-d trees find near (all pairs that may meet: see above)."""
-    if len(lo) < 2:
-        return False
+def _candidates(lo: np.ndarray, hi: np.ndarray):
+    """Index arrays ``(a, b)``, batch by batch (at most :data:`_PAIRS` pairs at a time): a
+    superset of the pairs of boxes that share a point (see above), each such pair found at
+    least once, in one order or the other; pairs ``a[k] == b[k]`` included."""
     span = hi.max(0) / 2 - lo.min(0) / 2
     scale = np.ldexp(1.0, np.clip(-np.frexp(span)[1], -1000, 1000))
     a, b = lo * scale, hi * scale
@@ -180,9 +160,34 @@ def overlap(lo: np.ndarray, hi: np.ndarray) -> bool:
     for i, large in enumerate(members):
         tree = cKDTree(centre[large])
         for j, small in enumerate(members[:i + 1]):
-            if _near_meet(lo, hi, centre, small, large, tree, _radius(largest[i], largest[j])):
-                return True
-    return False
+            radius = _radius(largest[i], largest[j])
+            counts = tree.query_ball_point(centre[small], radius, p=np.inf, return_length=True)
+            batch = np.cumsum(counts) // _PAIRS
+            for k in np.unique(batch):
+                part = small[batch == k]
+                near = cKDTree(centre[part]).sparse_distance_matrix(tree, radius, p=np.inf, output_type="ndarray")
+                yield part[near["i"]], large[near["j"]]
+
+
+def overlap(lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether the interiors of two of the (nonempty) boxes meet, decided exactly on the float
+    bounds for every pair the k-d trees find near (all pairs that may meet: see above)."""
+    if len(lo) < 2:
+        return False
+    return any(bool((np.all((lo[a] < hi[b]) & (lo[b] < hi[a]), axis=1) & (a != b)).any())
+               for a, b in _candidates(lo, hi))
+
+
+def touching_pairs(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Every pair ``(i, j)``, ``i != j``, of boxes that share at least a point (closed boxes:
+    ``lo_i <= hi_j`` and ``lo_j <= hi_i`` in every dimension), decided exactly on the float
+    bounds for every pair the k-d trees find near; a pair may appear in both orders."""
+    found = [np.zeros((0, 2), dtype=np.intp)]
+    if len(lo) > 1:
+        for a, b in _candidates(lo, hi):
+            touch = np.all((lo[a] <= hi[b]) & (lo[b] <= hi[a]), axis=1) & (a != b)
+            found.append(np.stack([a[touch], b[touch]], axis=1))
+    return np.concatenate(found)
 
 
 def _exact(value: float) -> int:
