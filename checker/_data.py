@@ -31,7 +31,8 @@ import numpy as np
 
 from checker._arith import I, sqrt
 from checker._model import Model
-from checker._replay import Rejected, Replay, load_inputs, region_claim, region_decided, region_proof, settle
+from checker._replay import (Rejected, Replay, load_inputs, region_claim, region_decided, region_proof, settle,
+                             share_replayed)
 from coils.data import Dataset, load_dataset, recorded_dataset, stated_label_noise
 from coils.errors import InputError
 from coils.systems import in_xu, xu_box
@@ -160,9 +161,10 @@ def replay_local_data(certificate_path: str | Path, model_path: str | Path, syst
                                   x_lb, x_ub)
 
         settle(lo, hi, decided, result, progress, samples)
+        result.share = share_replayed(certificate, CHECK, model, lo, hi, level, radius, system, result, progress)
     except Rejected as exc:
         result.failures.append(str(exc))
         return result
     assumed = system.rhs is None  # what the replay rested on, not what the certificate says
-    result.claim = ("if the stated assumptions hold, " if assumed else "") + region_claim(level, radius)
+    result.claim = ("if the stated assumptions hold, " if assumed else "") + region_claim(level, radius, result.share)
     return result

@@ -9,17 +9,28 @@ cells' boxes from the proof file and the level, the radius and the system from t
 (every hash checked first), and establishes (1)-(5) in its own arithmetic, splitting a box in
 2^n wherever its enclosures are too wide to decide, up to a budget. Nothing the prover computed
 is used as a bound.
+
+The certified set's share of X is replayed too (:func:`share_replayed`): the cells on which
+its own enclosure of V proves V <= c throughout (halving those it cannot decide, round after
+round, until the share reaches the certificate's or a depth is spent), connected to the cells
+that meet B through such cells, lie in the origin's component of {V <= c}; their volume over
+X's, exact, is a lower bound of its share, and the certificate's lower bounds of it (the
+check's and the claim's) must not exceed it.
 """
 from __future__ import annotations
 
+import decimal
 import hashlib
 import io
 import json
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from checker import _tiling
 from checker._model import Model
@@ -32,6 +43,9 @@ from coils.systems import label_noise_record
 #: after 8 halvings (rejected); 11 decide them all (478,962 boxes in all, 65 s).
 MAX_BOXES = 4_000_000
 MAX_DEPTH = 12
+#: How often a cell whose enclosure of V straddles c is halved (per dimension) before it is left
+#: out of the replayed share (leaving a cell out only lowers a lower bound).
+SHARE_DEPTH = 6
 _BATCH = 20_000
 
 
@@ -41,11 +55,13 @@ class Rejected(Exception):
 
 @dataclass
 class Replay:
-    """The outcome: the claim replayed, the cells and boxes it took, or the reasons it failed."""
+    """The outcome: the claim replayed, the cells and boxes it took, the certified set's share of
+    X replayed (a lower bound, exact; region proofs), or the reasons it failed."""
 
     claim: str = ""
     cells: int = 0
     boxes: int = 0
+    share: Fraction | None = None
     failures: list[str] = field(default_factory=list)
 
     @property
@@ -228,10 +244,90 @@ def region_proof(certificate: dict, certificate_path: Path, check: str, system,
     return lo, hi, rows, level, radius
 
 
-def region_claim(level: float, radius: float) -> str:
+def percent_down(share: Fraction) -> str:
+    """``100 share`` rounded down to 4 significant digits, with "%"."""
+    quotient = decimal.Context(prec=4, rounding=decimal.ROUND_FLOOR).divide(100 * share.numerator, share.denominator)
+    return f"{quotient:f}%"
+
+
+def wholly_below(model: Model, lo: np.ndarray, hi: np.ndarray, level: float, result: Replay, progress):
+    """The boxes proven to lie in {V <= ``level``} by the checker's enclosure of V, round after
+    round (a generator of masks, each one containing the one before): a box whose enclosure
+    straddles the level is halved in 2^n and counts once every part is proven below; a part
+    proven above it leaves the box out. At most :data:`SHARE_DEPTH` halvings, within the budget
+    of boxes."""
+    below = np.ones(len(lo), dtype=bool)  # not yet refuted
+    tags = np.arange(len(lo))
+    n = lo.shape[1]
+    for depth in range(SHARE_DEPTH + 1):
+        value_lo, value_hi = np.empty(len(lo)), np.empty(len(lo))
+        for start in range(0, len(lo), _BATCH):
+            value = model.lyapunov(lo[start:start + _BATCH], hi[start:start + _BATCH])[0]
+            value_lo[start:start + _BATCH], value_hi[start:start + _BATCH] = value.lo, value.hi
+            result.boxes += len(value.lo)
+            progress(result.boxes)
+        below[tags[~(value_lo <= level)]] = False  # a part above the level (or a NaN bound)
+        straddle = ~(value_hi <= level) & below[tags]
+        pending = np.zeros(len(below), dtype=bool)
+        pending[tags[straddle]] = True
+        yield below & ~pending
+        if not straddle.any() or depth == SHARE_DEPTH or result.boxes + int(straddle.sum()) * 2**n > MAX_BOXES:
+            return
+        lo, hi = split(lo[straddle], hi[straddle])
+        tags = np.repeat(tags[straddle], 2**n)
+
+
+def connected_to(lo: np.ndarray, hi: np.ndarray, selected: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """The selected boxes joined to a selected seed box by a chain of selected boxes, each
+    sharing a point with the next (:func:`checker._tiling.touching_pairs`)."""
+    chosen = np.flatnonzero(selected)
+    joined = np.zeros(len(lo), dtype=bool)
+    if chosen.size:
+        pairs = _tiling.touching_pairs(lo[chosen], hi[chosen])
+        edges = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(chosen),) * 2)
+        label = connected_components(edges, directed=False)[1]
+        joined[chosen] = np.isin(label, label[seeds[chosen]])
+    return joined
+
+
+def _stated_shares(certificate: dict, check: str) -> list[tuple[str, Fraction]]:
+    """The certificate's lower bounds of the certified set's share of X: the check's term and,
+    where the claim rests on this check, the claim's."""
+    term = ((certificate["checks"][check].get("terms") or {}).get("certified_area_fraction_lower") or {}).get("value")
+    claim = certificate.get("claim") if isinstance(certificate.get("claim"), dict) else {}
+    stated = [("the check's", term)]
+    if (claim.get("checks") or [None])[0] == check:
+        stated.append(("the claim's", claim.get("area_fraction_lower")))
+    try:
+        return [(whose, Fraction(float(value))) for whose, value in stated]
+    except (TypeError, ValueError, OverflowError):
+        raise Rejected("the certificate's lower bounds of the certified set's share of X are not numbers") from None
+
+
+def share_replayed(certificate: dict, check: str, model: Model, lo: np.ndarray, hi: np.ndarray, level: float,
+                   radius: float, system, result: Replay, progress) -> Fraction:
+    """A lower bound, exact, of the share of X in the origin's component of {V <= c} (module
+    docstring), from the cells :func:`wholly_below` proves, round after round until it reaches
+    the certificate's lower bounds of it (:func:`_stated_shares`), which must not exceed it."""
+    stated = _stated_shares(certificate, check)
+    seeds = meets_ball(lo, hi, radius)
+    x_lb, x_ub = np.asarray(system.x_lb, dtype=np.float64), np.asarray(system.x_ub, dtype=np.float64)
+    whole = _tiling.volume(x_lb[None], x_ub[None])
+    share = Fraction(0)
+    for below in wholly_below(model, lo, hi, level, result, progress):
+        inside = connected_to(lo, hi, below, seeds)
+        share = Fraction(_tiling.volume(lo[inside], hi[inside]) if inside.any() else 0, whole)
+        if all(value <= share for _, value in stated):
+            return share
+    whose, value = next((whose, value) for whose, value in stated if value > share)
+    raise Rejected(f"{whose} lower bound of the certified set's share of X, {float(value)!r}, is not proven: the "
+                   f"checker's bounds prove at least {percent_down(share)} of X")
+
+
+def region_claim(level: float, radius: float, share: Fraction) -> str:
     """The claim a replayed region proof establishes, in the checker's words."""
-    return (f"every true trajectory starting in {{V <= {level!r}}} (the component of the origin) stays "
-            f"in it and reaches the ball ||x|| <= {radius!r}")
+    return (f"every true trajectory starting in {{V <= {level!r}}} (the component of the origin, at least "
+            f"{percent_down(share)} of X) stays in it and reaches the ball ||x|| <= {radius!r}")
 
 
 def replay(certificate_path: str | Path, model_path: str | Path, system, progress=lambda boxes: None) -> Replay:
@@ -245,8 +341,9 @@ def replay(certificate_path: str | Path, model_path: str | Path, system, progres
         x_lb, x_ub = np.asarray(system.x_lb, dtype=np.float64), np.asarray(system.x_ub, dtype=np.float64)
         result.cells = len(lo)
         settle(lo, hi, lambda a, b, _: _decided(model, system, a, b, level, radius, x_lb, x_ub), result, progress)
+        result.share = share_replayed(certificate, "grid", model, lo, hi, level, radius, system, result, progress)
     except Rejected as exc:
         result.failures.append(str(exc))
         return result
-    result.claim = region_claim(level, radius)
+    result.claim = region_claim(level, radius, result.share)
     return result

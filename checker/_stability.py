@@ -29,7 +29,6 @@ check claims (docs/design.md section 6.9) what the checker establishes from the 
 """
 from __future__ import annotations
 
-import decimal
 import json
 import re
 from fractions import Fraction
@@ -40,7 +39,8 @@ import numpy as np
 from checker._arith import I, matmul, positive_definite, printed, sqrt, stack
 from checker._model import Model
 from checker._tiling import volume
-from checker._replay import Rejected, Replay, covers, inside_ball, load_inputs, meets_ball, proof_bytes, settle
+from checker._replay import (Rejected, Replay, covers, inside_ball, load_inputs, meets_ball, percent_down,
+                             proof_bytes, settle)
 
 PROOF_FORMAT = "coils-stability-proof-1"
 #: Boxes per dimension of the checker's own first cover of the shell.
@@ -303,12 +303,6 @@ def _claim_on_e(claim: dict, check: dict, proven: dict) -> None:
             raise Rejected(what)
 
 
-def _percent_down(share: Fraction) -> str:
-    """``100 share`` rounded down to 4 significant digits, with "%"."""
-    quotient = decimal.Context(prec=4, rounding=decimal.ROUND_FLOOR).divide(100 * share.numerator, share.denominator)
-    return f"{quotient:f}%"
-
-
 #: What the claim needs of the stability proof: E linked to the passed grid check's ball (an
 #: asymptotic claim on the grid's set); E alone (an asymptotic claim on E: no grid check needed,
 #: the claim's lower bound of E's share of X proven and ||x_e|| at most the excluded radius); or
@@ -352,7 +346,7 @@ def replay_stability(certificate_path: str | Path, model_path: str | Path, syste
         link = f"contains the ball ||x|| <= {driven}" + (
             f", and the true Vdot < 0 on the shell {driven} <= ||x|| <= {excluded}"
             if proven["driven"] < proven["excluded"] else "")
-    share = "" if proven["share"] is None else f"(at least {_percent_down(proven['share'])} of X) "
+    share = "" if proven["share"] is None else f"(at least {percent_down(proven['share'])} of X) "
     result.claim = (f"the true closed loop has exactly one equilibrium x_e in the Krawczyk box (||x_e|| <= "
                     f"{printed(proven['norm'], 'up')}); E = {{(x - x_e)^T P (x - x_e) <= {printed(proven['rho'], 'exact')}}} "
                     f"{share}is invariant with W(x(t)) <= e^(-k t) W(x(0)), k = {printed(2 * proven['beta'], 'down')}, and "

@@ -27,10 +27,10 @@ from test_bundled import _gate as gated_checks  # reports/gate.txt: the gated mo
 from test_bundled import DATA_ONLY, _system_argument  # the bundled data-only certificates' folders
 from checker._arith import I, matmul, sin, tanh
 from checker._model import Model
-from checker._replay import covers
+from checker._replay import covers, percent_down
 
 sys.path.insert(0, str(Path(__file__).with_name("verify")))
-from grid_fixtures import fragile_system, saddle_system, shear_system, stabilising_model, zero_model  # noqa: E402
+from grid_fixtures import EPS_PD, fragile_system, saddle_system, shear_system, stabilising_model, zero_model  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +97,40 @@ def test_a_raised_level_is_rejected(proven, tmp_path):
     _rewrite(folder, level_factor=1.5)
     result = replay(folder / "certificate.json", folder / "model.pt", proven[1])
     assert not result.accepted and "refuted" in result.failures[0]
+
+
+def test_the_replayed_share_lies_between_the_certificates_and_the_exact_share(proven, tmp_path):
+    """The fixture's V is eps_pd ||x||^2 exactly, so the origin's component of {V <= c} is the
+    disc of radius sqrt(c / eps_pd) inside X = [-1, 1]^2, of share pi c / (4 eps_pd): the
+    checker's lower bound of it is below that, at least the certificate's, and said."""
+    folder = _copy(proven, tmp_path)
+    result = replay(folder / "certificate.json", folder / "model.pt", proven[1])
+    assert result.accepted, result.failures
+    document = json.loads((folder / "certificate.json").read_text())
+    terms = document["checks"]["grid"]["terms"]
+    exact = np.pi * terms["level"]["value"] / (4 * EPS_PD)
+    stated = terms["certified_area_fraction_lower"]["value"]
+    assert 0.0 < stated <= result.share < exact
+    assert f"at least {percent_down(result.share)} of X" in result.claim
+
+
+@pytest.mark.parametrize("where", ["term", "claim"])
+def test_a_raised_share_of_the_certified_set_is_rejected(proven, tmp_path, where):
+    """The check's or the claim's lower bound of the share raised past what the cells prove
+    (the proof and its hash untouched), as a forger would: not replayed."""
+    folder = _copy(proven, tmp_path)
+    path = folder / "certificate.json"
+    honest = replay(path, folder / "model.pt", proven[1]).share
+    document = json.loads(path.read_text())
+    raised = float(honest) * 1.001
+    if where == "term":
+        document["checks"]["grid"]["terms"]["certified_area_fraction_lower"]["value"] = raised
+    else:
+        document["claim"]["area_fraction_lower"] = raised
+    path.write_text(json.dumps(document))
+    result = replay(path, folder / "model.pt", proven[1])
+    whose = "the check's" if where == "term" else "the claim's"
+    assert not result.accepted and f"{whose} lower bound of the certified set's share of X" in result.failures[0]
 
 
 def test_lowered_bounds_in_the_proof_change_nothing_the_checker_trusts(proven, tmp_path):
@@ -385,6 +419,27 @@ def test_the_tiling_test_agrees_with_brute_force():
     assert {None, OVERLAP, SHORT} <= verdicts
 
 
+def test_touching_pairs_agree_with_brute_force():
+    """Partitions with cells of many sizes, some cells moved apart by an ulp or shrunk off their
+    neighbours: exactly the pairs of closed boxes that share a point."""
+    rng = np.random.default_rng(2)
+    for trial in range(30):
+        n = 2 + trial % 3
+        lo, hi, _, _ = _bisected(n, int(rng.integers(20, 120)), seed=100 + trial, initial=int(rng.integers(1, 4)))
+        for k in rng.choice(len(lo), size=3, replace=False):
+            d = int(rng.integers(n))
+            if trial % 2:
+                lo[k, d] = np.nextafter(lo[k, d], np.inf)
+            else:
+                hi[k, d] -= 0.25 * (hi[k, d] - lo[k, d])
+        touch = np.all((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None]), axis=2) & ~np.eye(len(lo), dtype=bool)
+        found = np.zeros_like(touch)
+        pairs = _tiling.touching_pairs(lo, hi)
+        found[pairs[:, 0], pairs[:, 1]] = found[pairs[:, 1], pairs[:, 0]] = True
+        assert np.array_equal(found, touch), trial
+    assert _tiling.touching_pairs(lo[:1], hi[:1]).shape == (0, 2)
+
+
 def test_the_volume_is_exact_for_any_floats():
     """Boxes with bounds of every magnitude, subnormal to huge, and widths that do not round
     exactly: the integer sum equals the sum in fractions."""
@@ -471,7 +526,8 @@ def _hand_made_certificate(folder: Path, system: coils.System, lo: np.ndarray, h
         return hashlib.sha256((folder / name).read_bytes()).hexdigest()
 
     grid = {"status": "pass", "details": {"proof": {"sha256": sha256("certificate.grid.proof.npy")}},
-            "terms": {"level": {"value": level}, "excluded_radius": {"value": radius}}}
+            "terms": {"level": {"value": level}, "excluded_radius": {"value": radius},
+                      "certified_area_fraction_lower": {"value": 0.0}}}
     document = {"model": {"sha256": sha256("model.pt")}, "checks": {"grid": grid},
                 "system": {"formula": system.formula, "parameters": dict(system.params), "x_lb": list(system.x_lb),
                            "x_ub": list(system.x_ub), "u_lim": list(system.u_lim), "sound_bounds_of_f": True,
