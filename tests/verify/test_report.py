@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import html
+import inspect
 import io
 import json
 import os
@@ -28,6 +29,7 @@ from verify.commands import _report as report_command
 from verify.report import _html as report
 from verify.certificate import SCHEMA_VERSION, Certificate
 from verify.report import _figures as figures_module
+from verify.report._presentation import simulated_seconds
 from verify.report import build_figures
 from verify.certificate._result import Check, Term
 from verify._settings import VerifySettings
@@ -130,6 +132,16 @@ def text_of(page: str) -> str:
     body = re.sub(r"<(style|svg)\b.*?</\1>", " ", page, flags=re.S)
     body = re.sub(r"</?(code|strong|em|a|span)\b[^>]*>", "", body)  # inline: no word break
     return re.sub(r"\s+", " ", html.unescape(re.sub(r"<[^>]+>", " ", body)))
+
+
+def test_the_captions_say_the_simulated_times_the_figures_were_drawn_with(certificate):
+    """Figures drawn with 1-second simulations are captioned so, not with the defaults' times."""
+    read = Certificate.from_json(certificate, claim_of=registry.claim_of)
+    short = text_of(report.render_report(read, tiny_model(), **SMALL_FIGURES))
+    assert "from the origin after 1 s: an estimate" in short and "true trajectories (simulated, 1 s;" in short
+    assert "_seconds" not in short
+    defaults = {name: option.default for name, option in inspect.signature(build_figures).parameters.items()}
+    assert simulated_seconds() == simulated_seconds(**defaults)  # render_html's words are build_figures' defaults
 
 
 # --- content --------------------------------------------------------------------------------------

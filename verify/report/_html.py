@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import string
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -31,7 +32,7 @@ from coils.files import file_sha256, guard_output, has_mark, write_text_atomic
 from verify import checks as registry
 from verify._execution import weights_sha256
 from verify.certificate import Certificate, Check, full, said, sentence, show
-from verify.report._presentation import Figure, IndexColumn, build_figures, presentation
+from verify.report._presentation import Figure, IndexColumn, build_figures, presentation, simulated_seconds
 from verify.report._slices import Slice, default_slices, state_labels
 
 TEMPLATES = Path(__file__).with_name("templates")
@@ -135,18 +136,22 @@ def _figures(figures: Mapping[str, str]) -> dict[str, Markup]:
     return checked
 
 
-def _figure_view(figure: Figure | None, slices: Sequence[Slice]) -> dict | None:
+def _figure_view(figure: Figure | None, slices: Sequence[Slice], seconds: Mapping[str, str]) -> dict | None:
     """A figure's panels as the page shows them: a planar figure once per slice of X (its key and
-    caption from :class:`~verify.report._slices.Slice`), any other once; and its "not drawn" words."""
+    caption from :class:`~verify.report._slices.Slice`), any other once; and its "not drawn" words.
+    The captions' simulated times are those the figures were drawn with (``seconds``:
+    :func:`verify.report._presentation.simulated_seconds`)."""
     if figure is None:
         return None
     panels = ([{"name": cut.key(figure.name), "caption": cut.caption(figure.caption, figure.slice_caption)}
                for cut in slices] if figure.planar else [{"name": figure.name, "caption": figure.caption}])
+    for panel in panels:
+        panel["caption"] = string.Template(panel["caption"]).substitute(seconds)
     return {"panels": panels, "missing": figure.missing}
 
 
 def _check_view(certificate: Certificate, check: Check, document: Mapping[str, Any],
-                slices: Sequence[Slice]) -> dict:
+                slices: Sequence[Slice], seconds: Mapping[str, str]) -> dict:
     shown = presentation(check.name)
     details = check.details
     return {
@@ -155,7 +160,7 @@ def _check_view(certificate: Certificate, check: Check, document: Mapping[str, A
         "seconds": show(certificate.timings.get(f"check.{check.name}")), "terms": _terms(check),
         "cells": list((details.get("cells") or {}).items()),
         "details": json.dumps(document["checks"][check.name]["details"], indent=1, allow_nan=False),
-        "figure": _figure_view(shown.figure, slices),
+        "figure": _figure_view(shown.figure, slices, seconds),
         "template": shown.template,
         "view": shown.view(certificate) if shown.view is not None else {},
     }
@@ -249,16 +254,18 @@ def local_data_beside(certificate: Certificate, beside: Sequence[Mapping[str, An
 
 
 def report_context(certificate: Certificate, figures: Mapping[str, str] | None = None,
-                   beside: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
-    """Everything the report template shows, derived from the certificate alone (plus figures, and
+                   beside: Sequence[Mapping[str, Any]] = (), seconds: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Everything the report template shows, derived from the certificate alone (plus figures, the
+    simulated times they were drawn with, ``seconds`` (default :func:`simulated_seconds`'s), and
     the ``local_data`` results of other certificates of the same model, :func:`local_data_beside`)."""
+    seconds = simulated_seconds() if seconds is None else seconds
     verdict = certificate.verdict.value
     document = certificate.to_json()
     system = certificate.system
     n = len(system.get("x_lb", []))
     names = state_labels(system.get("state_names"), n)
     slices = default_slices(names, n)
-    checks = [_check_view(certificate, check, document, slices) for check in certificate.checks.values()]
+    checks = [_check_view(certificate, check, document, slices, seconds) for check in certificate.checks.values()]
     proven, not_proven, assumed = _claims(certificate)
     domain = [{"name": n, "lo": show(lo, 6), "hi": show(hi, 6)}
               for n, lo, hi in zip(names, system.get("x_lb", []), system.get("x_ub", []))]
@@ -285,7 +292,7 @@ def report_context(certificate: Certificate, figures: Mapping[str, str] | None =
         "dataset": _flat(document["dataset"]),
         "settings": _flat(document["settings"]), "timings": _flat(dict(certificate.timings)),
         "versions": _flat(dict(certificate.versions)),
-        "figures": _figures(figures or {}), "lyapunov": _figure_view(LYAPUNOV_FIGURE, slices),
+        "figures": _figures(figures or {}), "lyapunov": _figure_view(LYAPUNOV_FIGURE, slices, seconds),
         "local_data_beside": local_data_beside(certificate, beside),
         "certificate_json": json.dumps(document, indent=2, allow_nan=False),
         "certificate_fingerprint": certificate_fingerprint(certificate),
@@ -302,7 +309,7 @@ def _environment() -> Environment:
 
 
 def render_html(certificate: Certificate, figures: Mapping[str, str] | None = None,
-                beside: Sequence[Mapping[str, Any]] = ()) -> str:
+                beside: Sequence[Mapping[str, Any]] = (), seconds: Mapping[str, str] | None = None) -> str:
     """The report of ``certificate`` as one self-contained HTML page (pure: no files, no model).
 
     ``figures`` maps figure keys (each check's :class:`~verify.report._presentation.Figure`, and ``lyapunov``
@@ -310,6 +317,8 @@ def render_html(certificate: Certificate, figures: Mapping[str, str] | None = No
     :meth:`verify.report._slices.Slice.key`) to inline SVG (see :func:`verify.report.build_figures`);
     missing ones are noted on the page. ``beside``: other certificates of the same model on the
     same X and U whose ``local_data`` result is shown next to this one's (:func:`local_data_beside`).
+    ``seconds``: the simulated times the figures were drawn with, as the captions say them
+    (:func:`verify.report._presentation.simulated_seconds`; default the figures' defaults).
 
     Raises
     ------
@@ -318,7 +327,7 @@ def render_html(certificate: Certificate, figures: Mapping[str, str] | None = No
     InputError
         A certificate beside it of another model, X or U, or without ``local_data``.
     """
-    return _environment().get_template("report.html.j2").render(**report_context(certificate, figures, beside))
+    return _environment().get_template("report.html.j2").render(**report_context(certificate, figures, beside, seconds))
 
 
 def render_report(certificate: Certificate, model=None, system=None, beside: Sequence[Mapping[str, Any]] = (),
@@ -332,7 +341,7 @@ def render_report(certificate: Certificate, model=None, system=None, beside: Seq
         raise InputError("the model is not the one this certificate is about (the SHA-256 of its weights differs)")
     local_data_beside(certificate, beside)  # refused before the figures are drawn
     figures = {} if model is None else build_figures(certificate, model, system, **figure_options)
-    return render_html(certificate, figures, beside)
+    return render_html(certificate, figures, beside, simulated_seconds(**figure_options))
 
 
 # --- index ------------------------------------------------------------------------------------

@@ -123,14 +123,26 @@ def portrait(check: str, title: str) -> Callable[[FigureInputs], Any]:
     return lambda inputs: region_portrait(inputs, check, title)
 
 
-#: The simulated basin as the figures draw it: the certificate's ``simulated_basin_fraction``'s starts.
+#: Simulated seconds of the figures' true trajectories, by default.
+TRAJECTORY_SECONDS = 20.0
+
+
+def simulated_seconds(basin_t_final: float = BASIN_SECONDS, trajectory_t_final: float = TRAJECTORY_SECONDS,
+                      **_other_figure_options) -> dict[str, str]:
+    """The words of the simulated times the figures were drawn with (:func:`build_figures`'s
+    options), for the ``$basin_seconds`` and ``$trajectory_seconds`` of the captions."""
+    return {"basin_seconds": f"{basin_t_final:g}", "trajectory_seconds": f"{trajectory_t_final:g}"}
+
+
+#: The simulated basin as the figures draw it: the certificate's ``simulated_basin_fraction``'s starts
+#: (``$basin_seconds``: :func:`simulated_seconds`).
 _BASIN = (f"the simulated basin (the starts whose simulated true trajectory is at most {BASIN_RADIUS_FRACTION:g} x "
-          f"half-width of X from the origin after {BASIN_SECONDS:g} s: an estimate)")
+          "half-width of X from the origin after $basin_seconds s: an estimate)")
 
 #: What the grid check's figure shows, in its caption.
 _GRID_LEGEND = ("green, the certified sublevel set (component of the origin); red, cells where the decrease of V is "
                 "refuted; orange, cells where it is unproven; grey, the excluded ball; dashed blue, the boundary of "
-                f"{_BASIN}, dotted inside; black, true trajectories (simulated, 20 s; dot at the start, "
+                f"{_BASIN}, dotted inside; black, true trajectories (simulated, $trajectory_seconds s; dot at the start, "
                 f"square at the end). The certificate lists at most {LISTED_CELLS} cells of each kind, lowest V first.")
 
 #: The local-data check's figure's caption.
@@ -223,7 +235,7 @@ def presentation(name: str) -> Presentation:
 
 def build_figures(certificate: Certificate, model: CoILSModel, system: System | None = None, *,
                   grid: int = 201, basin_grid: int = BASIN_GRID, basin_t_final: float = BASIN_SECONDS,
-                  trajectories: int = 5, trajectory_t_final: float = 20.0,
+                  trajectories: int = 5, trajectory_t_final: float = TRAJECTORY_SECONDS,
                   loss_history=None) -> dict[str, str]:
     """Every figure of the report that applies, as inline SVG strings keyed by name.
 
