@@ -22,7 +22,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from checker._data import replay_local_data
-from checker._replay import replay
+from checker._replay import Rejected, claim_region, replay
 from checker._stability import replay_stability
 from coils.commandline import OneLineArgumentParser, run_command
 from coils.errors import InputError
@@ -77,8 +77,12 @@ def _run(args: argparse.Namespace) -> int:
     if claim.get("level") not in CLAIM_LEVELS:
         print(f"not replayed: the certificate's claim level {claim.get('level')!r} is none of {', '.join(CLAIM_LEVELS)}")
         return 1
-    regions = [name for name in claim.get("checks") or [] if name in ("grid", "local_data")]
-    from_data = regions[:1] == ["local_data"]
+    try:
+        _check_shape(certificate)
+        from_data = claim_region(claim) == "local_data"
+    except Rejected as exc:
+        print(f"not replayed: {exc}")
+        return 1
     if from_data and claim.get("level") == "asymptotic":
         print("not replayed: the certificate's asymptotic claim rests on the local_data check, whose ball no "
               "stability proof continues (only the grid check's)")
@@ -119,6 +123,16 @@ def _replay_alone(path: Path, model: Path, system, quiet: bool) -> int:
     print(f"replayed the stability proof ({stability.boxes} boxes of the shell evaluated): {stability.claim}")
     print("replayed whole: the certificate's asymptotic claim (E, from the stability proof alone)")
     return 0
+
+
+def _check_shape(certificate: dict) -> None:
+    """:class:`Rejected` where the certificate's checks are not an object of objects or its
+    required checks not a list of names (what the replay reads of them, before it reads them)."""
+    checks, required = certificate.get("checks"), certificate.get("required")
+    if not isinstance(checks, dict) or not all(isinstance(entry, dict) for entry in checks.values()):
+        raise Rejected("the certificate's checks are not an object of check entries")
+    if required is not None and (not isinstance(required, list) or not all(isinstance(n, str) for n in required)):
+        raise Rejected("the certificate's required checks are not a list of check names")
 
 
 def _rests_on_stability(certificate: dict, claim: dict) -> bool:

@@ -253,18 +253,22 @@ def percent_down(share: Fraction) -> str:
 def wholly_below(model: Model, lo: np.ndarray, hi: np.ndarray, level: float, result: Replay, progress):
     """The boxes proven to lie in {V <= ``level``} by the checker's enclosure of V, round after
     round (a generator of masks, each one containing the one before): a box whose enclosure
-    straddles the level is halved in 2^n and counts once every part is proven below; a part
-    proven above it leaves the box out. At most :data:`SHARE_DEPTH` halvings, within the budget
+    straddles the level (or whose batch stops the arithmetic) is halved in 2^n and counts once
+    every part is proven below; a part proven above it leaves the box out. At most :data:`SHARE_DEPTH` halvings, within the budget
     of boxes."""
     below = np.ones(len(lo), dtype=bool)  # not yet refuted
     tags = np.arange(len(lo))
     n = lo.shape[1]
     for depth in range(SHARE_DEPTH + 1):
-        value_lo, value_hi = np.empty(len(lo)), np.empty(len(lo))
+        value_lo, value_hi = np.full(len(lo), -np.inf), np.full(len(lo), np.inf)  # undecided
         for start in range(0, len(lo), _BATCH):
-            value = model.lyapunov(lo[start:start + _BATCH], hi[start:start + _BATCH])[0]
-            value_lo[start:start + _BATCH], value_hi[start:start + _BATCH] = value.lo, value.hi
-            result.boxes += len(value.lo)
+            part = slice(start, start + _BATCH)
+            try:
+                value = model.lyapunov(lo[part], hi[part])[0]
+                value_lo[part], value_hi[part] = value.lo, value.hi
+            except ArithmeticError:  # as in settle: the batch stays undecided
+                pass
+            result.boxes += len(lo[part])
             progress(result.boxes)
         below[tags[~(value_lo <= level)]] = False  # a part above the level (or a NaN bound)
         straddle = ~(value_hi <= level) & below[tags]
@@ -290,18 +294,47 @@ def connected_to(lo: np.ndarray, hi: np.ndarray, selected: np.ndarray, seeds: np
     return joined
 
 
+#: The region checks, whose proofs a claim rests on.
+REGION_CHECKS = ("grid", "local_data")
+
+
+def claim_checks(claim: dict) -> list[str]:
+    """The checks a certificate's claim names (none where it names none); :class:`Rejected` where
+    they are not a list of names."""
+    checks = claim.get("checks")
+    if checks is None:
+        return []
+    if not isinstance(checks, list) or not all(isinstance(name, str) for name in checks):
+        raise Rejected("the certificate's claim does not name its checks as a list of check names")
+    return checks
+
+
+def claim_region(claim: dict) -> str:
+    """The region check whose proof is replayed for the claim, whatever else it names: the
+    ``local_data`` check where it is the first region check the claim names, else ``grid``."""
+    regions = [name for name in claim_checks(claim) if name in REGION_CHECKS]
+    return "local_data" if regions[:1] == ["local_data"] else "grid"
+
+
+def _entry(document, *keys):
+    """``document[keys[0]][keys[1]]...``, None where a key is missing or a level is no object."""
+    for key in keys:
+        document = document.get(key) if isinstance(document, dict) else None
+    return document
+
+
 def _stated_shares(certificate: dict, check: str) -> list[tuple[str, Fraction]]:
-    """The certificate's lower bounds of the certified set's share of X: the check's term and,
-    where the claim rests on this check, the claim's."""
-    term = ((certificate["checks"][check].get("terms") or {}).get("certified_area_fraction_lower") or {}).get("value")
-    claim = certificate.get("claim") if isinstance(certificate.get("claim"), dict) else {}
-    stated = [("the check's", term)]
-    if (claim.get("checks") or [None])[0] == check:
+    """The certificate's lower bounds of the share of X of the set the region check ``check``
+    certifies: its term and, where the certificate states a claim whose region proof is this one
+    (:func:`claim_region`), the claim's; :class:`Rejected` where one is not a number."""
+    claim = _entry(certificate, "claim")
+    stated = [("the check's", _entry(certificate, "checks", check, "terms", "certified_area_fraction_lower", "value"))]
+    if isinstance(claim, dict) and claim_region(claim) == check:
         stated.append(("the claim's", claim.get("area_fraction_lower")))
-    try:
-        return [(whose, Fraction(float(value))) for whose, value in stated]
-    except (TypeError, ValueError, OverflowError):
-        raise Rejected("the certificate's lower bounds of the certified set's share of X are not numbers") from None
+    for whose, value in stated:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+            raise Rejected(f"{whose} lower bound of the certified set's share of X is not a number")
+    return [(whose, Fraction(value)) for whose, value in stated]
 
 
 def share_replayed(certificate: dict, check: str, model: Model, lo: np.ndarray, hi: np.ndarray, level: float,

@@ -578,6 +578,42 @@ def _check_cli(proven, folder: Path, capsys, monkeypatch) -> tuple[int, str]:
     return code, capsys.readouterr().out.splitlines()[-1]
 
 
+@pytest.mark.parametrize("checks", [["stability", "grid"], [], None, ["stability"]])
+def test_a_raised_claim_share_is_rejected_whatever_checks_the_claim_names(proven, tmp_path, capsys, monkeypatch,
+                                                                           checks):
+    """The claim's share is that of the region proof replayed for it, however the claim orders
+    or omits its checks (an asymptotic claim naming only the stability check is replayed from E;
+    here the level is practical, so the grid proof is): a raised one is refused."""
+    folder = _copy(proven, tmp_path)
+    path = folder / "certificate.json"
+    document = json.loads(path.read_text())
+    document["claim"].update(checks=checks, level="practical", area_fraction_lower=0.99)
+    path.write_text(json.dumps(document))
+    code, last = _check_cli(proven, folder, capsys, monkeypatch)
+    assert code == 1 and "the claim's lower bound of the certified set's share of X, 0.99, is not proven" in last
+
+
+@pytest.mark.parametrize("path, value, reason", [
+    (("checks", "grid", "terms", "certified_area_fraction_lower"), 0.5, "the check's lower bound"),
+    (("checks", "grid", "terms", "certified_area_fraction_lower", "value"), "0.5", "the check's lower bound"),
+    (("claim", "area_fraction_lower"), float("nan"), "the claim's lower bound"),
+    (("claim", "checks"), {"grid": 1}, "list of check names"),
+    (("claim", "checks"), 5, "list of check names"),
+    (("required",), 5, "required checks are not a list"),
+    (("checks",), ["grid"], "checks are not an object"),
+])
+def test_a_malformed_certificate_is_one_line_not_replayed(proven, tmp_path, capsys, monkeypatch, path, value, reason):
+    folder = _copy(proven, tmp_path)
+    document = json.loads((folder / "certificate.json").read_text())
+    entry = document
+    for key in path[:-1]:
+        entry = entry[key]
+    entry[path[-1]] = value
+    (folder / "certificate.json").write_text(json.dumps(document))
+    code, last = _check_cli(proven, folder, capsys, monkeypatch)
+    assert code == 1 and last.startswith("not replayed: ") and reason in last
+
+
 def _raised_level(proof: dict) -> None:
     """rho raised 20-fold, and the cover (8 x 8 boxes) redrawn around the larger E as verify would."""
     proof["ellipsoid"]["level"] *= 20.0
