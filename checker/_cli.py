@@ -62,12 +62,21 @@ def _run(args: argparse.Namespace) -> int:
         certificate = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise InputError(f"cannot read certificate {path}: {exc.strerror or exc}") from None
-    except (UnicodeDecodeError, json.JSONDecodeError):
+    except ValueError:  # not UTF-8, not JSON, or a number too long to read
         raise InputError(f"{path} is not a certificate JSON file: coils-check expects the certificate .json that "
                          "coils-verify writes (MODEL.certificate.json by default), and the model file with --model "
                          "if it is not beside it") from None
     if not isinstance(certificate, dict) or not isinstance(certificate.get("model"), dict):
         raise InputError(f"{path} is not a certificate")
+    try:
+        return _replay_certificate(path, certificate, args)
+    except (KeyError, IndexError, TypeError, AttributeError, ValueError) as exc:  # a shape verify never writes
+        print(f"not replayed: the certificate is not of the shape coils-verify writes ({type(exc).__name__}: {exc})")
+        return 1
+
+
+def _replay_certificate(path: Path, certificate: dict, args: argparse.Namespace) -> int:
+    """The replay of the claim of ``certificate`` (read from ``path``): its exit code."""
     named = Path(str(certificate["model"].get("path") or "")).name
     model = Path(args.model) if args.model else (path.with_name(named) if named else None)
     if model is None or not model.is_file():

@@ -316,6 +316,17 @@ def claim_region(claim: dict) -> str:
     return "local_data" if regions[:1] == ["local_data"] else "grid"
 
 
+def exact_number(value) -> Fraction | None:
+    """A JSON number of a certificate as a fraction (an integer exactly, a float as the float64 it
+    reads as); None for anything else (a string, a boolean, null) or a number that is not finite."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        return Fraction(value)
+    except (ValueError, OverflowError):  # nan, inf
+        return None
+
+
 def _entry(document, *keys):
     """``document[keys[0]][keys[1]]...``, None where a key is missing or a level is no object."""
     for key in keys:
@@ -331,10 +342,11 @@ def _stated_shares(certificate: dict, check: str) -> list[tuple[str, Fraction]]:
     stated = [("the check's", _entry(certificate, "checks", check, "terms", "certified_area_fraction_lower", "value"))]
     if isinstance(claim, dict) and claim_region(claim) == check:
         stated.append(("the claim's", claim.get("area_fraction_lower")))
-    for whose, value in stated:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-            raise Rejected(f"{whose} lower bound of the certified set's share of X is not a number")
-    return [(whose, Fraction(value)) for whose, value in stated]
+    shares = [(whose, exact_number(value)) for whose, value in stated]
+    for whose, share in shares:
+        if share is None:
+            raise Rejected(f"{whose} lower bound of the certified set's share of X is not a finite number")
+    return shares
 
 
 def share_replayed(certificate: dict, check: str, model: Model, lo: np.ndarray, hi: np.ndarray, level: float,
@@ -353,7 +365,8 @@ def share_replayed(certificate: dict, check: str, model: Model, lo: np.ndarray, 
         if all(value <= share for _, value in stated):
             return share
     whose, value = next((whose, value) for whose, value in stated if value > share)
-    raise Rejected(f"{whose} lower bound of the certified set's share of X, {float(value)!r}, is not proven: the "
+    written = repr(float(value)) if abs(value) < 2**1000 else f"about 10^{len(str(abs(value.numerator))) - 1}"
+    raise Rejected(f"{whose} lower bound of the certified set's share of X, {written}, is not proven: the "
                    f"checker's bounds prove at least {percent_down(share)} of X")
 
 

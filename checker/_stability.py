@@ -39,8 +39,8 @@ import numpy as np
 from checker._arith import I, matmul, positive_definite, printed, sqrt, stack
 from checker._model import Model
 from checker._tiling import volume
-from checker._replay import (Rejected, Replay, covers, inside_ball, load_inputs, meets_ball, percent_down,
-                             proof_bytes, settle)
+from checker._replay import (Rejected, Replay, covers, exact_number, inside_ball, load_inputs, meets_ball,
+                             percent_down, proof_bytes, settle)
 
 PROOF_FORMAT = "coils-stability-proof-1"
 #: Boxes per dimension of the checker's own first cover of the shell.
@@ -219,8 +219,8 @@ def _agree(check: dict, grid: dict, proof: dict, proven: dict) -> None:
     claims = [
         (terms["excluded_radius"] == excluded == grid_ball,
          "the stability check's excluded ball is not the grid check's (or the proof's)"),
-        (share is None or (proven["share"] is not None and Fraction(share) <= proven["share"]),
-         "E's share of X may be below the claimed lower bound"),
+        (exact_number(share) is not None and proven["share"] is not None and exact_number(share) <= proven["share"],
+         "E's share of X may be below the claimed lower bound (or is not a finite number)"),
         ("driven_radius" not in terms if driven is None else terms.get("driven_radius") == driven <= excluded,
          "the driven radius is not the proof's, or not at most the excluded radius"),
         (terms["ellipsoid_level"] == proven["rho"], "the ellipsoid level is not the proof's"),
@@ -291,8 +291,9 @@ def _claim_on_e(claim: dict, check: dict, proven: dict) -> None:
          "the claim's statement is not the stability check's sentence of the proven E"),
         (claim.get("area_fraction") == terms["ellipsoid_area_fraction"]["value"],
          "the claim's share of X is not the stability check's"),
-        (proven["share"] is not None and Fraction(float(claim["area_fraction_lower"])) <= proven["share"],
-         "the claim's lower bound of E's share of X is not proven"),
+        (proven["share"] is not None and exact_number(claim.get("area_fraction_lower")) is not None
+         and exact_number(claim.get("area_fraction_lower")) <= proven["share"],
+         "the claim's lower bound of E's share of X is not proven (or is not a finite number)"),
         (proven["norm"] <= proven["excluded"],
          "x_e is not proven inside the excluded ball, so E attracts to another equilibrium than the origin's"),
         (proven["ball_inside_x"], "the excluded ball is not strictly inside X"),

@@ -601,6 +601,11 @@ def test_a_raised_claim_share_is_rejected_whatever_checks_the_claim_names(proven
     (("claim", "checks"), 5, "list of check names"),
     (("required",), 5, "required checks are not a list"),
     (("checks",), ["grid"], "checks are not an object"),
+    (("claim", "area_fraction_lower"), 2**64, "the claim's lower bound of the certified set's share of X, 1.8"),
+    (("claim", "area_fraction_lower"), 10**400, "the claim's lower bound of the certified set's share of X, about 10^400"),
+    (("system",), "vanderpol", "not of the shape coils-verify writes"),
+    (("checks", "grid", "details"), [], "not of the shape coils-verify writes"),
+    (("checks", "stability", "terms"), [], "not of the shape coils-verify writes"),
 ])
 def test_a_malformed_certificate_is_one_line_not_replayed(proven, tmp_path, capsys, monkeypatch, path, value, reason):
     folder = _copy(proven, tmp_path)
@@ -612,6 +617,16 @@ def test_a_malformed_certificate_is_one_line_not_replayed(proven, tmp_path, caps
     (folder / "certificate.json").write_text(json.dumps(document))
     code, last = _check_cli(proven, folder, capsys, monkeypatch)
     assert code == 1 and last.startswith("not replayed: ") and reason in last
+
+
+def test_a_certificate_with_a_number_too_long_to_read_is_an_input_error(proven, tmp_path, capsys):
+    from checker._cli import main
+
+    folder = _copy(proven, tmp_path)
+    path = folder / "certificate.json"
+    path.write_text(path.read_text().replace('"area_fraction_lower": ', '"area_fraction_lower": 1' + "0" * 5000 + ", \"x\": ", 1))
+    assert main([str(path), "--quiet", "--system", "vanderpol"]) == 2
+    assert "is not a certificate JSON file" in capsys.readouterr().err
 
 
 def _raised_level(proof: dict) -> None:
@@ -764,6 +779,9 @@ def _words(document: dict) -> None:
     (_raised_share(1.05, "term"), "E's share of X may be below the claimed lower bound"),
     (_raised_share(1.05, "both"), "E's share of X may be below the claimed lower bound"),
     (_far_equilibrium, "x_e is not proven inside the excluded ball"),
+    (lambda document: document["claim"].update(area_fraction_lower="0.01"), "the claim's lower bound of E's share"),
+    (lambda document: document["checks"]["stability"]["terms"]["ellipsoid_area_fraction_lower"].update(value=None),
+     "E's share of X may be below the claimed lower bound"),
 ])
 def test_a_claim_on_e_alone_is_replayed_from_the_stability_proof_and_its_share_checked(
         attracting, tmp_path, capsys, monkeypatch, edit, reason):
