@@ -44,7 +44,8 @@ def test_shares_are_printed_on_their_side_with_one_decimal(value):
     exact = 100 * decimal.Decimal(value)
     upper, lower = said(value, "upper_bound", percent=True), said(value, "lower_bound", percent=True)
     small = 0 < exact < decimal.Decimal("0.1")  # two significant digits, never "0.0%"
-    assert upper.endswith("%") and (re.fullmatch(r"0\.0*[1-9]\d?%", lower) if small else re.fullmatch(r"\d+\.\d%", lower))
+    tiny = r"0\.0{0,3}[1-9]\d?%|[1-9](\.\d)?e-\d+%"  # two significant digits; scientific below 0.0001%
+    assert upper.endswith("%") and (re.fullmatch(tiny, lower) if small else re.fullmatch(r"\d+\.\d%", lower))
     assert decimal.Decimal(upper[:-1]) >= exact >= decimal.Decimal(lower[:-1])
     estimate = decimal.Decimal(said(value, "estimate", percent=True)[:-1])
     assert abs(estimate - exact) <= (exact / 20 if small else decimal.Decimal("0.05"))
@@ -56,6 +57,10 @@ def test_a_small_share_is_not_printed_as_zero():
     assert said(2.18778e-05, "lower_bound", percent=True) == "0.0021%"
     assert said(2.18778e-05, "upper_bound", percent=True) == "0.0022%"
     assert said(0.0, "lower_bound", percent=True) == "0.0%" and said(0.001, "lower_bound", percent=True) == "0.1%"
+    # the cart-pole's E: about 1.4e-19 of X, once printed "0.000000000000000014%"
+    assert said(1.4e-19, "estimate", percent=True) == "1.4e-17%"
+    assert said(1.44e-19, "lower_bound", percent=True) == "1.4e-17%" and said(1.41e-19, "upper_bound", percent=True) == "1.5e-17%"
+    assert said(1e-6, "estimate", percent=True) == "0.00010%" and said(9.9e-7, "estimate", percent=True) == "9.9e-05%"
 
 
 def test_the_cases_of_the_review():

@@ -214,7 +214,18 @@ def test_condition_with_an_assumed_term_is_not_a_proof():
     assert "assumptions" in result.lhs.method
     estimated = condition(*_terms(delta=0.01, e=0.0, kind="estimate"), alpha=5.0, eps_pd=0.5, r=1.2)
     assert not estimated.sound and not estimated.assumed
-    assert estimated.lhs.kind == "estimate" and estimated.rhs.kind == "estimate"
+    assert estimated.lhs.kind == "estimate" and estimated.rhs.kind == "lower_bound"  # M_r is still a bound
+
+
+def test_the_right_side_is_a_lower_bound_exactly_when_m_r_is_an_upper_bound():
+    """alpha eps_pd r^2 / M_r rests on M_r alone: a lower bound where M_r is an upper bound (or
+    exact), whatever the left side's terms are; an estimate where M_r is one."""
+    for kind in ("upper_bound", "exact"):
+        *left, m_r = _terms(kind="estimate")
+        assert condition(*left, Term(m_r.value, kind, "t"), alpha=1.0, eps_pd=0.5, r=1.2).rhs.kind == "lower_bound"
+    *left, m_r = _terms()
+    sampled = condition(*left, Term(m_r.value, "estimate", "sampled"), alpha=1.0, eps_pd=0.5, r=1.2)
+    assert sampled.rhs.kind == "estimate" and not sampled.sound
 
 
 def test_condition_with_a_missing_term():

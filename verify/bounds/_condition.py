@@ -7,8 +7,9 @@ shrink as r grows; the condition is checked at the requested r and at log-spaced
 the half-width of X to find r_star, the smallest tried radius for which it holds.
 
 The left side is an upper bound when every term is an upper bound (or exact); the right side is
-then a lower bound, since M_r enters as an upper bound. The check passes only then; with a
-stated assumption or an estimate among the terms it can at best be inconclusive.
+a lower bound whenever M_r, the only bound in it, is an upper bound (alpha, eps_pd and r are
+exact). The check passes only when both are bounds; with a stated assumption or an estimate among
+the terms it can at best be inconclusive.
 """
 from __future__ import annotations
 
@@ -56,7 +57,7 @@ def condition(L_f: Term, L_f_star: Term, delta: Term, e: Term, M_r: Term,
     lhs = float(round_up(round_up(round_up(L_f.value + L_f_star.value) * delta.value) + e.value))
     rhs = float(round_down(round_down(alpha * eps_pd * r * r) / M_r.value)) if M_r.value > 0 else math.inf
     kind_l = "upper_bound" if sound or assumed else "estimate"
-    kind_r = "lower_bound" if sound or assumed else "estimate"
+    kind_r = "lower_bound" if M_r.kind in SOUND_KINDS else "estimate"  # only M_r is not exact in it
     under = " (a bound if the stated assumptions hold)" if assumed else ""
     return ConditionResult(
         Term(lhs, kind_l, "(L_f + L_f*) delta + e, rounded up" + under),

@@ -112,7 +112,8 @@ def said(value: Any, kind: str, digits: int = 4, percent: bool = False) -> str:
     The rounding is done on the float's exact binary value (``decimal``), so a printed upper
     bound is never below ``value`` and a printed lower bound never above it. ``percent`` prints
     ``100 value`` followed by "%", rounded the same way (one decimal for bounds and estimates;
-    two significant digits below 0.1%, so that a small share is not printed as 0.0%).
+    two significant digits below 0.1%, so that a small share is not printed as 0.0%, in
+    scientific notation below 0.0001%: "1.4e-17%").
     Values that are not finite numbers are shown as by :func:`show`.
     """
     parsed = number(value)
@@ -123,7 +124,8 @@ def said(value: Any, kind: str, digits: int = 4, percent: bool = False) -> str:
     if mode is None:  # exact or assumption: the shortest decimal that is this float
         text = _plain(decimal.Decimal(repr(parsed)) * (100 if percent else 1))
     elif percent and 0 < abs(exact) < decimal.Decimal("0.1"):  # a small share: two significant digits, "0.0021%"
-        text = format(decimal.Context(prec=2, rounding=mode).plus(exact), "f")
+        rounded = decimal.Context(prec=2, rounding=mode).plus(exact)
+        text = format(rounded, "f") if abs(rounded) >= decimal.Decimal("1e-4") else _plain(rounded)  # "1.4e-17%"
     elif percent:  # one decimal, kept: "20.0%"
         text = format(exact.quantize(decimal.Decimal("0.1"), rounding=mode), "f")
     else:
