@@ -254,8 +254,8 @@ def wholly_below(model: Model, lo: np.ndarray, hi: np.ndarray, level: float, res
     """The boxes proven to lie in {V <= ``level``} by the checker's enclosure of V, round after
     round (a generator of masks, each one containing the one before): a box whose enclosure
     straddles the level (or whose batch stops the arithmetic) is halved in 2^n and counts once
-    every part is proven below; a part proven above it leaves the box out. At most :data:`SHARE_DEPTH` halvings, within the budget
-    of boxes."""
+    every part is proven below; a part proven above it leaves the box out. At most
+    :data:`SHARE_DEPTH` halvings, within the budget of boxes."""
     below = np.ones(len(lo), dtype=bool)  # not yet refuted
     tags = np.arange(len(lo))
     n = lo.shape[1]
