@@ -202,17 +202,15 @@ def side_by_side(name: str, out: Path) -> bool:
         return False
     systems = (name, f"{DATA_ONLY_FILE}:{DATA_ONLY[name]}")
     for (here, there), system in zip((folders, folders[::-1]), systems):
-        command = [sys.executable, "-m", "verify.report", here / "certificate.json", here / "model.pt", "--system",
-                   system, "-o", here / "report.html", "--beside", there / "certificate.json"]
-        if _run(command) != 0:
-            raise SystemExit(f"regenerate_reports: the report of {here} could not be re-rendered")
+        _render(here, system, beside=there / "certificate.json")
     return True
 
 
-def _render(folder: Path, system: str) -> None:
-    """Re-render folder/report.html from its certificate and model (``python -m verify.report``)."""
+def _render(folder: Path, system: str, beside: Path | None = None) -> None:
+    """Re-render folder/report.html from its certificate and model (``python -m verify.report``),
+    with the ``local_data`` result of the certificate ``beside`` next to its own, if given."""
     command = [sys.executable, "-m", "verify.report", folder / "certificate.json", folder / "model.pt", "--system",
-               system, "-o", folder / "report.html"]
+               system, "-o", folder / "report.html", *(["--beside", beside] if beside is not None else [])]
     if _run(command) != 0:
         raise SystemExit(f"regenerate_reports: the report of {folder} could not be re-rendered")
 
